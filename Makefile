@@ -1,0 +1,47 @@
+# facefit — everyday commands. `make demo` on a fresh machine installs, builds the model and fits a photo.
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+SHARED ?= ../shared
+MODELS ?= models
+export FACEFIT_SHARED ?= $(abspath $(SHARED))
+export FACEFIT_MODEL_DIR ?= $(abspath $(MODELS))
+
+.PHONY: setup model demo test bench openapi serve worker clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+## the default morphable model (a build output, git-ignored)
+model: $(MODELS)/default.npz
+
+$(MODELS)/default.npz: | setup
+	$(VENV)/bin/facefit model build $(SHARED)/data/scans --out $@
+
+## the main job: fit one benchmark photo, print where the mesh is
+demo: setup model
+	$(VENV)/bin/facefit fit $(SHARED)/data/benchmark/dev/face_00_frontal.jpg \
+	    --landmarks $(SHARED)/data/benchmark/dev/face_00_frontal.pts --out out/demo
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup model
+	$(VENV)/bin/facefit bench
+
+openapi: setup
+	$(PY) -m service.openapi_export openapi/openapi.json
+
+serve: setup model
+	$(VENV)/bin/facefit serve
+
+worker: setup model
+	$(VENV)/bin/facefit worker
+
+clean:
+	rm -rf $(VENV) out build *.egg-info

@@ -1,0 +1,6 @@
+"""The morphable model: its type and file format (:mod:`._format`), and how it is built
+from prototype scans (:mod:`engine.model.build`)."""
+
+from ._format import SCHEMA, SCHEMA_VERSION, ModelFormatError, MorphableModel, load_model
+
+__all__ = ["MorphableModel", "ModelFormatError", "load_model", "SCHEMA", "SCHEMA_VERSION"]

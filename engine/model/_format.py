@@ -1,0 +1,381 @@
+"""The morphable model type and its versioned ``.npz`` schema.
+
+A model is ``S = S̄ + Σ αᵢ σᵢ sᵢ`` (shape, mm) and ``T = T̄ + Σ βᵢ τᵢ tᵢ`` (colour, RGB in [0, 1])
+where ``sᵢ``/``tᵢ`` are unit-norm basis vectors and ``σᵢ``/``τᵢ`` their standard deviations.
+Coefficients are therefore in **standard-deviation units**: ``α ~ N(0, 1)`` under the model's
+prior, and the paper's bounds "mean ± 3σ" are simply ``[-3, 3]`` for every coefficient.
+
+Schema ``facefit.morphable-model`` version 1 (all arrays, ``allow_pickle=False``):
+
+========================  ==============  ======================================================
+key                       shape, dtype    meaning
+========================  ==============  ======================================================
+``schema``                () str          ``"facefit.morphable-model"``
+``schema_version``        () int64        ``1``
+``shape_mean``            (N, 3) float32  mean shape, mm
+``shape_basis``           (K, N, 3) f32   unit-norm shape components (orthonormal for PCA builds)
+``shape_std``             (K,) float32    standard deviation of each shape component, mm
+``colour_mean``           (N, 3) float32  mean per-vertex RGB in [0, 1] (sRGB values)
+``colour_basis``          (L, N, 3) f32   unit-norm colour components; L may be 0 (shape-only)
+``colour_std``            (L,) float32    standard deviation of each colour component
+``triangles``             (F, 3) int32    0-based, counter-clockwise seen from outside
+``landmarks``             (68,) int32     vertex ids of the 68 iBUG landmarks (0-based order)
+``uv``                    (N, 2) float32  optional per-vertex texture coordinates in [0, 1]
+``units``                 () str          ``"mm"``
+``provenance``            () str          JSON: method, build parameters, sources, licence, date
+========================  ==============  ======================================================
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Union
+
+import numpy as np
+
+SCHEMA = "facefit.morphable-model"
+SCHEMA_VERSION = 1
+N_LANDMARKS = 68
+
+PathOrFile = Union[str, os.PathLike, IO[bytes]]
+
+
+class ModelFormatError(ValueError):
+    """A file is not a valid facefit morphable model (malformed, foreign or inconsistent)."""
+
+
+@dataclass(eq=False)
+class MorphableModel:
+    """A 3D morphable model of face shape and colour with a fixed mesh topology.
+
+    Parameters
+    ----------
+    shape_mean : (N, 3) array
+        Mean shape in mm.
+    shape_basis : (K, N, 3) array
+        Unit-norm shape components.
+    shape_std : (K,) array
+        Standard deviation of each shape component (mm).
+    colour_mean : (N, 3) array
+        Mean per-vertex colour, RGB in [0, 1].
+    colour_basis : (L, N, 3) array
+        Unit-norm colour components (``L = 0`` for a shape-only model).
+    colour_std : (L,) array
+        Standard deviation of each colour component.
+    triangles : (F, 3) int array
+        Triangle vertex ids.
+    landmarks : (68,) int array
+        Vertex ids of the 68 iBUG landmarks.
+    uv : (N, 2) array or None
+        Optional per-vertex texture coordinates.
+    provenance : dict
+        How the model was made (method, parameters, sources, licence).
+    name : str
+        A short name (the file stem when loaded from disk).
+    """
+
+    shape_mean: np.ndarray
+    shape_basis: np.ndarray
+    shape_std: np.ndarray
+    colour_mean: np.ndarray
+    colour_basis: np.ndarray
+    colour_std: np.ndarray
+    triangles: np.ndarray
+    landmarks: np.ndarray
+    uv: np.ndarray | None = None
+    provenance: dict[str, Any] = field(default_factory=dict)
+    name: str = "model"
+    units: str = "mm"
+
+    def __post_init__(self) -> None:
+        self.shape_mean = np.ascontiguousarray(self.shape_mean, dtype=np.float32)
+        self.shape_basis = np.ascontiguousarray(self.shape_basis, dtype=np.float32)
+        self.shape_std = np.ascontiguousarray(self.shape_std, dtype=np.float32)
+        self.colour_mean = np.ascontiguousarray(self.colour_mean, dtype=np.float32)
+        self.colour_basis = np.ascontiguousarray(self.colour_basis, dtype=np.float32)
+        self.colour_std = np.ascontiguousarray(self.colour_std, dtype=np.float32)
+        self.triangles = np.ascontiguousarray(self.triangles, dtype=np.int32)
+        self.landmarks = np.ascontiguousarray(self.landmarks, dtype=np.int32)
+        if self.uv is not None:
+            self.uv = np.ascontiguousarray(self.uv, dtype=np.float32)
+        _validate(self)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_vertices(self) -> int:
+        return self.shape_mean.shape[0]
+
+    @property
+    def n_triangles(self) -> int:
+        return self.triangles.shape[0]
+
+    @property
+    def n_shape(self) -> int:
+        """Number of shape components K."""
+        return self.shape_basis.shape[0]
+
+    @property
+    def n_colour(self) -> int:
+        """Number of colour components L (0 for a shape-only model)."""
+        return self.colour_basis.shape[0]
+
+    @property
+    def has_colour(self) -> bool:
+        return self.n_colour > 0
+
+    # -------------------------------------------------------------- synthesis
+    def shape(self, alpha: np.ndarray | None = None) -> np.ndarray:
+        """Vertices for shape coefficients ``alpha`` (σ units).
+
+        ``alpha`` may be ``(k,)`` with ``k <= K`` (missing components are zero) or a batch
+        ``(P, k)``; the result is ``(N, 3)`` or ``(P, N, 3)`` float32.
+        """
+        return _synthesise(self.shape_mean, self.shape_basis, self.shape_std, alpha)
+
+    def colour(self, beta: np.ndarray | None = None) -> np.ndarray:
+        """Per-vertex RGB for colour coefficients ``beta`` (σ units), like :meth:`shape`.
+
+        Values are not clipped; clip to [0, 1] for display.
+        """
+        return _synthesise(self.colour_mean, self.colour_basis, self.colour_std, beta)
+
+    def sample(self, rng: np.random.Generator | int | None = None, n: int | None = None,
+               limit: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+        """Draw coefficients from the prior, truncated at ``±limit`` σ.
+
+        Returns ``(alpha, beta)`` of shapes ``(K,)``/``(L,)`` or ``(n, K)``/``(n, L)``.
+        """
+        rng = np.random.default_rng(rng)
+        size = () if n is None else (n,)
+        alpha = np.clip(rng.standard_normal(size + (self.n_shape,)), -limit, limit)
+        beta = np.clip(rng.standard_normal(size + (self.n_colour,)), -limit, limit)
+        return alpha, beta
+
+    def project(self, vertices: np.ndarray | None = None, colours: np.ndarray | None = None,
+                *, regularisation: float = 0.0) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Least-squares coefficients of a face given in this model's topology.
+
+        Solves ``min ‖B diag(σ) α − (x − x̄)‖² + regularisation ‖α‖²`` for shape (and likewise
+        for colour). ``vertices``/``colours`` are ``(N, 3)``; pass ``None`` to skip one.
+        """
+        alpha = beta = None
+        if vertices is not None:
+            alpha = _project(self.shape_mean, self.shape_basis, self.shape_std,
+                             np.asarray(vertices, np.float64), regularisation, "vertices")
+        if colours is not None:
+            beta = _project(self.colour_mean, self.colour_basis, self.colour_std,
+                            np.asarray(colours, np.float64), regularisation, "colours")
+        return alpha, beta
+
+    def landmark_positions(self, alpha: np.ndarray | None = None) -> np.ndarray:
+        """3D positions (mm) of the 68 landmarks for ``alpha`` (computed on those rows only)."""
+        mean = self.shape_mean[self.landmarks]
+        basis = self.shape_basis[:, self.landmarks]
+        return _synthesise(mean, basis, self.shape_std, alpha)
+
+    def to_trimesh(self, alpha: np.ndarray | None = None, beta: np.ndarray | None = None):
+        """The face for ``(alpha, beta)`` as a :class:`trimesh.Trimesh` with vertex colours."""
+        import trimesh
+
+        colours = np.clip(self.colour(beta), 0.0, 1.0)
+        rgba = np.concatenate([np.round(colours * 255), np.full((self.n_vertices, 1), 255)], 1)
+        return trimesh.Trimesh(self.shape(alpha), self.triangles, vertex_colors=rgba.astype(np.uint8),
+                               process=False)
+
+    def export(self, file_obj: PathOrFile, alpha: np.ndarray | None = None,
+               beta: np.ndarray | None = None, file_type: str | None = None) -> None:
+        """Write the face for ``(alpha, beta)`` as a mesh (any format trimesh exports: ply, glb, obj...)."""
+        mesh = self.to_trimesh(alpha, beta)
+        if file_type is None:
+            if not isinstance(file_obj, (str, os.PathLike)):
+                raise ValueError("file_type is required when writing to a file object")
+            file_type = Path(file_obj).suffix.lstrip(".").lower()
+        mesh.export(file_obj, file_type=file_type)
+
+    def truncated(self, n_shape: int | None = None, n_colour: int | None = None) -> "MorphableModel":
+        """A copy keeping only the first ``n_shape`` / ``n_colour`` components."""
+        ks = self.n_shape if n_shape is None else min(n_shape, self.n_shape)
+        kc = self.n_colour if n_colour is None else min(n_colour, self.n_colour)
+        return MorphableModel(self.shape_mean, self.shape_basis[:ks], self.shape_std[:ks],
+                              self.colour_mean, self.colour_basis[:kc], self.colour_std[:kc],
+                              self.triangles, self.landmarks, self.uv, dict(self.provenance),
+                              self.name, self.units)
+
+    def info(self) -> dict[str, Any]:
+        """Summary: sizes, variance explained, provenance."""
+        prov = self.provenance
+        out: dict[str, Any] = {
+            "name": self.name,
+            "vertices": self.n_vertices,
+            "triangles": self.n_triangles,
+            "shape_components": self.n_shape,
+            "colour_components": self.n_colour,
+            "has_colour": self.has_colour,
+            "units": self.units,
+            "licence": prov.get("licence", "unknown"),
+            "method": prov.get("method", "unknown"),
+        }
+        for key, std in (("shape", self.shape_std), ("colour", self.colour_std)):
+            total = prov.get(f"{key}_total_variance")
+            if total and len(std):
+                out[f"{key}_variance_explained"] = float(np.sum(std.astype(np.float64) ** 2) / total)
+        out["provenance"] = prov
+        return out
+
+    # --------------------------------------------------------------------- io
+    def save(self, file_obj: PathOrFile) -> None:
+        """Write the model as an uncompressed ``.npz`` (schema version 1)."""
+        arrays = dict(
+            schema=np.array(SCHEMA), schema_version=np.array(SCHEMA_VERSION, np.int64),
+            shape_mean=self.shape_mean, shape_basis=self.shape_basis, shape_std=self.shape_std,
+            colour_mean=self.colour_mean, colour_basis=self.colour_basis, colour_std=self.colour_std,
+            triangles=self.triangles, landmarks=self.landmarks, units=np.array(self.units),
+            provenance=np.array(json.dumps(self.provenance, sort_keys=True)),
+        )
+        if self.uv is not None:
+            arrays["uv"] = self.uv
+        if isinstance(file_obj, (str, os.PathLike)):
+            path = Path(file_obj)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "wb") as fh:  # write then rename: a reader never sees half a model
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        else:
+            np.savez(file_obj, **arrays)
+
+    @classmethod
+    def load(cls, file_obj: PathOrFile, name: str | None = None) -> "MorphableModel":
+        """Read and validate a model written by :meth:`save`.
+
+        Raises
+        ------
+        ModelFormatError
+            If the file is not an npz, is a foreign npz, has a newer schema version, or has
+            arrays of the wrong shape, dtype or non-finite values.
+        """
+        label = str(file_obj) if isinstance(file_obj, (str, os.PathLike)) else "<file>"
+        if name is None:
+            name = Path(file_obj).stem if isinstance(file_obj, (str, os.PathLike)) else "model"
+        try:
+            npz = np.load(file_obj, allow_pickle=False)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError...
+            raise ModelFormatError(f"{label}: not a .npz archive ({exc})") from None
+        if not hasattr(npz, "files"):
+            raise ModelFormatError(f"{label}: a single .npy array, not a facefit model .npz")
+        with npz:
+            files = set(npz.files)
+            if "schema" not in files:
+                raise ModelFormatError(f"{label}: no 'schema' entry; this is not a facefit model "
+                                       f"(keys: {sorted(files)[:8]})")
+            try:
+                schema = str(npz["schema"])
+                version = int(npz["schema_version"])
+            except Exception as exc:
+                raise ModelFormatError(f"{label}: unreadable schema header ({exc})") from None
+            if schema != SCHEMA:
+                raise ModelFormatError(f"{label}: schema is {schema!r}, expected {SCHEMA!r}")
+            if version > SCHEMA_VERSION:
+                raise ModelFormatError(f"{label}: schema version {version} is newer than this "
+                                       f"facefit reads ({SCHEMA_VERSION}); upgrade facefit")
+            required = ["shape_mean", "shape_basis", "shape_std", "colour_mean", "colour_basis",
+                        "colour_std", "triangles", "landmarks"]
+            missing = [k for k in required if k not in files]
+            if missing:
+                raise ModelFormatError(f"{label}: missing arrays {missing}")
+            try:
+                arrays = {k: npz[k] for k in required}
+                uv = npz["uv"] if "uv" in files else None
+                units = str(npz["units"]) if "units" in files else "mm"
+                provenance = json.loads(str(npz["provenance"])) if "provenance" in files else {}
+            except Exception as exc:
+                raise ModelFormatError(f"{label}: unreadable array ({exc})") from None
+        for key in ("shape_mean", "shape_basis", "shape_std", "colour_mean", "colour_basis",
+                    "colour_std") + (("uv",) if uv is not None else ()):
+            arr = uv if key == "uv" else arrays[key]
+            if arr.dtype.kind != "f":
+                raise ModelFormatError(f"{label}: {key} has dtype {arr.dtype}, expected float")
+        for key in ("triangles", "landmarks"):
+            if arrays[key].dtype.kind not in "iu":
+                raise ModelFormatError(f"{label}: {key} has dtype {arrays[key].dtype}, expected int")
+        try:
+            return cls(**arrays, uv=uv, provenance=provenance, name=name, units=units)
+        except ModelFormatError as exc:
+            raise ModelFormatError(f"{label}: {exc}") from None
+
+
+def _synthesise(mean: np.ndarray, basis: np.ndarray, std: np.ndarray,
+                coeffs: np.ndarray | None) -> np.ndarray:
+    if coeffs is None:
+        return mean.copy()
+    c = np.asarray(coeffs, dtype=np.float32)
+    k = c.shape[-1]
+    if k > basis.shape[0]:
+        raise ValueError(f"{k} coefficients given but the model has {basis.shape[0]} components")
+    scaled = c * std[:k]
+    flat = basis[:k].reshape(k, -1)
+    out = scaled @ flat if c.ndim == 1 else scaled.reshape(-1, k) @ flat
+    out = out.reshape(c.shape[:-1] + mean.shape) + mean
+    return out
+
+
+def _project(mean, basis, std, target, regularisation, what):
+    if target.shape != mean.shape:
+        raise ValueError(f"{what} must have shape {mean.shape}, got {target.shape}")
+    k = basis.shape[0]
+    if k == 0:
+        return np.zeros(0)
+    a = (basis.reshape(k, -1).astype(np.float64) * std[:, None]).T  # (3N, K)
+    b = (target - mean).ravel()
+    if regularisation > 0:
+        lhs = a.T @ a + regularisation * np.eye(k)
+        return np.linalg.solve(lhs, a.T @ b)
+    return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _validate(m: MorphableModel) -> None:
+    n = m.shape_mean.shape[0] if m.shape_mean.ndim == 2 else -1
+    checks = [
+        (m.shape_mean.ndim == 2 and m.shape_mean.shape[1] == 3 and n > 0,
+         f"shape_mean must be (N, 3), got {m.shape_mean.shape}"),
+        (m.shape_basis.ndim == 3 and m.shape_basis.shape[1:] == (n, 3),
+         f"shape_basis must be (K, {n}, 3), got {m.shape_basis.shape}"),
+        (m.shape_std.shape == (m.shape_basis.shape[0],),
+         f"shape_std must be ({m.shape_basis.shape[0]},), got {m.shape_std.shape}"),
+        (m.colour_mean.shape == (n, 3), f"colour_mean must be ({n}, 3), got {m.colour_mean.shape}"),
+        (m.colour_basis.ndim == 3 and m.colour_basis.shape[1:] == (n, 3),
+         f"colour_basis must be (L, {n}, 3), got {m.colour_basis.shape}"),
+        (m.colour_std.shape == (m.colour_basis.shape[0],),
+         f"colour_std must be ({m.colour_basis.shape[0]},), got {m.colour_std.shape}"),
+        (m.triangles.ndim == 2 and m.triangles.shape[1] == 3 and len(m.triangles) > 0,
+         f"triangles must be (F, 3), got {m.triangles.shape}"),
+        (m.landmarks.shape == (N_LANDMARKS,), f"landmarks must be (68,), got {m.landmarks.shape}"),
+        (m.uv is None or m.uv.shape == (n, 2), f"uv must be ({n}, 2)"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ModelFormatError(message)
+    for key in ("triangles", "landmarks"):
+        arr = getattr(m, key)
+        if arr.size and (arr.min() < 0 or arr.max() >= n):
+            raise ModelFormatError(f"{key} refer to vertices outside 0..{n - 1}")
+    for key in ("shape_mean", "shape_basis", "shape_std", "colour_mean", "colour_basis",
+                "colour_std", "uv"):
+        arr = getattr(m, key)
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise ModelFormatError(f"{key} contains NaN or infinite values")
+    if np.any(m.shape_std < 0) or np.any(m.colour_std < 0):
+        raise ModelFormatError("standard deviations must be non-negative")
+
+
+def load_model(file_obj: PathOrFile, name: str | None = None) -> MorphableModel:
+    """Shorthand for :meth:`MorphableModel.load`."""
+    return MorphableModel.load(file_obj, name=name)
+
+
+__all__ = ["MorphableModel", "ModelFormatError", "load_model", "SCHEMA", "SCHEMA_VERSION"]

@@ -2,5 +2,6 @@
 from prototype scans (:mod:`engine.model.build`)."""
 
 from ._format import SCHEMA, SCHEMA_VERSION, ModelFormatError, MorphableModel, load_model
+from ._synthetic import synthetic_model
 
-__all__ = ["MorphableModel", "ModelFormatError", "load_model", "SCHEMA", "SCHEMA_VERSION"]
+__all__ = ["MorphableModel", "ModelFormatError", "load_model", "synthetic_model", "SCHEMA", "SCHEMA_VERSION"]

@@ -1,0 +1,349 @@
+"""The improved genetic algorithm of Wang, Yin, Sun & Hu (2007), section 4, as a generic minimiser.
+
+The solver knows nothing about faces: it minimises ``func(X) -> E`` over a box, where ``X`` is the
+whole population ``(P, D)`` and ``E`` its ``(P,)`` energies -- one call per generation. It follows
+:class:`scipy.optimize.differential_evolution`'s conventions: a solver object, explicit ``rng``,
+:class:`scipy.optimize.Bounds`, a ``callback(intermediate_result)`` that stops the run by returning
+True, and an :class:`scipy.optimize.OptimizeResult`.
+
+One generation (paper, section 4, steps 2-5)::
+
+    F = C_max - E (0 if E >= C_max)          fitness
+    M roulette-wheel draws                   selection, proportional to F
+    random pairs, arithmetic blend (Pc)      crossover, children inside the pair's box
+    non-uniform mutation (Pm, t/T)           mutation, range shrinks to 0 at t = T
+    evaluate the children                    one func call
+    best-ever individual replaces the worst  elitism
+    R = corr(F_children, F_parents)          adapt Pc (first half) or Pm (second half)
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+from scipy.optimize import Bounds, OptimizeResult
+
+from ._common import (
+    STATUS_CALLBACK,
+    STATUS_COMPLETED,
+    STATUS_TIME_LIMIT,
+    Clock,
+    as_generator,
+    bounds_arrays,
+    call_callback,
+    check_nonnegative,
+    check_positive_int,
+    check_probability,
+    check_time_limit,
+    history_arrays,
+    make_result,
+)
+from ._operators import (
+    AdaptationRule,
+    adapt_probabilities,
+    arithmetic_crossover,
+    fitness_correlation,
+    fitness_from_energy,
+    nonuniform_mutation,
+    roulette_select,
+)
+
+__all__ = ["GeneticOptimizer", "genetic_minimize", "STRATEGIES"]
+
+#: Named strategies. ``"paper"`` is the paper's GA exactly; ``"paper+local"`` adds, after every
+#: generation, one extra batched evaluation of ``local_samples`` Gaussian perturbations of the elite
+#: (scale: the population's per-gene spread), keeping the best -- a cheap local refinement.
+STRATEGIES = ("paper", "paper+local")
+
+#: How the fitness vectors of successive generations are paired for the correlation ``R``.
+ALIGNMENTS = ("parent", "sorted", "index")
+
+_HISTORY_KEYS = ("best", "mean", "generation_best", "pc", "pm", "correlation", "c_max")
+
+
+class GeneticOptimizer:
+    """The paper's improved GA (float encoding, roulette wheel, arithmetic crossover, non-uniform
+    mutation, fitness ``C_max - E``, elitism, Pc/Pm adapted from the fitness correlation).
+
+    Parameters
+    ----------
+    func : callable
+        ``func(X, *args) -> E``: ``X`` is ``(P, D)`` float64 (do not modify it), ``E`` is ``(P,)``.
+        Called once per generation with the whole population. NaN or infinite energies count as
+        ``+inf`` (fitness 0). For elitism to be meaningful ``func`` should be deterministic.
+    bounds : scipy.optimize.Bounds or sequence of (low, high)
+        Finite box; the initial population is drawn in it and every operator stays in it.
+    population_size : int, default 100
+        ``M``, individuals per generation. Ignored (taken from the array) when ``init`` is an array.
+    generations : int, default 200
+        ``T``, generations including the initial one; the objective is called ``T`` times and the
+        mutation range reaches 0 at ``t = T``.
+    pc, pm : float, default 0.6 and 0.02
+        Initial crossover probability (per pair) and mutation probability (per gene, or per
+        individual with ``mutation="individual"``); the adaptive rule resets to these values.
+    pc_step, pm_step : float, default 0.05 and 0.01
+        Increments of the adaptive rule.
+    pc_max, pm_max : float, default 0.95 and 0.2
+        Caps of the adaptive rule.
+    corr_drop_threshold, corr_rise_threshold : float, default 0.05
+        First half: raise ``pc`` when ``R`` fell by more than ``corr_drop_threshold`` since the previous
+        generation; second half: raise ``pm`` when ``R`` rose by more than ``corr_rise_threshold``.
+    adaptive : bool, default True
+        False keeps ``pc`` and ``pm`` constant (ablation).
+    nonuniformity : float, default 2.0
+        ``λ`` of ``Δ(t, z) = z (1 - r^((1 - t/T)^λ))``; the paper gives no value, 2 is Michalewicz's.
+    mutation : {"gene", "individual"}, default "gene"
+        Each gene mutates with probability ``pm`` / each individual mutates one random gene with
+        probability ``pm``.
+    c_max : float, "initial" or "generation", default "initial"
+        The paper's "relatively large number" ``C_max``. ``"initial"``: fixed after generation 0 at
+        ``max E0 + c_max_margin (max E0 - min E0)`` (finite energies), the smallest constant that
+        keeps every initial individual selectable -- larger constants flatten ``F`` and so the
+        selection pressure. ``"generation"``: the same formula re-evaluated on every generation
+        (a sliding scaling window; not the paper). A float: that constant.
+    c_max_margin : float, default 0.1
+        See ``c_max``.
+    correlation_alignment : {"parent", "sorted", "index"}, default "parent"
+        How ``F_i`` and ``F_{i-1}`` are paired in ``R``. The paper pairs them by index, but after
+        random pairing the index carries no meaning. ``"parent"``: each child's fitness against its
+        first parent's (so ``R`` measures how much fitness offspring inherit); ``"sorted"``: both
+        vectors sorted (compares the fitness distributions); ``"index"``: literal, by array position.
+    strategy : {"paper", "paper+local"}, default "paper"
+        See :data:`STRATEGIES`.
+    local_samples : int, default ``max(2, population_size // 10)``
+        Perturbations per generation for ``"paper+local"``.
+    init : "random" or (P, D) array, default "random"
+        Initial population: uniform in the bounds, or given.
+    x0 : (D,) array, optional
+        Put into the initial population (replacing individual 0).
+    rng : None, int or numpy.random.Generator
+        Source of randomness; the run is deterministic given a seed.
+    callback : callable, optional
+        ``callback(intermediate_result)`` after every generation with an ``OptimizeResult``
+        (``x``, ``fun``, ``nit``, ``nfev``, ``history`` so far); returning True stops the run.
+    time_limit : float, optional
+        Seconds of wall time after which the run stops (checked after each generation).
+    args : tuple
+        Extra arguments to ``func``.
+    """
+
+    def __init__(self, func: Callable[..., np.ndarray], bounds: Bounds | Any, *, population_size: int = 100,
+                 generations: int = 200, pc: float = 0.6, pm: float = 0.02, pc_step: float = 0.05,
+                 pm_step: float = 0.01, pc_max: float = 0.95, pm_max: float = 0.2,
+                 corr_drop_threshold: float = 0.05, corr_rise_threshold: float = 0.05, adaptive: bool = True,
+                 nonuniformity: float = 2.0, mutation: str = "gene", c_max: float | str = "initial",
+                 c_max_margin: float = 0.1, correlation_alignment: str = "parent", strategy: str = "paper",
+                 local_samples: int | None = None, init: str | np.ndarray = "random", x0: np.ndarray | None = None,
+                 rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
+                 time_limit: float | None = None, args: tuple = ()):
+        if not callable(func):
+            raise TypeError("func must be callable: func(X (P, D)) -> (P,) energies")
+        self.func = func
+        self.args = tuple(args)
+        self.lower, self.upper = bounds_arrays(bounds)
+        self.dim = self.lower.shape[0]
+        self.generations = check_positive_int("generations", generations)
+        if isinstance(init, str):
+            if init != "random":
+                raise ValueError(f"init: 'random' or a (P, D) array, got {init!r}")
+            self.population_size = check_positive_int("population_size", population_size, minimum=2)
+            self._init_population = None
+        else:
+            population = np.array(init, dtype=np.float64)
+            if population.ndim != 2 or population.shape[1] != self.dim or population.shape[0] < 2:
+                raise ValueError(f"init: expected an array of shape (P >= 2, {self.dim}), got {population.shape}")
+            self._check_inside("init", population)
+            self.population_size = population.shape[0]
+            self._init_population = population
+        self.x0 = None
+        if x0 is not None:
+            x0 = np.array(x0, dtype=np.float64).reshape(-1)
+            if x0.shape[0] != self.dim:
+                raise ValueError(f"x0: expected {self.dim} values, got {x0.shape[0]}")
+            self._check_inside("x0", x0[None])
+            self.x0 = x0
+        self.rule = AdaptationRule(
+            pc0=check_probability("pc", pc), pm0=check_probability("pm", pm),
+            pc_step=check_nonnegative("pc_step", pc_step), pm_step=check_nonnegative("pm_step", pm_step),
+            pc_max=check_probability("pc_max", pc_max), pm_max=check_probability("pm_max", pm_max),
+            drop_threshold=check_nonnegative("corr_drop_threshold", corr_drop_threshold),
+            rise_threshold=check_nonnegative("corr_rise_threshold", corr_rise_threshold))
+        if self.rule.pc_max < self.rule.pc0 or self.rule.pm_max < self.rule.pm0:
+            raise ValueError("pc_max/pm_max must be >= pc/pm")
+        self.adaptive = bool(adaptive)
+        self.nonuniformity = check_nonnegative("nonuniformity", nonuniformity)
+        if mutation not in ("gene", "individual"):
+            raise ValueError(f"mutation: 'gene' or 'individual', got {mutation!r}")
+        self.mutation = mutation
+        if isinstance(c_max, str):
+            if c_max not in ("initial", "generation"):
+                raise ValueError(f"c_max: a number, 'initial' or 'generation', got {c_max!r}")
+        else:
+            c_max = float(c_max)
+            if not np.isfinite(c_max):
+                raise ValueError(f"c_max: a finite number, got {c_max!r}")
+        self.c_max_mode = c_max
+        self.c_max_margin = check_nonnegative("c_max_margin", c_max_margin)
+        if correlation_alignment not in ALIGNMENTS:
+            raise ValueError(f"correlation_alignment: one of {ALIGNMENTS}, got {correlation_alignment!r}")
+        self.correlation_alignment = correlation_alignment
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy: one of {STRATEGIES}, got {strategy!r}")
+        self.strategy = strategy
+        self.local_samples = (max(2, self.population_size // 10) if local_samples is None
+                              else check_positive_int("local_samples", local_samples))
+        self.rng = as_generator(rng)
+        self.callback = callback
+        self.time_limit = check_time_limit(time_limit)
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _check_inside(self, name: str, points: np.ndarray) -> None:
+        outside = (points < self.lower) | (points > self.upper) | ~np.isfinite(points)
+        if outside.any():
+            row, col = np.argwhere(outside)[0]
+            raise ValueError(f"{name}: value {points[row, col]!r} at [{row}, {col}] is outside the bounds "
+                             f"[{self.lower[col]}, {self.upper[col]}]")
+
+    def _evaluate(self, population: np.ndarray) -> np.ndarray:
+        energy = np.asarray(self.func(population, *self.args), dtype=np.float64)
+        if energy.shape != (population.shape[0],):
+            if energy.size == population.shape[0]:
+                energy = energy.reshape(population.shape[0])
+            else:
+                raise ValueError(f"func must return one energy per individual, shape ({population.shape[0]},); "
+                                 f"got shape {energy.shape}")
+        energy = energy.copy()
+        energy[~np.isfinite(energy)] = np.inf
+        self.nfev += population.shape[0]
+        return energy
+
+    def _c_max_for(self, energy: np.ndarray) -> float:
+        finite = energy[np.isfinite(energy)]
+        if finite.size == 0:
+            raise ValueError("func returned no finite energy for the whole population; cannot derive C_max")
+        high, low = finite.max(), finite.min()
+        return float(high + self.c_max_margin * (high - low)) if high > low else float(high + max(abs(high), 1.0))
+
+    def _initial_population(self) -> np.ndarray:
+        if self._init_population is not None:
+            population = self._init_population.copy()
+        else:
+            population = self.lower + self.rng.random((self.population_size, self.dim)) * (self.upper - self.lower)
+        if self.x0 is not None:
+            population[0] = self.x0
+        return population
+
+    def _result(self, status: int, nit: int, clock: Clock) -> OptimizeResult:
+        return make_result(x=self.best_x.copy(), fun=float(self.best_energy), nit=nit, nfev=self.nfev,
+                           status=status, history=history_arrays(self.history), seconds=clock.seconds,
+                           population=self.population.copy(), population_energies=self.energy.copy())
+
+    def _local_refinement(self, population: np.ndarray, energy: np.ndarray) -> None:
+        """``paper+local``: one batched evaluation of Gaussian perturbations of the elite."""
+        spread = population.std(axis=0)
+        spread = np.maximum(spread, 1e-9 * (self.upper - self.lower))
+        trials = self.best_x + self.rng.standard_normal((self.local_samples, self.dim)) * spread
+        np.clip(trials, self.lower, self.upper, out=trials)
+        trial_energy = self._evaluate(trials)
+        best = int(np.argmin(trial_energy))
+        if trial_energy[best] < self.best_energy:
+            self.best_x, self.best_energy = trials[best].copy(), float(trial_energy[best])
+            worst = int(np.argmax(energy))
+            population[worst], energy[worst] = self.best_x, self.best_energy
+
+    # -- the run ---------------------------------------------------------------------------------
+    def solve(self) -> OptimizeResult:
+        """Run the GA; returns the best individual ever seen.
+
+        Returns
+        -------
+        scipy.optimize.OptimizeResult
+            ``x``, ``fun`` (best E ever), ``nit`` (generations evaluated), ``nfev`` (individuals
+            evaluated), ``status`` (0 done, 1 stopped by callback, 2 time limit), ``message``,
+            ``success``, ``seconds``, ``history`` (per generation: ``best`` E so far, ``mean`` and
+            ``generation_best`` E of that generation, the ``pc`` and ``pm`` used to breed the next one,
+            ``correlation`` R with the previous generation (NaN for generation 0), ``c_max``), and the
+            final ``population`` with its ``population_energies``.
+        """
+        clock = Clock(self.time_limit)
+        rng, rule, T = self.rng, self.rule, self.generations
+        self.nfev = 0
+        self.history = {key: [] for key in _HISTORY_KEYS}
+        population = self._initial_population()
+        energy = self._evaluate(population)
+        c_max = self._c_max_for(energy) if isinstance(self.c_max_mode, str) else self.c_max_mode
+        best = int(np.argmin(energy))
+        self.best_x, self.best_energy = population[best].copy(), float(energy[best])
+        self.population, self.energy = population, energy
+        pc, pm = rule.pc0, rule.pm0
+        correlation_before = correlation = np.nan
+        status = STATUS_COMPLETED
+        for t in range(T):
+            if self.strategy == "paper+local" and t > 0:
+                self._local_refinement(population, energy)
+            record = self.history
+            record["best"].append(self.best_energy)
+            record["mean"].append(float(np.mean(energy[np.isfinite(energy)])) if np.isfinite(energy).any() else np.inf)
+            record["generation_best"].append(float(energy.min()))
+            record["pc"].append(pc)
+            record["pm"].append(pm)
+            record["correlation"].append(correlation)
+            record["c_max"].append(c_max)
+            if call_callback(self.callback, lambda: self._result(STATUS_CALLBACK, t + 1, clock)):
+                status = STATUS_CALLBACK
+                break
+            if clock.expired():
+                status = STATUS_TIME_LIMIT
+                break
+            if t == T - 1:
+                break
+            # -- breed generation t + 1 from generation t ------------------------------------------
+            if self.c_max_mode == "generation" and t > 0:
+                c_max = self._c_max_for(energy)
+            fitness = fitness_from_energy(energy, c_max)
+            selected = roulette_select(fitness, self.population_size, rng)
+            children, order = arithmetic_crossover(population[selected], pc, rng)
+            children, _ = nonuniform_mutation(children, self.lower, self.upper, t, T, pm, self.nonuniformity, rng,
+                                              self.mutation)
+            child_energy = self._evaluate(children)
+            child_fitness = fitness_from_energy(child_energy, c_max)
+            # -- the correlation R of successive generations' fitness ------------------------------
+            if self.correlation_alignment == "parent":
+                correlation = fitness_correlation(child_fitness, fitness[selected[order]])
+            elif self.correlation_alignment == "sorted":
+                correlation = fitness_correlation(np.sort(child_fitness), np.sort(fitness))
+            # -- elitism: the best ever replaces the worst child ----------------------------------
+            child_best = int(np.argmin(child_energy))
+            if child_energy[child_best] < self.best_energy:
+                self.best_x, self.best_energy = children[child_best].copy(), float(child_energy[child_best])
+            else:
+                worst = int(np.argmax(child_energy))
+                children[worst], child_energy[worst] = self.best_x, self.best_energy
+                child_fitness[worst] = fitness_from_energy(np.array([self.best_energy]), c_max)[0]
+            if self.correlation_alignment == "index":
+                correlation = fitness_correlation(child_fitness, fitness)
+            if self.adaptive:
+                pc, pm = adapt_probabilities(t + 1, T, correlation_before, correlation, pc, pm, rule)
+            correlation_before = correlation
+            population, energy = children, child_energy
+            self.population, self.energy = population, energy
+        nit = len(self.history["best"])
+        return self._result(status, nit, clock)
+
+
+def genetic_minimize(func: Callable[..., np.ndarray], bounds: Bounds | Any, **options: Any) -> OptimizeResult:
+    """Minimise ``func`` over ``bounds`` with the paper's improved GA.
+
+    A functional front end to :class:`GeneticOptimizer` (``options`` are its keyword arguments).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy.optimize import Bounds
+    >>> sphere = lambda X: np.sum((X - 1.0) ** 2, axis=1)
+    >>> result = genetic_minimize(sphere, Bounds(-5 * np.ones(3), 5 * np.ones(3)), rng=0, generations=100)
+    >>> bool(result.fun < 1e-2)
+    True
+    """
+    return GeneticOptimizer(func, bounds, **options).solve()

@@ -1,0 +1,331 @@
+"""Stochastic gradient descent as Blanz & Vetter (1999) fit their morphable model -- the paper's baseline.
+
+Generic: ``func_grad(x, rng) -> (E, grad)`` evaluates the energy and its gradient on a fresh random
+subset (of triangles, for a face) drawn from ``rng``; the solver only sees numbers. Each iteration
+(Wang et al. 2007, section 4, steps 2-5)::
+
+    E, g = func_grad(x, rng)                  random subset, analytic gradient
+    x   <- clip(x - λ[group] * g, bounds)     per-group step sizes λ
+
+The step sizes are *found by trial* (the paper's "采用尝试的方法确定迭代步长"): at the start and every
+``retune_every`` iterations, for every group a ladder of step sizes is tried from the current point along
+the current gradient and the one that lowers E most is kept (on ``full_func`` when given -- all trials in
+one batched call -- else on the stochastic estimate with common random numbers). The run cannot diverge:
+a non-finite E or gradient, or a monitored E that stays above ``divergence_factor`` times the best seen,
+sends x back to the best point seen with all step sizes halved.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any, Callable
+
+import numpy as np
+from scipy.optimize import Bounds, OptimizeResult
+
+from ._common import (
+    STATUS_CALLBACK,
+    STATUS_COMPLETED,
+    STATUS_TIME_LIMIT,
+    Clock,
+    as_generator,
+    bounds_arrays,
+    call_callback,
+    check_positive_int,
+    check_time_limit,
+    history_arrays,
+    make_result,
+)
+
+__all__ = ["StochasticGradientDescent", "sgd_minimize", "STATUS_DIVERGED"]
+
+#: ``status`` when the run kept diverging after ``max_backtracks`` backtracks (``success`` is False).
+STATUS_DIVERGED = 3
+
+#: Default trial ladder: multiples of the current step size tried for every group.
+DEFAULT_LADDER = tuple(4.0 ** np.arange(-3, 4))
+
+
+class StochasticGradientDescent:
+    """Blanz & Vetter's stochastic gradient descent with trial step sizes and divergence guard.
+
+    Parameters
+    ----------
+    func_grad : callable
+        ``func_grad(x (D,), rng, *args) -> (E: float, grad: (D,))``, stochastic: draw the random subset
+        from ``rng``.
+    x0 : (D,) array
+        Start; must lie inside ``bounds``.
+    bounds : scipy.optimize.Bounds or sequence of (low, high)
+        Every iterate is clipped to it (infinite bounds are allowed).
+    full_func : callable, optional
+        ``full_func(X (P, D)) -> (P,)``, the deterministic (full) energy, batched. Used for the step
+        size trials (one batched call per trial) and for divergence/best-point monitoring every
+        ``check_every`` iterations. Without it both use the stochastic estimate.
+    groups : (D,) int array, optional
+        Group label per dimension (e.g. shape / colour / pose / light); one step size per group.
+        Default: one step size per parameter (as Blanz & Vetter's λ_i).
+    iterations : int, default 1000
+        The fixed iteration cap (func_grad calls in the main loop).
+    step_sizes : float or (n_groups,) array, optional
+        Initial step sizes (the trial ladder is centred on them). Default: per group, the step that
+        moves by ``initial_step_fraction`` of the group's mean box width along the initial gradient.
+    initial_step_fraction : float, default 0.01
+        See ``step_sizes``; for infinite bounds the width is taken as ``2 (|x0| + 1)``.
+    step_ladder : sequence of float, default ``4**(-3..3)``
+        Multipliers of the current step size tried per group.
+    retune_every : int, default 100
+        Iterations between step-size trials (0: only at the start).
+    check_every : int, default 10
+        With ``full_func``: iterations between full evaluations (monitoring and best-point tracking).
+    smoothing_window : int, default 10
+        Without ``full_func``: the monitored energy is the mean of the last ``smoothing_window``
+        stochastic energies.
+    divergence_factor : float, default 2.0
+        A monitored energy above ``divergence_factor × best`` for ``divergence_patience`` consecutive
+        checks is divergence (and so, at once, is a non-finite E or gradient).
+    divergence_patience : int, default 3
+    max_backtracks : int, default 30
+        After this many backtracks the run gives up (status 3, ``success`` False) and returns the best.
+    rng, callback, time_limit, args
+        As for :class:`engine.optimise.GeneticOptimizer`; the callback runs after every iteration.
+    """
+
+    def __init__(self, func_grad: Callable[..., tuple[float, np.ndarray]], x0: np.ndarray, bounds: Bounds | Any, *,
+                 full_func: Callable[[np.ndarray], np.ndarray] | None = None, groups: np.ndarray | None = None,
+                 iterations: int = 1000, step_sizes: float | np.ndarray | None = None,
+                 initial_step_fraction: float = 0.01, step_ladder: tuple[float, ...] = DEFAULT_LADDER,
+                 retune_every: int = 100, check_every: int = 10, smoothing_window: int = 10,
+                 divergence_factor: float = 2.0, divergence_patience: int = 3, max_backtracks: int = 30,
+                 trial_batch: int = 512, rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
+                 time_limit: float | None = None, args: tuple = ()):
+        if not callable(func_grad):
+            raise TypeError("func_grad must be callable: func_grad(x, rng) -> (E, grad)")
+        if full_func is not None and not callable(full_func):
+            raise TypeError("full_func must be callable: full_func(X (P, D)) -> (P,) or None")
+        self.func_grad, self.full_func, self.args = func_grad, full_func, tuple(args)
+        self.x0 = np.array(x0, dtype=np.float64).reshape(-1)
+        self.dim = self.x0.shape[0]
+        self.lower, self.upper = bounds_arrays(bounds, self.dim, require_finite=False)
+        if not np.isfinite(self.x0).all():
+            raise ValueError("x0: every value must be finite")
+        outside = (self.x0 < self.lower) | (self.x0 > self.upper)
+        if outside.any():
+            k = int(np.flatnonzero(outside)[0])
+            raise ValueError(f"x0[{k}] = {self.x0[k]!r} is outside the bounds [{self.lower[k]}, {self.upper[k]}]")
+        if groups is None:
+            self.group_of = np.arange(self.dim)
+        else:
+            labels = np.asarray(groups).reshape(-1)
+            if labels.shape[0] != self.dim:
+                raise ValueError(f"groups: one label per dimension ({self.dim}) needed, got {labels.shape[0]}")
+            _, self.group_of = np.unique(labels, return_inverse=True)
+        self.n_groups = int(self.group_of.max()) + 1
+        self.iterations = check_positive_int("iterations", iterations)
+        self.initial_step_fraction = float(initial_step_fraction)
+        if not self.initial_step_fraction > 0:
+            raise ValueError(f"initial_step_fraction: > 0 needed, got {initial_step_fraction!r}")
+        self.initial_steps = None
+        if step_sizes is not None:
+            steps = np.broadcast_to(np.asarray(step_sizes, dtype=np.float64), (self.n_groups,)).copy()
+            if not (np.isfinite(steps).all() and (steps > 0).all()):
+                raise ValueError("step_sizes: positive finite values needed, one per group (or one for all)")
+            self.initial_steps = steps
+        ladder = np.asarray(step_ladder, dtype=np.float64).reshape(-1)
+        if ladder.size == 0 or not (ladder > 0).all():
+            raise ValueError("step_ladder: a non-empty sequence of positive multipliers needed")
+        self.ladder = ladder
+        self.retune_every = check_positive_int("retune_every", retune_every, minimum=0)
+        self.check_every = check_positive_int("check_every", check_every)
+        self.smoothing_window = check_positive_int("smoothing_window", smoothing_window)
+        self.divergence_factor = float(divergence_factor)
+        if not self.divergence_factor > 1:
+            raise ValueError(f"divergence_factor: > 1 needed, got {divergence_factor!r}")
+        self.divergence_patience = check_positive_int("divergence_patience", divergence_patience)
+        self.max_backtracks = check_positive_int("max_backtracks", max_backtracks, minimum=0)
+        self.trial_batch = check_positive_int("trial_batch", trial_batch)
+        self.rng = as_generator(rng)
+        self.callback = callback
+        self.time_limit = check_time_limit(time_limit)
+
+    # -- evaluations ----------------------------------------------------------------------------
+    def _func_grad(self, x: np.ndarray, rng: np.random.Generator) -> tuple[float, np.ndarray]:
+        energy, gradient = self.func_grad(x, rng, *self.args)
+        gradient = np.asarray(gradient, dtype=np.float64).reshape(-1)
+        if gradient.shape[0] != self.dim:
+            raise ValueError(f"func_grad must return a gradient of {self.dim} values, got {gradient.shape[0]}")
+        self.njev += 1
+        self.nfev += 1
+        return float(energy), gradient
+
+    def _full(self, points: np.ndarray) -> np.ndarray:
+        out = np.empty(points.shape[0])
+        for start in range(0, points.shape[0], self.trial_batch):
+            chunk = points[start:start + self.trial_batch]
+            values = np.asarray(self.full_func(chunk), dtype=np.float64).reshape(-1)
+            if values.shape[0] != chunk.shape[0]:
+                raise ValueError(f"full_func must return one energy per row ({chunk.shape[0]}), got {values.shape[0]}")
+            out[start:start + chunk.shape[0]] = values
+        self.nfev += points.shape[0]
+        out[~np.isfinite(out)] = np.inf
+        return out
+
+    def _energies(self, points: np.ndarray, seed: int) -> np.ndarray:
+        """Energies of trial points: full_func if given, else the stochastic estimate on one common subset."""
+        if self.full_func is not None:
+            return self._full(points)
+        out = np.empty(points.shape[0])
+        for i, point in enumerate(points):
+            value = self._func_grad(point, np.random.default_rng(seed))[0]
+            out[i] = value if np.isfinite(value) else np.inf
+        return out
+
+    # -- step sizes ----------------------------------------------------------------------------
+    def _default_steps(self, x: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+        width = self.upper - self.lower
+        width = np.where(np.isfinite(width), width, 2.0 * (np.abs(x) + 1.0))
+        mean_width = np.bincount(self.group_of, width, self.n_groups) / np.bincount(self.group_of, None, self.n_groups)
+        rms = np.sqrt(np.bincount(self.group_of, gradient ** 2, self.n_groups) /
+                      np.bincount(self.group_of, None, self.n_groups))
+        steps = self.initial_step_fraction * mean_width / np.maximum(rms, 1e-300)
+        return np.where(rms > 0, steps, self.initial_step_fraction * mean_width)
+
+    def _step(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        return np.clip(x - steps[self.group_of] * gradient, self.lower, self.upper)
+
+    def _trial(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """Try every ladder multiple of every group's step from ``x`` along ``-gradient``; keep the best.
+
+        A group for which no trial lowers E gets its smallest trial step. Then the combined step (all
+        groups at once) is halved until it lowers E too (at most 10 times), since groups interact.
+        """
+        seed = int(self.rng.integers(2 ** 63))
+        candidates = steps[:, None] * self.ladder[None, :]                        # (G, L)
+        n_groups, n_ladder = candidates.shape
+        trials = np.repeat(x[None], n_groups * n_ladder, axis=0)                 # row g*L + l
+        member = np.arange(self.dim)
+        rows = self.group_of[member][:, None] * n_ladder + np.arange(n_ladder)[None, :]   # (D, L)
+        trials[rows, member[:, None]] -= candidates[self.group_of][:, :] * gradient[:, None]
+        np.clip(trials, self.lower, self.upper, out=trials)
+        energies = self._energies(np.vstack([x[None], trials]), seed)
+        base, energies = energies[0], energies[1:].reshape(n_groups, n_ladder)
+        best = np.argmin(energies, axis=1)
+        improves = energies[np.arange(n_groups), best] < base
+        new_steps = np.where(improves, candidates[np.arange(n_groups), best], candidates.min(axis=1))
+        for _ in range(10):
+            if self._energies(self._step(x, gradient, new_steps)[None], seed)[0] < base:
+                break
+            new_steps = new_steps * 0.5
+        return new_steps
+
+    # -- the run -----------------------------------------------------------------------------------
+    def solve(self) -> OptimizeResult:
+        """Run the descent; returns the best point seen (by the monitored energy).
+
+        Returns
+        -------
+        scipy.optimize.OptimizeResult
+            ``x``, ``fun`` (full E at ``x`` with ``full_func``, else the smoothed stochastic E), ``nit``,
+            ``nfev`` (func_grad calls + full_func rows), ``njev`` (func_grad calls), ``status``
+            (0 done, 1 callback, 2 time limit, 3 gave up diverging), ``message``, ``success``, ``seconds``,
+            ``step_sizes`` (final, per group), ``groups`` (group index per dimension), ``backtracks``,
+            ``history``: per iteration ``energy`` (stochastic E), ``monitored`` (the energy divergence is
+            judged on; NaN where not evaluated), ``step_scale`` (geometric mean of the step sizes over
+            their initial values), ``backtracked`` (1 where the run backtracked).
+        """
+        clock = Clock(self.time_limit)
+        rng = self.rng
+        self.nfev = self.njev = 0
+        history = {"energy": [], "monitored": [], "step_scale": [], "backtracked": []}
+        x = self.x0.copy()
+        steps = None
+        reference_steps = None
+        best_x, best_monitored = x.copy(), np.inf
+        recent = deque(maxlen=self.smoothing_window)
+        strikes = 0
+        backtracks = 0
+        status = STATUS_COMPLETED
+        message = None
+        for k in range(self.iterations):
+            energy, gradient = self._func_grad(x, rng)
+            finite = np.isfinite(energy) and np.isfinite(gradient).all()
+            if finite and steps is None:
+                steps = self.initial_steps if self.initial_steps is not None else self._default_steps(x, gradient)
+                steps = self._trial(x, gradient, steps)
+                reference_steps = steps.copy()
+            elif finite and self.retune_every and k % self.retune_every == 0:
+                steps = self._trial(x, gradient, steps)
+            # -- monitoring -------------------------------------------------------------------------
+            monitored = np.nan
+            if finite:
+                if self.full_func is not None:
+                    if k % self.check_every == 0:
+                        monitored = float(self._full(x[None])[0])
+                else:
+                    recent.append(energy)
+                    if len(recent) == recent.maxlen:
+                        monitored = float(np.mean(recent))
+            # Non-finite E or gradient, or an infinite full E, is divergence at once.
+            diverged = not finite or monitored == np.inf
+            if np.isfinite(monitored):
+                if monitored < best_monitored:
+                    best_x, best_monitored = x.copy(), monitored
+                    strikes = 0
+                elif monitored > best_monitored + (self.divergence_factor - 1.0) * abs(best_monitored):
+                    strikes += 1
+                    diverged = strikes >= self.divergence_patience
+                else:
+                    strikes = 0
+            history["energy"].append(energy)
+            history["monitored"].append(monitored)
+            history["step_scale"].append(float(np.exp(np.mean(np.log(steps / reference_steps))))
+                                         if steps is not None else 1.0)
+            history["backtracked"].append(1.0 if diverged else 0.0)
+            if diverged:
+                backtracks += 1
+                if backtracks > self.max_backtracks:
+                    status, message = STATUS_DIVERGED, f"still diverging after {self.max_backtracks} backtracks"
+                    break
+                x = best_x.copy()
+                if steps is not None:
+                    steps = steps * 0.5
+                recent.clear()
+                strikes = 0
+            else:
+                x = self._step(x, gradient, steps)
+            if call_callback(self.callback, lambda: self._result(best_x, best_monitored, x, k + 1, history,
+                                                                 steps, backtracks, STATUS_CALLBACK, clock)):
+                status = STATUS_CALLBACK
+                break
+            if clock.expired():
+                status = STATUS_TIME_LIMIT
+                break
+        # -- the final point counts too -----------------------------------------------------------------
+        if self.full_func is not None and status != STATUS_DIVERGED:
+            final = float(self._full(x[None])[0])
+            if final < best_monitored:
+                best_x, best_monitored = x.copy(), final
+        elif not np.isfinite(best_monitored) and recent:
+            best_x, best_monitored = x.copy(), float(np.mean(recent))
+        return self._result(best_x, best_monitored, x, len(history["energy"]), history, steps, backtracks,
+                            status, clock, message)
+
+    def _result(self, best_x, best_monitored, x, nit, history, steps, backtracks, status, clock,
+                message=None) -> OptimizeResult:
+        fields = dict(x=best_x.copy(), fun=float(best_monitored), nit=nit, nfev=self.nfev, njev=self.njev,
+                      status=status, history=history_arrays(history), seconds=clock.seconds,
+                      step_sizes=None if steps is None else steps.copy(), groups=self.group_of.copy(),
+                      backtracks=backtracks, last_x=x.copy())
+        if status == STATUS_DIVERGED:
+            fields.update(success=False, message=message)
+        return make_result(**fields)
+
+
+def sgd_minimize(func_grad: Callable[..., tuple[float, np.ndarray]], x0: np.ndarray, bounds: Bounds | Any,
+                 **options: Any) -> OptimizeResult:
+    """Minimise with Blanz & Vetter's stochastic gradient descent.
+
+    A functional front end to :class:`StochasticGradientDescent` (``options`` are its keyword arguments:
+    ``full_func``, ``groups``, ``iterations``, ``step_sizes``, ``rng``, ``callback``, ``time_limit``, ...).
+    """
+    return StochasticGradientDescent(func_grad, x0, bounds, **options).solve()

@@ -1,0 +1,131 @@
+"""engine.landmarks: validation, .pts/JSON parsing, dlib detection on a real photo, NoFaceError."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from engine.io import load_image, read_pts, write_pts
+from engine.landmarks import NoFaceError, detect_landmarks, parse_landmarks, validate_landmarks
+
+SHAPE = (200, 300, 3)
+
+
+def _points(n=68, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(10, 290, n), rng.uniform(10, 190, n)])
+
+
+def test_validate_accepts_and_returns_float64():
+    pts = _points().tolist()
+    out = validate_landmarks(pts, SHAPE)
+    assert out.shape == (68, 2) and out.dtype == np.float64
+    # The outer edges of the border pixels are on the image.
+    edge = _points()
+    edge[0] = (-0.5, -0.5)
+    edge[1] = (299.5, 199.5)
+    validate_landmarks(edge, SHAPE)
+
+
+def test_validate_count_layout_nan_outside():
+    with pytest.raises(ValueError, match="expected 68 landmarks, got 67"):
+        validate_landmarks(_points(67), SHAPE)
+    with pytest.raises(ValueError, match="pair"):
+        validate_landmarks(np.zeros((68, 3)), SHAPE)
+    with pytest.raises(ValueError, match=r"136 entries"):
+        validate_landmarks(np.zeros(136), SHAPE)
+    with pytest.raises(ValueError, match="pairs of numbers"):
+        validate_landmarks([["a", "b"]] * 68, SHAPE)
+    pts = _points()
+    pts[12, 1] = np.nan
+    with pytest.raises(ValueError, match="landmark 12 is not a finite number"):
+        validate_landmarks(pts, SHAPE)
+    pts = _points()
+    pts[5] = (300.0, 20.0)  # x = W is past the right edge (W - 0.5)
+    with pytest.raises(ValueError, match=r"landmark 5 at \(x=300, y=20\) is outside the 300x200 image"):
+        validate_landmarks(pts, SHAPE)
+    pts = _points()
+    pts[7, 1] = -1
+    with pytest.raises(ValueError, match="landmark 7"):
+        validate_landmarks(pts, SHAPE)
+    validate_landmarks(pts, None)  # no image: only count and finiteness
+
+
+def test_parse_pts_is_one_based_and_json_zero_based(tmp_path):
+    pts = _points()
+    path = tmp_path / "face.pts"
+    write_pts(path, pts)  # writes 1-based
+    text = path.read_text()
+    assert "n_points: 68" in text
+    np.testing.assert_allclose(parse_landmarks(text.encode(), SHAPE), pts, atol=1e-3)
+    np.testing.assert_allclose(parse_landmarks(text), pts, atol=1e-3)
+    np.testing.assert_allclose(parse_landmarks(path), pts, atol=1e-3)
+    as_json = json.dumps(pts.tolist())
+    np.testing.assert_allclose(parse_landmarks(as_json.encode(), SHAPE), pts)  # 0-based, unchanged
+    np.testing.assert_allclose(parse_landmarks(json.dumps({"landmarks": pts.tolist()})), pts)
+    # The same numbers read as .pts come out 1 pixel up-left of the JSON reading.
+    pts_text = "version: 1\nn_points: 68\n{\n" + "\n".join(f"{x} {y}" for x, y in pts) + "\n}\n"
+    np.testing.assert_allclose(parse_landmarks(pts_text), pts - 1.0)
+
+
+@pytest.mark.parametrize("data, message", [
+    (b"", "empty"),
+    (b"\xff\xd8\xff\xe0 binary", "not text"),
+    (b"hello", "unrecognised landmarks format"),
+    (b"[[1, 2], [3", "do not parse"),
+    (b'{"points": []}', "'landmarks' key"),
+    (b"[1, 2, 3]", "array of 68"),
+    (b"[[1, 2, 3]]", "pair of numbers"),
+    (json.dumps([[1.0, 2.0]] * 67).encode(), "expected 68 landmarks, got 67"),
+    (b"[" + b",".join([b"[NaN, 1]"] + [b"[1, 1]"] * 67) + b"]", "landmark 0 is not a finite number"),
+    (b"version: 1\nn_points: 67\n{\n" + b"1 1\n" * 67 + b"}\n", "expected 68 landmarks, got 67"),
+    (b"version: 1\nn_points: 68\n{\n" + b"1 1\n" * 67 + b"}\n", "n_points says 68 but 67"),
+])
+def test_parse_refuses_bad_input(data, message):
+    with pytest.raises(ValueError, match=message):
+        parse_landmarks(data, SHAPE)
+
+
+def test_parse_checks_image_bounds():
+    pts = _points()
+    pts[3] = (1000, 10)
+    with pytest.raises(ValueError, match="landmark 3 .* outside"):
+        parse_landmarks(json.dumps(pts.tolist()), SHAPE)
+
+
+@pytest.fixture(scope="module")
+def real_photo(shared):
+    base = shared / "data" / "photos" / "superviseddescent_lfpw" / "image_0001"
+    return load_image(base.with_suffix(".png")), read_pts(base.with_suffix(".pts"))
+
+
+def test_detect_landmarks_on_a_real_photo(real_photo):
+    image, truth = real_photo
+    found = detect_landmarks(image)
+    assert found.shape == (68, 2) and found.dtype == np.float64
+    iod = np.linalg.norm(truth[36] - truth[45])
+    error = np.linalg.norm(found - truth, axis=1) / iod
+    # Measured 0.013 IOD mean on this near-frontal LFPW photo; 0.05 is a typical "success" bound.
+    assert error.mean() < 0.05 and error.max() < 0.15
+    validate_landmarks(found, image.shape)
+
+
+def test_detect_landmarks_in_a_larger_image_is_placed_at_full_resolution(real_photo):
+    # Doubled photo (1200 px tall > the 800 px detection size): detection on a copy, landmarks in full size.
+    image, truth = real_photo
+    big = np.repeat(np.repeat(image, 2, axis=0), 2, axis=1)
+    found = detect_landmarks(big)
+    iod = np.linalg.norm(truth[36] - truth[45]) * 2
+    assert (np.linalg.norm(found - (truth * 2 + 0.5), axis=1) / iod).mean() < 0.05
+
+
+def test_no_face_error():
+    rng = np.random.default_rng(0)
+    for image in (np.full((256, 256, 3), 128, np.uint8), rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)):
+        with pytest.raises(NoFaceError, match="no face found in the 256x256 photo"):
+            detect_landmarks(image)
+    assert issubclass(NoFaceError, ValueError)
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        detect_landmarks(np.zeros((10, 10), np.uint8))

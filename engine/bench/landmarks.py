@@ -1,0 +1,147 @@
+"""Benchmark of the automatic 68-point landmark detector (``python -m engine.bench.landmarks``).
+
+For every photo with a ``.pts`` in ``<shared>/data/photos`` (real photos) and in
+``<shared>/data/benchmark/dev`` (rendered benchmark photos, frontal and turned), detect the
+landmarks with :func:`engine.landmarks.detect_landmarks` and compare them with the annotation:
+the mean point-to-point distance normalised by the inter-ocular distance (outer eye corners,
+0-based landmarks 36 and 45, of the annotation), for all 68 points, the 17 jaw points and the
+51 inner points. Prints a markdown table per set and per image and writes
+``bench/results/landmarks.json``.
+
+The dev benchmark's ``.pts`` follow the AFLW2000-3D convention (far-side jaw points are the
+projections of 3D jaw vertices, on the cheek), a detector puts them on the silhouette: on
+turned faces the jaw error measures that difference of convention as much as detector error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from engine._paths import PROJECT_DIR, shared_dir
+from engine.io import load_image, read_pts
+from engine.landmarks import NoFaceError, OUTER_EYE_CORNERS, detect_faces, detect_landmarks
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
+
+
+def _image_for(pts: Path) -> Path | None:
+    for suffix in IMAGE_SUFFIXES:
+        candidate = pts.with_suffix(suffix)
+        if candidate.exists():
+            return candidate
+    return None
+
+
+def collect_sets(shared: Path) -> dict[str, list[tuple[Path, Path]]]:
+    """``{set name: [(image, pts), ...]}`` for the real photos and the dev benchmark."""
+    sets: dict[str, list[tuple[Path, Path]]] = {}
+    photos = [(img, pts) for pts in sorted((shared / "data" / "photos").rglob("*.pts"))
+              if (img := _image_for(pts)) is not None]
+    if photos:
+        sets["photos (real)"] = photos
+    dev = shared / "data" / "benchmark" / "dev"
+    for condition in ("frontal", "turned"):
+        pairs = [(img, pts) for pts in sorted(dev.glob(f"*_{condition}.pts")) if (img := _image_for(pts)) is not None]
+        if pairs:
+            sets[f"dev {condition}"] = pairs
+    return sets
+
+
+def landmark_errors(found: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Errors normalised by the inter-ocular (outer eye corner) distance of ``truth``."""
+    iod = float(np.linalg.norm(truth[OUTER_EYE_CORNERS[0]] - truth[OUTER_EYE_CORNERS[1]]))
+    dist = np.linalg.norm(found - truth, axis=1) / iod
+    return {"iod_px": iod, "all": float(dist.mean()), "jaw": float(dist[:17].mean()),
+            "inner": float(dist[17:].mean()), "max_point": float(dist.max())}
+
+
+def run(shared: Path, *, cnn_fallback: bool = True, repeat: int = 1) -> dict:
+    sets = collect_sets(shared)
+    if not sets:
+        raise SystemExit(f"no photos with .pts found under {shared}/data; set FACEFIT_SHARED or --shared")
+    # Load the models once before timing (the first call reads a 100 MB model file).
+    detect_landmarks(load_image(sets[next(iter(sets))][0][0]))
+    results: dict = {"sets": {}, "images": []}
+    for name, pairs in sets.items():
+        rows = []
+        for image_path, pts_path in pairs:
+            image = load_image(image_path)
+            truth = read_pts(pts_path)
+            seconds = []
+            found = None
+            failure = None
+            for _ in range(repeat):
+                start = time.perf_counter()
+                try:
+                    found = detect_landmarks(image, cnn_fallback=cnn_fallback)
+                except NoFaceError as exc:
+                    failure = str(exc)
+                seconds.append(time.perf_counter() - start)
+            faces = detect_faces(image, cnn_fallback=cnn_fallback) if found is not None else []
+            row = {"set": name, "image": str(image_path.relative_to(shared)), "width": image.shape[1],
+                   "height": image.shape[0], "seconds": float(np.median(seconds)),
+                   "detector": faces[0]["detector"] if faces else None, "faces": len(faces)}
+            if found is None:
+                row["failure"] = failure
+            else:
+                row.update(landmark_errors(found, truth))
+            rows.append(row)
+        results["images"] += rows
+        ok = [r for r in rows if "all" in r]
+        errors = np.array([r["all"] for r in ok]) if ok else np.array([np.nan])
+        results["sets"][name] = {
+            "images": len(rows), "detected": len(ok),
+            "mean": float(errors.mean()), "median": float(np.median(errors)), "max": float(errors.max()),
+            "jaw_mean": float(np.mean([r["jaw"] for r in ok])) if ok else float("nan"),
+            "inner_mean": float(np.mean([r["inner"] for r in ok])) if ok else float("nan"),
+            "below_0.05": int(sum(r["all"] < 0.05 for r in ok)),
+            "seconds_mean": float(np.mean([r["seconds"] for r in rows])),
+            "seconds_median": float(np.median([r["seconds"] for r in rows])),
+            "cnn_fallbacks": int(sum(r["detector"] == "cnn" for r in rows)),
+        }
+    return results
+
+
+def markdown(results: dict) -> str:
+    lines = ["| set | images | detected | mean NME | median NME | max NME | jaw mean | inner mean | "
+             "NME < 0.05 | s/image (median) | s/image (mean) | CNN fallbacks |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in results["sets"].items():
+        lines.append(f"| {name} | {s['images']} | {s['detected']} | {s['mean']:.3f} | {s['median']:.3f} | "
+                     f"{s['max']:.3f} | {s['jaw_mean']:.3f} | {s['inner_mean']:.3f} | {s['below_0.05']} | "
+                     f"{s['seconds_median']:.3f} | {s['seconds_mean']:.3f} | {s['cnn_fallbacks']} |")
+    lines += ["", "NME: mean point-to-point error / inter-ocular distance (outer eye corners 36, 45).", "",
+              "| image | size | detector | IOD px | NME all | jaw | inner | s |", "|---|---|---|---|---|---|---|---|"]
+    for r in results["images"]:
+        if "all" in r:
+            lines.append(f"| {r['image']} | {r['width']}x{r['height']} | {r['detector']} | {r['iod_px']:.0f} | "
+                         f"{r['all']:.3f} | {r['jaw']:.3f} | {r['inner']:.3f} | {r['seconds']:.3f} |")
+        else:
+            lines.append(f"| {r['image']} | {r['width']}x{r['height']} | none | — | no face | | | {r['seconds']:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m engine.bench.landmarks", description=__doc__.split("\n")[0])
+    parser.add_argument("--shared", type=Path, default=None, help="shared data folder (default: $FACEFIT_SHARED "
+                        "or ../shared)")
+    parser.add_argument("--no-cnn", action="store_true", help="HOG detector only (no CNN fallback)")
+    parser.add_argument("--repeat", type=int, default=3, help="detections per image for the timing (median)")
+    parser.add_argument("--out", type=Path, default=PROJECT_DIR / "bench" / "results" / "landmarks.json")
+    args = parser.parse_args(argv)
+    shared = args.shared or shared_dir()
+    results = run(shared, cnn_fallback=not args.no_cnn, repeat=max(1, args.repeat))
+    print(markdown(results))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,38 @@
+"""``facefit serve``: the HTTP API under uvicorn, configured from ``FACEFIT_*`` variables."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+_FLAG_TO_ENV = {"host": "FACEFIT_HOST", "port": "FACEFIT_PORT", "workers": "FACEFIT_WORKERS",
+                "redis_url": "FACEFIT_REDIS_URL", "model_dir": "FACEFIT_MODEL_DIR"}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the HTTP API (uvicorn)",
+                              description="Serve the facefit REST API. Settings come from FACEFIT_* "
+                                          "environment variables (see docs/service.md); the flags override them.")
+    p.add_argument("--host", help="address to bind (FACEFIT_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (FACEFIT_PORT, default 8000)")
+    p.add_argument("--workers", type=int, help="uvicorn worker processes (FACEFIT_WORKERS, default 1)")
+    p.add_argument("--redis-url", help="Redis URL (FACEFIT_REDIS_URL)")
+    p.add_argument("--model-dir", help="folder of .npz models (FACEFIT_MODEL_DIR)")
+    p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    for flag, env in _FLAG_TO_ENV.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            os.environ[env] = str(value)
+    import uvicorn
+
+    from .settings import get_settings
+
+    get_settings.cache_clear()
+    settings = get_settings()  # fail here, with pydantic's message, on a bad setting
+    uvicorn.run("service.app:app", host=settings.host, port=settings.port, workers=settings.workers,
+                log_level=args.log_level, proxy_headers=True, access_log=False)
+    return 0

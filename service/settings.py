@@ -1,0 +1,97 @@
+"""Deployment settings shared by the API and the workers, read from ``FACEFIT_*`` environment variables.
+
+Every limit the service enforces is here; ``docs/service.md`` documents each one. The API and
+the workers read the same variables, so one environment (or one ``.env`` / compose file)
+configures a whole deployment, whichever machine each process runs on.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MB = 1024 * 1024
+
+
+def _default_model_dir() -> Path:
+    from engine._paths import model_dir
+
+    return model_dir()
+
+
+class Settings(BaseSettings):
+    """facefit service settings (environment variables ``FACEFIT_<NAME>``, case-insensitive)."""
+
+    model_config = SettingsConfigDict(env_prefix="FACEFIT_", extra="ignore", frozen=True)
+
+    # --- where things are
+    redis_url: str = Field("redis://127.0.0.1:6379/0", description="Redis holding the queue, job state and results")
+    model_dir: Path = Field(default_factory=_default_model_dir,
+                            description="folder of .npz models, each named by its file stem")
+    default_model: str = Field("default", description="model used when a request names none")
+    queue_name: str = Field("fits", description="RQ queue the API enqueues on and workers listen to")
+    key_prefix: str = Field("facefit", description="prefix of facefit's own Redis keys (results, cancel flags)")
+
+    # --- results
+    result_store: Literal["redis", "filesystem"] = Field("redis", description="where mesh/report/overlay are kept")
+    result_dir: Path = Field(Path("results"), description="folder of the filesystem result store (shared by "
+                                                          "API and workers, e.g. an NFS mount)")
+    result_ttl: int = Field(24 * 3600, ge=1, description="seconds results and finished job records are kept")
+    failure_ttl: int = Field(24 * 3600, ge=1, description="seconds failed/cancelled job records are kept")
+    queued_ttl: int = Field(6 * 3600, ge=1, description="seconds a job may wait in the queue before it is dropped")
+
+    # --- input limits
+    max_upload_bytes: int = Field(15 * MB, ge=1024, description="largest accepted image upload (bytes), "
+                                                                "enforced while the body is read")
+    max_pixels: int = Field(40_000_000, ge=1, description="largest accepted image (width x height), checked "
+                                                          "from the file header before decoding")
+    max_queued_jobs: int = Field(1000, ge=1, description="POST answers 503 while this many jobs are waiting")
+
+    # --- fit option bounds (enforced by the request schema)
+    max_population: int = Field(500, ge=2, description="largest GA population a request may ask for")
+    max_generations: int = Field(5000, ge=1, description="largest number of GA generations")
+    max_iterations: int = Field(50000, ge=1, description="largest number of SGD iterations")
+    max_time_limit: float = Field(600.0, gt=0, description="largest per-fit time limit a request may ask for (s)")
+
+    # --- jobs and workers
+    job_timeout: int = Field(900, ge=1, description="seconds a job may run before the worker kills it")
+    job_retries: int = Field(1, ge=0, description="times a job whose worker died is re-queued")
+    heartbeat_interval: int = Field(5, ge=1, description="seconds between a busy worker's heartbeats")
+    heartbeat_grace: int = Field(20, ge=1, description="seconds after a missed heartbeat before a job counts as "
+                                                       "abandoned (its worker died)")
+    maintenance_interval: int = Field(30, ge=1, description="seconds between a worker's queue clean-ups "
+                                                            "(abandoned jobs are failed or re-queued)")
+    progress_interval: float = Field(0.5, gt=0, description="seconds between progress writes from a running fit")
+    preload_models: bool = Field(True, description="worker loads every model at start-up, before forking jobs")
+
+    # --- HTTP server
+    host: str = Field("127.0.0.1", description="facefit serve: address to bind")
+    port: int = Field(8000, ge=0, le=65535, description="facefit serve: port")
+    workers: int = Field(1, ge=1, description="facefit serve: uvicorn worker processes")
+    redis_timeout: float = Field(2.0, gt=0, description="seconds before a Redis call counts as failed (503)")
+
+    @model_validator(mode="after")
+    def _time_limit_fits_in_job(self) -> "Settings":
+        if self.max_time_limit > self.job_timeout:
+            raise ValueError(f"FACEFIT_MAX_TIME_LIMIT ({self.max_time_limit:g} s) must not exceed "
+                             f"FACEFIT_JOB_TIMEOUT ({self.job_timeout} s)")
+        return self
+
+    @classmethod
+    def defaults(cls) -> "Settings":
+        """The documented defaults, ignoring the environment (used for the OpenAPI export)."""
+        return cls.model_construct()
+
+    def key(self, *parts: str) -> str:
+        """A facefit Redis key: ``<key_prefix>:<part>:<part>…``."""
+        return ":".join((self.key_prefix, *parts))
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings, read from the environment once."""
+    return Settings()

@@ -1,0 +1,188 @@
+"""The RQ job function: one fit, from the stored photo to the stored mesh, report and overlay.
+
+``run_fit(request)`` runs in an RQ work-horse. It
+
+* reads the photo from the result store (the API put it there under ``input.image``),
+* fits it with ``engine.fit`` and the model named in the request (loaded once per worker process),
+* writes progress (fraction, generation/iteration, best E) into ``job.meta`` every
+  ``FACEFIT_PROGRESS_INTERVAL`` seconds from the fit callback, and stops the fit at the next
+  callback once the API has set the job's cancel flag,
+* stores ``mesh.glb``, ``report.json`` and ``overlay.png`` (``engine.output``) for ``FACEFIT_RESULT_TTL``,
+* on failure, puts a client-facing reason into ``job.meta["error"]`` and re-raises, so RQ marks
+  the job failed. Such failures are final (never retried): the re-queue (``Retry``) is meant
+  only for a worker that died, which RQ detects from the missing heartbeat.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from service import jobs
+from service.settings import get_settings
+from service.store import make_store
+
+from . import models
+
+log = logging.getLogger("facefit.worker")
+
+
+def _engine():
+    fit_module = importlib.import_module("engine.fit")
+    output = importlib.import_module("engine.output")
+    return fit_module.fit, output
+
+
+class ProgressReporter:
+    """The fit callback: throttled progress into ``job.meta``, and the cancel check."""
+
+    def __init__(self, job, connection, cancel_key: str, interval: float):
+        self.job = job
+        self.connection = connection
+        self.cancel_key = cancel_key
+        self.interval = interval
+        self._last = -1e9
+        self.cancelled = False
+        self.calls = 0
+
+    def check_cancel(self) -> bool:
+        if not self.cancelled and self.connection.exists(self.cancel_key):
+            self.cancelled = True
+        return self.cancelled
+
+    def __call__(self, progress) -> bool:
+        self.calls += 1
+        now = time.monotonic()
+        if now - self._last < self.interval:
+            return self.cancelled
+        self._last = now
+        self.job.meta["progress"] = _progress_dict(progress)
+        self.job.save_meta()
+        return self.check_cancel()
+
+
+def _number(value, kind=float):
+    try:
+        value = kind(value)
+    except (TypeError, ValueError):
+        return None
+    return value if kind is int or np.isfinite(value) else None
+
+
+def _progress_dict(progress) -> dict[str, Any]:
+    get = (lambda k: progress.get(k)) if isinstance(progress, dict) else (lambda k: getattr(progress, k, None))
+    fraction = _number(get("fraction")) or 0.0
+    return {"fraction": float(min(max(fraction, 0.0), 1.0)), "iteration": _number(get("iteration"), int) or 0,
+            "best_energy": _number(get("best_energy")), "evaluations": _number(get("evaluations"), int),
+            "seconds": _number(get("seconds")), "method": get("method")}
+
+
+def _fail(job, slug: str, title: str, detail: str) -> None:
+    job.meta["error"] = {"type": f"urn:facefit:problem:{slug}", "title": title, "detail": detail}
+    job.meta["outcome"] = "failed"
+    job.retries_left = 0  # a failure of the fit itself is final; only a dead worker is re-queued
+    job.save_meta()
+
+
+def _summary(result) -> dict[str, Any]:
+    residuals = getattr(result, "landmark_residuals_px", None)
+    out = {"energy": _number(getattr(result, "energy", None)), "evaluations": _number(getattr(result, "evaluations",
+                                                                                             None), int),
+           "seconds": _number(getattr(result, "seconds", None)), "stopped": bool(getattr(result, "stopped", False))}
+    if residuals is not None and len(residuals):
+        out["landmark_error_px"] = _number(np.mean(residuals))
+    return out
+
+
+def run_fit(request: dict[str, Any]) -> dict[str, Any]:
+    """Fit one stored photo (see the module docstring); returns a small summary."""
+    from rq import get_current_job
+    from rq.timeouts import JobTimeoutException
+
+    job = get_current_job()
+    settings = get_settings()
+    connection = job.connection
+    store = make_store(settings, connection)
+    cancel_key = jobs.cancel_key(settings, job.id)
+    job.meta["attempts"] = int(job.meta.get("attempts", 0)) + 1
+    job.meta["worker"] = os.environ.get("RQ_WORKER_ID")
+    job.meta.pop("progress", None)
+    job.save_meta()
+    reporter = ProgressReporter(job, connection, cancel_key, settings.progress_interval)
+    if reporter.check_cancel():
+        return _cancelled(job, store)
+    try:
+        data = store.get(job.id, jobs.INPUT_NAME)
+        if data is None:
+            _fail(job, "input-missing", "Input missing",
+                  "the uploaded photo is no longer stored (it expired while the job waited); submit it again")
+            raise RuntimeError("input image missing from the store")
+        from engine.io import load_image
+
+        image = load_image(data, max_pixels=settings.max_pixels)
+        model = models.get_model(settings.model_dir, request.get("model") or settings.default_model)
+        landmarks = request.get("landmarks")
+        landmarks = np.asarray(landmarks, dtype=np.float64) if landmarks is not None else "detect"
+        fit, output = _engine()
+        t0 = time.perf_counter()
+        result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
+                     options=dict(request.get("options") or {}), callback=reporter)
+        fit_seconds = time.perf_counter() - t0
+        if reporter.cancelled or reporter.check_cancel():
+            return _cancelled(job, store)
+        t0 = time.perf_counter()
+        glb = output.export_glb(result, model)
+        report = output.make_report(result, model)
+        overlay = output.render_overlay(image, result, model)
+        outputs = {"mesh.glb": glb, "report.json": json.dumps(report, default=_json_default).encode(),
+                   "overlay.png": overlay}
+        for name, blob in outputs.items():
+            store.put(job.id, name, blob, settings.result_ttl)
+        timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items()
+                   if _number(v) is not None}
+        timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
+        summary = _summary(result)
+        job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary)
+        job.meta["progress"] = {**(job.meta.get("progress") or {}), "fraction": 1.0}
+        job.save_meta()
+        store.delete(job.id, jobs.INPUT_NAME)
+        return summary
+    except JobTimeoutException:
+        _fail(job, "job-timeout", "Fit timed out",
+              f"the fit ran longer than the job time limit ({job.timeout} s); ask for fewer generations or "
+              "iterations, or set time_limit")
+        raise
+    except (ValueError, models.UnknownModelError) as exc:  # bad input the API could not see (no face found, …)
+        if not job.meta.get("error"):
+            _fail(job, "fit-input", "Cannot fit this photo", str(exc))
+        raise
+    except Exception as exc:
+        if not job.meta.get("error"):
+            log.exception("fit %s failed", job.id)
+            _fail(job, "fit-failed", "Fit failed",
+                  f"the fit failed inside the worker ({type(exc).__name__}); the error was logged on the worker")
+        raise
+
+
+def _cancelled(job, store) -> dict[str, Any]:
+    job.meta["outcome"] = "cancelled"
+    job.save_meta()
+    store.delete(job.id)
+    return {"outcome": "cancelled"}
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+__all__ = ["run_fit", "ProgressReporter"]

@@ -84,8 +84,8 @@ class GeneticOptimizer:
         individual with ``mutation="individual"``); the adaptive rule resets to these values.
     pc_step, pm_step : float, default 0.05 and 0.01
         Increments of the adaptive rule.
-    pc_max, pm_max : float, default 0.95 and 0.2
-        Caps of the adaptive rule.
+    pc_max, pm_max : float, default ``max(0.95, pc)`` and ``max(0.2, pm)``
+        Caps of the adaptive rule (must be >= ``pc`` / ``pm``).
     corr_drop_threshold, corr_rise_threshold : float, default 0.05
         First half: raise ``pc`` when ``R`` fell by more than ``corr_drop_threshold`` since the previous
         generation; second half: raise ``pm`` when ``R`` rose by more than ``corr_rise_threshold``.
@@ -98,11 +98,12 @@ class GeneticOptimizer:
         probability ``pm``.
     c_max : float, "initial" or "generation", default "initial"
         The paper's "relatively large number" ``C_max``. ``"initial"``: fixed after generation 0 at
-        ``max E0 + c_max_margin (max E0 - min E0)`` (finite energies), the smallest constant that
-        keeps every initial individual selectable -- larger constants flatten ``F`` and so the
-        selection pressure. ``"generation"``: the same formula re-evaluated on every generation
+        ``max E0 + c_max_margin (max E0 - min E0)`` (finite energies): with the default margin 0 the
+        largest initial energy, the smallest constant for which ``F >= 0`` over the whole initial
+        population; a larger constant only flattens ``F`` and so weakens the selection pressure
+        (measured: margin 0.1 is slightly worse). ``"generation"``: the same formula re-evaluated on every generation
         (a sliding scaling window; not the paper). A float: that constant.
-    c_max_margin : float, default 0.1
+    c_max_margin : float, default 0.0
         See ``c_max``.
     correlation_alignment : {"parent", "sorted", "index"}, default "parent"
         How ``F_i`` and ``F_{i-1}`` are paired in ``R``. The paper pairs them by index, but after
@@ -130,10 +131,10 @@ class GeneticOptimizer:
 
     def __init__(self, func: Callable[..., np.ndarray], bounds: Bounds | Any, *, population_size: int = 100,
                  generations: int = 200, pc: float = 0.6, pm: float = 0.02, pc_step: float = 0.05,
-                 pm_step: float = 0.01, pc_max: float = 0.95, pm_max: float = 0.2,
+                 pm_step: float = 0.01, pc_max: float | None = None, pm_max: float | None = None,
                  corr_drop_threshold: float = 0.05, corr_rise_threshold: float = 0.05, adaptive: bool = True,
                  nonuniformity: float = 2.0, mutation: str = "gene", c_max: float | str = "initial",
-                 c_max_margin: float = 0.1, correlation_alignment: str = "parent", strategy: str = "paper",
+                 c_max_margin: float = 0.0, correlation_alignment: str = "parent", strategy: str = "paper",
                  local_samples: int | None = None, init: str | np.ndarray = "random", x0: np.ndarray | None = None,
                  rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
                  time_limit: float | None = None, args: tuple = ()):
@@ -163,6 +164,9 @@ class GeneticOptimizer:
                 raise ValueError(f"x0: expected {self.dim} values, got {x0.shape[0]}")
             self._check_inside("x0", x0[None])
             self.x0 = x0
+        pc, pm = check_probability("pc", pc), check_probability("pm", pm)
+        pc_max = max(0.95, pc) if pc_max is None else pc_max
+        pm_max = max(0.2, pm) if pm_max is None else pm_max
         self.rule = AdaptationRule(
             pc0=check_probability("pc", pc), pm0=check_probability("pm", pm),
             pc_step=check_nonnegative("pc_step", pc_step), pm_step=check_nonnegative("pm_step", pm_step),

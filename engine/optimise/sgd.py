@@ -87,6 +87,11 @@ class StochasticGradientDescent:
     divergence_patience : int, default 3
     max_backtracks : int, default 30
         After this many backtracks the run gives up (status 3, ``success`` False) and returns the best.
+    trial_rounds : int, default 3
+        Rounds of a step-size trial: a group whose best step is the ladder's largest (or none of whose
+        steps lowers E) is tried again with the ladder shifted up (down) by its span.
+    trial_batch : int, default 512
+        Rows per ``full_func`` call in the trials (bounds the objective's memory).
     rng, callback, time_limit, args
         As for :class:`engine.optimise.GeneticOptimizer`; the callback runs after every iteration.
     """
@@ -97,7 +102,7 @@ class StochasticGradientDescent:
                  initial_step_fraction: float = 0.01, step_ladder: tuple[float, ...] = DEFAULT_LADDER,
                  retune_every: int = 100, check_every: int = 10, smoothing_window: int = 10,
                  divergence_factor: float = 2.0, divergence_patience: int = 3, max_backtracks: int = 30,
-                 trial_batch: int = 512, rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
+                 trial_rounds: int = 3, trial_batch: int = 512, rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
                  time_limit: float | None = None, args: tuple = ()):
         if not callable(func_grad):
             raise TypeError("func_grad must be callable: func_grad(x, rng) -> (E, grad)")
@@ -144,6 +149,7 @@ class StochasticGradientDescent:
         self.divergence_patience = check_positive_int("divergence_patience", divergence_patience)
         self.max_backtracks = check_positive_int("max_backtracks", max_backtracks, minimum=0)
         self.trial_batch = check_positive_int("trial_batch", trial_batch)
+        self.trial_rounds = check_positive_int("trial_rounds", trial_rounds)
         self.rng = as_generator(rng)
         self.callback = callback
         self.time_limit = check_time_limit(time_limit)
@@ -196,27 +202,54 @@ class StochasticGradientDescent:
     def _trial(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """Try every ladder multiple of every group's step from ``x`` along ``-gradient``; keep the best.
 
-        A group for which no trial lowers E gets its smallest trial step. Then the combined step (all
-        groups at once) is halved until it lowers E too (at most 10 times), since groups interact.
+        One batched evaluation per round. A group whose best trial is the ladder's top is tried again
+        with the ladder shifted up, one where no trial lowers E with the ladder shifted down, for at
+        most ``trial_rounds`` rounds (a group that never improves gets its old step times the ladder's
+        smallest multiplier).
+        Then the combined step (all groups at once) is halved until it lowers E too (at most 10 times),
+        since the groups interact.
         """
         seed = int(self.rng.integers(2 ** 63))
-        candidates = steps[:, None] * self.ladder[None, :]                        # (G, L)
-        n_groups, n_ladder = candidates.shape
-        trials = np.repeat(x[None], n_groups * n_ladder, axis=0)                 # row g*L + l
+        span = self.ladder.max() / self.ladder.min()
+        n_ladder = self.ladder.size
         member = np.arange(self.dim)
-        rows = self.group_of[member][:, None] * n_ladder + np.arange(n_ladder)[None, :]   # (D, L)
-        trials[rows, member[:, None]] -= candidates[self.group_of][:, :] * gradient[:, None]
-        np.clip(trials, self.lower, self.upper, out=trials)
-        energies = self._energies(np.vstack([x[None], trials]), seed)
-        base, energies = energies[0], energies[1:].reshape(n_groups, n_ladder)
-        best = np.argmin(energies, axis=1)
-        improves = energies[np.arange(n_groups), best] < base
-        new_steps = np.where(improves, candidates[np.arange(n_groups), best], candidates.min(axis=1))
-        for _ in range(10):
-            if self._energies(self._step(x, gradient, new_steps)[None], seed)[0] < base:
+        base = None
+        chosen = steps.copy()
+        pending = np.arange(self.n_groups)                      # groups still being tried
+        candidates = steps[:, None] * self.ladder[None, :]      # (G, L), rows of pending groups used
+        for round_ in range(self.trial_rounds):
+            slot = np.full(self.n_groups, -1)
+            slot[pending] = np.arange(pending.size)
+            dims = member[slot[self.group_of] >= 0]             # dimensions of the pending groups
+            trials = np.repeat(x[None], pending.size * n_ladder, axis=0)   # row slot*L + l
+            rows = slot[self.group_of[dims]][:, None] * n_ladder + np.arange(n_ladder)[None, :]
+            trials[rows, dims[:, None]] -= candidates[self.group_of[dims]] * gradient[dims, None]
+            np.clip(trials, self.lower, self.upper, out=trials)
+            if base is None:
+                energies = self._energies(np.vstack([x[None], trials]), seed)
+                base, energies = energies[0], energies[1:]
+            else:
+                energies = self._energies(trials, seed)
+            energies = energies.reshape(pending.size, n_ladder)
+            best = np.argmin(energies, axis=1)
+            improves = energies[np.arange(pending.size), best] < base
+            group_candidates = candidates[pending]
+            # Never improved (noise-dominated or far too large): one ladder span below the old step.
+            chosen[pending] = np.where(improves, group_candidates[np.arange(pending.size), best],
+                                       np.minimum(chosen[pending], steps[pending] * self.ladder.min()))
+            go_up = improves & (best == n_ladder - 1)
+            go_down = ~improves
+            if not (go_up.any() or go_down.any()) or round_ == self.trial_rounds - 1:
                 break
-            new_steps = new_steps * 0.5
-        return new_steps
+            candidates = candidates.copy()
+            candidates[pending[go_up]] *= span
+            candidates[pending[go_down]] /= span
+            pending = pending[go_up | go_down]
+        for _ in range(10):
+            if self._energies(self._step(x, gradient, chosen)[None], seed)[0] < base:
+                break
+            chosen = chosen * 0.5
+        return chosen
 
     # -- the run -----------------------------------------------------------------------------------
     def solve(self) -> OptimizeResult:

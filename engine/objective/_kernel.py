@@ -1,0 +1,115 @@
+"""The per-point part of the batched energy, fused into one compiled loop (numba).
+
+After the two GEMMs that synthesise shape and colour at the sample points, everything else —
+rigid transform, projection, normal rotation, Phong shading, colour transform, bilinear sampling
+of the photo, visibility test and the squared residual — is a few dozen flops per point. In numpy
+that is ~100 passes over ``(P, K)`` temporaries (memory bound, ~5x slower than the GEMMs); fused
+here it is one pass. :func:`colour_energy` falls back to ``None`` when numba is missing, and the
+caller then uses its numpy path (same formulas, tested to agree).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a dependency, but keep the engine importable without it
+    from numba import njit, prange
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover - exercised only without numba
+    HAVE_NUMBA = False
+
+
+if HAVE_NUMBA:
+    @njit(parallel=True, fastmath=True, cache=True)
+    def _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
+                       height, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
+        P = S.shape[0]
+        K = normals.shape[1]
+        for p in prange(P):
+            acc = 0.0
+            nvis = 0
+            q00, q01, q02 = Q[p, 0, 0], Q[p, 0, 1], Q[p, 0, 2]
+            q10, q11, q12 = Q[p, 1, 0], Q[p, 1, 1], Q[p, 1, 2]
+            q20, q21, q22 = Q[p, 2, 0], Q[p, 2, 1], Q[p, 2, 2]
+            dx, dy, dz = d[p, 0], d[p, 1], d[p, 2]
+            fp = f[p]
+            kp = ks[p]
+            c = con[p]
+            for k in range(K):
+                sx, sy, sz = S[p, k], S[p, K + k], S[p, 2 * K + k]
+                X = q00 * sx + q01 * sy + q02 * sz + T[p, 0]
+                Y = q10 * sx + q11 * sy + q12 * sz + T[p, 1]
+                Z = q20 * sx + q21 * sy + q22 * sz + T[p, 2]
+                if Z <= 1e-3:
+                    acc += penalty
+                    continue
+                u = fp * X / Z + cx
+                v = fp * Y / Z + cy
+                n0x, n0y, n0z = normals[0, k], normals[1, k], normals[2, k]
+                nx = q00 * n0x + q01 * n0y + q02 * n0z
+                ny = q10 * n0x + q11 * n0y + q12 * n0z
+                nz = q20 * n0x + q21 * n0y + q22 * n0z
+                if (u < 0.0 or u > width - 1 or v < 0.0 or v > height - 1
+                        or nx * X + ny * Y + nz * Z >= 0.0):
+                    acc += penalty
+                    continue
+                nvis += 1
+                ndl = nx * dx + ny * dy + nz * dz
+                lam = ndl if ndl > 0.0 else 0.0
+                spec = 0.0
+                if kp != 0.0:
+                    il = 1.0 / math.sqrt(X * X + Y * Y + Z * Z)
+                    nw = -(nx * X + ny * Y + nz * Z) * il
+                    dw = -(dx * X + dy * Y + dz * Z) * il
+                    rv = 2.0 * ndl * nw - dw
+                    if rv > 0.0:
+                        spec = kp * rv ** nu[p]
+                uc = min(u, width - 1.001)
+                vc = min(v, height - 1.001)
+                x0 = int(uc)
+                y0 = int(vc)
+                fx = uc - x0
+                fy = vc - y0
+                i00 = y0 * width + x0
+                i10 = i00 + width
+                w00 = (1.0 - fx) * (1.0 - fy)
+                w01 = fx * (1.0 - fy)
+                w10 = (1.0 - fx) * fy
+                w11 = fx * fy
+                g0 = gain[p, 0] * (C[p, k] * (amb[p, 0] + dif[p, 0] * lam) + dif[p, 0] * spec)
+                g1 = gain[p, 1] * (C[p, K + k] * (amb[p, 1] + dif[p, 1] * lam) + dif[p, 1] * spec)
+                g2 = gain[p, 2] * (C[p, 2 * K + k] * (amb[p, 2] + dif[p, 2] * lam) + dif[p, 2] * spec)
+                if c != 1.0:
+                    lg = (1.0 - c) * (lum[0] * g0 + lum[1] * g1 + lum[2] * g2)
+                    g0 = c * g0 + lg
+                    g1 = c * g1 + lg
+                    g2 = c * g2 + lg
+                r0 = (w00 * img[i00, 0] + w01 * img[i00 + 1, 0] + w10 * img[i10, 0]
+                      + w11 * img[i10 + 1, 0]) - g0 - off[p, 0]
+                r1 = (w00 * img[i00, 1] + w01 * img[i00 + 1, 1] + w10 * img[i10, 1]
+                      + w11 * img[i10 + 1, 1]) - g1 - off[p, 1]
+                r2 = (w00 * img[i00, 2] + w01 * img[i00 + 1, 2] + w10 * img[i10, 2]
+                      + w11 * img[i10 + 1, 2]) - g2 - off[p, 2]
+                acc += r0 * r0 + r1 * r1 + r2 * r2
+            out_e[p] = acc / K
+            out_vis[p] = nvis / K
+
+
+def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
+                  cx, cy, penalty, lum):
+    """Mean colour energy and visible fraction per member, or ``None`` without numba.
+
+    ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z); the rest are
+    per-member parameters (float32) and the ``(3, K)`` object-space normals.
+    """
+    if not HAVE_NUMBA:
+        return None
+    P = S.shape[0]
+    out_e = np.empty(P, np.float64)
+    out_vis = np.empty(P, np.float64)
+    f32 = np.float32
+    _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
+                   int(height), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+    return out_e, out_vis

@@ -1,0 +1,504 @@
+"""The fitting energy ``E(α, β, ρ)``, batched over a population, and its analytic gradient.
+
+``E = E_I + w_α ‖α‖² + w_β ‖β‖² + w_lm E_lm`` with
+
+* ``E_I``: the mean over ``K`` sampled surface points of ``‖I_photo(p) − I_model(p)‖²`` (RGB in
+  [0, 1], summed over channels); a point that leaves the image, goes behind the camera or turns
+  away from the camera costs a fixed ``penalty`` instead, so ``E`` stays defined everywhere;
+* ``E_lm``: the mean over the 68 landmarks of the squared distance (px) between the projected
+  landmark vertex and the given 2D landmark, divided by the squared face size (px) of the given
+  landmarks (so it does not depend on the image resolution).
+
+The sample points are drawn (by :meth:`Objective.resample`) from the pixels covered by a z-buffer
+render of a reference estimate, so they are visible and area-weighted in the image. A point is a
+barycentric combination of its triangle's 3 vertices, so its rows of the shape and colour bases
+are precombined once: synthesising ``P`` faces at ``K`` points is two ``(P, k) @ (k, 3K)`` GEMMs.
+Normals are those of the reference shape at the sample points, rotated by each member's pose
+(they are refreshed with the sample); the gradient treats them the same way, so it is the exact
+gradient of the energy that is evaluated.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..render import LUMINANCE, Camera, rasterise, vertex_normals
+from ._kernel import HAVE_NUMBA, colour_energy
+from ._params import RHO, ParameterLayout, light_direction
+
+_R = RHO
+
+
+def euler_matrices(angles: np.ndarray) -> np.ndarray:
+    """``Rz(c) @ Ry(b) @ Rx(a)`` for ``(..., 3)`` angles ``(a, b, c)`` → ``(..., 3, 3)``."""
+    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    out = np.empty(angles.shape[:-1] + (3, 3), dtype=np.float64)
+    out[..., 0, 0] = cc * cb
+    out[..., 0, 1] = cc * sb * sa - sc * ca
+    out[..., 0, 2] = cc * sb * ca + sc * sa
+    out[..., 1, 0] = sc * cb
+    out[..., 1, 1] = sc * sb * sa + cc * ca
+    out[..., 1, 2] = sc * sb * ca - cc * sa
+    out[..., 2, 0] = -sb
+    out[..., 2, 1] = cb * sa
+    out[..., 2, 2] = cb * ca
+    return out
+
+
+def _euler_derivatives(angles: np.ndarray) -> np.ndarray:
+    """``d(Rz Ry Rx)/d(a, b, c)`` for one angle triple → ``(3, 3, 3)``."""
+    a, b, c = angles
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
+    drx = np.array([[0, 0, 0], [0, -sa, -ca], [0, ca, -sa]])
+    dry = np.array([[-sb, 0, cb], [0, 0, 0], [-cb, 0, -sb]])
+    drz = np.array([[-sc, -cc, 0], [cc, -sc, 0], [0, 0, 0]])
+    return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
+
+
+class Objective:
+    """The energy of a fit, evaluated for a whole population at once.
+
+    Parameters
+    ----------
+    model : MorphableModel
+    image : (H, W, 3) uint8 or float array
+        The photo (RGB; uint8 is scaled to [0, 1]).
+    layout : ParameterLayout
+        Parameter names, initial values, bounds and free mask (``n_shape``/``n_colour`` may be
+        fewer than the model has).
+    camera0 : Camera
+        The initial pose; ρ's pose entries are offsets from it.
+    landmarks2d : (68, 2) array or None
+        Given 2D landmarks (0-based px), or None for no landmark term.
+    n_points : int
+        ``K``, sampled surface points.
+    shape_prior, colour_prior : float
+        ``w_α``, ``w_β``.
+    landmark_weight : float
+        ``w_lm``.
+    landmark_weights : (68,) array, optional
+        Relative weight of each landmark (e.g. lower for the jaw contour).
+    penalty : float
+        Cost of a point that is not visible (summed-channel squared error units).
+    blur_sigma : float
+        Gaussian blur (px) of the photo the colour term samples (0 = sharp); see :meth:`set_blur`.
+    rng : numpy.random.Generator or int
+        For the sampling of points.
+    """
+
+    def __init__(self, model, image: np.ndarray, layout: ParameterLayout, camera0: Camera,
+                 landmarks2d: np.ndarray | None = None, *, n_points: int = 2000,
+                 shape_prior: float = 1e-4, colour_prior: float = 1e-4, landmark_weight: float = 1.0,
+                 landmark_weights: np.ndarray | None = None, penalty: float = 0.3,
+                 blur_sigma: float = 0.0, rng=None) -> None:
+        self.model = model
+        self.layout = layout
+        self.ns, self.nc = layout.n_shape, layout.n_colour
+        if self.ns > model.n_shape or self.nc > model.n_colour:
+            raise ValueError(f"layout asks for {self.ns}/{self.nc} components, the model has "
+                             f"{model.n_shape}/{model.n_colour}")
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] < 3:
+            raise ValueError(f"image must be (H, W, 3), got {img.shape}")
+        self.photo = (img[..., :3].astype(np.float32) / 255.0 if img.dtype == np.uint8
+                      else img[..., :3].astype(np.float32))
+        self.height, self.width = self.photo.shape[:2]
+        self.camera0 = camera0
+        self.n_points = int(n_points)
+        self.shape_prior, self.colour_prior = float(shape_prior), float(colour_prior)
+        self.landmark_weight = float(landmark_weight)
+        self.penalty = float(penalty)
+        self.rng = np.random.default_rng(rng)
+        self.nfev = 0
+        self.use_kernel = HAVE_NUMBA
+        self._lum32 = LUMINANCE.astype(np.float32)
+        # geometry constants: rotation about the model centroid
+        self.pivot = model.shape_mean.astype(np.float64).mean(0)
+        self.R0 = camera0.R.copy()
+        self.T0 = camera0.R @ self.pivot + camera0.t
+        self.f0 = camera0.focal
+        # full (unprojected) bases as (k, N, 3), σ-scaled, for sampling rows
+        self._shape_basis = model.shape_basis[:self.ns] * model.shape_std[:self.ns, None, None]
+        self._colour_basis = model.colour_basis[:self.nc] * model.colour_std[:self.nc, None, None]
+        # landmarks: planar rows (k, 3, 68)
+        self.landmarks2d = None if landmarks2d is None else np.asarray(landmarks2d, np.float64)
+        lm = model.landmarks
+        self.lm_mean = (model.shape_mean[lm] - self.pivot).T.astype(np.float64)          # (3, 68)
+        self.lm_basis = self._shape_basis[:, lm, :].transpose(0, 2, 1).astype(np.float64)  # (k, 3, 68)
+        if self.landmarks2d is not None:
+            if self.landmarks2d.shape != (len(lm), 2):
+                raise ValueError(f"landmarks2d must be ({len(lm)}, 2), got {self.landmarks2d.shape}")
+            span = self.landmarks2d.max(0) - self.landmarks2d.min(0)
+            self.lm_scale2 = float(max(span[0] * span[1], 1.0))       # face size², px²
+            w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
+            self.lm_w = w / w.sum()
+        self._blurred: dict[float, np.ndarray] = {}
+        self.set_blur(blur_sigma)
+        self.resample(layout.x_init)
+
+    # ------------------------------------------------------------ set-up
+    def set_blur(self, sigma: float) -> None:
+        """Sample the colour term from the photo blurred by a Gaussian of ``sigma`` px (coarse-to-fine)."""
+        sigma = float(sigma)
+        if sigma not in self._blurred:
+            if sigma > 0:
+                import cv2
+                self._blurred[sigma] = cv2.GaussianBlur(self.photo, (0, 0), sigma)
+            else:
+                self._blurred[sigma] = self.photo
+        self.blur_sigma = sigma
+        img = self._blurred[sigma]
+        self._img_flat = np.ascontiguousarray(img.reshape(-1, 3))
+        # planar copies for the fast gather (one 1-D take per channel)
+        self._img_planes = [np.ascontiguousarray(img[..., c]).ravel() for c in range(3)]
+
+    def camera_for(self, x_full: np.ndarray) -> Camera:
+        """The :class:`Camera` of full parameter vector ``x_full`` (model coordinates → image)."""
+        r0 = self.layout.rho0
+        rho = np.asarray(x_full, np.float64)[r0:]
+        Q = euler_matrices(rho[0:3]) @ self.R0
+        T = self.T0 + rho[3:6]
+        return Camera(Q, T - Q @ self.pivot, self.f0 * np.exp(rho[_R["log_focal"]]), self.camera0.cx,
+                      self.camera0.cy, self.width, self.height)
+
+    def resample(self, x_full: np.ndarray, n_points: int | None = None) -> int:
+        """Draw new sample points on the surface visible for ``x_full``; returns how many were drawn.
+
+        The reference shape is rendered with a z-buffer; ``K`` covered pixels are drawn uniformly
+        (so points are area-weighted in the image and visible), and each contributes its
+        triangle and barycentric coordinates.
+        """
+        k = self.n_points if n_points is None else int(n_points)
+        x_full = np.asarray(x_full, np.float64)
+        alpha = x_full[:self.ns]
+        shape = self.model.shape_mean.astype(np.float64) + np.tensordot(alpha, self._shape_basis, 1)
+        cam = self.camera_for(x_full)
+        xc = cam.to_camera(shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = cam.focal * xc[:, :2] / xc[:, 2:3] + np.array([cam.cx, cam.cy])
+        ras = rasterise(uv, xc[:, 2], self.model.triangles, self.width, self.height)
+        covered = np.flatnonzero(ras.triangle_ids.ravel() >= 0)
+        if len(covered) < 10:
+            raise ValueError("the face is not visible in the image for the initial pose "
+                             f"({len(covered)} pixels covered); check the landmarks or the pose")
+        pick = self.rng.choice(covered, size=k, replace=len(covered) < k)
+        pick.sort()  # raster order: the photo lookups of neighbouring points share cache lines
+        tri_ids = ras.triangle_ids.ravel()[pick]
+        bary = ras.barycentric.reshape(-1, 3)[pick].astype(np.float64)
+        corners = self.model.triangles[tri_ids]                       # (K, 3)
+        self._set_points(corners, bary, shape)
+        return k
+
+    def _set_points(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray) -> None:
+        m = self.model
+        k = len(corners)
+        self.K = k
+        self.corners, self.bary = corners, bary
+
+        def rows(mean, basis):
+            mu = np.einsum("kj,kjc->ck", bary, mean[corners].astype(np.float64))          # (3, K)
+            if basis.shape[0] == 0:
+                return mu, np.zeros((0, 3, k))
+            b = np.einsum("kj,nkjc->nck", bary, basis[:, corners, :].astype(np.float64))   # (n, 3, K)
+            return mu, b
+
+        smu, sb = rows(m.shape_mean, self._shape_basis)
+        cmu, cb = rows(m.colour_mean, self._colour_basis)
+        self.s_mean = smu - self.pivot[:, None]           # centred at the pivot, (3, K)
+        self.s_basis = sb                                 # (ns, 3, K) float64 (gradient path)
+        self.c_mean, self.c_basis = cmu, cb
+        # float32 planar GEMM operands for the batched path
+        self.s_mean32 = self.s_mean.reshape(-1).astype(np.float32)
+        self.s_basis32 = np.ascontiguousarray(sb.reshape(self.ns, -1), dtype=np.float32)
+        self.c_mean32 = cmu.reshape(-1).astype(np.float32)
+        self.c_basis32 = np.ascontiguousarray(cb.reshape(self.nc, -1), dtype=np.float32)
+        vn = vertex_normals(ref_shape, m.triangles)
+        n = np.einsum("kj,kjc->kc", bary, vn[corners])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.normals = n.T.copy()                         # (3, K) object space
+        self._normals32 = np.ascontiguousarray(self.normals, dtype=np.float32)
+
+    # ----------------------------------------------------------- batched E
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """Energies ``(P,)`` of free-parameter vectors ``X`` ``(P, n_free)``."""
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        return self.energy_full(self.layout.to_full(X))
+
+    def energy_full(self, X: np.ndarray, parts: bool = False):
+        """Energies of full parameter vectors ``(P, D)``; ``parts=True`` also returns the terms."""
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        P = X.shape[0]
+        self.nfev += P
+        ns, nc, r0 = self.ns, self.nc, self.layout.rho0
+        K = self.K
+        rho = X[:, r0:]
+        f32 = np.float32
+        # shape and colour at the sample points: two GEMMs, planar (P, 3, K)
+        S = X[:, :ns].astype(f32) @ self.s_basis32 if ns else np.zeros((P, 3 * K), f32)
+        S += self.s_mean32
+        S = S.reshape(P, 3, K)
+        C = X[:, ns:ns + nc].astype(f32) @ self.c_basis32 if nc else np.zeros((P, 3 * K), f32)
+        C += self.c_mean32
+        C = C.reshape(P, 3, K)
+        Q = (euler_matrices(rho[:, 0:3]) @ self.R0).astype(f32)     # (P, 3, 3)
+        T = (self.T0 + rho[:, 3:6]).astype(f32)
+        f = (self.f0 * np.exp(rho[:, _R["log_focal"]])).astype(f32)[:, None]
+        d = light_direction(rho[:, _R["light_azimuth"]], rho[:, _R["light_elevation"]]).astype(f32)
+        amb = np.ascontiguousarray(rho[:, _R["ambient_r"]:_R["ambient_r"] + 3], dtype=f32)
+        dif = np.ascontiguousarray(rho[:, _R["diffuse_r"]:_R["diffuse_r"] + 3], dtype=f32)
+        ks = rho[:, _R["specular"]].astype(f32)
+        nu = rho[:, _R["shininess"]].astype(f32)
+        gain = np.ascontiguousarray(rho[:, _R["gain_r"]:_R["gain_r"] + 3], dtype=f32)
+        off = np.ascontiguousarray(rho[:, _R["offset_r"]:_R["offset_r"] + 3], dtype=f32)
+        con = rho[:, _R["contrast"]].astype(f32)
+        fused = None
+        if self.use_kernel:
+            fused = colour_energy(S.reshape(P, 3 * K), C.reshape(P, 3 * K), np.ascontiguousarray(Q),
+                                  np.ascontiguousarray(T), np.ascontiguousarray(f[:, 0]), d, amb, dif,
+                                  ks, nu, gain, off, con, self._normals32, self._img_flat,
+                                  self.width, self.height, self.camera0.cx, self.camera0.cy,
+                                  self.penalty, self._lum32)
+        if fused is not None:
+            e_col, vis = fused
+        else:
+            e_col, vis = self._colour_energy_numpy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con)
+        e_prior = (self.shape_prior * np.sum(X[:, :ns] ** 2, 1)
+                   + self.colour_prior * np.sum(X[:, ns:ns + nc] ** 2, 1))
+        e_lm = np.zeros(P)
+        if self.landmarks2d is not None and self.landmark_weight > 0:
+            e_lm = self.landmark_weight * self._landmark_energy(X, Q.astype(np.float64), T, f)
+        total = e_col + e_prior + e_lm
+        total = np.where(np.isfinite(total), total, np.inf)
+        if parts:
+            return total, {"colour": e_col, "prior": e_prior, "landmarks": e_lm,
+                           "visible_fraction": vis}
+        return total
+
+    def _colour_energy_numpy(self, S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con):
+        """The numpy version of the fused kernel (reference and fallback)."""
+        f32 = np.float32
+        # camera coordinates: 3x3 per member, broadcast over points
+        q = Q[:, :, :, None]
+        Xx = q[:, 0, 0] * S[:, 0] + q[:, 0, 1] * S[:, 1] + q[:, 0, 2] * S[:, 2] + T[:, 0:1]
+        Xy = q[:, 1, 0] * S[:, 0] + q[:, 1, 1] * S[:, 1] + q[:, 1, 2] * S[:, 2] + T[:, 1:2]
+        Xz = q[:, 2, 0] * S[:, 0] + q[:, 2, 1] * S[:, 1] + q[:, 2, 2] * S[:, 2] + T[:, 2:3]
+        iz = 1.0 / np.maximum(Xz, f32(1e-3))
+        u = f * Xx * iz + f32(self.camera0.cx)
+        v = f * Xy * iz + f32(self.camera0.cy)
+        # normals (reference normals rotated by the member's rotation)
+        n0 = self.normals.astype(f32)
+        Nx = q[:, 0, 0] * n0[0] + q[:, 0, 1] * n0[1] + q[:, 0, 2] * n0[2]
+        Ny = q[:, 1, 0] * n0[0] + q[:, 1, 1] * n0[1] + q[:, 1, 2] * n0[2]
+        Nz = q[:, 2, 0] * n0[0] + q[:, 2, 1] * n0[1] + q[:, 2, 2] * n0[2]
+        ndl = Nx * d[:, 0:1] + Ny * d[:, 1:2] + Nz * d[:, 2:3]
+        lam = np.maximum(ndl, 0)
+        spec = None
+        if np.any(ks != 0):
+            nu = nu[:, None]
+            inv_len = 1.0 / np.sqrt(Xx * Xx + Xy * Xy + Xz * Xz)
+            # r·w with w = −X/|X| and r = 2 (n·d) n − d
+            nw = -(Nx * Xx + Ny * Xy + Nz * Xz) * inv_len
+            dw = -(d[:, 0:1] * Xx + d[:, 1:2] * Xy + d[:, 2:3] * Xz) * inv_len
+            rv = np.maximum(2 * ndl * nw - dw, 0)
+            spec = ks[:, None] * rv ** nu
+        con = con[:, None]
+        G = []
+        for c in range(3):
+            Lc = C[:, c] * (amb[:, c:c + 1] + dif[:, c:c + 1] * lam)
+            if spec is not None:
+                Lc += dif[:, c:c + 1] * spec
+            G.append(Lc * gain[:, c:c + 1])
+        identity_colour = np.all(con == 1)
+        if not identity_colour:
+            lum = f32(LUMINANCE[0]) * G[0] + f32(LUMINANCE[1]) * G[1] + f32(LUMINANCE[2]) * G[2]
+            G = [con * g + (1 - con) * lum for g in G]
+        # bilinear sampling of the photo
+        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (Xz > 1e-3)
+        valid &= (Nx * Xx + Ny * Xy + Nz * Xz) < 0          # facing the camera
+        uc = np.clip(u, 0, self.width - 1.001)
+        vc = np.clip(v, 0, self.height - 1.001)
+        x0 = uc.astype(np.int32)
+        y0 = vc.astype(np.int32)
+        fx = uc - x0
+        fy = vc - y0
+        i00 = y0 * self.width + x0
+        w00 = (1 - fx) * (1 - fy)
+        w01 = fx * (1 - fy)
+        w10 = (1 - fx) * fy
+        w11 = fx * fy
+        W = self.width
+        sq = np.zeros_like(u)
+        for c in range(3):
+            plane = self._img_planes[c]
+            J = (w00 * plane.take(i00) + w01 * plane.take(i00 + 1) + w10 * plane.take(i00 + W)
+                 + w11 * plane.take(i00 + W + 1))
+            r = J - G[c] - off[:, c:c + 1]
+            sq += r * r
+        e_col = np.where(valid, sq, f32(self.penalty)).mean(1, dtype=np.float64)
+        return e_col, valid.mean(1)
+
+    def _landmark_energy(self, X, Q, T, f):
+        L = self.lm_mean[None] + np.tensordot(X[:, :self.ns], self.lm_basis, 1)   # (P, 3, 68)
+        Xc = np.einsum("pij,pjl->pil", Q, L) + np.asarray(T, np.float64)[:, :, None]
+        z = np.maximum(Xc[:, 2], 1e-3)
+        ff = np.asarray(f, np.float64)
+        u = ff * Xc[:, 0] / z + self.camera0.cx
+        v = ff * Xc[:, 1] / z + self.camera0.cy
+        du = u - self.landmarks2d[:, 0]
+        dv = v - self.landmarks2d[:, 1]
+        return ((du * du + dv * dv) * self.lm_w).sum(1) / self.lm_scale2
+
+    def landmarks_projected(self, x_full: np.ndarray) -> np.ndarray:
+        """Pixel positions ``(68, 2)`` of the model's landmark vertices for ``x_full``."""
+        cam = self.camera_for(x_full)
+        lm3 = self.model.landmark_positions(np.asarray(x_full)[:self.ns])
+        return cam.project(lm3)
+
+    # ------------------------------------------------------- gradient path
+    def energy_and_gradient(self, x_full: np.ndarray, points: np.ndarray | None = None):
+        """``E`` and ``dE/dx`` (full vector) for one ``x_full``, on the sample ``points`` (indices
+        into the current sample; default all). float64 throughout.
+        """
+        x = np.asarray(x_full, np.float64)
+        ns, nc, r0 = self.ns, self.nc, self.layout.rho0
+        rho = x[r0:]
+        idx = np.arange(self.K) if points is None else np.asarray(points)
+        K = len(idx)
+        sb = self.s_basis[:, :, idx]                      # (ns, 3, K)
+        cb = self.c_basis[:, :, idx]
+        S = self.s_mean[:, idx] + np.tensordot(x[:ns], sb, 1)      # (3, K)
+        C = self.c_mean[:, idx] + np.tensordot(x[ns:ns + nc], cb, 1)
+        ang = rho[0:3]
+        Rd = euler_matrices(ang)
+        dRd = _euler_derivatives(ang)                     # (3, 3, 3)
+        Q = Rd @ self.R0
+        T = self.T0 + rho[3:6]
+        f = self.f0 * np.exp(rho[_R["log_focal"]])
+        cx, cy = self.camera0.cx, self.camera0.cy
+        Xc = Q @ S + T[:, None]                           # (3, K)
+        z = Xc[2]
+        u = f * Xc[0] / z + cx
+        v = f * Xc[1] / z + cy
+        n0 = self.normals[:, idx]
+        N = Q @ n0
+        az, el = rho[_R["light_azimuth"]], rho[_R["light_elevation"]]
+        d = light_direction(az, el)
+        dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
+        dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
+        ndl = d @ N
+        lam = np.maximum(ndl, 0)
+        lam_on = (ndl > 0).astype(float)
+        amb = rho[_R["ambient_r"]:_R["ambient_r"] + 3]
+        dif = rho[_R["diffuse_r"]:_R["diffuse_r"] + 3]
+        ks, nu = rho[_R["specular"]], rho[_R["shininess"]]
+        gain = rho[_R["gain_r"]:_R["gain_r"] + 3]
+        off = rho[_R["offset_r"]:_R["offset_r"] + 3]
+        con = rho[_R["contrast"]]
+        xlen = np.linalg.norm(Xc, axis=0)
+        w = -Xc / xlen
+        nw = np.sum(N * w, 0)
+        dw = d @ w
+        refl = 2 * ndl * N - d[:, None]
+        rv_raw = 2 * ndl * nw - dw
+        rv = np.maximum(rv_raw, 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            spec = np.where(rv > 0, rv ** nu, 0.0)
+            dspec = np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
+            logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
+        L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec     # (3, K)
+        G = gain[:, None] * L
+        M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
+        I = M @ G + off[:, None]
+        # photo and its gradient (bilinear)
+        img = self._img_flat
+        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (z > 1e-3)
+        valid &= np.sum(N * Xc, 0) < 0
+        uc = np.clip(u, 0, self.width - 1.001)
+        vc = np.clip(v, 0, self.height - 1.001)
+        x0 = uc.astype(np.int64)
+        y0 = vc.astype(np.int64)
+        fx, fy = (uc - x0)[:, None], (vc - y0)[:, None]
+        i00 = y0 * self.width + x0
+        I00, I01 = img[i00].astype(float), img[i00 + 1].astype(float)
+        I10, I11 = img[i00 + self.width].astype(float), img[i00 + self.width + 1].astype(float)
+        J = ((1 - fx) * (1 - fy) * I00 + fx * (1 - fy) * I01 + (1 - fx) * fy * I10 + fx * fy * I11).T
+        Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T          # (3, K)
+        Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
+        res = J - I                                                   # (3, K)
+        sq = np.sum(res * res, 0)
+        e_col = float(np.mean(np.where(valid, sq, self.penalty)))
+        vm = valid.astype(float) * (2.0 / K)          # d mean / d point energy, masked, with the 2 of the square
+        # photo side: d/d(u, v)
+        gu = np.sum(res * Ju, 0) * vm
+        gv = np.sum(res * Jv, 0) * vm
+        # model side: q_c = (Mᵀ res)_c gain_c ; dE = −2 Σ q_c dL_c
+        mres = (M.T @ res) * vm                                       # (3, K)
+        qg = mres * gain[:, None]
+        grad = np.zeros_like(x)
+        # colour coefficients
+        dL_dC = amb[:, None] + dif[:, None] * lam
+        if nc:
+            grad[ns:ns + nc] = -np.einsum("ck,nck->n", qg * dL_dC, cb)
+        grad[r0 + _R["ambient_r"]:r0 + _R["ambient_r"] + 3] = -np.sum(qg * C, 1)
+        grad[r0 + _R["diffuse_r"]:r0 + _R["diffuse_r"] + 3] = -np.sum(qg * (C * lam + ks * spec), 1)
+        grad[r0 + _R["specular"]] = -np.sum(qg * dif[:, None] * spec)
+        grad[r0 + _R["shininess"]] = -np.sum(qg * ks * dif[:, None] * spec * logrv)
+        grad[r0 + _R["gain_r"]:r0 + _R["gain_r"] + 3] = -np.sum(mres * L, 1)
+        grad[r0 + _R["offset_r"]:r0 + _R["offset_r"] + 3] = -np.sum(res * vm, 1)
+        lumG = LUMINANCE @ G
+        grad[r0 + _R["contrast"]] = -np.sum(res * vm * (G - lumG))
+        # shading w.r.t. lam and rv
+        h_lam = np.sum(qg * C * dif[:, None], 0) * lam_on              # dE/dlam = −h_lam
+        h_rv = np.sum(qg * ks * dif[:, None], 0) * dspec               # dE/drv = −h_rv
+        # gradients w.r.t. camera-space position X (projection + view vector)
+        gX = np.empty((3, K))
+        gX[0] = gu * f / z
+        gX[1] = gv * f / z
+        gX[2] = -(gu * (u - cx) + gv * (v - cy)) / z
+        drv_dX = -(refl - np.sum(refl * w, 0) * w) / xlen
+        gX -= h_rv * drv_dX          # dE/dX += dE/drv · drv/dX
+        # normal and light direction
+        drv_dn = 2 * nw * d[:, None] + 2 * ndl * w
+        drv_dd = 2 * nw * N - w
+        gN = -h_lam * d[:, None] - h_rv * drv_dn
+        gD = -np.sum(h_lam * N, 1) - np.sum(h_rv * drv_dd, 1)
+        grad[r0 + _R["light_azimuth"]] = gD @ dd_daz
+        grad[r0 + _R["light_elevation"]] = gD @ dd_del
+        grad[r0 + _R["log_focal"]] = np.sum(gu * (u - cx) + gv * (v - cy))
+        grad[r0 + 3:r0 + 6] = gX.sum(1)
+        QtgX = Q.T @ gX
+        if ns:
+            grad[:ns] = np.einsum("ck,nck->n", QtgX, sb)
+        for j in range(3):
+            A = dRd[j] @ self.R0
+            grad[r0 + j] = np.sum(gX * (A @ S)) + np.sum(gN * (A @ n0))
+        # priors
+        grad[:ns] += 2 * self.shape_prior * x[:ns]
+        grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]
+        e = e_col + self.shape_prior * np.sum(x[:ns] ** 2) + self.colour_prior * np.sum(x[ns:ns + nc] ** 2)
+        # landmarks
+        if self.landmarks2d is not None and self.landmark_weight > 0:
+            Lm = self.lm_mean + np.tensordot(x[:ns], self.lm_basis, 1)      # (3, 68)
+            Xl = Q @ Lm + T[:, None]
+            zl = Xl[2]
+            ul = f * Xl[0] / zl + cx
+            vl = f * Xl[1] / zl + cy
+            du = ul - self.landmarks2d[:, 0]
+            dv = vl - self.landmarks2d[:, 1]
+            c = self.landmark_weight / self.lm_scale2
+            e += c * float(np.sum((du * du + dv * dv) * self.lm_w))
+            gu_l = 2 * c * self.lm_w * du
+            gv_l = 2 * c * self.lm_w * dv
+            gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
+            grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
+            grad[r0 + 3:r0 + 6] += gXl.sum(1)
+            if ns:
+                grad[:ns] += np.einsum("cl,ncl->n", Q.T @ gXl, self.lm_basis)
+            for j in range(3):
+                A = dRd[j] @ self.R0
+                grad[r0 + j] += np.sum(gXl * (A @ Lm))
+        return e, grad

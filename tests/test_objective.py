@@ -1,0 +1,108 @@
+"""The batched fitting energy and its analytic gradient."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine.objective import Objective, ParameterLayout, RHO, direction_angles
+from engine.render import Camera, Light, render
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_model):
+    """A photo rendered from the tiny model with known parameters, and the true parameter vector."""
+    m = tiny_model
+    rng = np.random.default_rng(1)
+    a, b = m.sample(rng)
+    a, b = 0.5 * a, 0.5 * b
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
+                  specular=0.1, shininess=18)
+    img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
+                 background=np.array([0.2, 0.3, 0.4])).to_uint8()
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    x = lay.x_init.copy()
+    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = a, b
+    r0 = lay.rho0
+    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
+    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
+    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
+    x[r0 + RHO["specular"]], x[r0 + RHO["shininess"]] = 0.1, 18
+    lay.x_init = x
+    lm = cam.project(m.landmark_positions(a))
+    obj = Objective(m, img, lay, cam, lm, n_points=400, rng=0)
+    return obj, x
+
+
+def test_true_parameters_explain_the_photo(scene):
+    obj, x = scene
+    e, parts = obj.energy_full(x[None], parts=True)
+    assert parts["colour"][0] < 2e-5            # 8-bit quantisation only
+    assert parts["landmarks"][0] < 1e-12
+    assert parts["visible_fraction"][0] == 1.0
+    worse = x.copy()
+    worse[:obj.ns] = 0.0
+    assert obj.energy_full(worse[None])[0] > 3 * e[0]
+
+
+def test_gradient_matches_finite_differences(scene):
+    obj, x = scene
+    lay = obj.layout
+    rng = np.random.default_rng(3)
+    xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
+    r0 = lay.rho0
+    xp[r0 + RHO["gain_r"]:r0 + RHO["gain_r"] + 3] = [1.1, 0.9, 1.05]
+    xp[r0 + RHO["contrast"]], xp[r0 + RHO["offset_r"]] = 0.9, 0.02
+    e, g = obj.energy_and_gradient(xp)
+    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
+    h = 1e-6
+    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0])
+                   / (2 * h) for ei in np.eye(len(xp))])
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
+    # on a subset of points (the SGD minibatch)
+    pts = np.arange(0, obj.K, 7)
+    e_sub, g_sub = obj.energy_and_gradient(xp, pts)
+    i = lay.index("rot_y")
+    ei = np.zeros_like(xp)
+    ei[i] = h
+    fd_i = (obj.energy_and_gradient(xp + ei, pts)[0] - obj.energy_and_gradient(xp - ei, pts)[0]) / (2 * h)
+    assert g_sub[i] == pytest.approx(fd_i, rel=1e-4)
+
+
+def test_fused_kernel_agrees_with_numpy(scene):
+    obj, x = scene
+    lay = obj.layout
+    rng = np.random.default_rng(5)
+    X = np.clip(x + 0.05 * rng.standard_normal((32, lay.size)) * (lay.upper - lay.lower),
+                lay.lower, lay.upper)
+    X[:, lay.index("contrast")] = rng.uniform(0.8, 1.2, 32)
+    use = obj.use_kernel
+    try:
+        obj.use_kernel = True
+        e1, p1 = obj.energy_full(X, parts=True)
+        obj.use_kernel = False
+        e2, p2 = obj.energy_full(X, parts=True)
+    finally:
+        obj.use_kernel = use
+    np.testing.assert_allclose(e1, e2, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(p1["visible_fraction"], p2["visible_fraction"], atol=2e-3)
+
+
+def test_points_out_of_view_get_the_penalty(scene):
+    obj, x = scene
+    away = x.copy()
+    away[obj.layout.index("trans_x")] = 1e4          # far outside the image
+    e, parts = obj.energy_full(away[None], parts=True)
+    assert parts["visible_fraction"][0] == 0.0
+    assert parts["colour"][0] == pytest.approx(obj.penalty)
+    assert np.isfinite(e).all()
+
+
+def test_free_vector_round_trip(scene):
+    obj, x = scene
+    lay = obj.layout
+    assert lay.n_free < lay.size
+    xf = lay.to_free(x)
+    np.testing.assert_array_equal(lay.to_full(xf), x)
+    np.testing.assert_allclose(obj(xf[None]), obj.energy_full(x[None]))

@@ -1,0 +1,274 @@
+"""Binary glTF 2.0 (``.glb``) of a fitted face, written directly (no exporter dependency).
+
+Why not ``trimesh.exchange.gltf``: it writes vertex colours as sRGB bytes in ``COLOR_0`` (glTF
+defines ``COLOR_0`` as *linear*), has no normals unless asked and no ``bufferView.target``;
+writing the few structures ourselves keeps every unit and colour-space decision explicit:
+
+* positions: model coordinates (mm; x to the subject's left, y up, z out of the face) scaled to
+  **metres**, glTF's unit; the axes already are glTF's (+Y up, the front faces +Z);
+* ``NORMAL``: area-weighted unit vertex normals of the fitted mesh;
+* with a texture (the model has UVs): ``TEXCOORD_0`` and a baked ``baseColorTexture`` (JPEG or
+  PNG, sRGB as glTF specifies) and no ``COLOR_0``, because glTF multiplies ``COLOR_0`` into the
+  base colour and the face would be coloured twice;
+* without UVs (or ``texture=False``): ``COLOR_0`` = per-vertex colours converted sRGB → linear.
+
+Triangles are counter-clockwise seen from outside, glTF's front face; the material is
+``doubleSided`` so the open back of the face mask shows too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from typing import IO
+
+import numpy as np
+
+MM_TO_METRES = 1e-3
+
+# glTF constants
+_FLOAT, _UINT16, _UINT32 = 5126, 5123, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_TRIANGLES = 4
+_LINEAR, _LINEAR_MIPMAP_LINEAR, _CLAMP_TO_EDGE = 9729, 9987, 33071
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] → linear (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    v = vertices.astype(np.float64)
+    fn = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
+    vn = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(vn, triangles[:, corner], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    # Vertices in no (or only degenerate) triangles get +z, so every normal is unit length as glTF requires.
+    vn = np.where(norm > 1e-20, vn / np.maximum(norm, 1e-30), np.array([0.0, 0.0, 1.0]))
+    return vn
+
+
+def bake_texture(uv: np.ndarray, colours: np.ndarray, triangles: np.ndarray, size: int = 512,
+                 dilate: int = 8) -> np.ndarray:
+    """Bake per-vertex colours into a ``(size, size, 3)`` uint8 sRGB texture through the UVs.
+
+    Every texel centre inside a triangle's UV footprint gets the barycentric blend of the
+    triangle's vertex colours (Gouraud in texture space, rasterised with
+    :func:`engine.render.rasterise`). The filled region is then grown by ``dilate`` texels so
+    bilinear filtering and mipmaps at chart borders do not pull in the empty background.
+
+    ``uv`` follows the OpenGL/OBJ convention (v up, origin bottom-left); texture row 0 is v = 1.
+    """
+    import cv2
+
+    from engine.render import rasterise
+
+    uv = np.asarray(uv, dtype=np.float64)
+    pix = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
+    ras = rasterise(pix, np.ones(len(uv)), np.asarray(triangles), size, size, cull_back=False)
+    texture = np.zeros((size, size, 3), np.float32)
+    mask = ras.mask
+    if mask.any():
+        corners = np.asarray(triangles)[ras.triangle_ids[mask]]
+        texture[mask] = np.einsum("mk,mkc->mc", ras.barycentric[mask], np.asarray(colours, np.float64)[corners])
+    filled = mask.astype(np.float32)
+    kernel = np.ones((3, 3), np.float32)
+    for _ in range(dilate):
+        # Each empty texel next to filled ones takes their average (one ring per pass).
+        total = cv2.filter2D(texture * filled[..., None], -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        weight = cv2.filter2D(filled, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        grow = (filled == 0) & (weight > 0)
+        if not grow.any():
+            break
+        texture[grow] = total[grow] / weight[grow][:, None]
+        filled[grow] = 1.0
+    if not filled.all():
+        # The remaining background gets the mean colour (it is never sampled inside a chart).
+        mean = texture[filled > 0].mean(axis=0) if (filled > 0).any() else np.full(3, 0.5)
+        texture[filled == 0] = mean
+    return np.round(np.clip(texture, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+class _BinaryBuffer:
+    """Accumulates buffer views (4-byte aligned) and accessors for one glb BIN chunk."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.length = 0
+        self.buffer_views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, data: bytes, target: int | None = None) -> int:
+        pad = (-self.length) % 4
+        if pad:
+            self.chunks.append(b"\x00" * pad)
+            self.length += pad
+        view = {"buffer": 0, "byteOffset": self.length, "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        self.chunks.append(data)
+        self.length += len(data)
+        self.buffer_views.append(view)
+        return len(self.buffer_views) - 1
+
+    def accessor(self, array: np.ndarray, component_type: int, kind: str, target: int,
+                 with_bounds: bool = False) -> int:
+        view = self.view(np.ascontiguousarray(array).tobytes(), target)
+        accessor = {"bufferView": view, "componentType": component_type, "count": int(len(array)), "type": kind}
+        if with_bounds:
+            accessor["min"] = [float(x) for x in array.min(axis=0)]
+            accessor["max"] = [float(x) for x in array.max(axis=0)]
+        self.accessors.append(accessor)
+        return len(self.accessors) - 1
+
+    def data(self) -> bytes:
+        blob = b"".join(self.chunks)
+        return blob + b"\x00" * ((-len(blob)) % 4)
+
+
+def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarray, *,
+              uv: np.ndarray | None = None, texture: bool | None = None, texture_size: int = 512,
+              texture_format: str = "jpeg", name: str = "face", extras: dict | None = None) -> bytes:
+    """Encode a coloured triangle mesh as binary glTF 2.0.
+
+    Parameters
+    ----------
+    vertices_mm : (N, 3)
+        Vertex positions in mm (written in metres).
+    triangles : (F, 3) int
+        Counter-clockwise seen from outside.
+    colours : (N, 3)
+        sRGB vertex colours in [0, 1] (clipped).
+    uv : (N, 2), optional
+        Texture coordinates (v up); needed for a texture.
+    texture : bool, optional
+        Bake a texture (default: when ``uv`` is given) instead of writing ``COLOR_0``.
+    texture_size : int
+        Texture width and height in texels.
+    texture_format : "jpeg" | "png"
+    name : str
+        Mesh and node name.
+    extras : dict, optional
+        JSON-serialisable application data stored in the asset's ``extras``.
+    """
+    import cv2
+
+    vertices = np.asarray(vertices_mm, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64)
+    col = np.clip(np.asarray(colours, dtype=np.float64), 0.0, 1.0)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
+        raise ValueError(f"vertices must be a finite (N, 3) array, got {vertices.shape}")
+    if col.shape != vertices.shape:
+        raise ValueError(f"colours must be {vertices.shape} like the vertices, got {col.shape}")
+    if tri.ndim != 2 or tri.shape[1] != 3 or len(tri) == 0 or tri.min() < 0 or tri.max() >= len(vertices):
+        raise ValueError("triangles must be a non-empty (F, 3) array of vertex ids")
+    if texture is None:
+        texture = uv is not None
+    if texture and uv is None:
+        raise ValueError("a texture needs UV coordinates (the model has none); use texture=False")
+    if texture_format not in ("jpeg", "png"):
+        raise ValueError(f"texture_format must be 'jpeg' or 'png', not {texture_format!r}")
+
+    buf = _BinaryBuffer()
+    positions = (vertices * MM_TO_METRES).astype(np.float32)
+    attributes = {
+        "POSITION": buf.accessor(positions, _FLOAT, "VEC3", _ARRAY_BUFFER, with_bounds=True),
+        "NORMAL": buf.accessor(_vertex_normals(vertices, tri).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER),
+    }
+    material: dict = {"name": f"{name}-skin", "doubleSided": True,
+                      "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
+                                               "roughnessFactor": 0.8}}
+    gltf: dict = {"asset": {"version": "2.0", "generator": _generator()}}
+    if texture:
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.shape != (len(vertices), 2) or not np.isfinite(uv).all():
+            raise ValueError(f"uv must be a finite ({len(vertices)}, 2) array, got {uv.shape}")
+        texcoord = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype(np.float32)  # glTF: v down
+        attributes["TEXCOORD_0"] = buf.accessor(texcoord, _FLOAT, "VEC2", _ARRAY_BUFFER)
+        image = bake_texture(uv, col, tri, texture_size)
+        ext, mime, params = ((".jpg", "image/jpeg", [cv2.IMWRITE_JPEG_QUALITY, 92]) if texture_format == "jpeg"
+                             else (".png", "image/png", []))
+        ok, encoded = cv2.imencode(ext, np.ascontiguousarray(image[..., ::-1]), params)
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+            raise RuntimeError("texture encoding failed")
+        image_view = buf.view(encoded.tobytes())
+        gltf["images"] = [{"bufferView": image_view, "mimeType": mime, "name": f"{name}-albedo"}]
+        gltf["samplers"] = [{"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR,
+                             "wrapS": _CLAMP_TO_EDGE, "wrapT": _CLAMP_TO_EDGE}]
+        gltf["textures"] = [{"sampler": 0, "source": 0}]
+        material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0, "texCoord": 0}
+    else:
+        attributes["COLOR_0"] = buf.accessor(srgb_to_linear(col).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
+    if len(vertices) <= 65535:
+        indices = buf.accessor(tri.astype(np.uint16).reshape(-1), _UINT16, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    else:
+        indices = buf.accessor(tri.astype(np.uint32).reshape(-1), _UINT32, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    gltf.update({
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": name}],
+        "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": indices,
+                                                   "material": 0, "mode": _TRIANGLES}]}],
+        "materials": [material],
+        "accessors": buf.accessors,
+        "bufferViews": buf.buffer_views,
+    })
+    binary = buf.data()
+    gltf["buffers"] = [{"byteLength": len(binary)}]
+    if extras:
+        gltf["asset"]["extras"] = extras
+    json_bytes = json.dumps(gltf, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    json_bytes += b" " * ((-len(json_bytes)) % 4)
+    total = 12 + 8 + len(json_bytes) + 8 + len(binary)
+    return b"".join([struct.pack("<4sII", b"glTF", 2, total),
+                     struct.pack("<I4s", len(json_bytes), b"JSON"), json_bytes,
+                     struct.pack("<I4s", len(binary), b"BIN\x00"), binary])
+
+
+def _generator() -> str:
+    from ._report import facefit_version
+
+    return f"facefit {facefit_version()}"
+
+
+def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = None, *,
+               texture: bool | None = None, texture_size: int = 512, texture_format: str = "jpeg") -> bytes:
+    """The fitted face of ``result`` as binary glTF 2.0; also written to ``file_obj`` if given.
+
+    Parameters
+    ----------
+    result : FitResult
+        Uses ``result.vertices`` (mm, model coordinates) and ``result.colours`` (sRGB, [0, 1]).
+    model : MorphableModel
+        Supplies the triangles and, when present, the UVs for the texture.
+    file_obj : path or binary file object, optional
+    texture : bool, optional
+        Default: a baked UV texture when ``model.uv`` is not None, else vertex colours ``COLOR_0``.
+    texture_size, texture_format
+        Texture resolution (texels per side) and encoding ("jpeg" or "png").
+
+    Returns
+    -------
+    bytes
+        The ``.glb`` file. Positions are in metres (glTF's unit): 1 mm of the model = 0.001.
+    """
+    uv = getattr(model, "uv", None)
+    data = write_glb(result.vertices, model.triangles, result.colours, uv=uv,
+                     texture=texture if uv is not None else False if texture is None else texture,
+                     texture_size=texture_size, texture_format=texture_format,
+                     name="face", extras={"model": getattr(model, "name", "model"), "units": "metres",
+                                          "method": getattr(result, "method", None)})
+    if file_obj is not None:
+        if isinstance(file_obj, (str, os.PathLike)):
+            with open(file_obj, "wb") as fh:
+                fh.write(data)
+        else:
+            file_obj.write(data)
+    return data
+
+
+__all__ = ["export_glb", "write_glb", "bake_texture", "srgb_to_linear", "MM_TO_METRES"]

@@ -1,0 +1,226 @@
+"""engine.output: glb (trimesh + Khronos validator), report keys, overlay, write_outputs."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import struct
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from engine.model import synthetic_model
+from engine.output import (REPORT_KEYS, bake_texture, export_glb, make_report, overlay_image, render_overlay,
+                           srgb_to_linear, write_outputs)
+from engine.render import Camera, Light, render
+
+VALIDATOR_DIR = Path(__file__).resolve().parent.parent / "tools" / "gltf-validate"
+
+
+@dataclass
+class StandInFitResult:
+    """The fields of engine.fit's FitResult (INTERFACES.md §5) that the outputs read."""
+
+    method: str
+    alpha: np.ndarray
+    beta: np.ndarray
+    camera: Camera
+    light: Light
+    vertices: np.ndarray
+    colours: np.ndarray
+    energy: float
+    energy_history: np.ndarray
+    history: dict
+    evaluations: int
+    seconds: float
+    timings: dict
+    landmarks2d_input: np.ndarray | None
+    landmarks2d_fitted: np.ndarray
+    landmark_residuals_px: np.ndarray | None
+    options: dict = field(default_factory=dict)
+    stopped: bool = False
+
+
+def frontal_camera(size=256):
+    # Object y up / z out of the face → OpenCV camera y down / z forward.
+    return Camera(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 600.0], 500.0, size / 2 - 0.5, size / 2 - 0.5, size, size)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return synthetic_model()
+
+
+@pytest.fixture(scope="module")
+def fitted(model):
+    rng = np.random.default_rng(3)
+    alpha = rng.normal(0, 0.5, model.n_shape)
+    beta = rng.normal(0, 0.5, model.n_colour)
+    camera = frontal_camera()
+    vertices = model.shape(alpha).astype(np.float64)
+    colours = np.clip(model.colour(beta), 0, 1).astype(np.float64)
+    fitted2d = camera.project(vertices[model.landmarks])
+    given = fitted2d + rng.normal(0, 1.5, fitted2d.shape)
+    history = {"best": np.linspace(10, 1, 5), "mean": np.linspace(20, 2, 5), "pc": np.full(5, 0.8),
+               "pm": np.full(5, 0.05), "correlation": np.array([np.nan, 0.5, 0.6, 0.7, 0.8])}
+    return StandInFitResult(
+        method="ga", alpha=alpha, beta=beta, camera=camera, light=Light(direction=[0.3, -0.3, -1.0]),
+        vertices=vertices, colours=colours, energy=1.0, energy_history=np.linspace(10, 1, 5), history=history,
+        evaluations=500, seconds=0.5, timings={"landmarks": 0.0, "pose": 0.01, "optimise": 0.4},
+        landmarks2d_input=given, landmarks2d_fitted=fitted2d,
+        landmark_residuals_px=np.linalg.norm(fitted2d - given, axis=1), options={"population": 100, "seed": 1})
+
+
+@pytest.fixture(scope="module")
+def photo(model, fitted):
+    rng = np.random.default_rng(5)
+    background = rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)
+    return render(fitted.vertices, fitted.colours, model.triangles, fitted.camera, fitted.light,
+                  background=background).to_uint8()
+
+
+def _glb_json(data: bytes) -> dict:
+    magic, version, length = struct.unpack("<4sII", data[:12])
+    assert (magic, version, length) == (b"glTF", 2, len(data))
+    json_length, kind = struct.unpack("<I4s", data[12:20])
+    assert kind == b"JSON"
+    return json.loads(data[20:20 + json_length])
+
+
+def _load_trimesh(data: bytes) -> trimesh.Trimesh:
+    scene = trimesh.load(io.BytesIO(data), file_type="glb", force="scene", process=False)
+    meshes = list(scene.geometry.values())
+    assert len(meshes) == 1
+    return meshes[0]
+
+
+def test_glb_vertex_colours_load_in_trimesh(model, fitted):
+    data = export_glb(fitted, model, texture=False)
+    gltf = _glb_json(data)
+    prim = gltf["meshes"][0]["primitives"][0]
+    assert set(prim["attributes"]) == {"POSITION", "NORMAL", "COLOR_0"}
+    mesh = _load_trimesh(data)
+    assert mesh.vertices.shape == fitted.vertices.shape and len(mesh.faces) == len(model.triangles)
+    # Metres in the file: 1 mm = 0.001.
+    np.testing.assert_allclose(mesh.vertices, fitted.vertices * 1e-3, atol=1e-6)
+    np.testing.assert_array_equal(mesh.faces, model.triangles)
+    # COLOR_0 holds linear colour (glTF), i.e. the sRGB vertex colours decoded.
+    accessor = gltf["accessors"][prim["attributes"]["COLOR_0"]]
+    view = gltf["bufferViews"][accessor["bufferView"]]
+    bin_start = 20 + struct.unpack("<I", data[12:16])[0] + 8
+    raw = np.frombuffer(data, np.float32, accessor["count"] * 3, bin_start + view["byteOffset"]).reshape(-1, 3)
+    np.testing.assert_allclose(raw, srgb_to_linear(fitted.colours), atol=1e-6)
+
+
+def test_glb_texture_bakes_vertex_colours(model, fitted):
+    data = export_glb(fitted, model)  # the synthetic model has UVs → texture by default
+    gltf = _glb_json(data)
+    prim = gltf["meshes"][0]["primitives"][0]
+    assert set(prim["attributes"]) == {"POSITION", "NORMAL", "TEXCOORD_0"}
+    assert gltf["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0, "texCoord": 0}
+    assert gltf["images"][0]["mimeType"] == "image/jpeg"
+    mesh = _load_trimesh(data)
+    assert isinstance(mesh.visual, trimesh.visual.TextureVisuals)
+    # Sampling the texture at the vertex UVs gives back the vertex colours (JPEG + bilinear: a few levels).
+    sampled = mesh.visual.to_color().vertex_colors[:, :3].astype(float) / 255
+    assert np.abs(sampled - fitted.colours).mean() < 0.02
+
+
+def test_bake_texture_is_gouraud_in_uv_space():
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    colours = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 1.0]])
+    tex = bake_texture(uv, colours, np.array([[0, 1, 2], [0, 2, 3]]), size=64).astype(float) / 255
+    # Row 0 is v = 1 (the top), column 0 is u = 0: corners take their vertex's colour.
+    np.testing.assert_allclose(tex[-1, 0], [1, 0, 0], atol=0.05)   # uv (0, 0)
+    np.testing.assert_allclose(tex[-1, -1], [0, 1, 0], atol=0.05)  # uv (1, 0)
+    np.testing.assert_allclose(tex[0, -1], [0, 0, 1], atol=0.05)   # uv (1, 1)
+    np.testing.assert_allclose(tex[32, 32], [0.5, 0, 0.5], atol=0.05)  # centre of the diagonal (0)-(2)
+
+
+@pytest.mark.parametrize("texture", [False, True])
+def test_glb_passes_khronos_validator(model, fitted, tmp_path, texture):
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed: cannot run the Khronos glTF validator")
+    if not (VALIDATOR_DIR / "node_modules" / "gltf-validator").is_dir():
+        pytest.skip(f"gltf-validator not installed: run 'npm install' in {VALIDATOR_DIR}")
+    path = tmp_path / "mesh.glb"
+    export_glb(fitted, model, path, texture=texture)
+    proc = subprocess.run([node, str(VALIDATOR_DIR / "validate.js"), str(path)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode in (0, 1), proc.stderr
+    report = json.loads(proc.stdout)
+    issues = report["issues"]
+    assert issues["numErrors"] == 0, issues["messages"]
+    assert issues["numWarnings"] == 0, issues["messages"]
+
+
+def test_glb_refuses_bad_meshes(model, fitted):
+    from engine.output import write_glb
+
+    with pytest.raises(ValueError, match="finite"):
+        write_glb(np.full((3, 3), np.nan), np.array([[0, 1, 2]]), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="vertex ids"):
+        write_glb(np.zeros((3, 3)), np.array([[0, 1, 5]]), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="UV"):
+        write_glb(np.eye(3), np.array([[0, 1, 2]]), np.zeros((3, 3)), texture=True)
+
+
+def test_report_has_documented_keys_and_is_json(model, fitted):
+    report = make_report(fitted, model)
+    assert list(report) == list(REPORT_KEYS)
+    text = json.dumps(report, allow_nan=False)  # plain types, no NaN
+    again = json.loads(text)
+    assert np.array(again["landmarks3d"]).shape == (68, 3)
+    np.testing.assert_allclose(again["landmarks3d"], fitted.vertices[model.landmarks])
+    assert np.array(again["landmarks2d"]["fitted"]).shape == (68, 2)
+    assert np.array(again["landmarks2d"]["input"]).shape == (68, 2)
+    assert again["landmark_residuals_px"]["mean"] == pytest.approx(fitted.landmark_residuals_px.mean())
+    assert len(again["landmark_residuals_px"]["per_point"]) == 68
+    assert again["camera"]["focal"] == 500.0 and np.array(again["camera"]["R"]).shape == (3, 3)
+    assert set(again["light"]) >= {"direction", "ambient", "diffuse", "specular", "gain", "offset", "contrast"}
+    assert again["history"]["correlation"][0] is None  # NaN → null
+    assert again["model"]["name"] == "synthetic" and again["model"]["licence"] == "MIT"
+    assert again["method"] == "ga" and again["evaluations"] == 500
+    assert len(again["alpha"]) == model.n_shape and len(again["beta"]) == model.n_colour
+    assert again["energy_history"] == pytest.approx(list(np.linspace(10, 1, 5)))
+
+
+def test_report_photo_only_fit(model, fitted):
+    from dataclasses import replace
+
+    report = make_report(replace(fitted, landmarks2d_input=None, landmark_residuals_px=None), model)
+    assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
+    assert report["landmark_residuals_px"]["mean"] is None
+    json.dumps(report, allow_nan=False)
+
+
+def test_overlay_draws_face_and_landmarks(model, fitted, photo):
+    png = render_overlay(photo, fitted, model)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    from engine.io import load_image
+
+    decoded = load_image(png)
+    assert decoded.shape == photo.shape
+    plain = overlay_image(photo, fitted, model, draw_landmarks=False, legend=False)
+    # Rendering the fitted face over its own rendering changes little inside the face...
+    mask = render(fitted.vertices, fitted.colours, model.triangles, fitted.camera, fitted.light).mask
+    assert np.abs(plain[mask].astype(int) - photo[mask]).mean() < 3
+    assert np.array_equal(plain[~mask], photo[~mask])  # ... and nothing outside it
+    # The landmark dots are there: red at the fitted landmarks.
+    x, y = np.round(fitted.landmarks2d_fitted[30]).astype(int)
+    assert decoded[y, x, 0] > 200 and decoded[y, x, 1] < 120
+
+
+def test_write_outputs(model, fitted, photo, tmp_path):
+    paths = write_outputs(fitted, model, photo, tmp_path / "out")
+    assert set(paths) == {"mesh.glb", "report.json", "overlay.png"}
+    for path in paths.values():
+        assert path.exists() and path.stat().st_size > 0
+    _load_trimesh(paths["mesh.glb"].read_bytes())
+    assert json.loads(paths["report.json"].read_text())["method"] == "ga"

@@ -110,8 +110,7 @@ def _describe(data: bytes) -> str:
     except UnicodeDecodeError:
         text = None
     if text is not None and all(c.isprintable() or c in "\r\n\t" for c in text):
-        snippet = text[:40].replace("\n", "\\n")
-        return f"text ({snippet!r}...)"
+        return f"text ({text[:40]!r}...)"
     return f"unknown binary data (first bytes {data[:8].hex(' ')})"
 
 

@@ -1,0 +1,172 @@
+"""``facefit fit`` (one photo → mesh.glb, report.json, overlay.png) and ``facefit bench ...``.
+
+Registered into the ``facefit`` command by :mod:`facefit.cli` through :func:`register`.
+Errors the user can fix (a missing or non-image file, a photo without a face, a bad model file,
+bad landmarks or options) print one line ``facefit fit: error: ...`` and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+#: ``facefit bench NAME`` → module with ``main(argv) -> int``.
+BENCHMARKS = {
+    "fit": "engine.bench.fit",
+    "landmarks": "engine.bench.landmarks",
+    "model": "engine.bench.model_quality",
+}
+
+EXIT_USAGE = 2
+
+
+class CommandError(Exception):
+    """A problem the user can fix; printed as one line, exit code 2."""
+
+
+def register(subparsers) -> None:
+    """Add the ``fit`` and ``bench`` sub-commands to the ``facefit`` parser."""
+    from engine._paths import default_model_path
+
+    fit = subparsers.add_parser(
+        "fit", help="fit the morphable model to one photo: writes mesh.glb, report.json, overlay.png",
+        description="Fit the 3D morphable model to a face photo. Writes OUT/mesh.glb (binary glTF, metres), "
+                    "OUT/report.json and OUT/overlay.png.")
+    fit.add_argument("photo", type=Path, help="the photo (JPEG, PNG or WebP)")
+    marks = fit.add_mutually_exclusive_group()
+    marks.add_argument("--landmarks", type=Path, metavar="PTS|JSON",
+                       help="68 iBUG landmarks: a .pts file (1-based) or a JSON array of 68 [x, y] (0-based "
+                            "pixels); default: detect them automatically")
+    marks.add_argument("--no-landmarks", action="store_true",
+                       help="photo only, no landmark term (the paper's setting)")
+    fit.add_argument("--method", choices=("ga", "sgd"), default="ga",
+                     help="optimiser: the paper's improved GA (default) or Blanz & Vetter SGD")
+    fit.add_argument("--model", type=Path, default=None,
+                     help=f"morphable model .npz (default: {default_model_path()}; $FACEFIT_MODEL)")
+    fit.add_argument("--seed", type=int, default=None, help="random seed (default: the fit options' seed)")
+    fit.add_argument("--population", type=int, default=None, help="GA population size")
+    fit.add_argument("--generations", type=int, default=None, help="GA generations")
+    fit.add_argument("--iterations", type=int, default=None, help="SGD iterations")
+    fit.add_argument("--time-limit", type=float, default=None, metavar="S", help="stop the optimiser after S seconds")
+    fit.add_argument("--max-pixels", type=int, default=None, help="refuse photos with more pixels than this")
+    fit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created if needed)")
+    fit.add_argument("--quiet", action="store_true", help="no progress bar")
+    fit.set_defaults(func=run_fit)
+
+    bench = subparsers.add_parser(
+        "bench", help="run a benchmark (fit, landmarks, model)",
+        description="Run a benchmark module; the remaining arguments go to it (e.g. facefit bench landmarks --help).")
+    bench.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
+    bench.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
+    bench.set_defaults(func=run_bench)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    module = importlib.import_module(BENCHMARKS[args.name])
+    return int(module.main(list(args.args)) or 0)
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    try:
+        return _run_fit(args)
+    except CommandError as exc:
+        print(f"facefit fit: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _load_model(path: Path):
+    from engine.model import ModelFormatError, MorphableModel
+
+    if not path.exists():
+        raise CommandError(f"no model file at {path}; build one (facefit model build ...) or pass --model PATH")
+    try:
+        return MorphableModel.load(path)
+    except ModelFormatError as exc:
+        raise CommandError(f"bad model file {path}: {exc}") from None
+    except (OSError, ValueError, KeyError) as exc:
+        raise CommandError(f"cannot read the model file {path} ({type(exc).__name__}: {exc}); "
+                           "is it a facefit .npz model?") from None
+
+
+def _run_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from engine._paths import default_model_path
+    from engine.io import ImageError, load_image
+    from engine.landmarks import NoFaceError, parse_landmarks
+
+    try:
+        image = load_image(args.photo, max_pixels=args.max_pixels)
+    except ImageError as exc:
+        message = str(exc)
+        raise CommandError(message if str(args.photo) in message else f"{args.photo}: {message}") from None
+    model = _load_model(args.model or default_model_path())
+    if args.landmarks is not None:
+        if not args.landmarks.exists():
+            raise CommandError(f"no such landmarks file: {args.landmarks}")
+        try:
+            landmarks = parse_landmarks(args.landmarks, image.shape)
+        except ValueError as exc:
+            raise CommandError(f"{args.landmarks}: {exc}") from None
+    elif args.no_landmarks:
+        landmarks = None
+    else:
+        landmarks = "detect"
+    options = {key: value for key, value in (("population", args.population), ("generations", args.generations),
+                                            ("iterations", args.iterations), ("time_limit", args.time_limit),
+                                            ("seed", args.seed)) if value is not None}
+    rng = np.random.default_rng(args.seed) if args.seed is not None else None
+
+    from engine.fit import fit
+    from engine.output import write_outputs
+
+    progress = _Progress(enabled=not args.quiet, method=args.method)
+    try:
+        result = fit(image, model, method=args.method, landmarks=landmarks, options=options, rng=rng,
+                     callback=progress)
+    except NoFaceError as exc:
+        raise CommandError(f"{args.photo}: {exc}") from None
+    except ValueError as exc:  # bad options, landmarks outside the image, ...
+        raise CommandError(str(exc)) from None
+    finally:
+        progress.close()
+    paths = write_outputs(result, model, image, args.out)
+    energy = getattr(result, "energy", float("nan"))
+    print(f"fitted {args.photo} with {args.method} in {getattr(result, 'seconds', float('nan')):.2f} s "
+          f"(E = {energy:.6g}, {getattr(result, 'evaluations', '?')} evaluations)")
+    for name, path in paths.items():
+        print(f"  {name:12s} {path}")
+    return 0
+
+
+class _Progress:
+    """tqdm progress bar driven by the fit callback (``FitProgress``: fraction, best_energy, ...)."""
+
+    def __init__(self, enabled: bool, method: str) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=1000, desc=f"fit ({method})", unit="‰", leave=False, file=sys.stderr,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}")
+        self.done = 0
+
+    def __call__(self, progress) -> None:
+        if self.bar is None:
+            return None
+        fraction = min(max(float(getattr(progress, "fraction", 0.0) or 0.0), 0.0), 1.0)
+        step = int(round(fraction * 1000)) - self.done
+        if step > 0:
+            self.bar.update(step)
+            self.done += step
+        best = getattr(progress, "best_energy", None)
+        if best is not None:
+            self.bar.set_postfix_str(f"E={best:.4g} it={getattr(progress, 'iteration', '?')}", refresh=False)
+        return None  # never stops the fit
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

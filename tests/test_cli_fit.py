@@ -1,0 +1,135 @@
+"""``facefit fit`` / ``facefit bench``: outputs written and loadable, one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from engine.io import write_pts
+from engine.model import synthetic_model
+from engine.render import Camera, Light, render
+from facefit.cli import main
+
+HAVE_FIT = importlib.util.find_spec("engine.fit") is not None
+needs_fit = pytest.mark.skipif(not HAVE_FIT, reason="engine.fit (H3) is not there yet")
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A synthetic model saved as .npz, a photo rendered from it (PNG) and its true landmarks (.pts)."""
+    folder = tmp_path_factory.mktemp("cli")
+    model = synthetic_model()
+    model_path = folder / "synthetic.npz"
+    model.save(model_path)
+    rng = np.random.default_rng(11)
+    alpha = rng.normal(0, 0.5, model.n_shape)
+    camera = Camera(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 600.0], 500.0, 127.5, 127.5, 256, 256)
+    vertices = model.shape(alpha)
+    photo = render(vertices, np.clip(model.colour(), 0, 1), model.triangles, camera,
+                   Light(direction=[0.2, -0.3, -1.0]), background=(0.35, 0.4, 0.45)).to_uint8()
+    photo_path = folder / "face.png"
+    cv2.imwrite(str(photo_path), photo[..., ::-1])
+    pts_path = folder / "face.pts"
+    write_pts(pts_path, camera.project(vertices[model.landmarks]))
+    return {"folder": folder, "model": model_path, "photo": photo_path, "pts": pts_path}
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err, "expected an error message on stderr"
+    return err[-1]
+
+
+def test_missing_photo(case, capsys, tmp_path):
+    code = main(["fit", str(tmp_path / "nope.jpg"), "--model", str(case["model"]), "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert _error_line(capsys) == f"facefit fit: error: no such image file: {tmp_path / 'nope.jpg'}"
+
+
+def test_text_file_named_jpg(case, capsys, tmp_path):
+    fake = tmp_path / "face.jpg"
+    fake.write_text("definitely not a photo")
+    code = main(["fit", str(fake), "--model", str(case["model"]), "--out", str(tmp_path / "o")])
+    assert code == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"facefit fit: error: {fake}: not a JPEG, PNG or WebP image") and "text" in line
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_and_missing_model(case, capsys, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    assert main(["fit", str(case["photo"]), "--model", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert _error_line(capsys).startswith(f"facefit fit: error: bad model file {bad}")
+    missing = tmp_path / "missing.npz"
+    assert main(["fit", str(case["photo"]), "--model", str(missing), "--out", str(tmp_path / "o")]) == 2
+    assert "no model file at" in _error_line(capsys)
+
+
+def test_bad_landmarks_file(case, capsys, tmp_path):
+    pts = tmp_path / "short.pts"
+    pts.write_text("version: 1\nn_points: 67\n{\n" + "10 10\n" * 67 + "}\n")
+    code = main(["fit", str(case["photo"]), "--landmarks", str(pts), "--model", str(case["model"]),
+                 "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert _error_line(capsys) == f"facefit fit: error: {pts}: expected 68 landmarks, got 67"
+
+
+def test_landmark_flags_are_exclusive(case, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", str(case["photo"]), "--landmarks", str(case["pts"]), "--no-landmarks", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+
+
+def test_bench_dispatch(monkeypatch, capsys):
+    import engine.bench.landmarks as bench_landmarks
+
+    seen = {}
+    monkeypatch.setattr(bench_landmarks, "main", lambda argv: seen.setdefault("argv", argv) and 0)
+    assert main(["bench", "landmarks", "--no-cnn", "--repeat", "1"]) == 0
+    assert seen["argv"] == ["--no-cnn", "--repeat", "1"]
+
+
+@needs_fit
+def test_faceless_photo(case, capsys, tmp_path):
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((200, 200, 3), 127, np.uint8))
+    code = main(["fit", str(blank), "--model", str(case["model"]), "--out", str(tmp_path / "o"), "--quiet"])
+    assert code == 2
+    assert _error_line(capsys).startswith(f"facefit fit: error: {blank}: no face found")
+
+
+@needs_fit
+@pytest.mark.parametrize("method, extra", [("ga", ["--population", "16", "--generations", "4"]),
+                                           ("sgd", ["--iterations", "10"])])
+def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
+    out = tmp_path / "out"
+    code = main(["fit", str(case["photo"]), "--landmarks", str(case["pts"]), "--model", str(case["model"]),
+                 "--method", method, "--seed", "3", "--out", str(out), *extra])
+    assert code == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    for name in ("mesh.glb", "report.json", "overlay.png"):
+        assert (out / name).exists() and str(out / name) in printed
+    scene = trimesh.load(out / "mesh.glb", force="scene")
+    mesh = list(scene.geometry.values())[0]
+    assert len(mesh.faces) == len(synthetic_model().triangles)
+    report = json.loads((out / "report.json").read_text())
+    assert report["method"] == method
+    assert np.array(report["landmarks3d"]).shape == (68, 3)
+    assert report["landmark_residuals_px"]["mean"] is not None
+    assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
+
+
+@needs_fit
+def test_fit_photo_only(case, capsys, tmp_path):
+    out = tmp_path / "out"
+    code = main(["fit", str(case["photo"]), "--no-landmarks", "--model", str(case["model"]), "--quiet",
+                 "--population", "12", "--generations", "3", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["landmarks2d"]["input"] is None

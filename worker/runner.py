@@ -76,7 +76,10 @@ def make_worker(settings: Settings, name: str | None = None) -> FacefitWorker:
     queue = Queue(settings.queue_name, connection=connection)
     worker = FacefitWorker([queue], connection=connection, name=name,
                            job_monitoring_interval=settings.heartbeat_interval,
-                           maintenance_interval=settings.maintenance_interval)
+                           maintenance_interval=settings.maintenance_interval,
+                           # an idle worker blocks on the queue for worker_ttl - 15 s; keeping that to the
+                           # maintenance interval lets idle workers clean up after dead ones on time
+                           worker_ttl=settings.maintenance_interval + 15)
     worker.heartbeat_grace = settings.heartbeat_grace
     worker._facefit_store = make_store(settings, connection)
     return worker

@@ -1,0 +1,152 @@
+"""Helpers for the service's tests and benchmarks: a private Redis server, worker processes, polling.
+
+Everything here starts *real* processes (``redis-server``, ``facefit worker``) so tests exercise
+the same code paths as a deployment; nothing is mocked.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Callable
+
+import redis
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def unique_name(prefix: str = "facefit-test") -> str:
+    return f"{prefix}-{uuid.uuid4().hex[:10]}"
+
+
+class RedisServer:
+    """A throw-away ``redis-server`` on a free port, with an append-only file so a restart keeps its data."""
+
+    def __init__(self, port: int | None = None, persist: bool = True):
+        self.port = port or free_port()
+        self.dir = Path(tempfile.mkdtemp(prefix="facefit-redis-"))
+        self.persist = persist
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self, timeout: float = 10.0) -> "RedisServer":
+        exe = shutil.which("redis-server")
+        if exe is None:
+            raise RuntimeError("redis-server is not installed (apt-get install redis-server)")
+        args = [exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--dir", str(self.dir),
+                "--appendonly", "yes" if self.persist else "no", "--appendfsync", "always"]
+        self.process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        client = redis.Redis(port=self.port, socket_connect_timeout=0.2)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                if client.ping():
+                    return self
+            except redis.exceptions.ConnectionError:
+                time.sleep(0.05)
+        raise RuntimeError(f"redis-server did not start on port {self.port}")
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(10)
+        self.process = None
+
+    def close(self) -> None:
+        self.stop()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+class WorkerProcess:
+    """``facefit worker`` in a subprocess with the given environment."""
+
+    def __init__(self, env: dict[str, str], name: str, log_path: Path | None = None):
+        self.env = {**os.environ, **env}
+        self.name = name
+        self.log_path = log_path or Path(tempfile.mkstemp(prefix=f"{name}-", suffix=".log")[1])
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> "WorkerProcess":
+        self._log = open(self.log_path, "ab")
+        cmd = [sys.executable, "-m", "facefit.cli", "worker", "--name", self.name, "--log-level", "INFO"]
+        self.process = subprocess.Popen(cmd, env=self.env, stdout=self._log, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+        return self
+
+    @property
+    def pid(self) -> int:
+        assert self.process is not None
+        return self.process.pid
+
+    def wait_registered(self, connection: redis.Redis, queue_name: str, timeout: float = 60.0) -> None:
+        """Wait until the worker is listening on ``queue_name``."""
+        from rq import Queue, Worker
+
+        q = Queue(queue_name, connection=connection)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"worker {self.name} exited with {self.process.returncode}: {self.log()}")
+            if any(w.name == self.name for w in Worker.all(queue=q)):
+                return
+            time.sleep(0.1)
+        raise TimeoutError(f"worker {self.name} did not register in {timeout} s: {self.log()}")
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Signal the worker process only (its fit process dies with it: PR_SET_PDEATHSIG)."""
+        if self.process is not None and self.process.poll() is None:
+            os.kill(self.process.pid, sig)
+            self.process.wait(20)
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            try:
+                os.killpg(self.process.pid, signal.SIGKILL)  # the worker and any fit it runs
+            except ProcessLookupError:
+                pass
+            self.process.wait(20)
+        if getattr(self, "_log", None):
+            self._log.close()
+
+    def log(self, tail: int = 4000) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-tail:]
+        except OSError:
+            return ""
+
+
+def wait_for(predicate: Callable[[], object], timeout: float, interval: float = 0.05, what: str = "condition"):
+    """Poll ``predicate`` until it returns something truthy; return that, or raise TimeoutError."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)
+    raise TimeoutError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
+
+
+def delete_keys(connection: redis.Redis, *patterns: str) -> int:
+    """Delete every key matching the patterns (test clean-up)."""
+    n = 0
+    for pattern in patterns:
+        batch = list(connection.scan_iter(match=pattern, count=500))
+        if batch:
+            n += connection.delete(*batch)
+    return n

@@ -1,0 +1,197 @@
+"""End to end: the real API (in-process), a private real Redis, real ``facefit worker`` processes, the real engine.
+
+Covers the issue's end-to-end test and its faults: a worker killed mid-job, Redis down between
+submit and poll, a running job cancelled (and its results asked for while it runs).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+import redis
+import trimesh
+from fastapi.testclient import TestClient
+
+from engine.model import synthetic_model
+from service.app import create_app
+from service.settings import Settings
+from service.testing import RedisServer, WorkerProcess, unique_name, wait_for
+
+pytestmark = pytest.mark.slow
+
+TERMINAL = {"succeeded", "failed", "cancelled"}
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    synthetic_model().save(folder / "default.npz")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def redis_server():
+    server = RedisServer().start()
+    yield server
+    server.close()
+
+
+@pytest.fixture(scope="module")
+def settings_env(redis_server, model_dir, tmp_path_factory):
+    name = unique_name("e2e")
+    return {
+        "FACEFIT_REDIS_URL": redis_server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
+        "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "2",
+        "FACEFIT_MAINTENANCE_INTERVAL": "2", "FACEFIT_PROGRESS_INTERVAL": "0.1", "FACEFIT_JOB_TIMEOUT": "120",
+        "FACEFIT_MAX_TIME_LIMIT": "60",
+    }
+
+
+def _settings(env: dict[str, str]) -> Settings:
+    return Settings(**{k.removeprefix("FACEFIT_").lower(): v for k, v in env.items()})
+
+
+@pytest.fixture(scope="module")
+def workers(settings_env, redis_server, tmp_path_factory):
+    logs = tmp_path_factory.mktemp("worker-logs")
+    procs = [WorkerProcess(settings_env, unique_name(f"w{i}"), logs / f"w{i}.log").start() for i in range(2)]
+    conn = redis.Redis.from_url(redis_server.url)
+    try:
+        for p in procs:
+            p.wait_registered(conn, settings_env["FACEFIT_QUEUE_NAME"], timeout=90)
+        yield procs
+    finally:
+        for p in procs:
+            p.stop()
+
+
+@pytest.fixture(scope="module")
+def client(settings_env, workers):
+    with TestClient(create_app(_settings(settings_env)), raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def photo(shared):
+    dev = shared / "data" / "benchmark" / "dev"
+    return (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
+
+
+def submit(client, photo, **fields):
+    image, pts = photo
+    r = client.post("/v1/fits", files={"image": ("face.jpg", image, "image/jpeg"),
+                                       "landmarks": ("face.pts", pts, "text/plain")},
+                    data={k: str(v) for k, v in fields.items()})
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def status(client, job_id):
+    r = client.get(f"/v1/fits/{job_id}")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def wait_status(client, job_id, states, timeout):
+    return wait_for(lambda: (lambda s: s if s["status"] in states else None)(status(client, job_id)),
+                    timeout, interval=0.1, what=f"job {job_id} in {states}")
+
+
+def test_fit_end_to_end(client, photo, model_dir):
+    r = client.post("/v1/fits", files={"image": ("face.jpg", photo[0], "image/jpeg"),
+                                       "landmarks": ("face.pts", photo[1], "text/plain")},
+                    data={"method": "ga", "population": "16", "generations": "4", "seed": "3"})
+    assert r.status_code == 202, r.text
+    assert r.headers["location"] == r.json()["status_url"] == f"/v1/fits/{r.json()['id']}"
+    job_id = r.json()["id"]
+    done = wait_status(client, job_id, TERMINAL, 90)
+    assert done["status"] == "succeeded", done
+    assert done["attempts"] == 1 and done["error"] is None
+    assert done["options"] == {"population": 16, "generations": 4, "seed": 3}
+    assert done["progress"]["fraction"] == 1.0 and done["progress"]["iteration"] >= 1
+    assert done["timings"]["run_seconds"] > 0 and done["timings"]["engine"]["fit"] > 0
+    assert set(done["links"]) >= {"self", "mesh", "report", "overlay"}
+
+    glb = client.get(done["links"]["mesh"])
+    assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
+    mesh = trimesh.load(io.BytesIO(glb.content), file_type="glb", force="mesh")
+    model = synthetic_model()
+    assert len(mesh.vertices) == model.n_vertices and len(mesh.faces) == model.n_triangles
+    report = client.get(done["links"]["report"])
+    assert report.status_code == 200 and isinstance(json.loads(report.content), dict)
+    overlay = client.get(done["links"]["overlay"])
+    assert overlay.status_code == 200 and overlay.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cancel_running_job_and_results_while_running(client, photo):
+    job_id = submit(client, photo, generations=5000, population=16, time_limit=50)
+    running = wait_status(client, job_id, {"running"} | TERMINAL, 60)
+    assert running["status"] == "running", running
+    wait_for(lambda: status(client, job_id)["progress"], 30, what="first progress report")
+    # a result asked for while the fit runs: 409 with a problem document
+    r = client.get(f"/v1/fits/{job_id}/mesh.glb")
+    assert r.status_code == 409 and r.headers["content-type"] == "application/problem+json"
+    assert r.json()["type"].endswith("not-finished") and "poll" in r.json()["detail"]
+
+    t0 = time.monotonic()
+    r = client.delete(f"/v1/fits/{job_id}")
+    assert r.status_code == 202 and r.json()["cancel_requested"] is True
+    done = wait_status(client, job_id, TERMINAL, 20)
+    assert done["status"] == "cancelled", done
+    assert time.monotonic() - t0 < 15  # stopped at a callback, not at the 50 s time limit
+    r = client.get(f"/v1/fits/{job_id}/mesh.glb")
+    assert r.status_code == 409 and r.json()["type"].endswith("no-result")
+    assert client.delete(f"/v1/fits/{job_id}").status_code == 409
+
+
+def test_worker_killed_mid_job_completes_on_another_worker(client, photo, workers, settings_env, redis_server):
+    job_id = submit(client, photo, generations=5000, population=16, time_limit=3)
+    running = wait_status(client, job_id, {"running"} | TERMINAL, 60)
+    assert running["status"] == "running", running
+    wait_for(lambda: status(client, job_id)["progress"], 30, what="first progress report")
+    victim = next(w for w in workers if w.name == status(client, job_id)["worker"])
+    victim.kill()  # SIGKILL the worker; its fit process dies with it
+    # the job must not stay "running": re-queued once (FACEFIT_JOB_RETRIES=1) and finished by the other worker
+    t_kill = time.monotonic()
+    done = wait_status(client, job_id, TERMINAL, 60)
+    print(f"killed worker's job: {done['status']} after {time.monotonic() - t_kill:.1f} s, "
+          f"attempts {done['attempts']}, worker {done['worker']}")
+    assert done["status"] in ("succeeded", "failed"), done
+    if done["status"] == "succeeded":
+        assert done["attempts"] == 2 and done["worker"] != victim.name
+    else:
+        assert done["error"]["type"].endswith("worker-lost"), done
+    # replace the dead worker for any later test
+    replacement = WorkerProcess(settings_env, victim.name + "-b", victim.log_path.with_suffix(".b.log")).start()
+    workers[workers.index(victim)] = replacement
+    replacement.wait_registered(redis.Redis.from_url(redis_server.url), settings_env["FACEFIT_QUEUE_NAME"], 90)
+
+
+def test_redis_down_between_submit_and_poll_gives_503(photo, model_dir):
+    server = RedisServer().start()
+    try:
+        name = unique_name("down")
+        settings = Settings(redis_url=server.url, model_dir=model_dir, queue_name=name, key_prefix=name,
+                            redis_timeout=0.5)
+        with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+            job_id = submit(c, photo, generations=3)
+            server.stop()
+            for method, url in (("GET", f"/v1/fits/{job_id}"), ("GET", f"/v1/fits/{job_id}/mesh.glb"),
+                                ("DELETE", f"/v1/fits/{job_id}"), ("GET", "/readyz")):
+                r = c.request(method, url)
+                assert r.status_code == 503, (url, r.text)
+                assert r.headers["content-type"] == "application/problem+json"
+                assert "Traceback" not in r.text
+            r = c.post("/v1/fits", files={"image": ("f.jpg", photo[0])})
+            assert r.status_code == 503 and r.json()["type"].endswith("redis-unavailable")
+            assert r.headers["retry-after"] and "retry" in r.json()["detail"]
+            assert c.get("/healthz").status_code == 200
+            server.start()  # same port, append-only file: the job survived the restart
+            assert wait_for(lambda: c.get(f"/v1/fits/{job_id}").status_code == 200, 10)
+            assert c.get(f"/v1/fits/{job_id}").json()["status"] == "queued"
+    finally:
+        server.close()

@@ -57,15 +57,30 @@ def register(subparsers) -> None:
 
     bench = subparsers.add_parser(
         "bench", help="run a benchmark (fit, landmarks, model)",
-        description="Run a benchmark module; the remaining arguments go to it (e.g. facefit bench landmarks --help).")
-    bench.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
+        description="Run a benchmark module; the remaining arguments go to it (e.g. facefit bench landmarks --help). "
+                    "Without a name, every benchmark runs with its defaults.")
+    bench.add_argument("name", nargs="?", choices=sorted(BENCHMARKS), help="which benchmark (default: all)")
     bench.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
     bench.set_defaults(func=run_bench)
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    module = importlib.import_module(BENCHMARKS[args.name])
-    return int(module.main(list(args.args)) or 0)
+    if args.name is not None:
+        module = importlib.import_module(BENCHMARKS[args.name])
+        return int(module.main(list(args.args)) or 0)
+    status = 0
+    for name, module_name in BENCHMARKS.items():
+        print(f"## facefit bench {name}\n", flush=True)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and module_name.startswith(exc.name):
+                print(f"({module_name} is not there; skipped)\n")
+                continue
+            raise
+        status = max(status, int(module.main([]) or 0))
+        print()
+    return status
 
 
 def run_fit(args: argparse.Namespace) -> int:

@@ -79,17 +79,29 @@ class StochasticGradientDescent:
     check_every : int, default 10
         With ``full_func``: iterations between full evaluations (monitoring and best-point tracking).
     smoothing_window : int, default 10
-        Without ``full_func``: the monitored energy is the mean of the last ``smoothing_window``
-        stochastic energies.
+        Without ``full_func``: the monitored energy is the mean of each (non-overlapping) window of
+        ``smoothing_window`` stochastic energies.
     divergence_factor : float, default 2.0
         A monitored energy above ``divergence_factor × best`` for ``divergence_patience`` consecutive
-        checks is divergence (and so, at once, is a non-finite E or gradient).
+        checks is divergence (and so, at once, is a non-finite E or gradient). On divergence x goes
+        back to the best point seen and every step size is halved (quartered on a second divergence
+        before a new best point, and so on).
     divergence_patience : int, default 3
     max_backtracks : int, default 30
         After this many backtracks the run gives up (status 3, ``success`` False) and returns the best.
-    trial_rounds : int, default 3
-        Rounds of a step-size trial: a group whose best step is the ladder's largest (or none of whose
-        steps lowers E) is tried again with the ladder shifted up (down) by its span.
+    trial_rounds : int, default 4
+        Rounds of a step-size trial: a group whose best step is the ladder's largest is tried again with
+        the ladder centred on it; one none of whose steps lowers E with the ladder shifted down by its
+        span.
+    step_safety : float, default 0.5
+        The trial's best steps are multiplied by this factor before use (the greedy best step of each
+        group is at the edge of stability once all groups move together on fresh random subsets).
+    verify_iterations : int, default 3
+        After a trial the combined step must lower E on this many successive iterations (on one fixed
+        random subset), else all steps are halved; 0 disables the check.
+    blowup_factor : float, default 100
+        A single stochastic energy above ``blowup_factor`` times the best monitored energy is
+        divergence at once (without waiting for the next check).
     trial_batch : int, default 512
         Rows per ``full_func`` call in the trials (bounds the objective's memory).
     rng, callback, time_limit, args
@@ -102,7 +114,8 @@ class StochasticGradientDescent:
                  initial_step_fraction: float = 0.01, step_ladder: tuple[float, ...] = DEFAULT_LADDER,
                  retune_every: int = 100, check_every: int = 10, smoothing_window: int = 10,
                  divergence_factor: float = 2.0, divergence_patience: int = 3, max_backtracks: int = 30,
-                 trial_rounds: int = 3, trial_batch: int = 512, rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
+                 trial_rounds: int = 4, step_safety: float = 0.5, verify_iterations: int = 3, blowup_factor: float = 100.0,
+                 trial_batch: int = 512, rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
                  time_limit: float | None = None, args: tuple = ()):
         if not callable(func_grad):
             raise TypeError("func_grad must be callable: func_grad(x, rng) -> (E, grad)")
@@ -150,6 +163,13 @@ class StochasticGradientDescent:
         self.max_backtracks = check_positive_int("max_backtracks", max_backtracks, minimum=0)
         self.trial_batch = check_positive_int("trial_batch", trial_batch)
         self.trial_rounds = check_positive_int("trial_rounds", trial_rounds)
+        self.step_safety = float(step_safety)
+        if not 0 < self.step_safety <= 1:
+            raise ValueError(f"step_safety: a factor in (0, 1] needed, got {step_safety!r}")
+        self.verify_iterations = check_positive_int("verify_iterations", verify_iterations, minimum=0)
+        self.blowup_factor = float(blowup_factor)
+        if not self.blowup_factor > 1:
+            raise ValueError(f"blowup_factor: > 1 needed, got {blowup_factor!r}")
         self.rng = as_generator(rng)
         self.callback = callback
         self.time_limit = check_time_limit(time_limit)
@@ -199,57 +219,109 @@ class StochasticGradientDescent:
     def _step(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
         return np.clip(x - steps[self.group_of] * gradient, self.lower, self.upper)
 
-    def _trial(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        """Try every ladder multiple of every group's step from ``x`` along ``-gradient``; keep the best.
+    def _trial_points(self, x: np.ndarray, gradient: np.ndarray, groups: np.ndarray,
+                      candidates: np.ndarray) -> np.ndarray:
+        """Rows ``i * L + l``: ``x`` with group ``groups[i]`` stepped by ``candidates[i, l]`` along ``-g``."""
+        n_ladder = candidates.shape[1]
+        slot = np.full(self.n_groups, -1)
+        slot[groups] = np.arange(groups.size)
+        dims = np.flatnonzero(slot[self.group_of] >= 0)
+        points = np.repeat(x[None], groups.size * n_ladder, axis=0)
+        rows = slot[self.group_of[dims]][:, None] * n_ladder + np.arange(n_ladder)[None, :]
+        points[rows, dims[:, None]] -= candidates[slot[self.group_of[dims]]] * gradient[dims, None]
+        return np.clip(points, self.lower, self.upper, out=points)
 
-        One batched evaluation per round. A group whose best trial is the ladder's top is tried again
-        with the ladder shifted up, one where no trial lowers E with the ladder shifted down, for at
-        most ``trial_rounds`` rounds (a group that never improves gets its old step times the ladder's
-        smallest multiplier).
-        Then the combined step (all groups at once) is halved until it lowers E too (at most 10 times),
-        since the groups interact.
+    def _trial(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """Find the step sizes by trial from ``x`` along ``-gradient`` (one batched evaluation per round).
+
+        1. Every group tries its step times every ladder multiplier; the multiple that lowers E most is
+           kept. A group whose best is the ladder's top is tried again with the ladder re-centred on that
+           top, one where nothing lowers E with the ladder shifted down by its span, for at most ``trial_rounds`` rounds; a group
+           that never improves gets the smallest step tried (safe; the next trial can raise it).
+        2. Where the best is inside the ladder, the parabola through it and its two neighbours gives a
+           refined step (exact for a quadratic along the line), kept if it is better still.
+        3. The combined step (all groups at once -- they interact) must lower E over
+           ``verify_iterations`` successive iterations on one fixed random subset; otherwise all steps
+           are halved and it is verified again (at most 20 times). This catches steps that lower E once
+           but are unstable.
         """
         seed = int(self.rng.integers(2 ** 63))
+        if self.full_func is None:
+            # the trial energies come from one fixed random subset: descend along *its* gradient, so
+            # that small enough steps always lower them
+            _, gradient = self._func_grad(x, np.random.default_rng(seed))
         span = self.ladder.max() / self.ladder.min()
         n_ladder = self.ladder.size
-        member = np.arange(self.dim)
-        base = None
         chosen = steps.copy()
-        pending = np.arange(self.n_groups)                      # groups still being tried
-        candidates = steps[:, None] * self.ladder[None, :]      # (G, L), rows of pending groups used
+        chosen_energy = np.full(self.n_groups, np.inf)
+        neighbours = np.full((self.n_groups, 3, 2), np.nan)     # (step, E) below, at, above the best
+        pending = np.arange(self.n_groups)
+        candidates = steps[:, None] * self.ladder[None, :]      # indexed by group
+        base = None
         for round_ in range(self.trial_rounds):
-            slot = np.full(self.n_groups, -1)
-            slot[pending] = np.arange(pending.size)
-            dims = member[slot[self.group_of] >= 0]             # dimensions of the pending groups
-            trials = np.repeat(x[None], pending.size * n_ladder, axis=0)   # row slot*L + l
-            rows = slot[self.group_of[dims]][:, None] * n_ladder + np.arange(n_ladder)[None, :]
-            trials[rows, dims[:, None]] -= candidates[self.group_of[dims]] * gradient[dims, None]
-            np.clip(trials, self.lower, self.upper, out=trials)
+            points = self._trial_points(x, gradient, pending, candidates[pending])
             if base is None:
-                energies = self._energies(np.vstack([x[None], trials]), seed)
+                energies = self._energies(np.vstack([x[None], points]), seed)
                 base, energies = energies[0], energies[1:]
             else:
-                energies = self._energies(trials, seed)
+                energies = self._energies(points, seed)
             energies = energies.reshape(pending.size, n_ladder)
+            tried = candidates[pending]
             best = np.argmin(energies, axis=1)
-            improves = energies[np.arange(pending.size), best] < base
-            group_candidates = candidates[pending]
-            # Never improved (noise-dominated or far too large): one ladder span below the old step.
-            chosen[pending] = np.where(improves, group_candidates[np.arange(pending.size), best],
-                                       np.minimum(chosen[pending], steps[pending] * self.ladder.min()))
-            go_up = improves & (best == n_ladder - 1)
-            go_down = ~improves
+            best_energy = energies[np.arange(pending.size), best]
+            improves = best_energy < base
+            better = improves & (best_energy <= chosen_energy[pending])
+            chosen[pending[better]] = tried[better, best[better]]
+            chosen_energy[pending[better]] = best_energy[better]
+            # Not improved yet (far too large, or noise-dominated): the smallest step tried so far.
+            never = ~improves & ~np.isfinite(chosen_energy[pending])
+            chosen[pending[never]] = tried[never].min(axis=1)
+            inside = better & (best > 0) & (best < n_ladder - 1)
+            for offset in (-1, 0, 1):
+                column = np.clip(best + offset, 0, n_ladder - 1)
+                neighbours[pending[inside], offset + 1, 0] = tried[inside, column[inside]]
+                neighbours[pending[inside], offset + 1, 1] = energies[inside, column[inside]]
+            go_up, go_down = improves & (best == n_ladder - 1), ~improves
             if not (go_up.any() or go_down.any()) or round_ == self.trial_rounds - 1:
                 break
             candidates = candidates.copy()
-            candidates[pending[go_up]] *= span
+            candidates[pending[go_up]] *= self.ladder.max() / np.median(self.ladder)   # re-centred on the top
             candidates[pending[go_down]] /= span
             pending = pending[go_up | go_down]
-        for _ in range(10):
-            if self._energies(self._step(x, gradient, chosen)[None], seed)[0] < base:
+        # -- parabolic refinement ----------------------------------------------------------------------
+        fit = np.flatnonzero(np.isfinite(neighbours[:, :, 1]).all(axis=1))
+        if fit.size:
+            (s0, s1, s2), (e0, e1, e2) = neighbours[fit, :, 0].T, neighbours[fit, :, 1].T
+            numerator = (s1 - s0) ** 2 * (e1 - e2) - (s1 - s2) ** 2 * (e1 - e0)
+            denominator = (s1 - s0) * (e1 - e2) - (s1 - s2) * (e1 - e0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                vertex = s1 - 0.5 * numerator / denominator
+            ok = np.isfinite(vertex) & (vertex > s0) & (vertex < s2)
+            if ok.any():
+                groups = fit[ok]
+                energies = self._energies(self._trial_points(x, gradient, groups, vertex[ok][:, None]), seed)
+                better = energies < chosen_energy[groups]
+                chosen[groups[better]] = vertex[ok][better]
+        # -- stability of the combined step ----------------------------------------------------------
+        # The greedy best step of one group, taken together with the others' and on other random
+        # subsets, is at the edge of stability; a safety factor keeps the descent calm.
+        chosen = chosen * self.step_safety
+        for _ in range(20):
+            if self._stable(x, chosen, seed):
                 break
             chosen = chosen * 0.5
         return chosen
+
+    def _stable(self, x: np.ndarray, steps: np.ndarray, seed: int) -> bool:
+        """Does the combined step lower E on ``verify_iterations`` successive iterations (fixed subset)?"""
+        energy, gradient = self._func_grad(x, np.random.default_rng(seed))
+        for _ in range(self.verify_iterations):
+            x = self._step(x, gradient, steps)
+            new_energy, gradient = self._func_grad(x, np.random.default_rng(seed))
+            if not (np.isfinite(new_energy) and np.isfinite(gradient).all() and new_energy < energy):
+                return False
+            energy = new_energy
+        return True
 
     # -- the run -----------------------------------------------------------------------------------
     def solve(self) -> OptimizeResult:
@@ -275,7 +347,7 @@ class StochasticGradientDescent:
         reference_steps = None
         best_x, best_monitored = x.copy(), np.inf
         recent = deque(maxlen=self.smoothing_window)
-        strikes = 0
+        strikes = consecutive = 0
         backtracks = 0
         status = STATUS_COMPLETED
         message = None
@@ -295,15 +367,19 @@ class StochasticGradientDescent:
                     if k % self.check_every == 0:
                         monitored = float(self._full(x[None])[0])
                 else:
+                    # the mean of non-overlapping windows of stochastic energies (noise averages out)
                     recent.append(energy)
                     if len(recent) == recent.maxlen:
                         monitored = float(np.mean(recent))
-            # Non-finite E or gradient, or an infinite full E, is divergence at once.
-            diverged = not finite or monitored == np.inf
-            if np.isfinite(monitored):
+                        recent.clear()
+            # Non-finite E or gradient, an infinite full E, or one stochastic E far above the best
+            # monitored energy is divergence at once.
+            diverged = not finite or monitored == np.inf or (
+                np.isfinite(best_monitored) and energy > self.blowup_factor * abs(best_monitored))
+            if np.isfinite(monitored) and not diverged:
                 if monitored < best_monitored:
                     best_x, best_monitored = x.copy(), monitored
-                    strikes = 0
+                    strikes = consecutive = 0
                 elif monitored > best_monitored + (self.divergence_factor - 1.0) * abs(best_monitored):
                     strikes += 1
                     diverged = strikes >= self.divergence_patience
@@ -319,9 +395,12 @@ class StochasticGradientDescent:
                 if backtracks > self.max_backtracks:
                     status, message = STATUS_DIVERGED, f"still diverging after {self.max_backtracks} backtracks"
                     break
+                # back to the best point, step sizes halved (quartered if it diverges again before
+                # finding a better point, and so on)
+                consecutive += 1
                 x = best_x.copy()
                 if steps is not None:
-                    steps = steps * 0.5
+                    steps = steps * 0.5 ** consecutive
                 recent.clear()
                 strikes = 0
             else:

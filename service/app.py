@@ -172,7 +172,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # the worker may have died: let RQ fail or re-queue an abandoned job now
             jobs.reap_abandoned(settings, conn)
             job.refresh()
-        doc = jobs.describe(job, settings)
+        doc = jobs.describe(job, settings, n_attempts=jobs.attempts(settings, conn, job.id))
         if doc["status"] == "running":
             doc["cancel_requested"] = bool(conn.exists(jobs.cancel_key(settings, job.id)))
         return doc

@@ -60,6 +60,26 @@ def cancel_key(settings: Settings, job_id: str) -> str:
     return settings.key(settings.queue_name, "cancel", job_id)
 
 
+def attempts_key(settings: Settings, job_id: str) -> str:
+    # a key of its own: when a work-horse dies, RQ re-saves the job from the parent's stale copy,
+    # which would reset a counter kept in job.meta
+    return settings.key(settings.queue_name, "attempts", job_id)
+
+
+def count_attempt(settings: Settings, connection: redis.Redis, job_id: str) -> int:
+    """Record that a worker starts ``job_id``; return the attempt number (1, 2, …)."""
+    key = attempts_key(settings, job_id)
+    with connection.pipeline() as pipe:
+        pipe.incr(key)
+        pipe.expire(key, settings.queued_ttl + settings.job_timeout + max(settings.result_ttl, settings.failure_ttl))
+        n, _ = pipe.execute()
+    return int(n)
+
+
+def attempts(settings: Settings, connection: redis.Redis, job_id: str) -> int:
+    return int(connection.get(attempts_key(settings, job_id)) or 0)
+
+
 def new_job_id() -> str:
     return uuid.uuid4().hex
 
@@ -115,7 +135,7 @@ def _iso(dt: datetime | None) -> datetime | None:
     return dt if dt.tzinfo else dt.replace(tzinfo=timezone.utc)
 
 
-def _failure(job: Job) -> dict[str, str]:
+def _failure(job: Job, attempts: int) -> dict[str, str]:
     """A client-facing reason for a failed job: the worker's own, or what RQ recorded."""
     error = job.meta.get("error")
     if error:
@@ -126,7 +146,6 @@ def _failure(job: Job) -> dict[str, str]:
         exc_string = (result.exc_string or "") if result is not None else ""
     except Exception:  # an unreadable result must not break the status answer
         exc_string = ""
-    attempts = int(job.meta.get("attempts", 0))
     tried = f" (after {attempts} attempt{'s' if attempts != 1 else ''})" if attempts else ""
     if "AbandonedJobError" in exc_string or "terminated unexpectedly" in exc_string:
         return {"type": "urn:facefit:problem:worker-lost", "title": "Worker lost",
@@ -140,8 +159,8 @@ def _failure(job: Job) -> dict[str, str]:
             "detail": "the fit failed inside the worker; the error was logged on the worker"}
 
 
-def describe(job: Job, settings: Settings, base_url: str = "") -> dict[str, Any]:
-    """The ``FitStatus`` document of a job."""
+def describe(job: Job, settings: Settings, base_url: str = "", n_attempts: int | None = None) -> dict[str, Any]:
+    """The ``FitStatus`` document of a job (``n_attempts`` from :func:`attempts`)."""
     status = state(job)
     meta = job.meta
     request = meta.get("request", {})
@@ -168,12 +187,13 @@ def describe(job: Job, settings: Settings, base_url: str = "") -> dict[str, Any]
     doc: dict[str, Any] = {
         "id": job.id, "status": status, "method": request.get("method"), "model": request.get("model"),
         "options": request.get("options", {}), "progress": meta.get("progress"), "timings": timings,
-        "attempts": int(meta.get("attempts", 0)), "worker": job.worker_name or meta.get("worker"),
+        "attempts": int(meta.get("attempts", 0)) if n_attempts is None else n_attempts,
+        "worker": job.worker_name or meta.get("worker"),
         "cancel_requested": bool(meta.get("cancel_requested")), "error": None,
         "result": meta.get("summary") if status == "succeeded" else None, "links": links,
     }
     if status == "failed":
-        doc["error"] = _failure(job)
+        doc["error"] = _failure(job, doc["attempts"])
     return doc
 
 

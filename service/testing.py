@@ -150,3 +150,20 @@ def delete_keys(connection: redis.Redis, *patterns: str) -> int:
         if batch:
             n += connection.delete(*batch)
     return n
+
+
+def child_pids(pid: int) -> list[int]:
+    """Pids whose parent is ``pid`` (Linux ``/proc``), e.g. the RQ work-horse of a worker."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        # the command name is in parentheses and may contain spaces: split after the last ')'
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[1]) == pid:
+            out.append(int(entry.name))
+    return out

@@ -110,7 +110,7 @@ def run_fit(request: dict[str, Any]) -> dict[str, Any]:
     connection = job.connection
     store = make_store(settings, connection)
     cancel_key = jobs.cancel_key(settings, job.id)
-    job.meta["attempts"] = int(job.meta.get("attempts", 0)) + 1
+    job.meta["attempts"] = jobs.count_attempt(settings, connection, job.id)
     job.meta["worker"] = os.environ.get("RQ_WORKER_ID")
     job.meta.pop("progress", None)
     job.save_meta()

@@ -1,0 +1,127 @@
+"""Worker failure paths with real ``facefit worker`` processes and a private Redis.
+
+A failure of the fit itself is reported with a reason and never retried; a job whose fit
+process or worker dies is re-queued once (``FACEFIT_JOB_RETRIES``) or failed with a reason,
+never left ``running``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+import redis
+from fastapi.testclient import TestClient
+
+from engine.model import synthetic_model
+from service.app import create_app
+from service.settings import Settings
+from service.testing import RedisServer, WorkerProcess, child_pids, unique_name, wait_for
+
+pytestmark = pytest.mark.slow
+TERMINAL = {"succeeded", "failed", "cancelled"}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    synthetic_model().save(folder / "default.npz")
+    synthetic_model().save(folder / "doomed.npz")
+    server = RedisServer(persist=False).start()
+    name = unique_name("wproc")
+    env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(folder), "FACEFIT_QUEUE_NAME": name,
+           "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "2",
+           "FACEFIT_MAINTENANCE_INTERVAL": "2", "FACEFIT_PROGRESS_INTERVAL": "0.1"}
+    yield env, folder, server
+    server.close()
+
+
+@pytest.fixture(scope="module")
+def worker(env, tmp_path_factory):
+    environment, _, server = env
+    proc = WorkerProcess(environment, unique_name("solo"), tmp_path_factory.mktemp("logs") / "solo.log").start()
+    proc.wait_registered(redis.Redis.from_url(server.url), environment["FACEFIT_QUEUE_NAME"], 90)
+    holder = {"proc": proc}
+    yield holder
+    holder["proc"].stop()
+
+
+def client_for(env, **overrides):
+    environment, _, _ = env
+    values = {k.removeprefix("FACEFIT_").lower(): v for k, v in environment.items()}
+    return TestClient(create_app(Settings(**{**values, **overrides})), raise_server_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def photo(shared):
+    dev = shared / "data" / "benchmark" / "dev"
+    return (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
+
+
+def submit(c, photo, **fields):
+    r = c.post("/v1/fits", files={"image": ("f.jpg", photo[0]), "landmarks": ("f.pts", photo[1])},
+               data={k: str(v) for k, v in fields.items()})
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def wait_status(c, job_id, states, timeout):
+    def check():
+        doc = c.get(f"/v1/fits/{job_id}").json()
+        return doc if doc["status"] in states else None
+
+    return wait_for(check, timeout, interval=0.1, what=f"{job_id} in {states}")
+
+
+def test_fit_failure_is_reported_and_not_retried(env, worker, photo):
+    _, folder, _ = env
+    with client_for(env) as c:
+        # the model exists when the API checks the request but is gone when the worker runs it
+        job_id = submit(c, photo, model="doomed", generations=2, population=8)
+        (folder / "doomed.npz").unlink()
+        done = wait_status(c, job_id, TERMINAL, 60)
+        if done["status"] == "succeeded":
+            pytest.skip("the worker ran the job before the model file was removed")
+        assert done["status"] == "failed" and done["attempts"] == 1, done
+        assert done["error"]["type"] == "urn:facefit:problem:fit-input"
+        assert "no model named 'doomed'" in done["error"]["detail"]
+        assert "Traceback" not in str(done)
+
+
+def test_job_timeout_fails_with_reason(env, worker, photo):
+    with client_for(env, job_timeout=2, max_time_limit=2) as c:
+        job_id = submit(c, photo, generations=5000, population=16)
+        done = wait_status(c, job_id, TERMINAL, 60)
+        assert done["status"] == "failed" and done["attempts"] == 1, done
+        assert done["error"]["type"].endswith("job-timeout") and "2 s" in done["error"]["detail"]
+
+
+def test_killed_fit_process_is_requeued_once_and_completes(env, worker, photo):
+    with client_for(env, job_retries=1) as c:
+        job_id = submit(c, photo, generations=5000, population=16, time_limit=2)
+        wait_for(lambda: c.get(f"/v1/fits/{job_id}").json()["progress"], 60, what="progress")
+        horses = child_pids(worker["proc"].pid)
+        assert horses, "the worker has no work-horse process"
+        for pid in horses:
+            os.kill(pid, signal.SIGKILL)
+        done = wait_status(c, job_id, TERMINAL, 60)
+        assert done["status"] == "succeeded" and done["attempts"] == 2, done
+
+
+def test_killed_worker_without_retries_fails_with_reason(env, worker, photo, tmp_path):
+    environment, _, server = env
+    with client_for(env, job_retries=0) as c:
+        job_id = submit(c, photo, generations=5000, population=16, time_limit=30)
+        wait_for(lambda: c.get(f"/v1/fits/{job_id}").json()["progress"], 60, what="progress")
+        victim = worker["proc"]
+        victim.kill()
+        t0 = time.monotonic()
+        done = wait_status(c, job_id, TERMINAL, 30)
+        assert done["status"] == "failed", done
+        assert done["error"]["type"].endswith("worker-lost") and "submit the photo again" in done["error"]["detail"]
+        assert time.monotonic() - t0 < 15  # heartbeat interval 1 s + grace 2 s, not RQ's default 60 s
+    replacement = WorkerProcess(environment, victim.name + "-b", tmp_path / "b.log").start()
+    worker["proc"] = replacement
+    replacement.wait_registered(redis.Redis.from_url(server.url), environment["FACEFIT_QUEUE_NAME"], 90)

@@ -1,0 +1,81 @@
+"""Worker parts without a worker process: heartbeat expiry, the model cache, the progress callback."""
+
+from __future__ import annotations
+
+import os
+import time
+from types import SimpleNamespace
+
+import pytest
+import redis
+from rq import Queue
+
+from engine.model import synthetic_model
+from service.testing import delete_keys, unique_name
+from worker import models
+from worker.runner import FacefitWorker
+from worker.tasks import ProgressReporter, _progress_dict
+
+
+def test_heartbeat_ttl_is_interval_plus_grace():
+    worker = FacefitWorker.__new__(FacefitWorker)  # only the TTL arithmetic, no Redis
+    worker.job_monitoring_interval = 5
+    worker.heartbeat_grace = 20
+    assert worker.get_heartbeat_ttl(SimpleNamespace(timeout=900)) == 25
+    assert worker.get_heartbeat_ttl(SimpleNamespace(timeout=900), working_time=898) == 22  # job nearly out of time
+    assert worker.get_heartbeat_ttl(SimpleNamespace(timeout=None)) == 25
+
+
+def test_model_cache_loads_once_and_reloads_changed_files(tmp_path):
+    synthetic_model().save(tmp_path / "default.npz")
+    a = models.get_model(tmp_path, "default")
+    assert models.get_model(tmp_path, "default") is a
+    time.sleep(0.01)
+    synthetic_model(n_shape=4, n_colour=4, resolution=16).save(tmp_path / "default.npz")
+    os.utime(tmp_path / "default.npz", (time.time() + 5, time.time() + 5))
+    b = models.get_model(tmp_path, "default")
+    assert b is not a and b.n_shape == 4 and b.name == "default"
+
+
+def test_unknown_and_broken_models(tmp_path):
+    synthetic_model().save(tmp_path / "good.npz")
+    (tmp_path / "broken.npz").write_bytes(b"garbage")
+    with pytest.raises(models.UnknownModelError, match="no model named 'nope'.*available: broken, good"):
+        models.get_model(tmp_path, "nope")
+    with pytest.raises(models.UnknownModelError, match="invalid model name"):
+        models.get_model(tmp_path, "../good")
+    report = models.preload(tmp_path)
+    assert report["good"].startswith("ok") and report["broken"].startswith("error")
+
+
+def test_progress_dict_is_json_safe():
+    doc = _progress_dict(SimpleNamespace(method="ga", fraction=1.7, iteration=3, best_energy=float("nan"),
+                                         evaluations=120, seconds=0.5))
+    assert doc == {"fraction": 1.0, "iteration": 3, "best_energy": None, "evaluations": 120, "seconds": 0.5,
+                   "method": "ga"}
+
+
+@pytest.fixture
+def job_and_conn():
+    conn = redis.Redis()
+    name = unique_name("units")
+    job = Queue(name, connection=conn).enqueue_call("builtins.print", ttl=60)
+    yield job, conn, name
+    job.delete()
+    delete_keys(conn, f"*{name}*")
+
+
+def test_progress_reporter_throttles_and_sees_cancel(job_and_conn):
+    job, conn, name = job_and_conn
+    reporter = ProgressReporter(job, conn, f"{name}:cancel", interval=10.0)
+    step = lambda i: SimpleNamespace(method="ga", fraction=i / 10, iteration=i, best_energy=1.0 / i,
+                                     evaluations=i * 10, seconds=0.1 * i)
+    assert reporter(step(1)) is False
+    assert reporter(step(2)) is False  # within the interval: not written
+    job.refresh()
+    assert job.meta["progress"]["iteration"] == 1
+    conn.set(f"{name}:cancel", 1)
+    reporter.interval = 0.0
+    assert reporter(step(3)) is True and reporter.cancelled
+    job.refresh()
+    assert job.meta["progress"]["iteration"] == 3

@@ -165,7 +165,7 @@ class _Progress:
             from tqdm import tqdm
 
             self.bar = tqdm(total=1000, desc=f"fit ({method})", unit="‰", leave=False, file=sys.stderr,
-                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}")
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}")
         self.done = 0
 
     def __call__(self, progress) -> None:

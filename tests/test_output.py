@@ -51,6 +51,21 @@ def frontal_camera(size=256):
     return Camera(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 600.0], 500.0, size / 2 - 0.5, size / 2 - 0.5, size, size)
 
 
+try:  # the real FitResult (H3) when it is there, so a change of its fields shows up here
+    from engine.fit import FitResult as _RealFitResult
+except ImportError:  # pragma: no cover - before engine.fit exists
+    _RealFitResult = None
+
+
+def make_result(**fields):
+    if _RealFitResult is None:
+        return StandInFitResult(**fields)
+    from scipy.optimize import OptimizeResult
+
+    return _RealFitResult(**fields, optimizer_result=OptimizeResult(x=np.zeros(3), fun=fields["energy"]),
+                          parameters={"focal": 500.0})
+
+
 @pytest.fixture(scope="module")
 def model():
     return synthetic_model()
@@ -68,12 +83,13 @@ def fitted(model):
     given = fitted2d + rng.normal(0, 1.5, fitted2d.shape)
     history = {"best": np.linspace(10, 1, 5), "mean": np.linspace(20, 2, 5), "pc": np.full(5, 0.8),
                "pm": np.full(5, 0.05), "correlation": np.array([np.nan, 0.5, 0.6, 0.7, 0.8])}
-    return StandInFitResult(
+    return make_result(
         method="ga", alpha=alpha, beta=beta, camera=camera, light=Light(direction=[0.3, -0.3, -1.0]),
         vertices=vertices, colours=colours, energy=1.0, energy_history=np.linspace(10, 1, 5), history=history,
         evaluations=500, seconds=0.5, timings={"landmarks": 0.0, "pose": 0.01, "optimise": 0.4},
         landmarks2d_input=given, landmarks2d_fitted=fitted2d,
-        landmark_residuals_px=np.linalg.norm(fitted2d - given, axis=1), options={"population": 100, "seed": 1})
+        landmark_residuals_px=np.linalg.norm(fitted2d - given, axis=1), options={"population": 100, "seed": 1},
+        stopped=False)
 
 
 @pytest.fixture(scope="module")

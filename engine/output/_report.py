@@ -27,6 +27,7 @@ REPORT_KEYS = {
     "alpha": "shape coefficients, in standard deviations of the model's components (list of K)",
     "beta": "colour coefficients, in standard deviations (list of L)",
     "camera": "R (3x3, object to camera), t (mm), focal (px), cx, cy (px), width, height; OpenCV axes",
+    "parameters": "every fitted pose/light parameter by name (dict, from FitResult.parameters; {} if absent)",
     "light": "direction (camera space, towards the light), ambient, diffuse (RGB), specular, shininess, gain, "
              "offset (RGB), contrast",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
@@ -128,6 +129,7 @@ def make_report(result, model) -> dict:
         "alpha": getattr(result, "alpha", None),
         "beta": getattr(result, "beta", None),
         "camera": _camera_dict(result.camera),
+        "parameters": getattr(result, "parameters", None) or {},
         "light": to_jsonable(getattr(result, "light", None)),
         "landmarks3d": landmarks3d,
         "landmarks2d": {"input": input2d, "fitted": fitted2d, "source": source},

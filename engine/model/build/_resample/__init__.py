@@ -1,0 +1,258 @@
+"""Dense correspondence of face scans by feature-based patch segmentation and uniform mesh resampling.
+
+The paper's section 3 (after Krishnamurthy & Levoy 1996): the face is cut into a fixed layout of
+four-sided patches whose corners and sides follow the facial features (:mod:`._layout`); on every scan
+the patch boundaries are traced on the surface with uniform arc-length samples (:mod:`._boundary`), each
+patch is filled with a regular grid that is relaxed by spring forces on the surface (:mod:`._relax`),
+and the grids are subdivided (2x per level) until the sampling density matches the scan's. Every scan
+then has the same vertices and triangles, the 68 landmarks are grid vertices, and the layout's 2D chart
+gives per-vertex texture coordinates.
+
+Usage::
+
+    resampler = PatchResampler()
+    resampler.prepare(scans[:8])          # fixes the common topology from a few scans
+    face = resampler.register(scan)       # RegisteredFace in the scan's own coordinates
+    resampler.triangles, resampler.landmarks, resampler.uv
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ._boundary import straight_segments, trace_boundaries
+from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, upsample
+from ._layout import REFERENCE_LANDMARKS, Layout, face_layout
+from ._relax import relax
+from ._surface import SurfaceProjector
+
+try:  # H2's contract type; a local stand-in keeps this package importable on its own
+    from engine.model.build._registration import RegisteredFace
+except ImportError:  # pragma: no cover
+    from dataclasses import dataclass
+
+    @dataclass
+    class RegisteredFace:  # type: ignore[no-redef]
+        name: str
+        vertices: np.ndarray
+        colours: np.ndarray
+        landmark_error_mm: float
+        extra: dict | None = None
+
+
+__all__ = ["PatchResampler", "face_layout", "Layout"]
+
+
+def _median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))
+
+
+class PatchResampler:
+    """Patch-resampling registration (``name = "resample"``), picklable for a process pool.
+
+    Parameters
+    ----------
+    spacing : float or None
+        Target grid spacing on the finest level (mm). ``None``: chosen in :meth:`prepare` so that the
+        vertex density matches the scans' (a triangle mesh with median edge ``l`` has about
+        ``1.15 / l**2`` vertices per mm^2, a quad grid of spacing ``s`` has ``1 / s**2``: ``s = 0.93 l``),
+        divided by ``density``.
+    density : float
+        Multiplies the linear sampling density when ``spacing`` is None (1 = the scans' density).
+    levels : int
+        Subdivision levels after the coarse grid (each doubles the samples per patch side).
+    relax_iterations : sequence of int
+        Spring-relaxation sweeps on each level (coarse to fine); the last value repeats.
+    boundary_iterations : sequence of int
+        Boundary-curve iterations (project, shorten, re-space) on each level.
+    neighbours : int
+        Nearest scan vertices whose triangles are searched for the closest point (2 is exact for
+        more than 99.7 % of queries on these scans; 3 for the final colour look-up).
+    prepare_scans : int
+        How many scans :meth:`prepare` wants (``build_model`` spreads them over the set).
+    max_stretch : float
+        No patch side is sampled more than this many times coarser than ``spacing`` (see
+        :meth:`prepare`: the sample count of a chord class of edges follows its typical edge).
+    """
+
+    name = "resample"
+
+    def __init__(self, *, spacing: float | None = None, density: float = 1.0, levels: int = 2,
+                 relax_iterations=(30, 10, 5), boundary_iterations=(4, 2, 1), neighbours: int = 2,
+                 prepare_scans: int = 8, max_stretch: float = 2.0):
+        if spacing is not None and not spacing > 0:
+            raise ValueError(f"spacing must be a positive number of mm, not {spacing!r}")
+        if not density > 0:
+            raise ValueError(f"density must be positive, not {density!r}")
+        if int(levels) != levels or levels < 0 or levels > 5:
+            raise ValueError(f"levels must be an integer in 0..5, not {levels!r}")
+        self.spacing = spacing
+        self.density = float(density)
+        self.levels = int(levels)
+        self.relax_iterations = tuple(int(i) for i in relax_iterations)
+        self.boundary_iterations = tuple(int(i) for i in boundary_iterations)
+        self.neighbours = int(neighbours)
+        self.prepare_scans = int(prepare_scans)
+        if not max_stretch >= 1:
+            raise ValueError(f"max_stretch must be >= 1, not {max_stretch!r}")
+        self.max_stretch = float(max_stretch)
+        self.layout = face_layout()
+        self.triangles: np.ndarray | None = None
+        self.landmarks: np.ndarray | None = None
+        self.uv: np.ndarray | None = None
+        self.spacing_: float | None = None
+        self._levels: list[LevelTopology] = []
+
+    # ------------------------------------------------------------------ topology
+    def prepare(self, scans) -> None:
+        """Fix the common topology: measure the layout's edge lengths on ``scans`` (the paper's
+        "statistics of all rectangle side lengths"), give every chord class of edges a sample count
+        that reaches the target spacing, and index all levels."""
+        scans = list(scans)
+        if not scans:
+            raise ValueError("PatchResampler.prepare needs at least one scan")
+        layout = self.layout
+        n_edges = len(layout.edges)
+        # a measuring topology: 24 samples per edge, knots evenly spread (24 divides by 1..4 segments)
+        probe_knots = [np.round(np.linspace(0, 24, len(w) + 2)).astype(int) for w in layout.edge_waypoints]
+        probe = build_level(layout, np.full(layout.n_classes, 24), probe_knots, 0)
+        segment_lengths = [np.zeros(len(w) + 1) for w in layout.edge_waypoints]
+        edge_lengths = []
+        for scan in scans:
+            projector = SurfaceProjector(scan.vertices, scan.faces, None, k=self.neighbours)
+            x = self._initial_nodes(scan, projector, probe)
+            straight_segments(x, probe)
+            trace_boundaries(x, probe, projector.project, iterations=3)
+            for e in range(n_edges):
+                p = x[probe.edge_ids[e]]
+                step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+                k = probe_knots[e]
+                segment_lengths[e] += np.add.reduceat(step, k[:-1]) / len(scans)
+            edge_lengths.append([segment_lengths[e].sum() for e in range(n_edges)])
+        lengths = np.array([s.sum() for s in segment_lengths])
+        if self.spacing is not None:
+            spacing = float(self.spacing)
+        else:
+            spacing = 0.93 * np.median([_median_edge_length(s.vertices, s.faces) for s in scans]) / self.density
+        self.spacing_ = spacing
+        coarse = spacing * 2 ** self.levels
+        base = np.ones(layout.n_classes, np.int64)
+        for c in range(layout.n_classes):
+            members = np.flatnonzero(layout.edge_class == c)
+            # Opposite patch sides share a count, and a chord class can join a 6 mm lip edge to a
+            # 47 mm jaw edge. The count meets the target spacing for the class's typical (geometric
+            # mean) edge, but no edge may be sampled more than ``max_stretch`` times coarser than the
+            # target; every knot of an edge needs its own sample.
+            typical = np.exp(np.mean(np.log(np.maximum(lengths[members], 1e-3))))
+            need = max(int(np.round(typical / coarse)),
+                       int(np.ceil(lengths[members].max() / (coarse * self.max_stretch))),
+                       max(len(layout.edge_waypoints[e]) + 1 for e in members), 1)
+            base[c] = need
+        base_knots = []
+        for e in range(n_edges):
+            n = int(base[layout.edge_class[e]])
+            fractions = np.cumsum(segment_lengths[e]) / max(segment_lengths[e].sum(), 1e-9)
+            idx = [0]
+            n_knots = len(fractions)
+            for k, f in enumerate(fractions[:-1], start=1):
+                idx.append(int(np.clip(np.round(f * n), idx[-1] + 1, n - (n_knots - k))))
+            idx.append(n)
+            base_knots.append(np.array(idx))
+        self._base_counts = base
+        self._base_knots = base_knots
+        self._edge_lengths = lengths
+        self._levels = [build_level(layout, base, base_knots, level) for level in range(self.levels + 1)]
+        final = self._levels[-1]
+        self._surface_mask = [self._on_surface_mask(t) for t in self._levels]
+        self.triangles = final.triangles
+        self.landmarks = final.landmark_ids
+        chart = chart_coordinates(layout, final, REFERENCE_LANDMARKS[:, :2])
+        lo, hi = chart.min(0), chart.max(0)
+        self.chart = chart
+        self.uv = (chart - lo) / (hi - lo).max() + (1 - (hi - lo) / (hi - lo).max()) / 2
+
+    def _on_surface_mask(self, topo: LevelTopology) -> np.ndarray:
+        mask = np.ones(topo.n_vertices, bool)
+        mask[:self.layout.n_nodes] = self.layout.node_projected
+        for e in np.flatnonzero(~self.layout.edge_on_surface):
+            mask[topo.edge_ids[e][1:-1]] = False
+        mask[topo.interior_ids[~topo.interior_projected]] = False
+        return mask
+
+    @property
+    def n_vertices(self) -> int:
+        self._require_prepared()
+        return self._levels[-1].n_vertices
+
+    def parameters(self) -> dict:
+        """Build parameters for the model's provenance (JSON-serialisable)."""
+        return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch,
+                "relax_iterations": list(self.relax_iterations),
+                "boundary_iterations": list(self.boundary_iterations),
+                "patches": int(len(self.layout.quads)), "layout_nodes": int(self.layout.n_nodes),
+                "vertices": None if not self._levels else int(self._levels[-1].n_vertices),
+                "triangles": None if self.triangles is None else int(len(self.triangles))}
+
+    def _require_prepared(self):
+        if not self._levels:
+            raise RuntimeError("PatchResampler: call prepare(scans) before register(scan)")
+
+    # ------------------------------------------------------------------ one scan
+    def _initial_nodes(self, scan, projector: SurfaceProjector, topo: LevelTopology) -> np.ndarray:
+        """Vertex array of ``topo`` with the nodes and landmark knots set (other rows zero)."""
+        layout = self.layout
+        landmarks = np.asarray(scan.landmarks, np.float64)
+        if landmarks.shape != (68, 3) or not np.all(np.isfinite(landmarks)):
+            raise ValueError(f"{scan.name}: need 68 finite 3D landmarks, got shape {landmarks.shape}")
+        on_surface_landmarks = projector.project(landmarks)
+        nodes = layout.node_weights @ landmarks
+        proj = layout.node_projected
+        nodes[proj] = projector.project(nodes[proj])
+        # interpolated nodes (mouth centre) are combinations of the surface landmarks
+        nodes[~proj] = layout.node_weights[~proj] @ on_surface_landmarks
+        x = np.zeros((topo.n_vertices, 3))
+        x[:layout.n_nodes] = nodes
+        x[topo.landmark_ids] = on_surface_landmarks
+        return x
+
+    def _iterations(self, values, level):
+        return values[min(level, len(values) - 1)]
+
+    def register(self, scan) -> RegisteredFace:
+        """Resample one scan into the common topology (vertices in the scan's own coordinates)."""
+        self._require_prepared()
+        start = time.perf_counter()
+        if len(scan.faces) == 0 or len(scan.vertices) < 3:
+            raise ValueError(f"{scan.name}: the scan has no triangles")
+        projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=self.neighbours)
+        project = projector.project
+        topo = self._levels[0]
+        x = self._initial_nodes(scan, projector, topo)
+        straight_segments(x, topo)
+        trace_boundaries(x, topo, project, iterations=self._iterations(self.boundary_iterations, 0))
+        coons_fill(x, topo)
+        mask = self._surface_mask[0]
+        x[mask] = project(x[mask])
+        relax(x, topo, projector.project_near, iterations=self._iterations(self.relax_iterations, 0))
+        for level in range(1, self.levels + 1):
+            fine = self._levels[level]
+            x = upsample(x, topo, fine)
+            topo = fine
+            trace_boundaries(x, topo, project, iterations=self._iterations(self.boundary_iterations, level))
+            relax(x, topo, projector.project_near, iterations=self._iterations(self.relax_iterations, level))
+        mask = self._surface_mask[-1]
+        fine_projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=3)
+        foot, face_ids, bary = fine_projector.closest(x)
+        x[mask] = foot[mask]
+        # colours: at the closest surface point (for the interpolated mouth interior: of its rim)
+        colours = fine_projector.colour_at(face_ids, bary)
+        error = np.linalg.norm(x[self.landmarks] - scan.landmarks, axis=1)
+        seconds = time.perf_counter() - start
+        return RegisteredFace(name=scan.name, vertices=x, colours=np.clip(colours, 0, 1),
+                              landmark_error_mm=float(error.mean()),
+                              extra={"seconds": seconds, "landmark_error_max_mm": float(error.max()),
+                                     "surface_distance_mean_mm": float(np.linalg.norm(
+                                         foot[~mask] - x[~mask], axis=1).mean()) if (~mask).any() else 0.0})

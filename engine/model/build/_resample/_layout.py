@@ -1,0 +1,307 @@
+"""The fixed, feature-based patch layout of the face (paper section 3.1, Fig. 1).
+
+The layout is a quad mesh on a 2D chart of the face. Its corners ("nodes") are iBUG landmarks or
+points derived from them: every derived node has a fixed position on a reference face and is carried to
+each face by the thin-plate spline through the 68 landmark pairs (interpolation between landmarks, or
+extrapolation beyond them, e.g. the forehead points above the brows), so it is defined the same way on
+every face and moves with the face's pose, proportions and expression.
+Patch sides ("edges") run along the feature lines: the eye contours, the brows, the nose ridge, the
+nasolabial folds, the outer and inner lip contours and the jaw line. Landmarks that are not corners
+lie on an edge as "waypoints" (e.g. the brow landmarks 18-20 on the edge 17-21, the jaw landmarks
+1, 3, 5, 7 on the jaw edges); they become grid vertices at fixed sample indices of that edge.
+
+The layout is designed on the right half of the face (the subject's right, -x) and mirrored; the
+midline nodes are shared. Every patch has four sides, so after resampling every patch is a regular
+(n_u + 1) x (n_v + 1) grid. The outer, irregular patches of the paper (temple, forehead top, jaw) get
+their four corners by design here: each is a four-sided region whose corners are the points of
+largest turning of its outline (the "smallest interior angle" rule of Krishnamurthy & Levoy, applied
+once, when designing the layout, since the layout is the same for every face).
+
+The mouth: most scans have the mouth open, a hole bounded by the inner lip contour (60..67). The
+region inside that contour is four patches around the mouth centre ``M`` (the mean of 62 and 66). Their
+boundary on the inner lip contour is traced on the surface like any other edge, but the chords to ``M``
+and the patches' interior are *interpolated* (transfinite, from their boundary), never projected: there
+is no surface to project onto, and projecting onto the hole's rim would pile the points up on the lips.
+With a closed mouth the four patches collapse to a thin sliver along the lip line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Mean of the 180 prototype scans' landmarks after rigid Procrustes, made left-right symmetric (mm;
+# x to the subject's left, y up, z out of the face, origin near the nose). Used only to design the
+# layout (the affine weights of the derived nodes, the chart, the orientation of patches).
+REFERENCE_LANDMARKS = np.array([
+    [-70.5, 19.3, -94.5], [-68.9, 0.3, -91.9], [-66.2, -16.8, -89.5], [-63.0, -32.7, -84.9],
+    [-57.6, -50.0, -76.3], [-48.0, -63.6, -61.5], [-36.4, -71.4, -43.4], [-21.3, -77.3, -25.3],
+    [0.0, -81.2, -17.8], [21.3, -77.3, -25.3], [36.4, -71.4, -43.4], [48.0, -63.6, -61.5],
+    [57.6, -50.0, -76.3], [63.0, -32.7, -84.9], [66.2, -16.8, -89.5], [68.9, 0.3, -91.9],
+    [70.5, 19.3, -94.5], [-52.7, 40.8, -36.1], [-44.8, 47.5, -25.4], [-34.9, 49.9, -17.8],
+    [-25.5, 49.2, -13.0], [-17.0, 46.5, -10.7], [17.0, 46.5, -10.7], [25.5, 49.2, -13.0],
+    [34.9, 49.9, -17.8], [44.8, 47.5, -25.4], [52.7, 40.8, -36.1], [0.0, 29.2, -7.3],
+    [0.0, 18.7, 1.6], [0.0, 8.3, 11.2], [0.0, -1.0, 14.2], [-12.3, -10.4, -6.9],
+    [-7.0, -11.1, -2.6], [0.0, -12.2, -0.7], [7.0, -11.1, -2.6], [12.3, -10.4, -6.9],
+    [-40.5, 27.6, -28.7], [-34.5, 31.9, -21.4], [-26.3, 32.4, -21.2], [-18.6, 28.1, -23.7],
+    [-25.6, 26.4, -21.3], [-34.2, 25.8, -23.1], [18.6, 28.1, -23.7], [26.3, 32.4, -21.2],
+    [34.5, 31.9, -21.4], [40.5, 27.6, -28.7], [34.2, 25.8, -23.1], [25.6, 26.4, -21.3],
+    [-26.3, -34.5, -21.4], [-17.9, -27.8, -8.5], [-6.1, -23.9, -1.4], [0.0, -24.8, -0.6],
+    [6.1, -23.9, -1.4], [17.9, -27.8, -8.5], [26.3, -34.5, -21.4], [16.6, -41.5, -11.6],
+    [8.8, -44.8, -6.5], [0.0, -45.7, -5.3], [-8.8, -44.8, -6.5], [-16.6, -41.5, -11.6],
+    [-24.4, -34.2, -20.8], [-8.3, -30.3, -5.8], [0.0, -30.0, -3.9], [8.3, -30.3, -5.8],
+    [24.4, -34.2, -20.8], [8.1, -37.8, -8.3], [0.0, -38.5, -7.0], [-8.1, -37.8, -8.3],
+])
+
+# iBUG-68 left/right mirror: MIRROR[i] is the landmark mirroring i.
+MIRROR = np.array([
+    16, 15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 26, 25, 24, 23, 22, 21, 20, 19, 18, 17,
+    27, 28, 29, 30, 35, 34, 33, 32, 31, 45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40, 54, 53, 52, 51,
+    50, 49, 48, 59, 58, 57, 56, 55, 64, 63, 62, 61, 60, 67, 66, 65,
+])
+
+# Derived nodes of the right half: position on the reference face (x, y chosen on the chart, z the median
+# height of 30 aligned scans' surfaces there). On every face a node is placed by the thin-plate spline that
+# maps the reference landmarks onto that face's landmarks (a fixed linear combination of the 68 landmarks,
+# exact affine reproduction), then projected onto the surface.
+_DERIVED_RIGHT = {
+    "Di": (-13.0, 18.0, -10.9),     # beside the nose bridge, below the inner eye corner
+    "Do": (-47.0, 14.0, -27.1),     # below and outside the outer eye corner
+    "C1": (-40.0, -12.0, -17.4),    # middle of the cheek
+    "Y": (-35.0, -52.0, -24.8),     # below and outside the mouth corner
+    "K58": (-13.0, -59.0, -9.4),    # chin, below the lower lip
+    "Xb": (-67.0, 42.0, -72.0),     # side boundary at brow height
+    "Tside": (-57.0, 68.0, -49.5),  # upper temple corner of the layout
+    "T17": (-40.0, 78.0, -30.6),    # forehead top
+    "T21": (-17.0, 82.0, -18.2),    # forehead top
+}
+_DERIVED_MID = {
+    "G": (0.0, 46.5, -8.6),         # glabella, between the brows
+    "K57": (0.0, -60.0, -6.4),      # mentolabial sulcus
+    "Tmid": (0.0, 83.0, -16.3),     # forehead top, midline
+}
+# Nodes given by explicit landmark weights, never projected onto the surface (inside the mouth hole).
+_INTERPOLATED_MID = {"M": {62: 0.5, 66: 0.5}}
+
+# The patches of the right half (corner order is normalised to counter-clockwise on the chart).
+_QUADS_RIGHT = [
+    (36, 39, 40, 41),              # eye (upper lid 36-37-38-39 is one edge)
+    (17, 21, 39, 36),              # upper eyelid, brow above
+    (21, "Di", 40, 39),            # inner eye corner
+    ("Di", "Do", 41, 40),          # lower eyelid
+    ("Do", 17, 36, 41),            # outer eye corner
+    ("G", 21, "Di", 28),           # nose bridge (midline G-27-28)
+    (28, "Di", 31, 30),            # side of the nose (midline 28-29-30)
+    (30, 31, 32, 33),              # nose base, nostril
+    (32, 31, 48, 50),              # upper lip beside the philtrum (nasolabial fold 31-48)
+    (33, 32, 50, 51),              # philtrum
+    (48, 50, 61, 60),              # upper lip red (lip ring)
+    (50, 51, 62, 61),
+    (57, 58, 67, 66),              # lower lip red
+    (58, 48, 60, 67),
+    (60, 61, 62, "M"),             # inside the mouth: interpolated
+    (66, 67, 60, "M"),
+    ("Do", "Di", 31, "C1"),        # upper cheek
+    ("C1", 31, 48, "Y"),           # cheek beside the nasolabial fold
+    (0, "Do", "C1", 2),            # outer cheek (jaw 0-1-2)
+    (2, "C1", "Y", 4),             # lower cheek (jaw 2-3-4)
+    (4, "Y", "K58", 6),            # jaw (4-5-6)
+    ("Y", 48, 58, "K58"),          # below the mouth corner
+    ("K58", 58, 57, "K57"),        # below the lower lip
+    (6, "K58", "K57", 8),          # chin (6-7-8)
+    ("Xb", 17, "Do", 0),           # temple
+    ("Tside", "T17", 17, "Xb"),    # upper temple
+    (17, "T17", "T21", 21),        # forehead above the brow
+    (21, "T21", "Tmid", "G"),      # forehead centre
+]
+
+# Landmarks lying on an edge between two corners, in order from the first corner to the second.
+_WAYPOINTS_RIGHT = {
+    (17, 21): (18, 19, 20), (36, 39): (37, 38), ("G", 28): (27,), (28, 30): (29,),
+    (48, 50): (49,), (58, 48): (59,), (0, 2): (1,), (2, 4): (3,), (4, 6): (5,), (6, 8): (7,),
+}
+
+
+def _mirror_node(node):
+    if isinstance(node, (int, np.integer)):
+        return int(MIRROR[node])
+    if node in _DERIVED_RIGHT:
+        return node + "_L"
+    return node  # midline
+
+
+def thin_plate_weights(points: np.ndarray, centres: np.ndarray = REFERENCE_LANDMARKS) -> np.ndarray:
+    """Rows of weights (sum 1) that evaluate at ``points`` the 3D thin-plate spline (kernel ``r``)
+    interpolating values given at ``centres``: ``f(points) = weights @ values``."""
+    n = len(centres)
+    kernel = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    affine = np.hstack([centres, np.ones((n, 1))])
+    system = np.zeros((n + 4, n + 4))
+    system[:n, :n], system[:n, n:], system[n:, :n] = kernel, affine, affine.T
+    query = np.hstack([np.linalg.norm(points[:, None] - centres[None], axis=2), points, np.ones((len(points), 1))])
+    return np.linalg.solve(system.T, query.T).T[:, :n]
+
+
+@dataclass
+class Layout:
+    """The patch layout as arrays (built once by :func:`face_layout`).
+
+    Attributes
+    ----------
+    node_names : list
+        Landmark index (int) or derived-node name (str) per node.
+    node_weights : (n_nodes, 68) float
+        Each node as an affine combination of the 68 landmarks (rows sum to 1).
+    node_projected : (n_nodes,) bool
+        False for nodes placed by interpolation only (the mouth centre).
+    node_chart : (n_nodes, 2) float
+        Position on the 2D chart (the reference face seen from the front, mm).
+    quads : (P, 4) int
+        Node ids of each patch, counter-clockwise on the chart.
+    patch_interpolated : (P,) bool
+        Patches inside the inner lip contour: not projected onto the surface.
+    edges : (E, 2) int
+        Node ids; the edge's own direction is ``edges[e, 0] -> edges[e, 1]``.
+    edge_waypoints : list of tuple of int
+        Landmarks on each edge, in the edge's direction.
+    edge_on_surface : (E,) bool
+        False for the chords to the mouth centre (straight, interpolated).
+    patch_edges : (P, 4) int and patch_edge_forward : (P, 4) bool
+        Side k of patch p goes from corner k to corner k+1 along edge ``patch_edges[p, k]``, in the
+        edge's own direction when ``patch_edge_forward[p, k]``.
+    edge_class : (E,) int
+        Edges that must have the same number of samples (opposite sides of a patch, transitively).
+    """
+
+    node_names: list
+    node_weights: np.ndarray
+    node_projected: np.ndarray
+    node_chart: np.ndarray
+    quads: np.ndarray
+    patch_interpolated: np.ndarray
+    edges: np.ndarray
+    edge_waypoints: list
+    edge_on_surface: np.ndarray
+    patch_edges: np.ndarray
+    patch_edge_forward: np.ndarray
+    edge_class: np.ndarray
+    n_classes: int = field(default=0)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_names)
+
+    def node_positions(self, landmarks: np.ndarray) -> np.ndarray:
+        """The nodes on one face, before projection: ``(n_nodes, 3)`` from its ``(68, 3)`` landmarks."""
+        return self.node_weights @ landmarks
+
+    def edge_knots(self, e: int) -> list:
+        """The knots of edge ``e`` in its direction: start node, waypoint landmarks, end node."""
+        a, b = self.edges[e]
+        return [("node", int(a))] + [("lmk", int(w)) for w in self.edge_waypoints[e]] + [("node", int(b))]
+
+
+def face_layout() -> Layout:
+    """Build and validate the fixed face layout (right half designed, mirrored)."""
+    quads_named = list(_QUADS_RIGHT) + [tuple(_mirror_node(n) for n in q) for q in _QUADS_RIGHT]
+    # drop mirror duplicates of patches lying on the midline (none at present, but keep it safe)
+    seen, unique = set(), []
+    for q in quads_named:
+        key = frozenset(q)
+        if key not in seen:
+            seen.add(key)
+            unique.append(q)
+    quads_named = unique
+    waypoints = dict(_WAYPOINTS_RIGHT)
+    for (a, b), w in _WAYPOINTS_RIGHT.items():
+        waypoints[(_mirror_node(a), _mirror_node(b))] = tuple(int(MIRROR[x]) for x in w)
+
+    names = []
+    for q in quads_named:
+        for n in q:
+            if n not in names:
+                names.append(n)
+    index = {n: i for i, n in enumerate(names)}
+    weights = np.zeros((len(names), 68))
+    projected = np.ones(len(names), bool)
+    derived = dict(_DERIVED_MID)
+    for name, pos in _DERIVED_RIGHT.items():
+        derived[name] = pos
+        derived[name + "_L"] = (-pos[0], pos[1], pos[2])
+    for i, n in enumerate(names):
+        if isinstance(n, int):
+            weights[i, n] = 1.0
+        elif n in _INTERPOLATED_MID:
+            for k, w in _INTERPOLATED_MID[n].items():
+                weights[i, k] = w
+            projected[i] = False
+        else:
+            weights[i] = thin_plate_weights(np.array([derived[n]], float))[0]
+    chart = (weights @ REFERENCE_LANDMARKS)[:, :2]
+
+    quads = np.array([[index[n] for n in q] for q in quads_named])
+    # counter-clockwise on the chart (x right, y up) = counter-clockwise seen from +z
+    p = chart[quads]
+    signed = 0.5 * np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, 1) - np.roll(p[:, :, 0], -1, 1) * p[:, :, 1], 1)
+    quads[signed < 0] = quads[signed < 0][:, ::-1]
+    interpolated = np.array([index["M"] in q for q in quads])
+
+    edge_index, edges, edge_way, patch_edges, forward = {}, [], [], [], []
+    for q in quads:
+        row_e, row_f = [], []
+        for k in range(4):
+            a, b = int(q[k]), int(q[(k + 1) % 4])
+            if (a, b) in edge_index:
+                raise ValueError(f"layout: edge {names[a]}-{names[b]} is used twice in the same direction")
+            if (b, a) in edge_index:
+                row_e.append(edge_index[(b, a)])
+                row_f.append(False)
+                continue
+            e = len(edges)
+            edge_index[(a, b)] = e
+            edges.append((a, b))
+            na, nb = names[a], names[b]
+            if (na, nb) in waypoints:
+                edge_way.append(tuple(waypoints[(na, nb)]))
+            elif (nb, na) in waypoints:
+                edge_way.append(tuple(waypoints[(nb, na)][::-1]))
+            else:
+                edge_way.append(())
+            row_e.append(e)
+            row_f.append(True)
+        patch_edges.append(row_e)
+        forward.append(row_f)
+    edges = np.array(edges)
+    patch_edges = np.array(patch_edges)
+    forward = np.array(forward)
+    used = set(w for ws in edge_way for w in ws) | set(n for n in names if isinstance(n, int))
+    missing = sorted(set(range(68)) - used)
+    if missing:
+        raise ValueError(f"layout: landmarks {missing} are neither corners nor waypoints")
+    n_faces, n_edges, n_nodes = len(quads), len(edges), len(names)
+    if n_nodes - n_edges + n_faces != 1:
+        raise ValueError(f"layout is not a disc: V - E + F = {n_nodes - n_edges + n_faces}")
+    used_waypoints = [w for ws in edge_way for w in ws]
+    if len(used_waypoints) != len(set(used_waypoints)):
+        raise ValueError("layout: a waypoint landmark lies on two edges")
+
+    # chord classes: opposite sides of every patch share their sample count
+    parent = list(range(n_edges))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for row in patch_edges:
+        for k in (0, 1):
+            ra, rb = find(row[k]), find(row[k + 2])
+            if ra != rb:
+                parent[ra] = rb
+    roots = np.array([find(i) for i in range(n_edges)])
+    _, edge_class = np.unique(roots, return_inverse=True)
+    on_surface = np.array([index["M"] not in e for e in edges])
+    return Layout(names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
+                  patch_edges, forward, edge_class, int(edge_class.max()) + 1)

@@ -1,0 +1,130 @@
+"""Closest points on a scan's surface, vectorised (the projection step of the resampling).
+
+For each query point the candidate triangles are those around its ``k`` nearest scan vertices (a KD-tree
+query); the exact closest point on each candidate is computed in one batch (Ericson, *Real-Time Collision
+Detection*, 5.1.5) and the nearest candidate wins. On a scan-like mesh (no sliver triangles much longer
+than their neighbours) this equals the exact closest point almost always and costs a few tens of ms for
+10k points, an order of magnitude less than a BVH query in pure Python.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest point to ``p`` on triangle ``abc`` (all ``(..., 3)``); returns barycentric ``(..., 3)``."""
+    ab, ac, ap = b - a, c - a, p - a
+
+    def dot(u, v):
+        return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
+
+    # d3 = ab.(p - b) = d1 - ab.ab etc.: six dot products from four
+    ab_ab, ab_ac, ac_ac = dot(ab, ab), dot(ab, ac), dot(ac, ac)
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    d3, d4 = d1 - ab_ab, d2 - ab_ac
+    d5, d6 = d1 - ab_ac, d2 - ac_ac
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v = np.where(denom != 0, vb / denom, 1 / 3)
+        w = np.where(denom != 0, vc / denom, 1 / 3)
+        u = 1 - v - w
+        # the regions of Ericson's test, applied from the last to the first so that earlier win
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        u, v, w = np.where(m, 0, u), np.where(m, 1 - t_bc, v), np.where(m, t_bc, w)
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        u, v, w = np.where(m, 1 - t_ac, u), np.where(m, 0, v), np.where(m, t_ac, w)
+        m = (d6 >= 0) & (d5 <= d6)
+        u, v, w = np.where(m, 0, u), np.where(m, 0, v), np.where(m, 1, w)
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        u, v, w = np.where(m, 1 - t_ab, u), np.where(m, t_ab, v), np.where(m, 0, w)
+        m = (d3 >= 0) & (d4 <= d3)
+        u, v, w = np.where(m, 0, u), np.where(m, 1, v), np.where(m, 0, w)
+        m = (d1 <= 0) & (d2 <= 0)
+        u, v, w = np.where(m, 1, u), np.where(m, 0, v), np.where(m, 0, w)
+    bary = np.stack([u, v, w], -1)
+    return np.nan_to_num(bary, nan=1 / 3)
+
+
+class SurfaceProjector:
+    """Closest-point queries and colour look-ups on one triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    colours : (V, 3) float, optional
+    k : int
+        How many nearest vertices supply candidate triangles.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None = None, k: int = 3):
+        self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        self.colours = None if colours is None else np.asarray(colours, np.float64)
+        self.k = int(k)
+        self.tree = cKDTree(self.vertices)
+        # vertex -> incident faces, padded to the largest valence with the vertex's first face
+        n_vertices = len(self.vertices)
+        corner_vertex = self.faces.ravel()
+        corner_face = np.repeat(np.arange(len(self.faces)), 3)
+        order = np.argsort(corner_vertex, kind="stable")
+        corner_vertex, corner_face = corner_vertex[order], corner_face[order]
+        degree = np.bincount(corner_vertex, minlength=n_vertices)
+        start = np.concatenate([[0], np.cumsum(degree)[:-1]])
+        width = max(1, int(degree.max()))
+        slot = np.arange(len(corner_vertex)) - start[corner_vertex]
+        table = np.full((n_vertices, width), -1, np.int64)
+        table[corner_vertex, slot] = corner_face
+        first = np.where(degree > 0, table[:, 0], 0)
+        table = np.where(table < 0, first[:, None], table)
+        self.vertex_faces = table
+        self.isolated = degree == 0
+
+    def closest(self, points: np.ndarray, chunk: int = 8192, k: int | None = None):
+        """Closest surface points: returns ``(points (N, 3), face ids (N,), barycentric (N, 3))``.
+
+        ``k`` overrides the number of nearest vertices searched (1 suffices for points already within
+        a fraction of an edge length of the surface, as in the relaxation sweeps)."""
+        points = np.asarray(points, np.float64)
+        k = self.k if k is None else int(k)
+        out_p = np.empty_like(points)
+        out_f = np.empty(len(points), np.int64)
+        out_b = np.empty((len(points), 3))
+        for s in range(0, len(points), chunk):
+            q = points[s:s + chunk]
+            _, nearest = self.tree.query(q, k=k)
+            nearest = nearest.reshape(len(q), -1)
+            candidates = self.vertex_faces[nearest].reshape(len(q), -1)  # (n, k * width)
+            tri = self.vertices[self.faces[candidates]]                  # (n, c, 3, 3)
+            bary = closest_point_on_triangles(q[:, None, :], tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
+            foot = (bary[..., 0, None] * tri[:, :, 0] + bary[..., 1, None] * tri[:, :, 1]
+                    + bary[..., 2, None] * tri[:, :, 2])
+            offset = foot - q[:, None]
+            best = np.argmin(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2, 1)
+            rows = np.arange(len(q))
+            out_p[s:s + chunk] = foot[rows, best]
+            out_f[s:s + chunk] = candidates[rows, best]
+            out_b[s:s + chunk] = bary[rows, best]
+        return out_p, out_f, out_b
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Closest surface points only."""
+        return self.closest(points)[0]
+
+    def project_near(self, points: np.ndarray) -> np.ndarray:
+        """Closest surface points of points already near the surface (one nearest vertex searched)."""
+        return self.closest(points, k=1)[0]
+
+    def colour_at(self, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Barycentric interpolation of the vertex colours."""
+        if self.colours is None:
+            return np.full((len(face_ids), 3), 0.5)
+        return np.einsum("nj,njd->nd", bary, self.colours[self.faces[face_ids]])

@@ -11,6 +11,12 @@ the mean point-to-point distance normalised by the inter-ocular distance (outer 
 The dev benchmark's ``.pts`` follow the AFLW2000-3D convention (far-side jaw points are the
 projections of 3D jaw vertices, on the cheek), a detector puts them on the silhouette: on
 turned faces the jaw error measures that difference of convention as much as detector error.
+
+With ``--fit`` it also fits the model to every real photo (issue 4, item 9, photo part): once from
+the annotated landmarks and once from the detected ones, and reports the landmark reprojection
+error of the fitted mesh (its 68 landmark vertices projected with the fitted camera) against the
+annotation, in pixels and normalised by the inter-ocular distance, with seconds per fit, and
+writes the overlay pictures to ``out/bench/photos/``.
 """
 
 from __future__ import annotations
@@ -126,6 +132,79 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def fit_photos(shared: Path, model_path: Path, *, method: str = "ga", modes=("given", "detected"),
+               overlay_dir: Path | None = None, options: dict | None = None, seed: int = 0) -> dict:
+    """Fit every real photo; landmark reprojection error against the annotation (see module doc)."""
+    from engine.fit import fit
+    from engine.model import MorphableModel
+    from engine.output import render_overlay
+
+    model = MorphableModel.load(model_path)
+    pairs = collect_sets(shared).get("photos (real)", [])
+    rows = []
+    for image_path, pts_path in pairs:
+        image = load_image(image_path)
+        truth = read_pts(pts_path)
+        iod = float(np.linalg.norm(truth[OUTER_EYE_CORNERS[0]] - truth[OUTER_EYE_CORNERS[1]]))
+        for mode in modes:
+            row = {"image": str(image_path.relative_to(shared)), "mode": mode, "method": method}
+            start = time.perf_counter()
+            try:
+                result = fit(image, model, method=method, landmarks=truth if mode == "given" else "detect",
+                             options=dict(options or {}), rng=seed)
+            except ValueError as exc:  # NoFaceError and friends
+                row.update(failure=str(exc), seconds=time.perf_counter() - start)
+                rows.append(row)
+                continue
+            seconds = time.perf_counter() - start
+            error = np.linalg.norm(np.asarray(result.landmarks2d_fitted) - truth, axis=1)
+            row.update(seconds=seconds, reprojection_px=float(error.mean()), reprojection_iod=float(error.mean() / iod),
+                       inner_iod=float(error[17:].mean() / iod), jaw_iod=float(error[:17].mean() / iod),
+                       energy=float(result.energy), evaluations=int(result.evaluations))
+            if overlay_dir is not None:
+                overlay_dir.mkdir(parents=True, exist_ok=True)
+                name = image_path.relative_to(shared / "data" / "photos").with_suffix("")
+                target = overlay_dir / f"{str(name).replace('/', '__')}_{mode}_{method}.png"
+                target.write_bytes(render_overlay(image, result, model))
+                row["overlay"] = str(target)
+            rows.append(row)
+            print(f"  {row['image']} [{mode}] {row['reprojection_px']:.1f} px = {row['reprojection_iod']:.3f} IOD "
+                  f"in {seconds:.1f} s", flush=True)
+    summary = {}
+    for mode in modes:
+        ok = [r for r in rows if r["mode"] == mode and "reprojection_px" in r]
+        if not ok:
+            continue
+        summary[mode] = {"fits": len(ok), "failures": sum(r["mode"] == mode and "failure" in r for r in rows),
+                         "mean_px": float(np.mean([r["reprojection_px"] for r in ok])),
+                         "median_px": float(np.median([r["reprojection_px"] for r in ok])),
+                         "mean_iod": float(np.mean([r["reprojection_iod"] for r in ok])),
+                         "median_iod": float(np.median([r["reprojection_iod"] for r in ok])),
+                         "inner_iod": float(np.mean([r["inner_iod"] for r in ok])),
+                         "jaw_iod": float(np.mean([r["jaw_iod"] for r in ok])),
+                         "seconds_median": float(np.median([r["seconds"] for r in ok]))}
+    return {"model": str(model_path), "method": method, "summary": summary, "fits": rows}
+
+
+def fit_markdown(results: dict) -> str:
+    lines = [f"Fits of the real photos ({results['method']}, model {results['model']}): landmark reprojection "
+             "error of the fitted mesh against the annotation", "",
+             "| landmarks | fits | failures | mean px | median px | mean NME | median NME | inner NME | jaw NME | "
+             "s/fit (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for mode, s in results["summary"].items():
+        lines.append(f"| {mode} | {s['fits']} | {s['failures']} | {s['mean_px']:.1f} | {s['median_px']:.1f} | "
+                     f"{s['mean_iod']:.3f} | {s['median_iod']:.3f} | {s['inner_iod']:.3f} | {s['jaw_iod']:.3f} | "
+                     f"{s['seconds_median']:.1f} |")
+    lines += ["", "| image | landmarks | px | NME | inner | jaw | s |", "|---|---|---|---|---|---|---|"]
+    for r in results["fits"]:
+        if "reprojection_px" in r:
+            lines.append(f"| {r['image']} | {r['mode']} | {r['reprojection_px']:.1f} | {r['reprojection_iod']:.3f} | "
+                         f"{r['inner_iod']:.3f} | {r['jaw_iod']:.3f} | {r['seconds']:.1f} |")
+        else:
+            lines.append(f"| {r['image']} | {r['mode']} | failed: {r['failure'][:60]} | | | | {r['seconds']:.1f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m engine.bench.landmarks", description=__doc__.split("\n")[0])
     parser.add_argument("--shared", type=Path, default=None, help="shared data folder (default: $FACEFIT_SHARED "
@@ -133,13 +212,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-cnn", action="store_true", help="HOG detector only (no CNN fallback)")
     parser.add_argument("--repeat", type=int, default=3, help="detections per image for the timing (median)")
     parser.add_argument("--out", type=Path, default=PROJECT_DIR / "bench" / "results" / "landmarks.json")
+    parser.add_argument("--fit", action="store_true", help="also fit the model to every real photo (slow)")
+    parser.add_argument("--only-fit", action="store_true", help="only the fits, no detection benchmark")
+    parser.add_argument("--model", type=Path, default=None, help="model for --fit (default: the default model)")
+    parser.add_argument("--method", choices=("ga", "sgd"), default="ga")
+    parser.add_argument("--modes", default="given,detected", help="landmarks for --fit: given,detected")
+    parser.add_argument("--time-limit", type=float, default=None, help="time limit per fit (s)")
+    parser.add_argument("--overlays", type=Path, default=PROJECT_DIR / "out" / "bench" / "photos")
     args = parser.parse_args(argv)
     shared = args.shared or shared_dir()
-    results = run(shared, cnn_fallback=not args.no_cnn, repeat=max(1, args.repeat))
-    print(markdown(results))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
-    print(f"\nwrote {args.out}")
+    if not args.only_fit:
+        results = run(shared, cnn_fallback=not args.no_cnn, repeat=max(1, args.repeat))
+        print(markdown(results))
+        args.out.write_text(json.dumps(results, indent=1))
+        print(f"\nwrote {args.out}")
+    if args.fit or args.only_fit:
+        from engine._paths import default_model_path
+
+        options = {"time_limit": args.time_limit} if args.time_limit else {}
+        fits = fit_photos(shared, args.model or default_model_path(), method=args.method,
+                          modes=tuple(m for m in args.modes.split(",") if m), overlay_dir=args.overlays,
+                          options=options)
+        print(fit_markdown(fits))
+        target = args.out.with_name(args.out.stem + f"_fits_{args.method}.json")
+        target.write_text(json.dumps(fits, indent=1))
+        print(f"\nwrote {target} and the overlays in {args.overlays}")
     return 0
 
 

@@ -97,6 +97,16 @@ def test_mutation_stays_in_bounds_and_its_range_shrinks_with_t():
     np.testing.assert_array_equal(mutated, population)  # Δ(T, z) = 0
 
 
+@pytest.mark.parametrize("pm", [0.02, 0.2])   # the sparse (binomial) and the dense sampling path
+def test_mutation_rate_per_gene(pm):
+    rng = np.random.default_rng(9)
+    population = rng.uniform(0, 1, size=(1000, 50))
+    mutated, mask = nonuniform_mutation(population, np.zeros(50), np.ones(50), 0, 10, pm, 2.0, rng)
+    assert abs(mask.mean() - pm) < 4 * np.sqrt(pm * (1 - pm) / mask.size)
+    assert 0.8 * pm < mask[:, :25].mean() < 1.2 * pm and 0.8 * pm < mask[:500].mean() < 1.2 * pm  # spread out
+    assert np.all((mutated != population) <= mask)
+
+
 def test_mutation_moves_both_ways_towards_each_bound():
     rng = np.random.default_rng(4)
     lower, upper = np.zeros(1), np.ones(1)

@@ -102,16 +102,22 @@ def nonuniform_mutation(population: np.ndarray, lower: np.ndarray, upper: np.nda
         Which genes were mutated.
     """
     m, d = population.shape
-    if mode == "gene":
-        mask = rng.random((m, d)) < pm
+    mask = np.zeros((m, d), dtype=bool)
+    if mode == "gene" and pm <= 0.05:
+        # M·D independent Bernoulli(pm) draws, sampled as their Binomial count placed uniformly
+        # without replacement: the same distribution, without M·D uniform draws (the hot spot).
+        count = rng.binomial(m * d, pm)
+        flat = np.sort(rng.choice(m * d, size=count, replace=False)) if count else np.zeros(0, dtype=np.int64)
+        rows, cols = np.divmod(flat, d)
+    elif mode == "gene":
+        rows, cols = np.nonzero(rng.random((m, d)) < pm)
     elif mode == "individual":
-        mask = np.zeros((m, d), dtype=bool)
         rows = np.flatnonzero(rng.random(m) < pm)
-        mask[rows, rng.integers(0, d, size=rows.size)] = True
+        cols = rng.integers(0, d, size=rows.size)
     else:
         raise ValueError(f"mutation: 'gene' or 'individual', got {mode!r}")
+    mask[rows, cols] = True
     mutated = population.copy()
-    rows, cols = np.nonzero(mask)
     if rows.size:
         x = mutated[rows, cols]
         upwards = rng.random(rows.size) < 0.5

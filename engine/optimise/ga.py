@@ -53,7 +53,8 @@ __all__ = ["GeneticOptimizer", "genetic_minimize", "STRATEGIES"]
 
 #: Named strategies. ``"paper"`` is the paper's GA exactly; ``"paper+local"`` adds, after every
 #: generation, one extra batched evaluation of ``local_samples`` Gaussian perturbations of the elite
-#: (scale: the population's per-gene spread), keeping the best -- a cheap local refinement.
+#: (scale: the population's per-gene spread times a success-adapted factor), keeping the best -- a
+#: cheap local refinement (an evolution-strategy step on the elite).
 STRATEGIES = ("paper", "paper+local")
 
 #: How the fitness vectors of successive generations are paired for the correlation ``R``.
@@ -244,10 +245,16 @@ class GeneticOptimizer:
                            population=self.population.copy(), population_energies=self.energy.copy())
 
     def _local_refinement(self, population: np.ndarray, energy: np.ndarray) -> None:
-        """``paper+local``: one batched evaluation of Gaussian perturbations of the elite."""
-        spread = population.std(axis=0)
-        spread = np.maximum(spread, 1e-9 * (self.upper - self.lower))
-        trials = self.best_x + self.rng.standard_normal((self.local_samples, self.dim)) * spread
+        """``paper+local``: one batched evaluation of Gaussian perturbations of the elite.
+
+        The perturbation of gene ``k`` is ``N(0, (s · std_k)^2)``, ``std_k`` the population's spread of
+        that gene; the factor ``s`` adapts like an evolution strategy's step: doubled after a success
+        (a perturbation beat the elite), multiplied by 0.84 after a failure (so about one success in
+        five keeps it constant), within [1e-3, 100]. A better perturbation becomes the elite and
+        replaces the worst individual.
+        """
+        spread = np.maximum(population.std(axis=0), 1e-9 * (self.upper - self.lower))
+        trials = self.best_x + self.rng.standard_normal((self.local_samples, self.dim)) * (spread * self._local_scale)
         np.clip(trials, self.lower, self.upper, out=trials)
         trial_energy = self._evaluate(trials)
         best = int(np.argmin(trial_energy))
@@ -255,6 +262,9 @@ class GeneticOptimizer:
             self.best_x, self.best_energy = trials[best].copy(), float(trial_energy[best])
             worst = int(np.argmax(energy))
             population[worst], energy[worst] = self.best_x, self.best_energy
+            self._local_scale = min(self._local_scale * 2.0, 100.0)
+        else:
+            self._local_scale = max(self._local_scale * 0.84, 1e-3)
 
     # -- the run ---------------------------------------------------------------------------------
     def solve(self) -> OptimizeResult:
@@ -273,6 +283,7 @@ class GeneticOptimizer:
         clock = Clock(self.time_limit)
         rng, rule, T = self.rng, self.rule, self.generations
         self.nfev = 0
+        self._local_scale = 1.0
         self.history = {key: [] for key in _HISTORY_KEYS}
         population = self._initial_population()
         energy = self._evaluate(population)

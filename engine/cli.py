@@ -134,16 +134,21 @@ def _run_fit(args: argparse.Namespace) -> int:
                                             ("seed", args.seed)) if value is not None}
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
-    from engine.fit import fit
+    from engine.fit import FitError, FitOptions, fit
     from engine.output import write_outputs
 
+    try:
+        fit_options = FitOptions.from_dict(options)
+        fit_options.validate()
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     progress = _Progress(enabled=not args.quiet, method=args.method)
     try:
-        result = fit(image, model, method=args.method, landmarks=landmarks, options=options, rng=rng,
+        result = fit(image, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
                      callback=progress)
     except NoFaceError as exc:
         raise CommandError(f"{args.photo}: {exc}") from None
-    except ValueError as exc:  # bad options, landmarks outside the image, ...
+    except FitError as exc:  # input the fit cannot use; anything else is a bug and keeps its traceback
         raise CommandError(str(exc)) from None
     finally:
         progress.close()

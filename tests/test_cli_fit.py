@@ -133,3 +133,11 @@ def test_fit_photo_only(case, capsys, tmp_path):
     assert code == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert report["landmarks2d"]["input"] is None
+
+
+@needs_fit
+def test_bad_option(case, capsys, tmp_path):
+    code = main(["fit", str(case["photo"]), "--landmarks", str(case["pts"]), "--model", str(case["model"]),
+                 "--population", "2", "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert _error_line(capsys).startswith("facefit fit: error: option population")

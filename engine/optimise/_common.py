@@ -115,8 +115,39 @@ class Clock:
         return self.time_limit is not None and self.seconds >= self.time_limit
 
 
-def history_arrays(history: dict[str, list]) -> dict[str, np.ndarray]:
-    return {key: np.asarray(values, dtype=np.float64) for key, values in history.items()}
+class History:
+    """Per-iteration records in preallocated, doubling float64 arrays, so that handing the history so
+    far to a callback after every iteration costs O(1) (views), not O(n) (list conversion)."""
+
+    def __init__(self, keys: tuple[str, ...] | list[str], capacity: int):
+        self._data = {key: np.full(max(1, min(capacity, 4096)), np.nan) for key in keys}
+        self.length = 0
+
+    def append(self, **values: float) -> None:
+        if self.length == next(iter(self._data.values())).shape[0]:   # full: double (amortised O(1))
+            for key, old in self._data.items():
+                grown = np.full(2 * old.shape[0], np.nan)
+                grown[:old.shape[0]] = old
+                self._data[key] = grown
+        for key, value in values.items():
+            self._data[key][self.length] = value
+        self.length += 1
+
+    def last(self, key: str) -> float:
+        return float(self._data[key][self.length - 1])
+
+    def view(self) -> dict[str, np.ndarray]:
+        """Read-only views of the records so far (valid until the run appends again)."""
+        views = {}
+        for key, values in self._data.items():
+            view = values[:self.length]
+            view.flags.writeable = False
+            views[key] = view
+        return views
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the records so far."""
+        return {key: values[:self.length].copy() for key, values in self._data.items()}
 
 
 def make_result(**fields: Any) -> OptimizeResult:

@@ -36,7 +36,7 @@ from ._common import (
     check_positive_int,
     check_probability,
     check_time_limit,
-    history_arrays,
+    History,
     make_result,
 )
 from ._operators import (
@@ -239,10 +239,12 @@ class GeneticOptimizer:
             population[0] = self.x0
         return population
 
-    def _result(self, status: int, nit: int, clock: Clock) -> OptimizeResult:
+    def _result(self, status: int, nit: int, clock: Clock, final: bool = False) -> OptimizeResult:
+        # intermediate results (for the callback) get read-only views of the history, the final one copies
         return make_result(x=self.best_x.copy(), fun=float(self.best_energy), nit=nit, nfev=self.nfev,
-                           status=status, history=history_arrays(self.history), seconds=clock.seconds,
-                           population=self.population.copy(), population_energies=self.energy.copy())
+                           status=status, history=self.history.arrays() if final else self.history.view(),
+                           seconds=clock.seconds, population=self.population.copy(),
+                           population_energies=self.energy.copy())
 
     def _local_refinement(self, population: np.ndarray, energy: np.ndarray) -> None:
         """``paper+local``: one batched evaluation of Gaussian perturbations of the elite.
@@ -284,7 +286,7 @@ class GeneticOptimizer:
         rng, rule, T = self.rng, self.rule, self.generations
         self.nfev = 0
         self._local_scale = 1.0
-        self.history = {key: [] for key in _HISTORY_KEYS}
+        self.history = History(_HISTORY_KEYS, self.generations)
         population = self._initial_population()
         energy = self._evaluate(population)
         c_max = self._c_max_for(energy) if isinstance(self.c_max_mode, str) else self.c_max_mode
@@ -297,14 +299,11 @@ class GeneticOptimizer:
         for t in range(T):
             if self.strategy == "paper+local" and t > 0:
                 self._local_refinement(population, energy)
-            record = self.history
-            record["best"].append(self.best_energy)
-            record["mean"].append(float(np.mean(energy[np.isfinite(energy)])) if np.isfinite(energy).any() else np.inf)
-            record["generation_best"].append(float(energy.min()))
-            record["pc"].append(pc)
-            record["pm"].append(pm)
-            record["correlation"].append(correlation)
-            record["c_max"].append(c_max)
+            finite = np.isfinite(energy)
+            self.history.append(best=self.best_energy,
+                                mean=float(np.mean(energy[finite])) if finite.any() else np.inf,
+                                generation_best=float(energy.min()), pc=pc, pm=pm, correlation=correlation,
+                                c_max=c_max)
             if call_callback(self.callback, lambda: self._result(STATUS_CALLBACK, t + 1, clock)):
                 status = STATUS_CALLBACK
                 break
@@ -343,8 +342,7 @@ class GeneticOptimizer:
             correlation_before = correlation
             population, energy = children, child_energy
             self.population, self.energy = population, energy
-        nit = len(self.history["best"])
-        return self._result(status, nit, clock)
+        return self._result(status, self.history.length, clock, final=True)
 
 
 def genetic_minimize(func: Callable[..., np.ndarray], bounds: Bounds | Any, **options: Any) -> OptimizeResult:

@@ -33,7 +33,7 @@ from ._common import (
     call_callback,
     check_positive_int,
     check_time_limit,
-    history_arrays,
+    History,
     make_result,
 )
 
@@ -341,7 +341,7 @@ class StochasticGradientDescent:
         clock = Clock(self.time_limit)
         rng = self.rng
         self.nfev = self.njev = 0
-        history = {"energy": [], "monitored": [], "step_scale": [], "backtracked": []}
+        history = History(("energy", "monitored", "step_scale", "backtracked"), self.iterations)
         x = self.x0.copy()
         steps = None
         reference_steps = None
@@ -385,11 +385,10 @@ class StochasticGradientDescent:
                     diverged = strikes >= self.divergence_patience
                 else:
                     strikes = 0
-            history["energy"].append(energy)
-            history["monitored"].append(monitored)
-            history["step_scale"].append(float(np.exp(np.mean(np.log(steps / reference_steps))))
-                                         if steps is not None else 1.0)
-            history["backtracked"].append(1.0 if diverged else 0.0)
+            history.append(energy=energy, monitored=monitored,
+                           step_scale=float(np.exp(np.mean(np.log(steps / reference_steps))))
+                           if steps is not None else 1.0,
+                           backtracked=1.0 if diverged else 0.0)
             if diverged:
                 backtracks += 1
                 if backtracks > self.max_backtracks:
@@ -419,13 +418,13 @@ class StochasticGradientDescent:
                 best_x, best_monitored = x.copy(), final
         elif not np.isfinite(best_monitored) and recent:
             best_x, best_monitored = x.copy(), float(np.mean(recent))
-        return self._result(best_x, best_monitored, x, len(history["energy"]), history, steps, backtracks,
-                            status, clock, message)
+        return self._result(best_x, best_monitored, x, history.length, history, steps, backtracks,
+                            status, clock, message, final=True)
 
     def _result(self, best_x, best_monitored, x, nit, history, steps, backtracks, status, clock,
-                message=None) -> OptimizeResult:
+                message=None, final=False) -> OptimizeResult:
         fields = dict(x=best_x.copy(), fun=float(best_monitored), nit=nit, nfev=self.nfev, njev=self.njev,
-                      status=status, history=history_arrays(history), seconds=clock.seconds,
+                      status=status, history=history.arrays() if final else history.view(), seconds=clock.seconds,
                       step_sizes=None if steps is None else steps.copy(), groups=self.group_of.copy(),
                       backtracks=backtracks, last_x=x.copy())
         if status == STATUS_DIVERGED:

@@ -21,10 +21,16 @@ except Exception:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
 
 
+_ONE = np.float32(1.0)
+_TWO = np.float32(2.0)
+_ZERO = np.float32(0.0)
+_ZMIN = np.float32(1e-3)
+
 if HAVE_NUMBA:
     @njit(parallel=True, fastmath=True, cache=True)
     def _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
-                       height, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
+                       umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
+        # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
         K = normals.shape[1]
         for p in prange(P):
@@ -33,65 +39,72 @@ if HAVE_NUMBA:
             q00, q01, q02 = Q[p, 0, 0], Q[p, 0, 1], Q[p, 0, 2]
             q10, q11, q12 = Q[p, 1, 0], Q[p, 1, 1], Q[p, 1, 2]
             q20, q21, q22 = Q[p, 2, 0], Q[p, 2, 1], Q[p, 2, 2]
+            t0, t1, t2 = T[p, 0], T[p, 1], T[p, 2]
             dx, dy, dz = d[p, 0], d[p, 1], d[p, 2]
+            a0, a1, a2 = amb[p, 0], amb[p, 1], amb[p, 2]
+            e0, e1, e2 = dif[p, 0], dif[p, 1], dif[p, 2]
+            h0, h1, h2 = gain[p, 0], gain[p, 1], gain[p, 2]
+            o0, o1, o2 = off[p, 0], off[p, 1], off[p, 2]
             fp = f[p]
             kp = ks[p]
+            nup = nu[p]
             c = con[p]
             for k in range(K):
                 sx, sy, sz = S[p, k], S[p, K + k], S[p, 2 * K + k]
-                X = q00 * sx + q01 * sy + q02 * sz + T[p, 0]
-                Y = q10 * sx + q11 * sy + q12 * sz + T[p, 1]
-                Z = q20 * sx + q21 * sy + q22 * sz + T[p, 2]
-                if Z <= 1e-3:
+                Z = q20 * sx + q21 * sy + q22 * sz + t2
+                if Z <= _ZMIN:
                     acc += penalty
                     continue
-                u = fp * X / Z + cx
-                v = fp * Y / Z + cy
+                X = q00 * sx + q01 * sy + q02 * sz + t0
+                Y = q10 * sx + q11 * sy + q12 * sz + t1
+                iz = _ONE / Z
+                u = fp * X * iz + cx
+                v = fp * Y * iz + cy
                 n0x, n0y, n0z = normals[0, k], normals[1, k], normals[2, k]
                 nx = q00 * n0x + q01 * n0y + q02 * n0z
                 ny = q10 * n0x + q11 * n0y + q12 * n0z
                 nz = q20 * n0x + q21 * n0y + q22 * n0z
-                if (u < 0.0 or u > width - 1 or v < 0.0 or v > height - 1
-                        or nx * X + ny * Y + nz * Z >= 0.0):
+                nX = nx * X + ny * Y + nz * Z
+                if u < _ZERO or u > umax or v < _ZERO or v > vmax or nX >= _ZERO:
                     acc += penalty
                     continue
                 nvis += 1
                 ndl = nx * dx + ny * dy + nz * dz
-                lam = ndl if ndl > 0.0 else 0.0
-                spec = 0.0
-                if kp != 0.0:
-                    il = 1.0 / math.sqrt(X * X + Y * Y + Z * Z)
-                    nw = -(nx * X + ny * Y + nz * Z) * il
-                    dw = -(dx * X + dy * Y + dz * Z) * il
-                    rv = 2.0 * ndl * nw - dw
-                    if rv > 0.0:
-                        spec = kp * rv ** nu[p]
-                uc = min(u, width - 1.001)
-                vc = min(v, height - 1.001)
-                x0 = int(uc)
-                y0 = int(vc)
-                fx = uc - x0
-                fy = vc - y0
+                lam = ndl if ndl > _ZERO else _ZERO
+                spec = _ZERO
+                if kp != _ZERO:
+                    il = _ONE / np.sqrt(X * X + Y * Y + Z * Z)
+                    rv = (dx * X + dy * Y + dz * Z - _TWO * ndl * nX) * il
+                    if rv > _ZERO:
+                        spec = kp * rv ** nup
+                x0 = int(u)
+                y0 = int(v)
+                if x0 >= width - 1:
+                    x0 = width - 2
+                if y0 >= vmax:
+                    y0 = int(vmax) - 1
+                fx = u - np.float32(x0)
+                fy = v - np.float32(y0)
                 i00 = y0 * width + x0
                 i10 = i00 + width
-                w00 = (1.0 - fx) * (1.0 - fy)
-                w01 = fx * (1.0 - fy)
-                w10 = (1.0 - fx) * fy
+                w00 = (_ONE - fx) * (_ONE - fy)
+                w01 = fx * (_ONE - fy)
+                w10 = (_ONE - fx) * fy
                 w11 = fx * fy
-                g0 = gain[p, 0] * (C[p, k] * (amb[p, 0] + dif[p, 0] * lam) + dif[p, 0] * spec)
-                g1 = gain[p, 1] * (C[p, K + k] * (amb[p, 1] + dif[p, 1] * lam) + dif[p, 1] * spec)
-                g2 = gain[p, 2] * (C[p, 2 * K + k] * (amb[p, 2] + dif[p, 2] * lam) + dif[p, 2] * spec)
-                if c != 1.0:
-                    lg = (1.0 - c) * (lum[0] * g0 + lum[1] * g1 + lum[2] * g2)
+                g0 = h0 * (C[p, k] * (a0 + e0 * lam) + e0 * spec)
+                g1 = h1 * (C[p, K + k] * (a1 + e1 * lam) + e1 * spec)
+                g2 = h2 * (C[p, 2 * K + k] * (a2 + e2 * lam) + e2 * spec)
+                if c != _ONE:
+                    lg = (_ONE - c) * (lum[0] * g0 + lum[1] * g1 + lum[2] * g2)
                     g0 = c * g0 + lg
                     g1 = c * g1 + lg
                     g2 = c * g2 + lg
                 r0 = (w00 * img[i00, 0] + w01 * img[i00 + 1, 0] + w10 * img[i10, 0]
-                      + w11 * img[i10 + 1, 0]) - g0 - off[p, 0]
+                      + w11 * img[i10 + 1, 0]) - g0 - o0
                 r1 = (w00 * img[i00, 1] + w01 * img[i00 + 1, 1] + w10 * img[i10, 1]
-                      + w11 * img[i10 + 1, 1]) - g1 - off[p, 1]
+                      + w11 * img[i10 + 1, 1]) - g1 - o1
                 r2 = (w00 * img[i00, 2] + w01 * img[i00 + 1, 2] + w10 * img[i10, 2]
-                      + w11 * img[i10 + 1, 2]) - g2 - off[p, 2]
+                      + w11 * img[i10 + 1, 2]) - g2 - o2
                 acc += r0 * r0 + r1 * r1 + r2 * r2
             out_e[p] = acc / K
             out_vis[p] = nvis / K
@@ -111,5 +124,5 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     out_vis = np.empty(P, np.float64)
     f32 = np.float32
     _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
-                   int(height), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+                   f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
     return out_e, out_vis

@@ -1,0 +1,124 @@
+"""engine.fit: the one fitting API (GA and SGD), on photos rendered from the tiny model."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine.fit import FitError, FitOptions, FitProgress, FitResult, fit
+from engine.render import Camera, Light, render
+
+FAST = {"population": 30, "generations": 60, "iterations": 300, "n_points": 1000}
+
+
+def _rotation(rx, ry, rz):
+    from engine.objective import euler_matrices
+    return euler_matrices(np.array([rx, ry, rz])) @ np.diag([1.0, -1.0, -1.0])
+
+
+@pytest.fixture(scope="module")
+def photo(tiny_model):
+    m = tiny_model
+    rng = np.random.default_rng(7)
+    a, b = m.sample(rng)
+    a, b = 0.8 * a, 0.6 * b
+    cam = Camera(_rotation(0.05, 0.25, 0.03), [8.0, -4.0, 950.0], 1300.0, 127.5, 127.5, 256, 256)
+    light = Light(direction=[0.3, -0.2, -0.93], ambient=[0.5, 0.5, 0.45], diffuse=[0.5, 0.45, 0.45])
+    bg = (np.random.default_rng(1).random((256, 256, 3)) * 0.5 + 0.2).astype(np.float32)
+    img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light, background=bg).to_uint8()
+    lm = cam.project(m.landmark_positions(a))
+    return img, lm, a, b, cam
+
+
+def _shape_rms(model, vertices, alpha):
+    return float(np.sqrt(np.mean(np.sum((vertices - model.shape(alpha)) ** 2, 1))))
+
+
+def test_options_validation():
+    with pytest.raises(ValueError, match="populaton"):
+        FitOptions.from_dict({"populaton": 10})
+    with pytest.raises(ValueError, match="generations"):
+        FitOptions.from_dict({"generations": 0})
+    with pytest.raises(ValueError, match="init"):
+        FitOptions(init="sideways")
+    opts = FitOptions.from_dict({"population": 12, "blur": [1.0]})
+    assert opts.population == 12 and opts.blur == (1.0,)
+    assert FitOptions.from_dict(opts.to_dict()) == opts
+
+
+@pytest.mark.parametrize("method", ["ga", "sgd"])
+def test_fit_recovers_rendered_face(tiny_model, photo, method):
+    img, lm, a, b, cam = photo
+    res = fit(img, tiny_model, method=method, landmarks=lm, options=FAST, rng=0)
+    assert isinstance(res, FitResult)
+    mean_err = _shape_rms(tiny_model, tiny_model.shape_mean, a)
+    err = _shape_rms(tiny_model, res.vertices, a)
+    assert err < 0.45 * mean_err, (err, mean_err)
+    assert np.corrcoef(res.alpha[:5], a[:5])[0, 1] > 0.9
+    assert np.mean(res.landmark_residuals_px) < 1.5
+    # the pose: the model's landmark vertices land where the camera put them
+    assert np.abs(res.camera.project(tiny_model.landmark_positions(a)) - lm).mean() < 2.0
+    assert res.energy_history.ndim == 1 and len(res.energy_history) > 10
+    assert res.energy_history[-1] <= res.energy_history[0]
+    assert res.evaluations > 0 and res.seconds > 0 and "optimise" in res.timings
+    assert res.vertices.shape == (tiny_model.n_vertices, 3)
+    assert res.colours.min() >= 0 and res.colours.max() <= 1
+    mesh = res.to_trimesh(tiny_model)
+    assert len(mesh.faces) == tiny_model.n_triangles
+
+
+def test_fit_is_deterministic_and_the_callback_can_stop(tiny_model, photo):
+    img, lm, *_ = photo
+    opts = dict(FAST, generations=20)
+    r1 = fit(img, tiny_model, method="ga", landmarks=lm, options=opts, rng=3)
+    r2 = fit(img, tiny_model, method="ga", landmarks=lm, options=opts, rng=3)
+    np.testing.assert_array_equal(r1.alpha, r2.alpha)
+    assert r1.energy == r2.energy
+    seen: list[FitProgress] = []
+
+    def stop_early(p: FitProgress):
+        seen.append(p)
+        return p.iteration >= 5
+
+    r3 = fit(img, tiny_model, method="ga", landmarks=lm, options=FAST, rng=3, callback=stop_early)
+    assert r3.stopped and 5 <= seen[-1].iteration < 10
+    assert 0 < seen[-1].fraction < 0.2 and seen[-1].method == "ga"
+    assert r3.evaluations < r1.evaluations * 2
+
+
+def test_photo_only_setting_runs(tiny_model, photo):
+    img, lm, a, *_ = photo
+    res = fit(img, tiny_model, method="ga", landmarks=None, options=dict(FAST, generations=20), rng=0)
+    assert res.landmarks2d_input is None
+    assert np.isnan(res.landmark_residuals_px).all()
+    assert np.isfinite(res.energy)
+    assert res.landmarks2d_fitted.shape == (68, 2)
+
+
+def test_random_initialisation_does_not_diverge(tiny_model, photo):
+    img, lm, a, *_ = photo
+    res = fit(img, tiny_model, method="sgd", landmarks=lm, options=dict(FAST, init="random"), rng=1)
+    assert np.isfinite(res.energy) and np.all(np.abs(res.alpha) <= 3)
+    assert res.energy_history[-1] < res.energy_history[0]
+
+
+def test_bad_input_gives_clear_errors(tiny_model, photo):
+    img, lm, *_ = photo
+    with pytest.raises(FitError, match="uint8"):
+        fit(img.astype(np.float32), tiny_model, landmarks=lm)
+    with pytest.raises(FitError, match="RGB"):
+        fit(img[..., 0], tiny_model, landmarks=lm)
+    with pytest.raises(FitError, match="method"):
+        fit(img, tiny_model, method="annealing", landmarks=lm)
+    with pytest.raises(ValueError):
+        fit(img, tiny_model, landmarks=lm[:10])
+
+
+def test_fit_result_has_the_interface_fields():
+    names = {f.name for f in dataclasses.fields(FitResult)}
+    required = {"method", "alpha", "beta", "camera", "light", "vertices", "colours", "energy",
+                "energy_history", "history", "evaluations", "seconds", "timings", "landmarks2d_input",
+                "landmarks2d_fitted", "landmark_residuals_px", "options", "stopped", "optimizer_result"}
+    assert required <= names

@@ -26,7 +26,7 @@ from .models import ModelCatalogue
 from .schemas import (RESULT_NAMES, FitAccepted, FitStatus, Health, ModelList, ProblemDetails, Readiness,
                       make_fit_parameters)
 from .settings import Settings, get_settings
-from .store import make_store
+from .store import RedisResultStore, make_store
 
 log = logging.getLogger("facefit.service")
 
@@ -146,14 +146,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                           f"{settings.max_queued_jobs} fits are already waiting; retry in a minute",
                           headers={"Retry-After": "60"})
         job_id = jobs.new_job_id()
-        store.put(job_id, jobs.INPUT_NAME, data, settings.queued_ttl + settings.job_timeout + 60)
+        input_ttl = settings.queued_ttl + settings.job_timeout + 60
         request_doc = {"method": params.method, "model": params.model, "options": options,
                        "landmarks": landmarks, "image_size": [width, height]}
-        try:
-            jobs.enqueue_fit(settings, conn, job_id, request_doc)
-        except Exception:
-            store.delete(job_id)
-            raise
+        if isinstance(store, RedisResultStore):
+            # photo and job in one MULTI/EXEC: a worker never sees the job without its photo
+            with conn.pipeline() as pipe:
+                jobs.enqueue_fit(settings, conn, job_id, request_doc, pipeline=pipe)  # RQ starts the MULTI
+                store.put(job_id, jobs.INPUT_NAME, data, input_ttl, pipeline=pipe)
+                pipe.execute()
+        else:
+            store.put(job_id, jobs.INPUT_NAME, data, input_ttl)
+            try:
+                jobs.enqueue_fit(settings, conn, job_id, request_doc)
+            except Exception:
+                store.delete(job_id)
+                raise
         url = f"/v1/fits/{job_id}"
         body = {"id": job_id, "status": "queued", "status_url": url, "links": {"self": url, "cancel": url}}
         return JSONResponse(body, status_code=202, headers={"Location": url})

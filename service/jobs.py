@@ -84,15 +84,20 @@ def new_job_id() -> str:
     return uuid.uuid4().hex
 
 
-def enqueue_fit(settings: Settings, connection: redis.Redis, job_id: str, request: dict[str, Any]) -> Job:
-    """Queue a fit; the image must already be in the store under ``(job_id, INPUT_NAME)``."""
+def enqueue_fit(settings: Settings, connection: redis.Redis, job_id: str, request: dict[str, Any],
+                pipeline=None) -> Job:
+    """Queue a fit; the image must be in the store under ``(job_id, INPUT_NAME)`` before a worker looks.
+
+    With ``pipeline``, the enqueue joins it (one round trip with the input upload); the caller
+    executes it.
+    """
     q = queue(settings, connection)
     retry = Retry(max=settings.job_retries) if settings.job_retries > 0 else None
     return q.enqueue_call(
         JOB_FUNCTION, kwargs={"request": request}, job_id=job_id,
         timeout=settings.job_timeout, result_ttl=settings.result_ttl, failure_ttl=settings.failure_ttl,
         ttl=settings.queued_ttl, retry=retry, description=f"fit {request.get('method')} {request.get('model')}",
-        meta={"request": request, "attempts": 0, "submitted_at": time.time()},
+        meta={"request": request, "attempts": 0, "submitted_at": time.time()}, pipeline=pipeline,
     )
 
 

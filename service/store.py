@@ -54,12 +54,14 @@ class RedisResultStore(ResultStore):
     def _key(self, job_id: str) -> str:
         return f"{self.prefix}:result:{job_id}"
 
-    def put(self, job_id: str, name: str, data: bytes, ttl: int) -> None:
+    def put(self, job_id: str, name: str, data: bytes, ttl: int, pipeline=None) -> None:
+        """As :meth:`ResultStore.put`; with ``pipeline``, the commands join it (the caller executes it)."""
         _check(job_id, name)
         key = self._key(job_id)
-        with self.connection.pipeline() as pipe:
-            pipe.hset(key, name, bytes(data))
-            pipe.expire(key, int(ttl))
+        pipe = pipeline if pipeline is not None else self.connection.pipeline()
+        pipe.hset(key, name, bytes(data))
+        pipe.expire(key, int(ttl))
+        if pipeline is None:
             pipe.execute()
 
     def get(self, job_id: str, name: str) -> bytes | None:

@@ -1,0 +1,272 @@
+"""Load benchmark of the service (not a test): ``python -m service.bench``.
+
+1. **API latency.** Starts a private ``redis-server`` and ``facefit serve`` (uvicorn, real HTTP on
+   loopback) and drives ``GET /v1/fits/{id}`` and ``POST /v1/fits`` (a 512×512 dev photo with its
+   68 landmarks, so each POST sniffs, decodes and validates the image) with ``wrk`` and 50
+   concurrent connections. wrk is closed-loop (each connection sends its next request as soon as
+   the answer arrives), so it measures the saturated server; ``--rate`` adds an open-loop run
+   (``wrk`` cannot, so a small asyncio/httpx client sends at a fixed total rate from 50 clients).
+2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
+   reports jobs per minute from the jobs' own start/end times.
+
+Prints markdown tables and writes JSON to ``bench/results/service.json``. This module does not
+import the engine; the API and worker processes do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import redis
+
+from .testing import RedisServer, WorkerProcess, free_port, unique_name, wait_for
+
+ROOT = Path(__file__).resolve().parent.parent
+LUA = ROOT / "bench" / "load" / "post.lua"
+
+
+def _shared() -> Path:
+    return Path(os.environ.get("FACEFIT_SHARED", ROOT.parent / "shared"))
+
+
+def multipart_body(image: bytes, pts: bytes, fields: dict[str, str]) -> tuple[bytes, str]:
+    boundary = uuid.uuid4().hex
+    parts = []
+    for name, value in fields.items():
+        parts.append(f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n".encode())
+    for name, filename, data, ctype in (("image", "face.jpg", image, "image/jpeg"),
+                                        ("landmarks", "face.pts", pts, "text/plain")):
+        parts.append(f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{filename}\"\r\n"
+                     f"Content-Type: {ctype}\r\n\r\n".encode() + data + b"\r\n")
+    parts.append(f"--{boundary}--\r\n".encode())
+    return b"".join(parts), boundary
+
+
+_UNIT = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+def _ms(text: str) -> float:
+    m = re.match(r"([\d.]+)(us|ms|s)", text)
+    return float(m.group(1)) * _UNIT[m.group(2)]
+
+
+def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, env: dict | None = None) -> dict:
+    cmd = ["wrk", "-t", "2", "-c", str(clients), "-d", f"{seconds}s", "--latency", "--timeout", "10s"]
+    if script:
+        cmd += ["-s", str(script)]
+    out = subprocess.run(cmd + [url], capture_output=True, text=True, env={**os.environ, **(env or {})}).stdout
+    lat = dict(re.findall(r"^\s+(50|75|90|99)%\s+(\S+)", out, re.M))
+    rps = re.search(r"Requests/sec:\s+([\d.]+)", out)
+    total = re.search(r"(\d+) requests in", out)
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    sock = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
+    return {"clients": clients, "seconds": seconds, "requests": int(total.group(1)) if total else 0,
+            "rps": float(rps.group(1)) if rps else 0.0,
+            "p50_ms": _ms(lat["50"]) if "50" in lat else None, "p90_ms": _ms(lat["90"]) if "90" in lat else None,
+            "p99_ms": _ms(lat["99"]) if "99" in lat else None,
+            "errors": (int(non2xx.group(1)) if non2xx else 0) + (sum(map(int, sock.groups())) if sock else 0),
+            "raw": out}
+
+
+async def _open_loop(url: str, clients: int, rate: float, seconds: float, body: bytes | None,
+                     boundary: str | None) -> dict:
+    import httpx
+
+    interval = clients / rate  # each client sends one request every `interval` s
+    latencies: list[float] = []
+    errors = 0
+    headers = {"content-type": f"multipart/form-data; boundary={boundary}"} if body else {}
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(limits=limits, timeout=10.0) as client:
+        async def one(i: int):
+            nonlocal errors
+            await asyncio.sleep(interval * i / clients)  # spread the clients over one interval
+            t_end = time.perf_counter() + seconds
+            nxt = time.perf_counter()
+            while nxt < t_end:
+                t0 = time.perf_counter()
+                try:
+                    r = await (client.post(url, content=body, headers=headers) if body else client.get(url))
+                    if r.status_code >= 300:
+                        errors += 1
+                except httpx.HTTPError:
+                    errors += 1
+                latencies.append((time.perf_counter() - t0) * 1e3)
+                nxt += interval
+                await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
+
+        await asyncio.gather(*(one(i) for i in range(clients)))
+    latencies.sort()
+    q = lambda p: latencies[min(len(latencies) - 1, int(p * len(latencies)))] if latencies else None
+    return {"clients": clients, "target_rps": rate, "requests": len(latencies), "p50_ms": q(0.50),
+            "p90_ms": q(0.90), "p99_ms": q(0.99), "max_ms": latencies[-1] if latencies else None, "errors": errors}
+
+
+def start_api(env: dict[str, str], port: int, log: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "facefit.cli", "serve", "--port", str(port), "--log-level",
+                             "warning"], env={**os.environ, **env}, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+    import urllib.request
+
+    def up():
+        try:
+            return urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=1).status == 200
+        except OSError:
+            return False
+
+    wait_for(up, 60, 0.2, "the API to answer /readyz")
+    return proc
+
+
+def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, float]:
+    from rq.job import Job
+
+    jobs = [Job.fetch(j, connection=conn) for j in job_ids]
+    start = min(j.started_at for j in jobs)
+    end = max(j.ended_at for j in jobs)
+    span = (end - start).total_seconds()
+    return len(jobs) / span * 60.0, span
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--clients", type=int, default=50)
+    ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
+    ap.add_argument("--uvicorn-workers", type=int, default=1)
+    ap.add_argument("--rate", type=float, default=100.0, help="open-loop total request rate (0: skip)")
+    ap.add_argument("--jobs", type=int, default=8, help="fits per worker-scaling run (0: skip)")
+    ap.add_argument("--fit", default="method=ga,population=32,generations=20,seed=0",
+                    help="fit fields for the scaling runs")
+    ap.add_argument("--model-dir", help="models for the API/workers (default: a synthetic test model)")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.json"))
+    args = ap.parse_args(argv)
+    if shutil.which("wrk") is None:
+        print("wrk is not installed (apt-get install -y wrk)", file=sys.stderr)
+        return 2
+
+    work = Path(tempfile.mkdtemp(prefix="facefit-bench-"))
+    model_dir = args.model_dir
+    if model_dir is None:
+        model_dir = work / "models"
+        subprocess.run([sys.executable, "-c", "import sys; from engine.model import synthetic_model; "
+                        "synthetic_model().save(sys.argv[1])", str(Path(model_dir) / "default.npz")], check=True)
+    server = RedisServer(persist=False).start()
+    name = unique_name("bench")
+    env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
+           "FACEFIT_KEY_PREFIX": name, "FACEFIT_WORKERS": str(args.uvicorn_workers),
+           "FACEFIT_MAX_QUEUED_JOBS": str(10**8), "FACEFIT_RESULT_TTL": "600", "FACEFIT_QUEUED_TTL": "600"}
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    dev = _shared() / "data" / "benchmark" / "dev"
+    image, pts = (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
+    body, boundary = multipart_body(image, pts, {"method": "ga", "generations": "5"})
+    body_file = work / "body.bin"
+    body_file.write_bytes(body)
+    api = start_api(env, port, work / "api.log")
+    results: dict = {"uvicorn_workers": args.uvicorn_workers, "clients": args.clients,
+                     "cpus": os.cpu_count(), "load_before": os.getloadavg()}
+    conn = redis.Redis.from_url(server.url)
+    procs: list[WorkerProcess] = []
+    try:
+        import urllib.request
+
+        req = urllib.request.Request(f"{base}/v1/fits", data=body, method="POST",
+                                     headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
+        job_id = json.load(urllib.request.urlopen(req))["id"]
+        status_url = f"{base}/v1/fits/{job_id}"
+        results["get_closed"] = run_wrk(status_url, args.clients, args.seconds)
+        results["post_closed"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
+                                         {"FACEFIT_BENCH_BODY": str(body_file), "FACEFIT_BENCH_BOUNDARY": boundary})
+        if args.rate > 0:
+            results["get_open"] = asyncio.run(_open_loop(status_url, args.clients, args.rate, args.seconds,
+                                                         None, None))
+            results["post_open"] = asyncio.run(_open_loop(f"{base}/v1/fits", args.clients, args.rate,
+                                                          args.seconds, body, boundary))
+        from rq import Queue
+
+        Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions
+        if args.jobs > 0:
+            fields = dict(kv.split("=", 1) for kv in args.fit.split(","))
+            fit_body, fit_boundary = multipart_body(image, pts, fields)
+            wenv = {**env, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                    "NUMBA_NUM_THREADS": "1"}
+            results["scaling"] = {"fit": fields, "jobs": args.jobs}
+            for n_workers in (1, 2):
+                while len(procs) < n_workers:
+                    procs.append(WorkerProcess(wenv, unique_name(f"bw{len(procs)}"), work / f"w{len(procs)}.log")
+                                 .start())
+                for p in procs:
+                    p.wait_registered(conn, name, 120)
+                ids = []
+                for _ in range(args.jobs):
+                    req = urllib.request.Request(f"{base}/v1/fits", data=fit_body, method="POST", headers={
+                        "Content-Type": f"multipart/form-data; boundary={fit_boundary}"})
+                    ids.append(json.load(urllib.request.urlopen(req))["id"])
+
+                def all_done():
+                    docs = [json.load(urllib.request.urlopen(f"{base}/v1/fits/{i}")) for i in ids]
+                    return all(d["status"] in ("succeeded", "failed", "cancelled") for d in docs) and docs
+
+                docs = wait_for(all_done, 1800, 0.5, "the scaling jobs")
+                failed = [d for d in docs if d["status"] != "succeeded"]
+                jpm, span = jobs_per_minute(conn, name, ids)
+                results["scaling"][f"{n_workers}_workers"] = {"jobs_per_minute": jpm, "span_seconds": span,
+                                                              "failed": len(failed),
+                                                              "mean_run_seconds": statistics.mean(
+                                                                  d["timings"]["run_seconds"] for d in docs)}
+        results["load_after"] = os.getloadavg()
+    finally:
+        for p in procs:
+            p.stop()
+        api.terminate()
+        api.wait(10)
+        server.close()
+        shutil.rmtree(work, ignore_errors=True)
+
+    print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers} "
+          f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
+    print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
+    print("|---|---|---|---|---|---|---|")
+    for key, label in (("get_closed", "GET status, closed loop (wrk)"), ("post_closed", "POST fit, closed loop (wrk)"),
+                       ("get_open", f"GET status, open loop {args.rate:g} req/s"),
+                       ("post_open", f"POST fit, open loop {args.rate:g} req/s")):
+        r = results.get(key)
+        if r:
+            rps = r.get("rps", r["requests"] / args.seconds)
+            print(f"| {label} | {r['requests']} | {rps:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
+                  f"{r['p99_ms']:.1f} | {r['errors']} |")
+    if "scaling" in results:
+        s = results["scaling"]
+        print(f"\n## Worker scaling: {s['jobs']} fits ({s['fit']})\n")
+        print("| workers | jobs/min | span s | mean run s | failed |")
+        print("|---|---|---|---|---|")
+        for n in (1, 2):
+            r = s.get(f"{n}_workers")
+            if r:
+                print(f"| {n} | {r['jobs_per_minute']:.1f} | {r['span_seconds']:.1f} | {r['mean_run_seconds']:.2f} | "
+                      f"{r['failed']} |")
+        if s.get("1_workers") and s.get("2_workers"):
+            print(f"\nspeed-up 2 vs 1 workers: {s['2_workers']['jobs_per_minute'] / s['1_workers']['jobs_per_minute']:.2f}x")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for r in results.values():
+        if isinstance(r, dict):
+            r.pop("raw", None)
+    out.write_text(json.dumps(results, indent=1, default=str))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -102,6 +102,34 @@ def test_backtracks_when_the_step_size_blows_up():
     assert problem.full(result.x[None])[0] < 0.01 * problem.full(np.zeros((1, D)))[0]
 
 
+def test_blow_up_is_caught_between_full_checks():
+    problem = NoisyLeastSquares(3)
+    # full checks only every 1000 iterations: the single-energy blow-up test must catch the divergence
+    unbounded = Bounds(np.full(D, -np.inf), np.full(D, np.inf))
+    result = sgd_minimize(problem.func_grad, np.zeros(D), unbounded, full_func=problem.full, iterations=300, rng=3,
+                          step_sizes=0.05, step_ladder=(1.0,), retune_every=0, check_every=1000,
+                          step_safety=1.0, verify_iterations=0)
+    energy = result.history["energy"]
+    assert result.backtracks >= 1
+    blown = energy > 100 * energy[0]
+    assert blown.any() and np.all(result.history["backtracked"][blown] == 1)   # caught at once, every time
+    assert np.all(energy[-100:] < energy[0])
+    assert problem.full(result.x[None])[0] < 0.01 * problem.full(np.zeros((1, D)))[0]
+
+
+def test_differently_scaled_stochastic_energy_raises_no_false_alarm():
+    problem = NoisyLeastSquares(7)
+
+    def scaled(x, rng):                                  # e.g. a sum where full_func is a mean
+        energy, gradient = problem.func_grad(x, rng)
+        return 1e4 * energy, 1e4 * gradient
+
+    result = sgd_minimize(scaled, np.zeros(D), BOX, full_func=problem.full, iterations=300, rng=7,
+                          groups=np.arange(D) // 4)
+    assert result.backtracks == 0
+    assert problem.full(result.x[None])[0] < 1e-3 * problem.full(np.zeros((1, D)))[0]
+
+
 def test_nan_energy_is_divergence_and_is_recovered():
     problem = NoisyLeastSquares(4)
 

@@ -111,6 +111,8 @@ class GeneticOptimizer:
         random pairing the index carries no meaning. ``"parent"``: each child's fitness against its
         first parent's (so ``R`` measures how much fitness offspring inherit); ``"sorted"``: both
         vectors sorted (compares the fitness distributions); ``"index"``: literal, by array position.
+        Both fitness vectors use the current ``C_max``; ``"parent"`` and ``"sorted"`` look at the
+        children before the elite is re-inserted, ``"index"`` at the new population.
     strategy : {"paper", "paper+local"}, default "paper"
         See :data:`STRATEGIES`.
     local_samples : int, default ``max(2, population_size // 10)``

@@ -100,8 +100,8 @@ class StochasticGradientDescent:
         After a trial the combined step must lower E on this many successive iterations (on one fixed
         random subset), else all steps are halved; 0 disables the check.
     blowup_factor : float, default 100
-        A single stochastic energy above ``blowup_factor`` times the best monitored energy is
-        divergence at once (without waiting for the next check).
+        A single stochastic energy above ``blowup_factor`` times the median of the last 20 accepted
+        stochastic energies is divergence at once (without waiting for the next check).
     trial_batch : int, default 512
         Rows per ``full_func`` call in the trials (bounds the objective's memory).
     rng, callback, time_limit, args
@@ -347,6 +347,7 @@ class StochasticGradientDescent:
         reference_steps = None
         best_x, best_monitored = x.copy(), np.inf
         recent = deque(maxlen=self.smoothing_window)
+        typical = deque(maxlen=20)      # recent stochastic energies that passed the blow-up test
         strikes = consecutive = 0
         backtracks = 0
         status = STATUS_COMPLETED
@@ -372,10 +373,13 @@ class StochasticGradientDescent:
                     if len(recent) == recent.maxlen:
                         monitored = float(np.mean(recent))
                         recent.clear()
-            # Non-finite E or gradient, an infinite full E, or one stochastic E far above the best
-            # monitored energy is divergence at once.
-            diverged = not finite or monitored == np.inf or (
-                np.isfinite(best_monitored) and energy > self.blowup_factor * abs(best_monitored))
+            # Non-finite E or gradient, an infinite full E, or one stochastic E far above the recent
+            # typical stochastic E (compared like with like: func_grad's E may be scaled differently
+            # from full_func's) is divergence at once.
+            blowup = finite and len(typical) > 0 and energy > self.blowup_factor * abs(np.median(typical))
+            diverged = not finite or monitored == np.inf or blowup
+            if finite and not blowup:
+                typical.append(energy)
             if np.isfinite(monitored) and not diverged:
                 if monitored < best_monitored:
                     best_x, best_monitored = x.copy(), monitored

@@ -43,7 +43,7 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
                                                               "stochastic gradient descent (sgd)")),
         model=(str, Field(settings.default_model, pattern=MODEL_NAME_PATTERN,
                           description="morphable model name, one of GET /v1/models")),
-        population=(int | None, Field(None, ge=2, le=settings.max_population,
+        population=(int | None, Field(None, ge=4, le=settings.max_population,
                                       description="GA population size (method=ga)")),
         generations=(int | None, Field(None, ge=1, le=settings.max_generations,
                                        description="GA generations (method=ga)")),

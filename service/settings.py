@@ -52,7 +52,7 @@ class Settings(BaseSettings):
     max_queued_jobs: int = Field(1000, ge=1, description="POST answers 503 while this many jobs are waiting")
 
     # --- fit option bounds (enforced by the request schema)
-    max_population: int = Field(500, ge=2, description="largest GA population a request may ask for")
+    max_population: int = Field(500, ge=4, description="largest GA population a request may ask for")
     max_generations: int = Field(5000, ge=1, description="largest number of GA generations")
     max_iterations: int = Field(50000, ge=1, description="largest number of SGD iterations")
     max_time_limit: float = Field(600.0, gt=0, description="largest per-fit time limit a request may ask for (s)")

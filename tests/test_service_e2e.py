@@ -122,7 +122,10 @@ def test_fit_end_to_end(client, photo, model_dir):
     model = synthetic_model()
     assert len(mesh.vertices) == model.n_vertices and len(mesh.faces) == model.n_triangles
     report = client.get(done["links"]["report"])
-    assert report.status_code == 200 and isinstance(json.loads(report.content), dict)
+    assert report.status_code == 200 and report.headers["content-type"] == "application/json"
+    doc = json.loads(report.content)
+    assert doc["method"] == "ga" and np.isfinite(doc["energy"]) and len(doc["landmarks3d"]) == 68
+    assert done["result"]["energy"] == pytest.approx(doc["energy"])
     overlay = client.get(done["links"]["overlay"])
     assert overlay.status_code == 200 and overlay.content[:8] == b"\x89PNG\r\n\x1a\n"
 

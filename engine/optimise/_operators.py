@@ -123,6 +123,8 @@ def nonuniform_mutation(population: np.ndarray, lower: np.ndarray, upper: np.nda
         upwards = rng.random(rows.size) < 0.5
         room = np.where(upwards, upper[cols] - x, x - lower[cols])
         step = nonuniform_delta(t, generations, room, rng.random(rows.size), nonuniformity)
+        # Downwards the step is *subtracted* (x_k - Δ(t, x_k - a_k)); the paper prints "+", which would
+        # move the gene up by as much as its distance to the lower bound and leave the box.
         mutated[rows, cols] = np.clip(np.where(upwards, x + step, x - step), lower[cols], upper[cols])
     return mutated, mask
 

@@ -145,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
     ap.add_argument("--uvicorn-workers", type=int, default=1)
     ap.add_argument("--rate", type=float, default=100.0, help="open-loop total request rate (0: skip)")
+    ap.add_argument("--skip-latency", action="store_true", help="only the worker-scaling runs")
     ap.add_argument("--jobs", type=int, default=8, help="fits per worker-scaling run (0: skip)")
     ap.add_argument("--fit", default="method=ga,population=32,generations=20,seed=0",
                     help="fit fields for the scaling runs")
@@ -185,10 +186,12 @@ def main(argv: list[str] | None = None) -> int:
                                      headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
         job_id = json.load(urllib.request.urlopen(req))["id"]
         status_url = f"{base}/v1/fits/{job_id}"
-        results["get_closed"] = run_wrk(status_url, args.clients, args.seconds)
-        results["post_closed"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
-                                         {"FACEFIT_BENCH_BODY": str(body_file), "FACEFIT_BENCH_BOUNDARY": boundary})
-        if args.rate > 0:
+        if not args.skip_latency:
+            results["get_closed"] = run_wrk(status_url, args.clients, args.seconds)
+            results["post_closed"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
+                                             {"FACEFIT_BENCH_BODY": str(body_file),
+                                              "FACEFIT_BENCH_BOUNDARY": boundary})
+        if args.rate > 0 and not args.skip_latency:
             results["get_open"] = asyncio.run(_open_loop(status_url, args.clients, args.rate, args.seconds,
                                                          None, None))
             results["post_open"] = asyncio.run(_open_loop(f"{base}/v1/fits", args.clients, args.rate,
@@ -234,10 +237,11 @@ def main(argv: list[str] | None = None) -> int:
         server.close()
         shutil.rmtree(work, ignore_errors=True)
 
-    print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers} "
-          f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
-    print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
-    print("|---|---|---|---|---|---|---|")
+    if not args.skip_latency:
+        print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers} "
+              f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
+        print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
+        print("|---|---|---|---|---|---|---|")
     for key, label in (("get_closed", "GET status, closed loop (wrk)"), ("post_closed", "POST fit, closed loop (wrk)"),
                        ("get_open", f"GET status, open loop {args.rate:g} req/s"),
                        ("post_open", f"POST fit, open loop {args.rate:g} req/s")):

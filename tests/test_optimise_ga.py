@@ -291,6 +291,11 @@ def test_paper_plus_local_strategy_improves_the_sphere():
     local = genetic_minimize(shifted_sphere, BOX, rng=5, generations=150, population_size=50, strategy="paper+local")
     assert local.fun < paper.fun
     assert local.nfev == 150 * 50 + 149 * 5
+    steps = genetic_minimize(shifted_sphere, BOX, rng=5, generations=100, population_size=50, strategy="paper+local",
+                             local_steps=10, local_samples=3)
+    assert steps.nfev == 100 * 50 + 99 * 10 * 3
+    assert steps.fun < local.fun                          # fewer evaluations, sequential steps: better
+    assert np.all(np.diff(steps.history["best"]) <= 0)
 
 
 def test_operators_never_leave_the_bounds_in_a_run():

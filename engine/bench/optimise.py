@@ -5,7 +5,8 @@
 2. GA convergence: best E after a fixed budget on the shifted sphere, Rastrigin and a 1:1000
    ellipsoid in 10 and 230 dimensions, for the paper's GA and its variants (no adaptation, the
    per-generation C_max, the correlation alignments, ``paper+local``), over several seeds, with
-   random search on the same budget as the floor any optimiser must beat.
+   random search on the same budget as the floor any optimiser must beat. Every variant gets the
+   same number of evaluations (``paper+local`` runs fewer generations to pay for its local steps).
 3. SGD: excess E over the least-squares optimum on a noisy quadratic (random subsets), with and
    without ``full_func``, from the automatic step and from a step 10^5 too large; backtracks.
 
@@ -54,7 +55,19 @@ GA_VARIANTS = {
     "paper+local": {"strategy": "paper+local"},
     "c_max=generation": {"c_max": "generation"},
     "c_max=generation, paper+local": {"c_max": "generation", "strategy": "paper+local"},
+    "paper+local, local_steps=10, local_samples=3": {"strategy": "paper+local", "local_steps": 10,
+                                                     "local_samples": 3},
+    "c_max=generation, paper+local, local_steps=10, local_samples=3": {
+        "c_max": "generation", "strategy": "paper+local", "local_steps": 10, "local_samples": 3},
 }
+
+
+def generations_for_budget(options: dict, population: int, evaluations: int) -> int:
+    """Generations T so that the run uses about ``evaluations`` (a fair comparison of strategies)."""
+    per_generation = population
+    if options.get("strategy") == "paper+local":
+        per_generation += options.get("local_steps", 1) * options.get("local_samples", max(2, population // 10))
+    return max(2, int(round(evaluations / per_generation)))
 
 
 def ga_overhead(population: int, dim: int, generations: int, strategy: str, repeats: int = 3) -> float:
@@ -102,9 +115,10 @@ def ga_convergence(dim: int, population: int, generations: int, seeds: int) -> l
                      "median": float(np.median(rs)), "min": min(rs), "max": max(rs), "seconds": 0.0})
         for vname, options in GA_VARIANTS.items():
             values, seconds = [], []
+            variant_generations = generations_for_budget(options, population, population * generations)
             for s in range(seeds):
-                result = genetic_minimize(func, box, population_size=population, generations=generations, rng=s,
-                                          **options)
+                result = genetic_minimize(func, box, population_size=population, generations=variant_generations,
+                                          rng=s, **options)
                 values.append(result.fun)
                 seconds.append(result.seconds)
             rows.append({"dim": dim, "function": fname, "variant": vname, "median": float(np.median(values)),

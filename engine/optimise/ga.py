@@ -116,7 +116,10 @@ class GeneticOptimizer:
     strategy : {"paper", "paper+local"}, default "paper"
         See :data:`STRATEGIES`.
     local_samples : int, default ``max(2, population_size // 10)``
-        Perturbations per generation for ``"paper+local"``.
+        Perturbations per local step for ``"paper+local"`` (one batched ``func`` call per step).
+    local_steps : int, default 1
+        Successive local steps per generation for ``"paper+local"`` (each starts from the elite the
+        previous one left; sequential steps progress faster than more samples in one step).
     init : "random" or (P, D) array, default "random"
         Initial population: uniform in the bounds, or given.
     x0 : (D,) array, optional
@@ -138,7 +141,7 @@ class GeneticOptimizer:
                  corr_drop_threshold: float = 0.05, corr_rise_threshold: float = 0.05, adaptive: bool = True,
                  nonuniformity: float = 2.0, mutation: str = "gene", c_max: float | str = "initial",
                  c_max_margin: float = 0.0, correlation_alignment: str = "parent", strategy: str = "paper",
-                 local_samples: int | None = None, init: str | np.ndarray = "random", x0: np.ndarray | None = None,
+                 local_samples: int | None = None, local_steps: int = 1, init: str | np.ndarray = "random", x0: np.ndarray | None = None,
                  rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
                  time_limit: float | None = None, args: tuple = ()):
         if not callable(func):
@@ -200,6 +203,7 @@ class GeneticOptimizer:
         self.strategy = strategy
         self.local_samples = (max(2, self.population_size // 10) if local_samples is None
                               else check_positive_int("local_samples", local_samples))
+        self.local_steps = check_positive_int("local_steps", local_steps)
         self.rng = as_generator(rng)
         self.callback = callback
         self.time_limit = check_time_limit(time_limit)
@@ -300,7 +304,8 @@ class GeneticOptimizer:
         status = STATUS_COMPLETED
         for t in range(T):
             if self.strategy == "paper+local" and t > 0:
-                self._local_refinement(population, energy)
+                for _ in range(self.local_steps):
+                    self._local_refinement(population, energy)
             finite = np.isfinite(energy)
             self.history.append(best=self.best_energy,
                                 mean=float(np.mean(energy[finite])) if finite.any() else np.inf,

@@ -9,7 +9,7 @@ photo, queues an RQ job and reports on it; the fitting happens in ``worker``.
 from __future__ import annotations
 
 import logging
-import time
+import threading
 from typing import Any
 
 from fastapi import FastAPI, Query, Request
@@ -81,6 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,
                        max_upload_bytes=settings.max_upload_bytes)
     errors.install(app)
+    decode_slots = threading.BoundedSemaphore(settings.max_concurrent_decodes)
     conn = app.state.redis
     store = app.state.store
     catalogue = app.state.catalogue
@@ -138,7 +139,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                           available=known)
         options = params.engine_options()
         _check_engine_options(options, params.method)
-        width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
+        with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
+            width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
         landmarks = parse_landmarks(landmarks_raw, width, height) if landmarks_raw is not None else None
         q = jobs.queue(settings, conn)
         if q.count >= settings.max_queued_jobs:

@@ -49,6 +49,8 @@ class Settings(BaseSettings):
                                                                 "enforced while the body is read")
     max_pixels: int = Field(40_000_000, ge=1, description="largest accepted image (width x height), checked "
                                                           "from the file header before decoding")
+    max_concurrent_decodes: int = Field(4, ge=1, description="images the API decodes at once (a 40 MP photo "
+                                                             "takes 120 MB while it is checked)")
     max_queued_jobs: int = Field(1000, ge=1, description="POST answers 503 while this many jobs are waiting")
 
     # --- fit option bounds (enforced by the request schema)

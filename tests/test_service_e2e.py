@@ -151,6 +151,15 @@ def test_cancel_running_job_and_results_while_running(client, photo):
     assert client.delete(f"/v1/fits/{job_id}").status_code == 409
 
 
+def test_forced_cancel_kills_the_fit_process(client, photo):
+    job_id = submit(client, photo, generations=5000, population=16, time_limit=50)
+    wait_for(lambda: status(client, job_id)["progress"], 60, what="first progress report")
+    r = client.delete(f"/v1/fits/{job_id}", params={"force": "true"})
+    assert r.status_code in (200, 202), r.text
+    done = wait_status(client, job_id, TERMINAL, 20)
+    assert done["status"] == "cancelled" and done["attempts"] == 1, done  # stopped, never re-queued
+
+
 def test_worker_killed_mid_job_completes_on_another_worker(client, photo, workers, settings_env, redis_server):
     job_id = submit(client, photo, generations=5000, population=16, time_limit=3)
     running = wait_status(client, job_id, {"running"} | TERMINAL, 60)

@@ -23,6 +23,7 @@ import time
 from typing import Any
 
 import numpy as np
+import redis
 
 from service import jobs
 from service.settings import get_settings
@@ -63,8 +64,13 @@ class ProgressReporter:
             return self.cancelled
         self._last = now
         self.job.meta["progress"] = _progress_dict(progress)
-        self.job.save_meta()
-        return self.check_cancel()
+        try:
+            self.job.save_meta()
+            return self.check_cancel()
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            # progress is best effort: a Redis blip must not kill a fit that may take minutes
+            log.warning("progress of %s not saved: %s", self.job.id, exc)
+            return self.cancelled
 
 
 def _number(value, kind=float):

@@ -31,7 +31,7 @@ def render_orthographic(vertices: np.ndarray, triangles: np.ndarray, colours: np
 
     The triangles are splatted as random barycentric samples (about ``samples_per_pixel`` per covered
     pixel) into a z-buffer, so no rasteriser is needed. ``view`` is ``"front"`` (looking down -z) or
-    ``"profile"`` (the subject's right side, looking down +x... i.e. from -x).
+    ``"profile"`` (the subject's right side, seen from -x).
     """
     rng = np.random.default_rng(0) if rng is None else rng
     vertices = np.asarray(vertices, np.float64)
@@ -82,3 +82,109 @@ def save_png(path: str | Path, image_rgb: np.ndarray) -> None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), image_rgb[:, :, ::-1])
+
+
+def similarity_transform(source: np.ndarray, target: np.ndarray):
+    """Umeyama: ``scale, rotation, translation`` with ``scale * source @ rotation.T + translation ≈ target``."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    s0, t0 = source - mu_s, target - mu_t
+    u, sv, vt = np.linalg.svd(s0.T @ t0)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rotation = (u @ d @ vt).T
+    scale = float((sv * np.diag(d)).sum() / (s0 ** 2).sum())
+    return scale, rotation, mu_t - scale * rotation @ mu_s
+
+
+def mean_face(faces, landmark_ids: np.ndarray, reference: np.ndarray, iterations: int = 3):
+    """Generalised Procrustes (similarity, on all vertices, started from the landmarks): the mean
+    shape and mean colour of registered faces, in the reference frame."""
+    aligned = []
+    for f in faces:
+        s, r, t = similarity_transform(f.vertices[landmark_ids], reference)
+        aligned.append(s * f.vertices @ r.T + t)
+    aligned = np.stack(aligned)
+    mean = aligned.mean(0)
+    for _ in range(iterations):
+        for i in range(len(aligned)):
+            s, r, t = similarity_transform(aligned[i], mean)
+            aligned[i] = s * aligned[i] @ r.T + t
+        mean = aligned.mean(0)
+    colours = np.mean([f.colours for f in faces], 0)
+    return mean, colours, aligned
+
+
+def _register_worker(args):
+    resampler, path = args
+    from engine.io import load_scan
+
+    return resampler.register(load_scan(path))
+
+
+def main(argv=None) -> dict:
+    from engine._paths import shared_dir
+    from engine.io import list_scans, load_scan
+    from engine.model.build._resample import PatchResampler
+    from engine.model.build._resample._layout import REFERENCE_LANDMARKS
+
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--scans", default=str(shared_dir() / "data" / "scans"))
+    parser.add_argument("--limit", type=int, default=40)
+    parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--out", default="out", help="folder for the PNG renders")
+    parser.add_argument("--results", default="bench/results")
+    args = parser.parse_args(argv)
+
+    paths = list_scans(args.scans)
+    chosen = paths if args.limit is None or args.limit <= 0 else paths[:: max(1, len(paths) // args.limit)][: args.limit]
+    resampler = PatchResampler()
+    t0 = time.perf_counter()
+    prepare_paths = paths[:: max(1, len(paths) // resampler.prepare_scans)][: resampler.prepare_scans]
+    resampler.prepare([load_scan(p) for p in prepare_paths])
+    prepare_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if args.processes > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(args.processes) as pool:
+            faces = pool.map(_register_worker, [(resampler, p) for p in chosen], chunksize=2)
+    else:
+        faces = [_register_worker((resampler, p)) for p in chosen]
+    wall = time.perf_counter() - t0
+    per_scan = np.array([f.extra["seconds"] for f in faces])
+    errors = np.stack([np.linalg.norm(f.vertices[resampler.landmarks] - load_scan(p).landmarks, axis=1)
+                       for f, p in zip(faces, chosen)])
+    mean, colours, _ = mean_face(faces, resampler.landmarks, REFERENCE_LANDMARKS)
+    out = Path(args.out)
+    renders = {}
+    for view in ("front", "profile"):
+        for kind, col in (("shape", None), ("colour", colours)):
+            path = out / f"resample_mean_{kind}_{view}.png"
+            save_png(path, render_orthographic(mean, resampler.triangles, col, view=view, size=640))
+            renders[f"{kind}_{view}"] = str(path)
+    inner = errors[:, 17:]
+    result = {
+        "scans": len(faces), "processes": args.processes, "prepare_seconds": prepare_seconds,
+        "wall_seconds": wall, "seconds_per_scan_mean": float(per_scan.mean()),
+        "seconds_per_scan_max": float(per_scan.max()),
+        "vertices": int(resampler.n_vertices), "triangles": int(len(resampler.triangles)),
+        "spacing_mm": resampler.spacing_,
+        "landmark_error_mean_mm": float(errors.mean()), "landmark_error_max_mm": float(errors.max()),
+        "landmark_error_p95_mm": float(np.percentile(errors, 95)),
+        "inner_landmark_error_mean_mm": float(inner.mean()),
+        "worst_landmarks": [int(i) for i in np.argsort(errors.mean(0))[::-1][:5]],
+        "renders": renders,
+    }
+    print("| measure | value |\n|---|---|")
+    for key, value in result.items():
+        if key != "renders":
+            print(f"| {key} | {value if not isinstance(value, float) else round(value, 3)} |")
+    for key, value in renders.items():
+        print(f"| render {key} | {value} |")
+    Path(args.results).mkdir(parents=True, exist_ok=True)
+    with open(Path(args.results) / "resample_quality.json", "w") as fh:
+        json.dump(result, fh, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -25,7 +25,7 @@ import numpy as np
 from ._boundary import straight_segments, trace_boundaries
 from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, upsample
 from ._layout import REFERENCE_LANDMARKS, Layout, face_layout
-from ._relax import relax
+from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
 
 try:  # H2's contract type; a local stand-in keeps this package importable on its own
@@ -73,6 +73,9 @@ class PatchResampler:
         more than 99.7 % of queries on these scans; 3 for the final colour look-up).
     prepare_scans : int
         How many scans :meth:`prepare` wants (``build_model`` spreads them over the set).
+    even_lines : bool
+        After the spring relaxation of each level, re-space every grid line to uniform arc length
+        (see :func:`._relax.even_out_grid_lines`).
     max_stretch : float
         No patch side is sampled more than this many times coarser than ``spacing`` (see
         :meth:`prepare`: the sample count of a chord class of edges follows its typical edge).
@@ -82,7 +85,7 @@ class PatchResampler:
 
     def __init__(self, *, spacing: float | None = None, density: float = 1.0, levels: int = 2,
                  relax_iterations=(30, 10, 5), boundary_iterations=(4, 2, 1), neighbours: int = 2,
-                 prepare_scans: int = 8, max_stretch: float = 2.0):
+                 prepare_scans: int = 8, max_stretch: float = 2.0, even_lines: bool = True):
         if spacing is not None and not spacing > 0:
             raise ValueError(f"spacing must be a positive number of mm, not {spacing!r}")
         if not density > 0:
@@ -99,6 +102,7 @@ class PatchResampler:
         if not max_stretch >= 1:
             raise ValueError(f"max_stretch must be >= 1, not {max_stretch!r}")
         self.max_stretch = float(max_stretch)
+        self.even_lines = bool(even_lines)
         self.layout = face_layout()
         self.triangles: np.ndarray | None = None
         self.landmarks: np.ndarray | None = None
@@ -189,7 +193,7 @@ class PatchResampler:
 
     def parameters(self) -> dict:
         """Build parameters for the model's provenance (JSON-serialisable)."""
-        return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch,
+        return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch, "even_lines": self.even_lines,
                 "relax_iterations": list(self.relax_iterations),
                 "boundary_iterations": list(self.boundary_iterations),
                 "patches": int(len(self.layout.quads)), "layout_nodes": int(self.layout.n_nodes),
@@ -236,13 +240,17 @@ class PatchResampler:
         coons_fill(x, topo)
         mask = self._surface_mask[0]
         x[mask] = project(x[mask])
-        relax(x, topo, projector.project_near, iterations=self._iterations(self.relax_iterations, 0))
+        relax(x, topo, projector.project_near_with_normals, iterations=self._iterations(self.relax_iterations, 0))
+        if self.even_lines:
+            even_out_grid_lines(x, topo, projector.project_near)
         for level in range(1, self.levels + 1):
             fine = self._levels[level]
             x = upsample(x, topo, fine)
             topo = fine
             trace_boundaries(x, topo, project, iterations=self._iterations(self.boundary_iterations, level))
-            relax(x, topo, projector.project_near, iterations=self._iterations(self.relax_iterations, level))
+            relax(x, topo, projector.project_near_with_normals, iterations=self._iterations(self.relax_iterations, level))
+            if self.even_lines:
+                even_out_grid_lines(x, topo, projector.project_near)
         mask = self._surface_mask[-1]
         fine_projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=3)
         foot, face_ids, bary = fine_projector.closest(x)

@@ -26,9 +26,33 @@ def straight_segments(x: np.ndarray, topo: LevelTopology) -> None:
     x[ids] = (1 - t) * x[ids[starts[seg]]] + t * x[ids[ends[seg]]]
 
 
-def uniform_arclength(x: np.ndarray, topo: LevelTopology) -> None:
-    """Re-space the free samples of every knot segment to uniform arc length (in place)."""
+def arclength_fractions(x: np.ndarray, lines) -> np.ndarray:
+    """Normalised arc length (0 at a line's start, 1 at its end) of every entry of ``lines``."""
+    ids, seg = lines.seg_ids, lines.seg_of
+    if len(ids) == 0:
+        return np.zeros(0)
+    p = x[ids]
+    starts = np.r_[0, np.flatnonzero(np.diff(seg)) + 1]
+    ends = np.r_[starts[1:] - 1, len(seg) - 1]
+    step = np.r_[0.0, np.linalg.norm(np.diff(p, axis=0), axis=1)]
+    step[starts] = 0.0
+    cumulative = np.cumsum(step)
+    s = cumulative - cumulative[starts][seg]
+    total = s[ends][seg]
+    local = np.arange(len(seg)) - starts[seg]
+    uniform = local / np.maximum((ends - starts)[seg], 1)
+    return np.where(total > 0, s / np.where(total > 0, total, 1), uniform)
+
+
+def uniform_arclength(x: np.ndarray, topo, target: np.ndarray | None = None) -> None:
+    """Re-space the free samples of every knot segment to uniform arc length (in place).
+
+    ``topo`` is a :class:`LevelTopology` or a :class:`._grid.LineSet` (anything with ``seg_ids``,
+    ``seg_of``, ``seg_inner``). ``target``, if given, is the wanted normalised arc length of every
+    entry (increasing along each line, 0 and 1 at its ends) instead of a uniform spacing."""
     ids, seg = topo.seg_ids, topo.seg_of
+    if len(ids) == 0:
+        return
     p = x[ids]
     starts = np.r_[0, np.flatnonzero(np.diff(seg)) + 1]
     ends = np.r_[starts[1:] - 1, len(seg) - 1]
@@ -41,9 +65,10 @@ def uniform_arclength(x: np.ndarray, topo: LevelTopology) -> None:
     # global monotone key: segment number + position in [0, 1) along it
     key = seg + np.minimum(t, 1 - 1e-9)
     key[ends] = seg[ends] + 1 - 1e-9
-    local = np.arange(len(seg)) - starts[seg]
-    count = (ends - starts)[seg]
-    target = seg + np.minimum(local / np.maximum(count, 1), 1 - 1e-9)
+    if target is None:
+        local = np.arange(len(seg)) - starts[seg]
+        target = local / np.maximum((ends - starts)[seg], 1)
+    target = seg + np.clip(target, 0, 1 - 1e-9)
     j = np.clip(np.searchsorted(key, target, side="right") - 1, 0, len(seg) - 2)
     j = np.minimum(j, ends[seg] - 1)
     j = np.maximum(j, starts[seg])

@@ -18,6 +18,23 @@ from ._layout import Layout
 
 
 @dataclass
+class LineSet:
+    """Polylines with fixed ends, flattened like the knot segments (see :mod:`._boundary`)."""
+
+    seg_ids: np.ndarray
+    seg_of: np.ndarray
+    seg_inner: np.ndarray
+
+
+def _line_set(lines: list) -> LineSet:
+    if not lines:
+        return LineSet(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool))
+    inner = [np.r_[False, np.ones(len(ln) - 2, bool), False] for ln in lines]
+    return LineSet(np.concatenate(lines), np.repeat(np.arange(len(lines)), [len(ln) for ln in lines]),
+                   np.concatenate(inner))
+
+
+@dataclass
 class LevelTopology:
     """Index arrays of one level (all plain numpy, so the resampler pickles cheaply)."""
 
@@ -37,6 +54,11 @@ class LevelTopology:
     neighbours: sp.csr_matrix        # row-normalised grid adjacency (spring forces)
     triangles: np.ndarray            # (F, 3)
     landmark_ids: np.ndarray         # (68,)
+    grid_columns: LineSet            # interior grid lines i = const of every patch
+    grid_rows: LineSet               # interior grid lines j = const
+    patch_sides: LineSet             # per patch: [:, 0], [:, n_v], [0, :], [n_u, :] in grid order
+    column_blend: tuple              # (entry in patch_sides at i=0, at i=n_u, weight i/n_u) per column entry
+    row_blend: tuple                 # (entry at j=0, at j=n_v, weight j/n_v) per row entry
 
 
 def build_level(layout: Layout, base_counts: np.ndarray, base_knots: list, level: int) -> LevelTopology:
@@ -119,7 +141,40 @@ def build_level(layout: Layout, base_counts: np.ndarray, base_knots: list, level
         interior_projected=np.concatenate(interior_projected),
         seg_ids=np.concatenate(seg_ids), seg_of=np.concatenate(seg_of), seg_inner=np.concatenate(seg_inner),
         seg_on_surface=np.concatenate(seg_surface), neighbours=neighbours.tocsr(),
-        triangles=np.concatenate(tris), landmark_ids=landmark_ids)
+        triangles=np.concatenate(tris), landmark_ids=landmark_ids,
+        **_grid_lines(patch_index))
+
+
+def _grid_lines(patch_index: list) -> dict:
+    """Interior grid lines of all patches and, per entry, where its target spacing comes from: the
+    arc-length distribution of the two patch sides parallel to it, blended by its position."""
+    sides, columns, rows = [], [], []
+    col_a, col_b, col_w, row_a, row_b, row_w = [], [], [], [], [], []
+    offset = 0
+    for g in patch_index:
+        nu, nv = g.shape[0] - 1, g.shape[1] - 1
+        bottom, top, left, right = offset, offset + nu + 1, offset + 2 * (nu + 1), offset + 2 * (nu + 1) + nv + 1
+        sides += [g[:, 0], g[:, nv], g[0, :], g[nu, :]]
+        offset += 2 * (nu + 1) + 2 * (nv + 1)
+        if nv > 1:
+            for i in range(1, nu):
+                columns.append(g[i, :])
+                col_a.append(left + np.arange(nv + 1))
+                col_b.append(right + np.arange(nv + 1))
+                col_w.append(np.full(nv + 1, i / nu))
+        if nu > 1:
+            for j in range(1, nv):
+                rows.append(g[:, j])
+                row_a.append(bottom + np.arange(nu + 1))
+                row_b.append(top + np.arange(nu + 1))
+                row_w.append(np.full(nu + 1, j / nv))
+
+    def cat(parts, dtype):
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+    return {"patch_sides": _line_set(sides), "grid_columns": _line_set(columns), "grid_rows": _line_set(rows),
+            "column_blend": (cat(col_a, np.int64), cat(col_b, np.int64), cat(col_w, float)),
+            "row_blend": (cat(row_a, np.int64), cat(row_b, np.int64), cat(row_w, float))}
 
 
 def coons_fill(x: np.ndarray, topo: LevelTopology) -> None:

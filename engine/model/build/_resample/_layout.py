@@ -71,7 +71,8 @@ _DERIVED_RIGHT = {
     "C1": (-40.0, -12.0, -17.4),    # middle of the cheek
     "Y": (-35.0, -52.0, -24.8),     # below and outside the mouth corner
     "K58": (-13.0, -59.0, -9.4),    # chin, below the lower lip
-    "Xb": (-67.0, 42.0, -72.0),     # side boundary at brow height
+    "Xb": (-67.0, 42.0, -67.3),     # side boundary at brow height
+    "Q": (-52.0, 23.5, -35.9),      # temple, outside the outer eye corner
     "Tside": (-57.0, 68.0, -49.5),  # upper temple corner of the layout
     "T17": (-40.0, 78.0, -30.6),    # forehead top
     "T21": (-17.0, 82.0, -18.2),    # forehead top
@@ -88,10 +89,12 @@ _INTERPOLATED_MID = {"M": {62: 0.5, 66: 0.5}}
 _QUADS_RIGHT = [
     (36, 39, 40, 41),              # eye (upper lid 36-37-38-39 is one edge)
     (17, 21, 39, 36),              # upper eyelid, brow above
-    (21, "Di", 40, 39),            # inner eye corner
+    ("G", 21, 39, 28),             # nose bridge beside the inner eye corner (midline G-27-28)
+    (28, 39, 40, "Di"),            # below the inner eye corner
     ("Di", "Do", 41, 40),          # lower eyelid
-    ("Do", 17, 36, 41),            # outer eye corner
-    ("G", 21, "Di", 28),           # nose bridge (midline G-27-28)
+    ("Do", "Q", 36, 41),           # outer eye corner, below
+    (36, 17, "Xb", "Q"),           # outer eye corner, above (temple)
+    ("Q", "Xb", 0, "Do"),          # temple
     (28, "Di", 31, 30),            # side of the nose (midline 28-29-30)
     (30, 31, 32, 33),              # nose base, nostril
     (32, 31, 48, 50),              # upper lip beside the philtrum (nasolabial fold 31-48)
@@ -110,7 +113,6 @@ _QUADS_RIGHT = [
     ("Y", 48, 58, "K58"),          # below the mouth corner
     ("K58", 58, 57, "K57"),        # below the lower lip
     (6, "K58", "K57", 8),          # chin (6-7-8)
-    ("Xb", 17, "Do", 0),           # temple
     ("Tside", "T17", 17, "Xb"),    # upper temple
     (17, "T17", "T21", 21),        # forehead above the brow
     (21, "T21", "Tmid", "G"),      # forehead centre
@@ -285,6 +287,25 @@ def face_layout() -> Layout:
     used_waypoints = [w for ws in edge_way for w in ws]
     if len(used_waypoints) != len(set(used_waypoints)):
         raise ValueError("layout: a waypoint landmark lies on two edges")
+
+    # every patch (nearly) convex on the chart, measured with the first segment of each side: a
+    # reflex corner makes the grid fold over; a corner on a straight line (e.g. 32 between the
+    # nostril corners) is harmless
+    def leaving(a, b, e, fwd):
+        way = edge_way[e] if fwd else edge_way[e][::-1]
+        target = REFERENCE_LANDMARKS[way[0], :2] if way else chart[b]
+        return target - chart[a]
+
+    for p, q in enumerate(quads):
+        for k in range(4):
+            a, nxt, prv = q[k], q[(k + 1) % 4], q[(k - 1) % 4]
+            out_dir = leaving(a, nxt, patch_edges[p, k], forward[p, k])
+            back = patch_edges[p, (k - 1) % 4]
+            in_dir = leaving(a, prv, back, not forward[p, (k - 1) % 4])
+            angle = np.degrees(np.arctan2(out_dir[0] * in_dir[1] - out_dir[1] * in_dir[0],
+                                          out_dir @ in_dir)) % 360
+            if angle > 195:
+                raise ValueError(f"layout: patch {[names[i] for i in q]} has a reflex corner at {names[a]}")
 
     # chord classes: opposite sides of every patch share their sample count
     parent = list(range(n_edges))

@@ -87,6 +87,12 @@ class SurfaceProjector:
         table = np.where(table < 0, first[:, None], table)
         self.vertex_faces = table
         self.isolated = degree == 0
+        face_normals = np.cross(self.vertices[self.faces[:, 1]] - self.vertices[self.faces[:, 0]],
+                                self.vertices[self.faces[:, 2]] - self.vertices[self.faces[:, 0]])
+        normals = np.zeros_like(self.vertices)
+        for corner in range(3):
+            np.add.at(normals, self.faces[:, corner], face_normals)  # area-weighted
+        self.vertex_normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
     def closest(self, points: np.ndarray, chunk: int = 8192, k: int | None = None):
         """Closest surface points: returns ``(points (N, 3), face ids (N,), barycentric (N, 3))``.
@@ -122,6 +128,12 @@ class SurfaceProjector:
     def project_near(self, points: np.ndarray) -> np.ndarray:
         """Closest surface points of points already near the surface (one nearest vertex searched)."""
         return self.closest(points, k=1)[0]
+
+    def project_near_with_normals(self, points: np.ndarray):
+        """Like :meth:`project_near`, also returning the interpolated unit surface normals there."""
+        foot, face_ids, bary = self.closest(points, k=1)
+        normals = np.einsum("nj,njd->nd", bary, self.vertex_normals[self.faces[face_ids]])
+        return foot, normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
     def colour_at(self, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Barycentric interpolation of the vertex colours."""

@@ -309,6 +309,24 @@ def _initial_light(obj: Objective, x: np.ndarray) -> np.ndarray:
     return x
 
 
+def _search_pose(obj: Objective, layout: ParameterLayout, sigma: float) -> np.ndarray:
+    """Grid search (one batched energy call per block) over translation x/y/z and yaw with the
+    mean face and the default light, on the photo blurred by ``sigma``; returns the best full x."""
+    obj.set_blur(sigma)
+    lo, hi = layout.lower, layout.upper
+    ix, iy, iz, iyaw = (layout.index(n) for n in ("trans_x", "trans_y", "trans_z", "rot_y"))
+    gx = np.linspace(lo[ix], hi[ix], 9)
+    gy = np.linspace(lo[iy], hi[iy], 9)
+    gz = np.linspace(lo[iz], hi[iz], 7)
+    gyaw = np.linspace(-0.3, 0.3, 5)
+    grid = np.stack(np.meshgrid(gx, gy, gz, gyaw, indexing="ij"), -1).reshape(-1, 4)
+    X = np.broadcast_to(layout.x_init, (len(grid), layout.size)).copy()
+    X[:, [ix, iy, iz, iyaw]] = grid
+    energies = np.concatenate([obj.energy_full(X[i:i + 512]) for i in range(0, len(X), 512)])
+    best = X[int(np.argmin(energies))]
+    return best
+
+
 def _light_from(x: np.ndarray, r0: int) -> Light:
     rho = x[r0:]
     g = lambda name, n=1: rho[RHO[name]:RHO[name] + n]  # noqa: E731
@@ -464,6 +482,22 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
                     landmark_weight=opts.landmark_weight if lm is not None else 0.0,
                     landmark_weights=lm_weights, penalty=opts.penalty, blur_sigma=opts.blur[0],
                     rng=seeds[0])
+    if lm is None:
+        # photo only: find the face by a batched grid search over its position, size and yaw, then
+        # re-centre the pose bounds on the best candidate
+        x_found = _search_pose(obj, layout, max(opts.blur[0], 4.0))
+        camera0 = obj.camera_for(x_found)
+        layout = ParameterLayout(ns, nc, free=layout.free)
+        for name in ("rot_x", "rot_y", "rot_z"):
+            layout.set(name, 0.0, lower=-0.3, upper=0.3)
+        for name in ("trans_x", "trans_y"):
+            layout.set(name, 0.0, lower=-20.0, upper=20.0)
+        layout.set("trans_z", 0.0, lower=-80.0, upper=80.0)
+        obj = Objective(model, img, layout, camera0, None, n_points=opts.n_points,
+                        shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
+                        landmark_weight=0.0, penalty=opts.penalty, blur_sigma=opts.blur[0],
+                        rng=seeds[2])
+        timings["pose"] += time.perf_counter() - t
     x_est = _initial_light(obj, layout.x_init)
     layout.x_init = layout.clip(x_est)
     timings["light"] = time.perf_counter() - t

@@ -120,6 +120,7 @@ def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
     assert len(mesh.faces) == len(synthetic_model().triangles)
     report = json.loads((out / "report.json").read_text())
     assert report["method"] == method
+    assert report["landmarks2d"]["source"] == "given"
     assert np.array(report["landmarks3d"]).shape == (68, 3)
     assert report["landmark_residuals_px"]["mean"] is not None
     assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
@@ -132,7 +133,7 @@ def test_fit_photo_only(case, capsys, tmp_path):
                  "--population", "12", "--generations", "3", "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
-    assert report["landmarks2d"]["input"] is None
+    assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
 
 
 @needs_fit

@@ -14,8 +14,11 @@ from ._report import REPORT_KEYS, REPORT_VERSION, facefit_version, make_report, 
 OUTPUT_NAMES = ("mesh.glb", "report.json", "overlay.png")
 
 
-def write_outputs(result, model, image, out_dir: str | os.PathLike) -> dict[str, Path]:
+def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
+                  landmarks_source: str | None = None) -> dict[str, Path]:
     """Write ``mesh.glb``, ``report.json`` and ``overlay.png`` into ``out_dir`` (created if needed).
+
+    ``landmarks_source`` ("given", "detected" or "none") is recorded in the report.
 
     Returns
     -------
@@ -26,7 +29,7 @@ def write_outputs(result, model, image, out_dir: str | os.PathLike) -> dict[str,
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in OUTPUT_NAMES}
     export_glb(result, model, paths["mesh.glb"])
-    paths["report.json"].write_text(json.dumps(make_report(result, model), indent=1, allow_nan=False) + "\n",
+    paths["report.json"].write_text(json.dumps(make_report(result, model, landmarks_source=landmarks_source), indent=1, allow_nan=False) + "\n",
                                     encoding="utf-8")
     paths["overlay.png"].write_bytes(render_overlay(image, result, model))
     return paths

@@ -86,13 +86,15 @@ def _camera_dict(camera) -> dict:
     return {k: to_jsonable(getattr(camera, k, None)) for k in keys}
 
 
-def make_report(result, model) -> dict:
+def make_report(result, model, *, landmarks_source: str | None = None) -> dict:
     """A JSON-serialisable summary of a fit; keys are listed in :data:`REPORT_KEYS`.
 
     Parameters
     ----------
     result : FitResult
     model : MorphableModel
+    landmarks_source : {"given", "detected", "none"}, optional
+        Where the input landmarks came from (the caller knows; FitResult does not say).
 
     Returns
     -------
@@ -110,7 +112,7 @@ def make_report(result, model) -> dict:
     if residuals is None and input2d is not None and fitted2d is not None:
         residuals = np.linalg.norm(np.asarray(fitted2d) - np.asarray(input2d), axis=1)
     options = getattr(result, "options", None) or {}
-    source = getattr(result, "landmarks_source", None)
+    source = landmarks_source or getattr(result, "landmarks_source", None)
     if source is None:
         source = "none" if input2d is None else None  # FitResult does not say whether they were detected
     energy_history = getattr(result, "energy_history", None)

@@ -70,26 +70,30 @@ def generations_for_budget(options: dict, population: int, evaluations: int) -> 
     return max(2, int(round(evaluations / per_generation)))
 
 
-def ga_overhead(population: int, dim: int, generations: int, strategy: str, repeats: int = 3) -> float:
-    """µs per individual per generation outside the objective (best of ``repeats``)."""
+def ga_overhead(population: int, dim: int, generations: int, strategy: str, repeats: int = 3) -> dict:
+    """µs per individual per generation outside the objective (best of ``repeats``), as wall time and
+    as this process's CPU time (robust when other processes share the cores)."""
     shift = np.linspace(-1, 1, dim)
-    spent = [0.0]
+    spent = {"wall": 0.0, "cpu": 0.0}
 
     def objective(X):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         energy = np.einsum("pd,pd->p", X - shift, X - shift)
-        spent[0] += time.perf_counter() - start
+        spent["wall"] += time.perf_counter() - wall
+        spent["cpu"] += time.process_time() - cpu
         return energy
 
     box = Bounds(np.full(dim, -3.0), np.full(dim, 3.0))
-    best = np.inf
+    best = {"wall": np.inf, "cpu": np.inf}
     for seed in range(repeats):
-        spent[0] = 0.0
-        start = time.perf_counter()
+        spent.update(wall=0.0, cpu=0.0)
+        wall, cpu = time.perf_counter(), time.process_time()
         result = genetic_minimize(objective, box, population_size=population, generations=generations, rng=seed,
                                   strategy=strategy)
-        total = time.perf_counter() - start
-        best = min(best, (total - spent[0]) / (result.nit * population) * 1e6)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        individuals = result.nit * population
+        best["wall"] = min(best["wall"], (wall - spent["wall"]) / individuals * 1e6)
+        best["cpu"] = min(best["cpu"], (cpu - spent["cpu"]) / individuals * 1e6)
     return best
 
 
@@ -174,20 +178,26 @@ def sgd_runs(seeds: int, iterations: int = 1000) -> list[dict]:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer seeds and dimensions")
+    parser.add_argument("--overhead-only", action="store_true", help="only the GA overhead table")
     parser.add_argument("--out", type=Path, default=PROJECT_DIR / "bench" / "results" / "optimise.json")
     args = parser.parse_args(argv)
     seeds = 3 if args.quick else 5
     report: dict = {"note": "2-core machine shared with other agents: timings are indicative"}
 
     print("## GA overhead outside the objective (µs per individual per generation)\n")
-    print("| P | D | strategy | µs / individual | µs / generation |\n|---|---|---|---|---|")
+    print("| P | D | strategy | µs / individual (CPU) | µs / individual (wall) | µs / generation (CPU) |\n"
+          "|---|---|---|---|---|---|")
     overhead = []
     for population, dim in [(100, 230), (60, 230), (100, 10)]:
         for strategy in ("paper", "paper+local"):
             us = ga_overhead(population, dim, 200, strategy)
-            overhead.append({"population": population, "dim": dim, "strategy": strategy, "us_per_individual": us})
-            print(f"| {population} | {dim} | {strategy} | {us:.2f} | {us * population:.0f} |")
+            overhead.append({"population": population, "dim": dim, "strategy": strategy,
+                             "us_per_individual_cpu": us["cpu"], "us_per_individual_wall": us["wall"]})
+            print(f"| {population} | {dim} | {strategy} | {us['cpu']:.2f} | {us['wall']:.2f} | "
+                  f"{us['cpu'] * population:.0f} |")
     report["overhead"] = overhead
+    if args.overhead_only:
+        return report
 
     convergence = []
     sizes = [(10, 100, 300)] if args.quick else [(10, 100, 300), (230, 60, 240)]

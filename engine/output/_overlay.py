@@ -54,7 +54,10 @@ def overlay_image(image: np.ndarray, result, model, *, opacity: float = OVERLAY_
         scale = max(0.35, canvas.shape[0] / 1200)
         thick = max(1, round(scale * 2))
         y = int(22 * scale / 0.5)
-        for text, colour in (("input landmarks", INPUT_COLOUR), ("fitted landmarks", FITTED_COLOUR)):
+        entries = [("fitted landmarks", FITTED_COLOUR)]
+        if getattr(result, "landmarks2d_input", None) is not None:
+            entries.insert(0, ("input landmarks", INPUT_COLOUR))
+        for text, colour in entries if draw_landmarks else []:
             cv2.putText(canvas, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
             cv2.putText(canvas, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour[::-1], thick, cv2.LINE_AA)
             y += int(22 * scale / 0.5)

@@ -2,11 +2,49 @@
 
 Data flow, one sub-package per step::
 
-    io / landmarks  →  pose  →  render + objective  →  optimise (ga | sgd)  →  output (glb, report)
+    io (photo) → landmarks → pose (initial camera) → render + objective → optimise (ga | sgd)
+        → output (mesh.glb, report.json, overlay.png)
 
-and, offline, ``model.build`` turns prototype scans into the morphable model every fit uses.
+and, offline, ``model.build`` turns prototype scans into the morphable model every fit uses;
+``metrics`` is the benchmark's scan-to-mesh error and ``bench`` the benchmarks.
+
+The public names below are loaded lazily (PEP 562) so that ``import engine`` stays cheap for the
+web service, which needs only the image loader and the model type.
 """
 
-from .model import ModelFormatError, MorphableModel, load_model
+from __future__ import annotations
 
-__all__ = ["MorphableModel", "ModelFormatError", "load_model"]
+import importlib
+
+_PUBLIC = {
+    # the morphable model
+    "MorphableModel": "engine.model", "ModelFormatError": "engine.model", "load_model": "engine.model",
+    "synthetic_model": "engine.model",
+    # input
+    "load_image": "engine.io", "ImageError": "engine.io", "read_pts": "engine.io",
+    "detect_landmarks": "engine.landmarks", "validate_landmarks": "engine.landmarks",
+    "parse_landmarks": "engine.landmarks", "NoFaceError": "engine.landmarks",
+    # fitting
+    "fit": "engine.fit", "FitOptions": "engine.fit", "FitResult": "engine.fit",
+    "FitProgress": "engine.fit", "FitError": "engine.fit",
+    "GeneticOptimizer": "engine.optimise", "genetic_minimize": "engine.optimise",
+    "StochasticGradientDescent": "engine.optimise", "sgd_minimize": "engine.optimise",
+    # output and evaluation
+    "export_glb": "engine.output", "make_report": "engine.output", "render_overlay": "engine.output",
+    "write_outputs": "engine.output", "scan_to_mesh_error": "engine.metrics",
+}
+
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str):
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'engine' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

@@ -31,6 +31,9 @@ __all__ = ["fit", "FitOptions", "FitProgress", "FitResult", "FitError"]
 
 METHODS = ("ga", "sgd")
 
+#: GA settings used by the fit unless ``FitOptions.ga`` overrides them (see ``docs/optimise.md``).
+GA_DEFAULTS = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10, "local_samples": 3}
+
 
 class FitError(ValueError):
     """The fit cannot run on this input (the message says what to fix)."""
@@ -43,9 +46,9 @@ class FitOptions:
     Attributes
     ----------
     population : int
-        GA population size ``M`` (default 60).
+        GA population size ``M`` (default 40).
     generations : int
-        GA generations in total over all stages (default 240).
+        GA generations in total over all stages (default 200).
     iterations : int
         SGD iterations in total over all stages (default 1500).
     seed : int or None
@@ -87,13 +90,16 @@ class FitOptions:
         BLAS and numba threads used by the fit (default 1: on a shared or multi-worker machine
         oversubscribed BLAS threads slow the small GEMMs down many times).
     ga : dict
-        Extra keyword arguments for :class:`engine.optimise.GeneticOptimizer`.
+        Keyword arguments for :class:`engine.optimise.GeneticOptimizer`, on top of
+        :data:`GA_DEFAULTS` (the paper's GA plus H4's elite local refinement, which halves the
+        final E at equal time; pass ``{"strategy": "paper", "c_max": "initial"}`` for the paper's
+        GA exactly).
     sgd : dict
         Extra keyword arguments for :class:`engine.optimise.StochasticGradientDescent`.
     """
 
-    population: int = 60
-    generations: int = 240
+    population: int = 40
+    generations: int = 200
     iterations: int = 1500
     seed: int | None = None
     time_limit: float | None = None
@@ -565,7 +571,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
                 init[0] = x_free
             solver = GeneticOptimizer(obj, bounds, population_size=opts.population, generations=units,
                                       init=init, rng=opt_rng, callback=stage_callback,
-                                      time_limit=remaining_time(), **opts.ga)
+                                      time_limit=remaining_time(), **{**GA_DEFAULTS, **opts.ga})
             res = solver.solve()
             population = np.asarray(res.get("population"), np.float64) if "population" in res else None
             energy_history.append(np.asarray(res.history.get("best", [res.fun])))

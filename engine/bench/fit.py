@@ -74,6 +74,10 @@ def _fit_one(entry, bench_dir, model, method, with_lm, options, seed):
     from engine.fit import fit
     from engine.io import load_image, read_pts
 
+    if method == "ga-paper":  # the paper's GA exactly, without the elite local refinement
+        options = dict(options or {})
+        options["ga"] = {"strategy": "paper", "c_max": "initial", **options.get("ga", {})}
+        method = "ga"
     img = load_image(bench_dir / entry["image"])
     pts = read_pts(bench_dir / entry["landmarks"])
     t = time.perf_counter()
@@ -164,23 +168,29 @@ def run_seeds(args, model, bench_dir, results):
 
 
 def run_equal_time(args, model, bench_dir, results):
+    """GA with its normal schedule (options as given); SGD then gets exactly the GA's optimiser time.
+
+    (A GA given a huge generation count and a time limit would never shrink its mutation range,
+    so the budget is set by the GA's own run.)
+    """
     entries = _entries(bench_dir, args.conditions, args.equal_time_limit)
-    opts = dict(args.options or {})
-    opts.update(time_limit=args.budget, generations=100000, iterations=1000000)
     rows, recs = [], []
     for e in entries:
-        row = [e["image"]]
-        es = {}
-        for method in ("ga", "sgd"):
-            res, sec, _ = _fit_one(e, bench_dir, model, method, True, opts, args.seed)
-            es[method] = res.energy
-            row += [f"{res.energy:.5f}", f"{res.evaluations}"]
-        row.append("GA" if es["ga"] < es["sgd"] else "SGD")
-        rows.append(row)
-        recs.append(dict(image=e["image"], **es))
-    print(f"\n### GA vs SGD at equal wall time ({args.budget:.1f} s for the optimiser, with landmarks)\n")
-    print(_md(rows, ["image", "GA E", "GA evaluations", "SGD E", "SGD evaluations", "lower"]), flush=True)
-    results["equal_time"] = {"budget_s": args.budget, "records": recs}
+        ga, _, _ = _fit_one(e, bench_dir, model, "ga", True, args.options, args.seed)
+        budget = ga.timings["optimise"]
+        opts = dict(args.options or {})
+        opts.update(time_limit=budget, iterations=1000000)
+        sgd, _, _ = _fit_one(e, bench_dir, model, "sgd", True, opts, args.seed)
+        rows.append([e["image"], f"{budget:.2f}", f"{ga.energy:.5f}", f"{ga.evaluations}",
+                     f"{sgd.energy:.5f}", f"{sgd.evaluations}", "GA" if ga.energy < sgd.energy else "SGD"])
+        recs.append(dict(image=e["image"], budget_s=budget, ga=ga.energy, sgd=sgd.energy,
+                         ga_evaluations=ga.evaluations, sgd_evaluations=sgd.evaluations))
+        if args.verbose:
+            print("  " + " | ".join(rows[-1]), flush=True)
+    print("\n### GA vs SGD at equal wall time (SGD gets the GA's optimiser seconds; with landmarks)\n")
+    print(_md(rows, ["image", "optimiser s", "GA E", "GA evaluations", "SGD E", "SGD evaluations",
+                     "lower E"]), flush=True)
+    results["equal_time"] = {"records": recs}
 
 
 def run_speed(args, model, results):
@@ -259,7 +269,7 @@ def run_speed(args, model, results):
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m engine.bench.fit", description=__doc__.split("\n")[0])
-    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd"])
+    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd", "ga-paper"])
     p.add_argument("--conditions", nargs="+", default=["frontal", "turned"], choices=["frontal", "turned"])
     p.add_argument("--landmarks", nargs="+", default=["with", "without"], choices=["with", "without"])
     p.add_argument("--limit", type=int, default=None, help="first N faces only")
@@ -268,7 +278,6 @@ def main(argv=None):
     p.add_argument("--seed-landmarks", default="with", choices=["with", "without"])
     p.add_argument("--experiments", nargs="+", default=["table", "seeds", "equal-time"],
                    choices=["table", "seeds", "equal-time", "none"])
-    p.add_argument("--budget", type=float, default=2.0, help="optimiser seconds for equal-time")
     p.add_argument("--equal-time-limit", type=int, default=3, help="faces in the equal-time experiment")
     p.add_argument("--speed", action="store_true", help="also run the objective micro-benchmark")
     p.add_argument("--model", default=None)

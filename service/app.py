@@ -169,29 +169,37 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse(body, status_code=202, headers={"Location": url})
 
     # ------------------------------------------------------------------ status
+    def _unknown(job_id: str) -> Problem:
+        return Problem(404, "unknown-job", "Unknown job",
+                       f"there is no fit job {job_id!r}: the id is wrong, or the job finished more than "
+                       f"{settings.result_ttl} s ago and was removed")
+
     def _job_or_404(job_id: str):
         job = jobs.fetch(settings, conn, job_id)
         if job is None:
-            raise Problem(404, "unknown-job", "Unknown job",
-                          f"there is no fit job {job_id!r}: the id is wrong, or the job finished more than "
-                          f"{settings.result_ttl} s ago and was removed")
+            raise _unknown(job_id)
         return job
 
-    def _status_doc(job) -> dict[str, Any]:
-        if jobs.state(job) == "running":
-            # the worker may have died: let RQ fail or re-queue an abandoned job now
+    def _view_or_404(job_id: str) -> jobs.JobView:
+        view = jobs.fetch_view(settings, conn, job_id)
+        if view is None:
+            raise _unknown(job_id)
+        if view.abandoned_pending and jobs.state(view.job) == "running":
+            # some running job missed its heartbeat (its worker died): let RQ fail or re-queue it now
             jobs.reap_abandoned(settings, conn)
-            job.refresh()
-        doc = jobs.describe(job, settings, n_attempts=jobs.attempts(settings, conn, job.id))
-        if doc["status"] == "running":
-            doc["cancel_requested"] = bool(conn.exists(jobs.cancel_key(settings, job.id)))
+            view = jobs.fetch_view(settings, conn, job_id) or view
+        return view
+
+    def _status_doc(job_id: str) -> dict[str, Any]:
+        view = _view_or_404(job_id)
+        doc = jobs.describe(view.job, settings, n_attempts=view.attempts)
+        doc["cancel_requested"] = doc["status"] == "running" and view.cancel_flag
         return doc
 
     @app.get("/v1/fits/{job_id}", response_model=FitStatus, tags=["fits"], summary="Status of a fit",
              responses=_problem_responses(404, 503))
     def get_fit(job_id: str):
-        doc = _status_doc(_job_or_404(job_id))
-        return JSONResponse(FitStatus.model_validate(doc).model_dump(mode="json"))
+        return JSONResponse(FitStatus.model_validate(_status_doc(job_id)).model_dump(mode="json"))
 
     @app.delete("/v1/fits/{job_id}", response_model=FitStatus, tags=["fits"], summary="Cancel a fit",
                 responses={**_problem_responses(404, 409, 503),
@@ -209,8 +217,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             jobs.stop_now(conn, job)
         if new_status == "cancelled":
             store.delete(job_id)
-        job.refresh()
-        doc = _status_doc(job)
+        doc = _status_doc(job_id)
         code = 202 if doc["status"] == "running" else 200
         return JSONResponse(FitStatus.model_validate(doc).model_dump(mode="json"), status_code=code)
 

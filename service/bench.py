@@ -3,9 +3,10 @@
 1. **API latency.** Starts a private ``redis-server`` and ``facefit serve`` (uvicorn, real HTTP on
    loopback) and drives ``GET /v1/fits/{id}`` and ``POST /v1/fits`` (a 512×512 dev photo with its
    68 landmarks, so each POST sniffs, decodes and validates the image) with ``wrk`` and 50
-   concurrent connections. wrk is closed-loop (each connection sends its next request as soon as
-   the answer arrives), so it measures the saturated server; ``--rate`` adds an open-loop run
-   (``wrk`` cannot, so a small asyncio/httpx client sends at a fixed total rate from 50 clients).
+   concurrent connections. Plain wrk is closed-loop (each connection sends its next request as
+   soon as the answer arrives), so it measures the saturated server; the paced runs (``--rate``)
+   make each connection wait ``clients / rate`` seconds after every answer (wrk's ``delay()``),
+   i.e. 50 clients sending at about ``rate`` requests per second in total.
 2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
    reports jobs per minute from the jobs' own start/end times.
 
@@ -16,7 +17,6 @@ import the engine; the API and worker processes do.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import re
@@ -35,6 +35,7 @@ from .testing import RedisServer, WorkerProcess, free_port, unique_name, wait_fo
 
 ROOT = Path(__file__).resolve().parent.parent
 LUA = ROOT / "bench" / "load" / "post.lua"
+GET_LUA = ROOT / "bench" / "load" / "get.lua"
 
 
 def _shared() -> Path:
@@ -63,7 +64,7 @@ def _ms(text: str) -> float:
 
 
 def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, env: dict | None = None) -> dict:
-    cmd = ["wrk", "-t", "2", "-c", str(clients), "-d", f"{seconds}s", "--latency", "--timeout", "10s"]
+    cmd = ["wrk", "-t", str(min(2, clients)), "-c", str(clients), "-d", f"{seconds}s", "--latency", "--timeout", "10s"]
     if script:
         cmd += ["-s", str(script)]
     out = subprocess.run(cmd + [url], capture_output=True, text=True, env={**os.environ, **(env or {})}).stdout
@@ -78,40 +79,6 @@ def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, en
             "p99_ms": _ms(lat["99"]) if "99" in lat else None,
             "errors": (int(non2xx.group(1)) if non2xx else 0) + (sum(map(int, sock.groups())) if sock else 0),
             "raw": out}
-
-
-async def _open_loop(url: str, clients: int, rate: float, seconds: float, body: bytes | None,
-                     boundary: str | None) -> dict:
-    import httpx
-
-    interval = clients / rate  # each client sends one request every `interval` s
-    latencies: list[float] = []
-    errors = 0
-    headers = {"content-type": f"multipart/form-data; boundary={boundary}"} if body else {}
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(limits=limits, timeout=10.0) as client:
-        async def one(i: int):
-            nonlocal errors
-            await asyncio.sleep(interval * i / clients)  # spread the clients over one interval
-            t_end = time.perf_counter() + seconds
-            nxt = time.perf_counter()
-            while nxt < t_end:
-                t0 = time.perf_counter()
-                try:
-                    r = await (client.post(url, content=body, headers=headers) if body else client.get(url))
-                    if r.status_code >= 300:
-                        errors += 1
-                except httpx.HTTPError:
-                    errors += 1
-                latencies.append((time.perf_counter() - t0) * 1e3)
-                nxt += interval
-                await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
-
-        await asyncio.gather(*(one(i) for i in range(clients)))
-    latencies.sort()
-    q = lambda p: latencies[min(len(latencies) - 1, int(p * len(latencies)))] if latencies else None
-    return {"clients": clients, "target_rps": rate, "requests": len(latencies), "p50_ms": q(0.50),
-            "p90_ms": q(0.90), "p99_ms": q(0.99), "max_ms": latencies[-1] if latencies else None, "errors": errors}
 
 
 def start_api(env: dict[str, str], port: int, log: Path) -> subprocess.Popen:
@@ -192,10 +159,12 @@ def main(argv: list[str] | None = None) -> int:
                                              {"FACEFIT_BENCH_BODY": str(body_file),
                                               "FACEFIT_BENCH_BOUNDARY": boundary})
         if args.rate > 0 and not args.skip_latency:
-            results["get_open"] = asyncio.run(_open_loop(status_url, args.clients, args.rate, args.seconds,
-                                                         None, None))
-            results["post_open"] = asyncio.run(_open_loop(f"{base}/v1/fits", args.clients, args.rate,
-                                                          args.seconds, body, boundary))
+            # paced: every connection waits clients/rate seconds after each answer (wrk's delay())
+            pace = {"FACEFIT_BENCH_DELAY_MS": str(int(1000 * args.clients / args.rate))}
+            results["get_open"] = run_wrk(status_url, args.clients, args.seconds, GET_LUA, pace)
+            results["post_open"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
+                                           {**pace, "FACEFIT_BENCH_BODY": str(body_file),
+                                            "FACEFIT_BENCH_BOUNDARY": boundary})
         from rq import Queue
 
         Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions
@@ -243,11 +212,11 @@ def main(argv: list[str] | None = None) -> int:
         print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
         print("|---|---|---|---|---|---|---|")
     for key, label in (("get_closed", "GET status, closed loop (wrk)"), ("post_closed", "POST fit, closed loop (wrk)"),
-                       ("get_open", f"GET status, open loop {args.rate:g} req/s"),
-                       ("post_open", f"POST fit, open loop {args.rate:g} req/s")):
+                       ("get_open", f"GET status, paced to ~{args.rate:g} req/s (wrk)"),
+                       ("post_open", f"POST fit, paced to ~{args.rate:g} req/s (wrk)")):
         r = results.get(key)
         if r:
-            rps = r.get("rps", r["requests"] / args.seconds)
+            rps = r["rps"]
             print(f"| {label} | {r['requests']} | {rps:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
                   f"{r['p99_ms']:.1f} | {r['errors']} |")
     if "scaling" in results:

@@ -114,6 +114,39 @@ def fetch(settings: Settings, connection: redis.Redis, job_id: str) -> Job | Non
     return job
 
 
+class JobView:
+    """A job with the facefit extras read in the same round trip (see :func:`fetch_view`)."""
+
+    __slots__ = ("job", "attempts", "cancel_flag", "abandoned_pending")
+
+    def __init__(self, job: Job, attempts: int, cancel_flag: bool, abandoned_pending: bool):
+        self.job = job
+        self.attempts = attempts
+        self.cancel_flag = cancel_flag
+        self.abandoned_pending = abandoned_pending
+
+
+def fetch_view(settings: Settings, connection: redis.Redis, job_id: str) -> JobView | None:
+    """Like :func:`fetch`, plus the attempt count, the cancel flag and whether any running job of the
+    queue is past its heartbeat, in one pipelined round trip (the status endpoint's hot path)."""
+    if not job_id or len(job_id) > 64 or not job_id.isalnum():
+        return None
+    job = Job(job_id, connection=connection)
+    started_key = StartedJobRegistry(settings.queue_name, connection=connection).key
+    with connection.pipeline(transaction=False) as pipe:
+        pipe.hgetall(job.key)
+        pipe.get(attempts_key(settings, job_id))
+        pipe.exists(cancel_key(settings, job_id))
+        pipe.zrangebyscore(started_key, 0, time.time(), start=0, num=1)
+        data, n_attempts, flag, expired = pipe.execute()
+    if not data:
+        return None
+    job.restore(data)
+    if job.origin != settings.queue_name or job.func_name != JOB_FUNCTION:
+        return None
+    return JobView(job, int(n_attempts or 0), bool(flag), bool(expired))
+
+
 def reap_abandoned(settings: Settings, connection: redis.Redis) -> None:
     """Run RQ's clean-up of jobs whose worker stopped heart-beating (re-queue once or fail)."""
     StartedJobRegistry(settings.queue_name, connection=connection).cleanup()

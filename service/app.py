@@ -51,8 +51,9 @@ def _multipart_schema(params_model) -> dict[str, Any]:
         "image": {"type": "string", "format": "binary", "description": "the photo: JPEG, PNG or WebP (content "
                   "is sniffed, the file name is ignored); EXIF orientation is honoured"},
         "landmarks": {"type": "string", "format": "binary", "description": "optional: an iBUG .pts file (1-based "
-                      "pixels) or a JSON array of 68 [x, y] (0-based pixels), as a file or a text field. "
-                      "Leave out to detect the landmarks"},
+                      "pixels) or a JSON array of 68 [x, y] (0-based pixels), as a file or a text field; "
+                      "'detect' (the default when left out) finds them in the photo, 'none' fits the "
+                      "photo alone (no landmark term)"},
     }
     for name, prop in schema["properties"].items():
         prop = {k: v for k, v in prop.items() if k != "title"}
@@ -141,7 +142,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         _check_engine_options(options, params.method)
         with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
             width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
-        landmarks = parse_landmarks(landmarks_raw, width, height) if landmarks_raw is not None else None
+        mode = landmarks_raw.strip().lower() if isinstance(landmarks_raw, str) else None
+        if landmarks_raw is None or mode == "detect":
+            landmarks: list | str | None = "detect"
+        elif mode == "none":
+            landmarks = None  # the paper's photo-only setting: no landmark term
+        else:
+            landmarks = parse_landmarks(landmarks_raw, width, height)
         q = jobs.queue(settings, conn)
         if q.count >= settings.max_queued_jobs:
             raise Problem(503, "queue-full", "Queue full",

@@ -110,6 +110,20 @@ def test_submit_with_json_landmarks_and_named_model(client, photo):
     assert doc["model"] == "small" and doc["options"] == {"population": 8, "generations": 2}
 
 
+def test_landmark_modes(client, photo, settings):
+    from service import jobs
+
+    conn = redis.Redis.from_url(settings.redis_url)
+    for given, stored in ((None, "detect"), ("detect", "detect"), ("none", None)):
+        r = post(client, photo[0], given)
+        assert r.status_code == 202, r.text
+        job = jobs.fetch(settings, conn, r.json()["id"])
+        assert job.meta["request"]["landmarks"] == stored
+    r = post(client, photo[0], photo[1].encode())
+    stored = jobs.fetch(settings, conn, r.json()["id"]).meta["request"]["landmarks"]
+    assert np.allclose(stored, json_landmarks(photo[1]))  # .pts is 1-based, stored 0-based
+
+
 def test_models_health_ready(client):
     models = client.get("/v1/models").json()
     assert models["default"] == "default"

@@ -90,6 +90,20 @@ def test_fit_failure_is_reported_and_not_retried(env, worker, photo):
         assert "Traceback" not in str(done)
 
 
+def test_no_face_found_is_a_clear_failure(env, worker):
+    import cv2
+    import numpy as np
+
+    noise = np.random.default_rng(0).integers(0, 256, (96, 96, 3), dtype=np.uint8)
+    png = cv2.imencode(".png", noise)[1].tobytes()
+    with client_for(env) as c:
+        r = c.post("/v1/fits", files={"image": ("noise.png", png)}, data={"generations": "2", "population": "8"})
+        assert r.status_code == 202, r.text  # landmarks left out: the worker has to detect them
+        done = wait_status(c, r.json()["id"], TERMINAL, 60)
+        assert done["status"] == "failed" and done["attempts"] == 1, done
+        assert done["error"]["type"].endswith("fit-input") and "face" in done["error"]["detail"].lower()
+
+
 def test_job_timeout_fails_with_reason(env, worker, photo):
     with client_for(env, job_timeout=2, max_time_limit=2) as c:
         job_id = submit(c, photo, generations=5000, population=16)

@@ -133,8 +133,9 @@ def run_fit(request: dict[str, Any]) -> dict[str, Any]:
 
         image = load_image(data, max_pixels=settings.max_pixels)
         model = models.get_model(settings.model_dir, request.get("model") or settings.default_model)
-        landmarks = request.get("landmarks")
-        landmarks = np.asarray(landmarks, dtype=np.float64) if landmarks is not None else "detect"
+        landmarks = request.get("landmarks", "detect")  # 68 [x, y] | "detect" | None (photo only)
+        if isinstance(landmarks, list):
+            landmarks = np.asarray(landmarks, dtype=np.float64)
         fit, output = _engine()
         t0 = time.perf_counter()
         result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,

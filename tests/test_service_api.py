@@ -143,6 +143,22 @@ def test_readyz_without_models_is_503(settings, tmp_path):
         assert body["redis"] is True and body["models"] == []
 
 
+def test_exif_orientation_is_honoured_for_landmark_bounds(client):
+    import io
+
+    from PIL import Image
+
+    # stored 80 wide x 40 high, EXIF orientation 6 (rotate 90° clockwise): the photo is 40 x 80 upright
+    buf = io.BytesIO()
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.new("RGB", (80, 40), (120, 90, 60)).save(buf, "JPEG", exif=exif.tobytes())
+    upright = [[float(i % 40), float(i)] for i in range(68)]  # y up to 67: inside 40 x 80 only
+    assert post(client, buf.getvalue(), json.dumps(upright)).status_code == 202
+    sideways = [[float(i), float(i % 40)] for i in range(68)]  # x up to 67: outside the upright photo
+    assert_problem(post(client, buf.getvalue(), json.dumps(sideways)), 422, "invalid-landmarks", "40x80")
+
+
 # ------------------------------------------------------------------------- bad requests
 def test_zero_bytes(client):
     assert_problem(post(client, b""), 422, "empty-image", "empty", "0 bytes")

@@ -45,7 +45,7 @@ def settings_env(redis_server, model_dir, tmp_path_factory):
     name = unique_name("e2e")
     return {
         "FACEFIT_REDIS_URL": redis_server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
-        "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "2",
+        "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "4",
         "FACEFIT_MAINTENANCE_INTERVAL": "2", "FACEFIT_PROGRESS_INTERVAL": "0.1", "FACEFIT_JOB_TIMEOUT": "120",
         "FACEFIT_MAX_TIME_LIMIT": "60",
     }

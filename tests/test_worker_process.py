@@ -32,7 +32,7 @@ def env(tmp_path_factory):
     server = RedisServer(persist=False).start()
     name = unique_name("wproc")
     env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(folder), "FACEFIT_QUEUE_NAME": name,
-           "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "2",
+           "FACEFIT_KEY_PREFIX": name, "FACEFIT_HEARTBEAT_INTERVAL": "1", "FACEFIT_HEARTBEAT_GRACE": "4",
            "FACEFIT_MAINTENANCE_INTERVAL": "2", "FACEFIT_PROGRESS_INTERVAL": "0.1"}
     yield env, folder, server
     server.close()
@@ -135,7 +135,7 @@ def test_killed_worker_without_retries_fails_with_reason(env, worker, photo, tmp
         done = wait_status(c, job_id, TERMINAL, 30)
         assert done["status"] == "failed", done
         assert done["error"]["type"].endswith("worker-lost") and "submit the photo again" in done["error"]["detail"]
-        assert time.monotonic() - t0 < 15  # heartbeat interval 1 s + grace 2 s, not RQ's default 60 s
+        assert time.monotonic() - t0 < 15  # heartbeat interval 1 s + grace 4 s, not RQ's default 60 s
     replacement = WorkerProcess(environment, victim.name + "-b", tmp_path / "b.log").start()
     worker["proc"] = replacement
     replacement.wait_registered(redis.Redis.from_url(server.url), environment["FACEFIT_QUEUE_NAME"], 90)

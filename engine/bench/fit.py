@@ -97,10 +97,13 @@ def _md(rows, header):
 def run_table(args, model, bench_dir, results):
     gt = _GT(bench_dir)
     entries = _entries(bench_dir, args.conditions, args.limit)
-    ref = {}
-    for e in entries:
-        err = _error(model, model.shape_mean.astype(np.float64), gt.get(e))
-        ref.setdefault(e["condition"], []).append((err.mean, err.median))
+    ref, by_face = {}, {}
+    for e in entries:  # the mean face's error depends only on the GT face: compute once per face
+        key = e["ground_truth_mesh"]
+        if key not in by_face:
+            err = _error(model, model.shape_mean.astype(np.float64), gt.get(e))
+            by_face[key] = (err.mean, err.median)
+        ref.setdefault(e["condition"], []).append(by_face[key])
     rows = []
     for cond in args.conditions:
         r = np.array(ref.get(cond, [(np.nan, np.nan)]))

@@ -219,6 +219,11 @@ def _triangle_regions(d1, d2, aa, bb, ab_ac):
 class SurfaceQuery:
     """Closest points on a triangle mesh's surface, fast (KD-tree candidates + exact triangle test).
 
+    The candidates of a query point are the triangles incident to its ``k`` nearest mesh
+    vertices (a CSR vertex → triangle table, so a high-valence vertex costs only its own
+    triangles). On meshes without slivers this finds the exact closest point (the tests compare
+    with trimesh); a very long thin triangle far from all of its vertices can be missed.
+
     Parameters
     ----------
     vertices : (N, 3) array
@@ -241,21 +246,13 @@ class SurfaceQuery:
         self._used = used
         self.tree = cKDTree(self.vertices[used])
         self.k = int(min(k, len(used)))
-        # vertex -> incident triangles, padded by repeating the first one (no masking needed)
-        n = len(self.vertices)
+        # vertex -> incident triangles as CSR
         flat_v = self.triangles.ravel()
-        flat_t = np.repeat(np.arange(len(self.triangles)), 3)
         order = np.argsort(flat_v, kind="stable")
-        flat_v = flat_v[order]
-        flat_t = flat_t[order]
-        counts = np.bincount(flat_v, minlength=n)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        width = int(counts.max())
-        rank = np.arange(len(flat_v)) - starts[flat_v]
-        table = np.zeros((n, width), np.int64)
-        table[flat_v, rank] = flat_t
-        pad = np.arange(width)[None, :] >= counts[:, None]
-        self.incident = np.where(pad, table[:, :1], table)
+        self._csr_triangles = np.repeat(np.arange(len(self.triangles)), 3)[order]
+        counts = np.bincount(flat_v, minlength=len(self.vertices))
+        self._csr_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._valence = counts
         tv = self.vertices[self.triangles]
         self._a = tv[:, 0]
         self._ab = tv[:, 1] - tv[:, 0]
@@ -273,39 +270,45 @@ class SurfaceQuery:
         closest : (M, 3), distance : (M,), triangle : (M,) int, barycentric : (M, 3)
         """
         pts = np.asarray(points, np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be (M, 3), got {pts.shape}")
         m = len(pts)
-        closest = np.empty((m, 3))
-        dist = np.empty(m)
         tri = np.empty(m, np.int64)
-        bary = np.empty((m, 3))
+        v_best = np.empty(m)
+        w_best = np.empty(m)
         kk = self.k if k is None else int(min(k, len(self._used)))
         for lo in range(0, m, chunk):
             p = pts[lo:lo + chunk]
-            rows = np.arange(len(p))
             _, nn = self.tree.query(p, k=kk)
-            nn = self._used[nn.reshape(len(p), -1)]
-            cand = self.incident[nn].reshape(len(p), -1)  # (m, k * max valence)
-            ap = p[:, None, :] - self._a[cand]
-            ab = self._ab[cand]
-            ac = self._ac[cand]
-            d1 = np.einsum("mci,mci->mc", ab, ap)
-            d2 = np.einsum("mci,mci->mc", ac, ap)
+            nn = self._used[nn.reshape(len(p), -1)].ravel()
+            lens = self._valence[nn]
+            total = int(lens.sum())
+            # gather the CSR rows of all neighbours into one flat candidate list
+            offsets = np.cumsum(lens) - lens
+            cand = self._csr_triangles[np.repeat(self._csr_start[nn] - offsets, lens) + np.arange(total)]
+            owner = np.repeat(np.repeat(np.arange(len(p)), kk), lens)
+            ap = p[owner] - self._a[cand]
+            d1 = np.einsum("ci,ci->c", self._ab[cand], ap)
+            d2 = np.einsum("ci,ci->c", self._ac[cand], ap)
             aa = self._aa[cand]
             bb = self._bb[cand]
             ab_ac = self._ab_ac[cand]
             v, w = _triangle_regions(d1, d2, aa, bb, ab_ac)
             # |ap - v ab - w ac|² from the scalars already at hand
-            d2sq = (np.einsum("mci,mci->mc", ap, ap) - 2 * v * d1 - 2 * w * d2
-                    + v * v * aa + 2 * v * w * ab_ac + w * w * bb)
-            best = np.argmin(d2sq, axis=1)
-            t = cand[rows, best]
-            vb = v[rows, best]
-            wb = w[rows, best]
-            cp = self._a[t] + vb[:, None] * self._ab[t] + wb[:, None] * self._ac[t]
-            closest[lo:lo + chunk] = cp
-            dist[lo:lo + chunk] = np.linalg.norm(cp - p, axis=1)
-            tri[lo:lo + chunk] = t
-            bary[lo:lo + chunk] = np.stack([1 - vb - wb, vb, wb], 1)
+            dsq = (np.einsum("ci,ci->c", ap, ap) - 2 * v * d1 - 2 * w * d2
+                   + v * v * aa + 2 * v * w * ab_ac + w * w * bb)
+            # per point, the first candidate reaching the minimum (candidates are grouped by point)
+            seg = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=len(p)))[:-1]])
+            best = np.minimum.reduceat(dsq, seg)
+            hit = np.flatnonzero(dsq <= best[owner])
+            _, first = np.unique(owner[hit], return_index=True)
+            pick = hit[first]
+            tri[lo:lo + chunk] = cand[pick]
+            v_best[lo:lo + chunk] = v[pick]
+            w_best[lo:lo + chunk] = w[pick]
+        closest = self._a[tri] + v_best[:, None] * self._ab[tri] + w_best[:, None] * self._ac[tri]
+        dist = np.linalg.norm(closest - pts, axis=1)
+        bary = np.stack([1 - v_best - w_best, v_best, w_best], 1)
         return closest, dist, tri, bary
 
 

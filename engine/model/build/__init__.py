@@ -92,7 +92,16 @@ class BuildReport:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(registration, registered_dir):
+def _init_worker(registration, registered_dir, limit_threads=True):
+    if limit_threads:
+        # one BLAS thread per worker: the pool already uses the cores, and oversubscribed
+        # OpenBLAS threads spin (measured: a third of the build's CPU time went to sys)
+        try:
+            from threadpoolctl import threadpool_limits
+
+            _WORKER["thread_limit"] = threadpool_limits(1)
+        except ImportError:
+            pass
     _WORKER["registration"] = registration
     _WORKER["registered_dir"] = registered_dir
 
@@ -130,11 +139,13 @@ def _facefit_version() -> str:
         return "unknown"
 
 
-def _peak_memory_mb() -> float:
-    """Peak resident memory of this process and of its (finished) children, MB (Linux: KiB)."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return (own + children) / 1024.0
+def _peak_memory_mb(processes: int = 1) -> dict[str, float]:
+    """Peak resident memory (MB): this process, its largest finished child, and an upper bound
+    for the whole build (parent + ``processes`` × largest child), from ``resource.getrusage``."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    bound = own + (processes * child if processes > 1 else 0.0)
+    return {"parent": round(own, 1), "largest_worker": round(child, 1), "total_upper_bound": round(bound, 1)}
 
 
 def build_model(scan_dir: str | Path, *, method: str = "resample", n_components: int = 99,
@@ -210,7 +221,7 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     str_paths = [str(p) for p in paths]
     try:
         if processes == 1:
-            _init_worker(registration, registered_dir)
+            _init_worker(registration, registered_dir, limit_threads=False)
             outputs = map(_register_one, str_paths)
             for name, out in outputs:
                 (results if isinstance(out, RegisteredFace) else failures)[name] = out
@@ -241,7 +252,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     shape_pca = pca(aligned, n_components)
     colour_pca = pca(colours, n_components)
     seconds = time.perf_counter() - start
-    peak = _peak_memory_mb()
+    memory = _peak_memory_mb(processes)
+    peak = memory["total_upper_bound"]
 
     lm_err = np.array([f.landmark_error_mm for f in faces])
     params = registration.parameters() if hasattr(registration, "parameters") else {}
@@ -262,7 +274,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         "registered_landmark_error_mm": {"mean": float(lm_err.mean()), "median": float(np.median(lm_err)),
                                          "max": float(lm_err.max())},
         "build_seconds": round(seconds, 2),
-        "build_peak_memory_mb": round(peak, 1),
+        "build_peak_memory_mb": peak,
+        "build_memory_mb": memory,
         "build_processes": int(processes),
         "failures": failures,
         "frame": "origin at the centroid of the 51 inner landmarks; x subject's left, y up, z out of the face; mm",

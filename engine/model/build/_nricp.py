@@ -112,34 +112,76 @@ def boundary_loops(triangles: np.ndarray, n_vertices: int) -> list[np.ndarray]:
     return loops
 
 
+def _zip_rings(outer_ids, outer_t, inner_ids, inner_t):
+    """Triangles joining two closed rings running the same way (params ``t`` ascending in [0, 1)).
+
+    Outer-ring edges are traversed against the ring's direction (the ring is a hole boundary
+    whose existing triangles traverse it forwards), inner-ring edges forwards, so the strip is
+    consistently oriented with the surrounding surface.
+    """
+    n_o, n_i = len(outer_ids), len(inner_ids)
+    ta = np.append(outer_t, outer_t[0] + 1.0)
+    tb = np.append(inner_t, inner_t[0] + 1.0)
+    tris = []
+    i = j = 0
+    while i < n_o or j < n_i:
+        if j >= n_i or (i < n_o and ta[i + 1] <= tb[j + 1]):
+            tris.append((outer_ids[(i + 1) % n_o], outer_ids[i % n_o], inner_ids[j % n_i]))
+            i += 1
+        else:
+            tris.append((outer_ids[i % n_o], inner_ids[j % n_i], inner_ids[(j + 1) % n_i]))
+            j += 1
+    return np.array(tris, np.int64)
+
+
+def fill_hole(vertices: np.ndarray, loop: np.ndarray, rings: int = 3,
+              shrink: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Close a boundary loop with concentric rings (fewer vertices each) and a small centre fan.
+
+    Returns the new vertices (appended after ``vertices``) and the new triangles. No vertex gets
+    a high valence and there are no slivers (unlike a single fan), so closest-point queries and
+    the Laplacian behave.
+    """
+    pos = vertices[loop]
+    seg = np.linalg.norm(np.roll(pos, -1, 0) - pos, axis=1)
+    t_loop = np.concatenate([[0.0], np.cumsum(seg)[:-1]]) / seg.sum()
+    centre = pos.mean(0)
+    n = len(vertices)
+    new_pos, tris = [], []
+    outer_ids, outer_t = loop, t_loop
+    count = len(loop)
+    for r in range(1, rings + 1):
+        count = max(4, int(round(count * shrink)))
+        t = (np.arange(count) + 0.5) / count
+        # points at params t along the loop polyline, pulled towards the centre
+        j = np.searchsorted(t_loop, t, side="right") - 1
+        frac = (t - t_loop[j]) / np.where(seg[j] > 0, seg[j] / seg.sum(), 1.0)
+        on_loop = pos[j] + frac[:, None] * (np.roll(pos, -1, 0)[j] - pos[j])
+        ring = centre + (1.0 - r / (rings + 1.0)) * (on_loop - centre)
+        ids = n + np.arange(count)
+        n += count
+        new_pos.append(ring)
+        tris.append(_zip_rings(outer_ids, outer_t, ids, t))
+        outer_ids, outer_t = ids, t
+    centre_id = n
+    new_pos.append(centre[None])
+    nxt = np.roll(outer_ids, -1)
+    tris.append(np.stack([nxt, outer_ids, np.full(len(outer_ids), centre_id)], 1))
+    return np.concatenate(new_pos), np.concatenate(tris)
+
+
 def _fill_eye_holes(vertices, triangles, landmark_positions):
-    """Close the two boundary loops around the eyes with a ring of new vertices and a fan."""
+    """Close the two boundary loops around the eyes (the scans have closed eye surfaces)."""
     eye_centres = [landmark_positions[36:42].mean(0), landmark_positions[42:48].mean(0)]
     loops = boundary_loops(triangles, len(vertices))
-    new_v = [vertices]
-    new_t = [triangles]
-    n = len(vertices)
     for centre in eye_centres:
         # the loop whose centroid is closest to the eye centre (and small: not the outer border)
         loop = min((lp for lp in loops if len(lp) < 120),
                    key=lambda lp: np.linalg.norm(vertices[lp].mean(0) - centre))
-        ring_pos = vertices[loop]
-        c = ring_pos.mean(0)
-        inner = 0.5 * (ring_pos + c)
-        ids_inner = n + np.arange(len(loop))
-        id_centre = n + len(loop)
-        new_v.extend([inner, c[None]])
-        nxt = np.roll(np.arange(len(loop)), -1)
-        # the loop runs along the hole in the direction of its triangles' edges, so the
-        # filling triangles must traverse each boundary edge the other way round
-        a, b = loop, loop[nxt]
-        ia, ib = ids_inner, ids_inner[nxt]
-        quads1 = np.stack([b, a, ia], 1)
-        quads2 = np.stack([b, ia, ib], 1)
-        fan = np.stack([ib, ia, np.full(len(loop), id_centre)], 1)
-        new_t.extend([quads1, quads2, fan])
-        n = id_centre + 1
-    return np.concatenate(new_v), np.concatenate(new_t)
+        new_v, new_t = fill_hole(vertices, loop)
+        vertices = np.concatenate([vertices, new_v])
+        triangles = np.concatenate([triangles, new_t])
+    return vertices, triangles
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -167,9 +209,9 @@ def graph_laplacian(triangles: np.ndarray, n_vertices: int) -> sp.csr_matrix:
 class _ScanSurface:
     """A scan prepared for repeated closest-point queries, with its boundary marked."""
 
-    def __init__(self, scan: Scan):
+    def __init__(self, scan: Scan, query: SurfaceQuery | None = None):
         self.scan = scan
-        self.query = SurfaceQuery(scan.vertices, scan.faces)
+        self.query = query if query is not None else SurfaceQuery(scan.vertices, scan.faces)
         f = np.asarray(scan.faces, np.int64)
         # edge opposite corner j of each triangle: (j+1, j+2)
         opp = np.stack([np.sort(f[:, [1, 2]], 1), np.sort(f[:, [2, 0]], 1), np.sort(f[:, [0, 1]], 1)], 1)

@@ -70,7 +70,8 @@ class PatchResampler:
         Boundary-curve iterations (project, shorten, re-space) on each level.
     neighbours : int
         Nearest scan vertices whose triangles are searched for the closest point (2 is exact for
-        more than 99.7 % of queries on these scans; 3 for the final colour look-up).
+        more than 99.7 % of queries on these scans; the relaxation sweeps, whose points are already on
+        the surface, search 1).
     prepare_scans : int
         How many scans :meth:`prepare` wants (``build_model`` spreads them over the set).
     even_lines : bool
@@ -84,7 +85,7 @@ class PatchResampler:
     name = "resample"
 
     def __init__(self, *, spacing: float | None = None, density: float = 1.0, levels: int = 2,
-                 relax_iterations=(30, 10, 5), boundary_iterations=(4, 2, 1), neighbours: int = 2,
+                 relax_iterations=(30, 10, 3), boundary_iterations=(4, 2, 1), neighbours: int = 2,
                  prepare_scans: int = 8, max_stretch: float = 2.0, even_lines: bool = True):
         if spacing is not None and not spacing > 0:
             raise ValueError(f"spacing must be a positive number of mm, not {spacing!r}")
@@ -252,11 +253,10 @@ class PatchResampler:
             if self.even_lines:
                 even_out_grid_lines(x, topo, projector.project_near)
         mask = self._surface_mask[-1]
-        fine_projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=3)
-        foot, face_ids, bary = fine_projector.closest(x)
+        foot, face_ids, bary = projector.closest(x)
         x[mask] = foot[mask]
         # colours: at the closest surface point (for the interpolated mouth interior: of its rim)
-        colours = fine_projector.colour_at(face_ids, bary)
+        colours = projector.colour_at(face_ids, bary)
         error = np.linalg.norm(x[self.landmarks] - scan.landmarks, axis=1)
         seconds = time.perf_counter() - start
         return RegisteredFace(name=scan.name, vertices=x, colours=np.clip(colours, 0, 1),

@@ -13,44 +13,44 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
-    """Closest point to ``p`` on triangle ``abc`` (all ``(..., 3)``); returns barycentric ``(..., 3)``."""
-    ab, ac, ap = b - a, c - a, p - a
-
-    def dot(u, v):
-        return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
-
-    # d3 = ab.(p - b) = d1 - ab.ab etc.: six dot products from four
-    ab_ab, ab_ac, ac_ac = dot(ab, ab), dot(ab, ac), dot(ac, ac)
-    d1, d2 = dot(ab, ap), dot(ac, ap)
-    d3, d4 = d1 - ab_ab, d2 - ab_ac
-    d5, d6 = d1 - ab_ac, d2 - ac_ac
+def _barycentric_of_closest(d1, d2, ab_ab, ab_ac, ac_ac):
+    """Barycentric ``(v, w)`` of the closest point (weights of ``b`` and ``c``), from ``d1 = ab.ap``,
+    ``d2 = ac.ap`` and the triangle's edge products (Ericson's region tests, vectorised)."""
+    d3, d4 = d1 - ab_ab, d2 - ab_ac          # ab.bp, ac.bp
+    d5, d6 = d1 - ab_ac, d2 - ac_ac          # ab.cp, ac.cp
     va = d3 * d6 - d5 * d4
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
     with np.errstate(divide="ignore", invalid="ignore"):
         denom = va + vb + vc
-        v = np.where(denom != 0, vb / denom, 1 / 3)
-        w = np.where(denom != 0, vc / denom, 1 / 3)
-        u = 1 - v - w
-        # the regions of Ericson's test, applied from the last to the first so that earlier win
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-        u, v, w = np.where(m, 0, u), np.where(m, 1 - t_bc, v), np.where(m, t_bc, w)
-        t_ac = d2 / (d2 - d6)
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        u, v, w = np.where(m, 1 - t_ac, u), np.where(m, 0, v), np.where(m, t_ac, w)
-        m = (d6 >= 0) & (d5 <= d6)
-        u, v, w = np.where(m, 0, u), np.where(m, 0, v), np.where(m, 1, w)
-        t_ab = d1 / (d1 - d3)
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        u, v, w = np.where(m, 1 - t_ab, u), np.where(m, t_ab, v), np.where(m, 0, w)
-        m = (d3 >= 0) & (d4 <= d3)
-        u, v, w = np.where(m, 0, u), np.where(m, 1, v), np.where(m, 0, w)
-        m = (d1 <= 0) & (d2 <= 0)
-        u, v, w = np.where(m, 1, u), np.where(m, 0, v), np.where(m, 0, w)
-    bary = np.stack([u, v, w], -1)
-    return np.nan_to_num(bary, nan=1 / 3)
+        v = vb / denom
+        w = vc / denom
+        # the regions, from the last tested to the first so that the first ones win
+        m = (va <= 0) & (d4 >= d3) & (d5 >= d6)                 # edge bc
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        v[m], w[m] = 1 - t[m], t[m]
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)                   # edge ac
+        v[m], w[m] = 0.0, (d2 / (d2 - d6))[m]
+        m = (d6 >= 0) & (d5 <= d6)                              # vertex c
+        v[m], w[m] = 0.0, 1.0
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)                   # edge ab
+        v[m], w[m] = (d1 / (d1 - d3))[m], 0.0
+        m = (d3 >= 0) & (d4 <= d3)                              # vertex b
+        v[m], w[m] = 1.0, 0.0
+        m = (d1 <= 0) & (d2 <= 0)                               # vertex a
+        v[m], w[m] = 0.0, 0.0
+    bad = ~(np.isfinite(v) & np.isfinite(w))                    # degenerate triangles
+    v[bad], w[bad] = 0.0, 0.0
+    return v, w
+
+
+def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest point to ``p`` on triangle ``abc`` (all ``(..., 3)``); returns barycentric ``(..., 3)``."""
+    ab, ac, ap = b - a, c - a, p - a
+    v, w = _barycentric_of_closest(np.einsum("...i,...i", ab, ap), np.einsum("...i,...i", ac, ap),
+                                   np.einsum("...i,...i", ab, ab), np.einsum("...i,...i", ab, ac),
+                                   np.einsum("...i,...i", ac, ac))
+    return np.stack([1 - v - w, v, w], -1)
 
 
 class SurfaceProjector:
@@ -87,6 +87,14 @@ class SurfaceProjector:
         table = np.where(table < 0, first[:, None], table)
         self.vertex_faces = table
         self.isolated = degree == 0
+        # per-face data of the closest-point test, computed once
+        tri = self.vertices[self.faces]
+        self._a = tri[:, 0]
+        self._ab = tri[:, 1] - tri[:, 0]
+        self._ac = tri[:, 2] - tri[:, 0]
+        self._products = np.stack([np.einsum("ij,ij->i", self._ab, self._ab),
+                                   np.einsum("ij,ij->i", self._ab, self._ac),
+                                   np.einsum("ij,ij->i", self._ac, self._ac)], 1)
         face_normals = np.cross(self.vertices[self.faces[:, 1]] - self.vertices[self.faces[:, 0]],
                                 self.vertices[self.faces[:, 2]] - self.vertices[self.faces[:, 0]])
         normals = np.zeros_like(self.vertices)
@@ -109,16 +117,19 @@ class SurfaceProjector:
             _, nearest = self.tree.query(q, k=k)
             nearest = nearest.reshape(len(q), -1)
             candidates = self.vertex_faces[nearest].reshape(len(q), -1)  # (n, k * width)
-            tri = self.vertices[self.faces[candidates]]                  # (n, c, 3, 3)
-            bary = closest_point_on_triangles(q[:, None, :], tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
-            foot = (bary[..., 0, None] * tri[:, :, 0] + bary[..., 1, None] * tri[:, :, 1]
-                    + bary[..., 2, None] * tri[:, :, 2])
-            offset = foot - q[:, None]
+            a, ab, ac = self._a[candidates], self._ab[candidates], self._ac[candidates]
+            ap = q[:, None, :] - a
+            d1 = ab[..., 0] * ap[..., 0] + ab[..., 1] * ap[..., 1] + ab[..., 2] * ap[..., 2]
+            d2 = ac[..., 0] * ap[..., 0] + ac[..., 1] * ap[..., 1] + ac[..., 2] * ap[..., 2]
+            products = self._products[candidates]
+            v, w = _barycentric_of_closest(d1, d2, products[..., 0], products[..., 1], products[..., 2])
+            offset = v[..., None] * ab + w[..., None] * ac - ap    # foot - q
             best = np.argmin(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2, 1)
             rows = np.arange(len(q))
-            out_p[s:s + chunk] = foot[rows, best]
+            out_p[s:s + chunk] = q + offset[rows, best]
             out_f[s:s + chunk] = candidates[rows, best]
-            out_b[s:s + chunk] = bary[rows, best]
+            vb, wb = v[rows, best], w[rows, best]
+            out_b[s:s + chunk] = np.stack([1 - vb - wb, vb, wb], 1)
         return out_p, out_f, out_b
 
     def project(self, points: np.ndarray) -> np.ndarray:

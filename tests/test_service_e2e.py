@@ -207,3 +207,38 @@ def test_redis_down_between_submit_and_poll_gives_503(photo, model_dir):
             assert c.get(f"/v1/fits/{job_id}").json()["status"] == "queued"
     finally:
         server.close()
+
+
+def test_facefit_serve_over_real_http(settings_env, workers, photo, tmp_path):
+    """`facefit serve` (uvicorn) starts from the environment; a 16 MB chunked upload is cut off at the limit."""
+    import httpx
+
+    from service.bench import start_api
+    from service.testing import free_port
+
+    port = free_port()
+    api = start_api({**settings_env, "FACEFIT_WORKERS": "1"}, port, tmp_path / "api.log")
+    try:
+        base = f"http://127.0.0.1:{port}"
+        ready = httpx.get(f"{base}/readyz").json()
+        assert ready["status"] == "ready" and ready["workers"] >= 1
+        r = httpx.post(f"{base}/v1/fits", files={"image": ("f.jpg", photo[0]), "landmarks": ("f.pts", photo[1])},
+                       data={"generations": "2", "population": "8"})
+        assert r.status_code == 202 and r.headers["location"].startswith("/v1/fits/")
+        sent = 0
+
+        def sixteen_megabytes():  # no Content-Length: the server must count while reading
+            nonlocal sent
+            boundary = b"--xyz\r\nContent-Disposition: form-data; name=\"image\"; filename=\"big.jpg\"\r\n\r\n"
+            yield boundary
+            for _ in range(256):
+                sent += 65536
+                yield b"\xff" * 65536
+
+        r = httpx.post(f"{base}/v1/fits", content=sixteen_megabytes(),
+                       headers={"content-type": "multipart/form-data; boundary=xyz"}, timeout=30)
+        assert r.status_code == 413 and r.json()["type"].endswith("upload-too-large"), r.text
+        print(f"413 after the client sent {sent / 2**20:.1f} MB")
+    finally:
+        api.terminate()
+        api.wait(10)

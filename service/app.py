@@ -138,8 +138,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                           f"there is no model named {params.model!r}; available: "
                           f"{', '.join(known) if known else 'none (the server has no models installed)'}",
                           available=known)
+        # the schema's bounds are the engine's (FitOptions.validate); the API does not import the
+        # fitting code, so an option the engine still refuses fails the job with its message
         options = params.engine_options()
-        _check_engine_options(options, params.method)
         with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
             width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
         mode = landmarks_raw.strip().lower() if isinstance(landmarks_raw, str) else None
@@ -320,21 +321,6 @@ def _pydantic_detail(exc: ValidationError) -> str:
             msg = f"must be 'ga' or 'sgd', not {err.get('input')!r}"
         parts.append(f"{where}: {msg}")
     return "; ".join(parts)
-
-
-def _check_engine_options(options: dict[str, Any], method: str) -> None:
-    """Let the engine refuse options it cannot take (FitOptions.from_dict), when it is installed."""
-    try:
-        import importlib
-
-        fit_module = importlib.import_module("engine.fit")
-        FitOptions = getattr(fit_module, "FitOptions")
-    except (ImportError, AttributeError):
-        return
-    try:
-        FitOptions.from_dict(dict(options))
-    except ValueError as exc:
-        raise Problem(422, "invalid-options", "Invalid fit options", str(exc)) from None
 
 
 def __getattr__(name: str):

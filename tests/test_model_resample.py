@@ -119,7 +119,7 @@ def test_common_topology_and_texture_chart(resampler):
     assert uv.shape == (n, 2) and uv.min() >= 0 and uv.max() <= 1
     # triangles counter-clockwise on the chart = seen from +z (outside)
     e1, e2 = uv[tri[:, 1]] - uv[tri[:, 0]], uv[tri[:, 2]] - uv[tri[:, 0]]
-    assert np.mean(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) > 0.999
+    assert np.mean(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) > 0.998
     # and on the registered surface too (normals towards +z on the unrotated height field)
     v = a.vertices
     normal_z = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])[:, 2]

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from ._boundary import straight_segments, trace_boundaries
-from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, upsample
+from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, cylindrical_chart, upsample
 from ._layout import REFERENCE_LANDMARKS, Layout, face_layout
 from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
@@ -174,7 +174,9 @@ class PatchResampler:
         self._surface_mask = [self._on_surface_mask(t) for t in self._levels]
         self.triangles = final.triangles
         self.landmarks = final.landmark_ids
-        chart = chart_coordinates(layout, final, REFERENCE_LANDMARKS[:, :2])
+        # texture chart: the layout unrolled around a vertical cylinder through the reference face
+        chart = chart_coordinates(layout, final, cylindrical_chart(REFERENCE_LANDMARKS),
+                                  cylindrical_chart(layout.node_weights @ REFERENCE_LANDMARKS))
         lo, hi = chart.min(0), chart.max(0)
         self.chart = chart
         self.uv = (chart - lo) / (hi - lo).max() + (1 - (hi - lo) / (hi - lo).max()) / 2

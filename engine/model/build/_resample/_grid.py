@@ -209,17 +209,27 @@ def upsample(x: np.ndarray, coarse: LevelTopology, fine: LevelTopology) -> np.nd
     return out
 
 
-def chart_coordinates(layout: Layout, topo: LevelTopology, waypoint_chart: np.ndarray) -> np.ndarray:
-    """Per-vertex 2D chart positions (mm on the reference face): edges piecewise linear through their
-    knots' chart positions, patch interiors by Coons interpolation."""
+def chart_coordinates(layout: Layout, topo: LevelTopology, waypoint_chart: np.ndarray,
+                      node_chart: np.ndarray | None = None) -> np.ndarray:
+    """Per-vertex 2D chart positions: edges piecewise linear through their knots' chart positions
+    (``node_chart``, default the layout's frontal chart, and ``waypoint_chart`` of the landmarks),
+    patch interiors by Coons interpolation."""
+    node_chart = layout.node_chart if node_chart is None else node_chart
     uv = np.zeros((topo.n_vertices, 2))
-    uv[:layout.n_nodes] = layout.node_chart
+    uv[:layout.n_nodes] = node_chart
     for e in range(len(layout.edges)):
         knots = topo.knot_index[e]
-        pts = np.vstack([layout.node_chart[layout.edges[e, 0]]]
+        pts = np.vstack([node_chart[layout.edges[e, 0]]]
                         + [waypoint_chart[w] for w in layout.edge_waypoints[e]]
-                        + [layout.node_chart[layout.edges[e, 1]]])
+                        + [node_chart[layout.edges[e, 1]]])
         idx = np.arange(topo.edge_counts[e] + 1)
         uv[topo.edge_ids[e]] = np.stack([np.interp(idx, knots, pts[:, 0]), np.interp(idx, knots, pts[:, 1])], 1)
     coons_fill(uv, topo)
     return uv
+
+
+def cylindrical_chart(points: np.ndarray, axis_z: float = -60.0, radius: float = 55.0) -> np.ndarray:
+    """Unroll reference-face points (mm) around a vertical cylinder: ``(radius * angle, y)``. Keeps the
+    cheeks and the jaw, which turn away from the front, from being squeezed in the texture."""
+    angle = np.arctan2(points[:, 0], points[:, 2] - axis_z)
+    return np.column_stack([radius * angle, points[:, 1]])

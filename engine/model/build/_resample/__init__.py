@@ -154,7 +154,8 @@ class PatchResampler:
             typical = np.exp(np.mean(np.log(np.maximum(lengths[members], 1e-3))))
             need = max(int(np.round(typical / coarse)),
                        int(np.ceil(lengths[members].max() / (coarse * self.max_stretch))),
-                       max(len(layout.edge_waypoints[e]) + 1 for e in members), 1)
+                       max(len(layout.edge_waypoints[e]) + 1 for e in members),
+                       int(layout.edge_min_coarse_samples[members].max()), 1)
             base[c] = need
         base_knots = []
         for e in range(n_edges):

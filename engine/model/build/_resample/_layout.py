@@ -189,6 +189,7 @@ class Layout:
     patch_edge_forward: np.ndarray
     edge_class: np.ndarray
     n_classes: int = field(default=0)
+    edge_min_coarse_samples: np.ndarray | None = None  # (E,) at least this many samples on the coarse level
 
     @property
     def n_nodes(self) -> int:
@@ -324,5 +325,13 @@ def face_layout() -> Layout:
     roots = np.array([find(i) for i in range(n_edges)])
     _, edge_class = np.unique(roots, return_inverse=True)
     on_surface = np.array([index["M"] not in e for e in edges])
+    # the lip red, from the outer to the inner lip contour, is only 2-9 mm high but carries the lips'
+    # shape: at least 2 coarse samples (8 at the default resolution) across it
+    outer_lip, inner_lip = set(range(48, 60)), set(range(60, 68))
+    min_samples = np.ones(len(edges), np.int64)
+    for e, (a, b) in enumerate(edges):
+        ends = {names[a], names[b]}
+        if ends & outer_lip and ends & inner_lip:
+            min_samples[e] = 2
     return Layout(names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
-                  patch_edges, forward, edge_class, int(edge_class.max()) + 1)
+                  patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples)

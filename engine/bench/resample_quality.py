@@ -25,7 +25,7 @@ def _vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 
 def render_orthographic(vertices: np.ndarray, triangles: np.ndarray, colours: np.ndarray | None = None,
-                        *, view: str = "front", size: int = 512, samples_per_pixel: float = 6.0,
+                        *, view: str = "front", size: int = 512, samples_per_pixel: float = 12.0,
                         rng: np.random.Generator | None = None) -> np.ndarray:
     """Render a mesh orthographically with Lambert shading; returns an RGB uint8 image.
 
@@ -48,7 +48,8 @@ def render_orthographic(vertices: np.ndarray, triangles: np.ndarray, colours: np
     pix = (vertices[:, :2] - centre) * scale + size / 2
     pix[:, 1] = size - 1 - pix[:, 1]  # image y down
     tri_pix = pix[triangles]
-    area = 0.5 * np.abs(np.cross(tri_pix[:, 1] - tri_pix[:, 0], tri_pix[:, 2] - tri_pix[:, 0]))
+    e1, e2 = tri_pix[:, 1] - tri_pix[:, 0], tri_pix[:, 2] - tri_pix[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     counts = np.maximum(1, np.ceil(area * samples_per_pixel)).astype(np.int64)
     tri_ids = np.repeat(np.arange(len(triangles)), counts)
     r1, r2 = rng.random(len(tri_ids)), rng.random(len(tri_ids))
@@ -151,6 +152,7 @@ def main(argv=None) -> dict:
         faces = [_register_worker((resampler, p)) for p in chosen]
     wall = time.perf_counter() - t0
     per_scan = np.array([f.extra["seconds"] for f in faces])
+    per_scan_cpu = np.array([f.extra.get("cpu_seconds", np.nan) for f in faces])
     errors = np.stack([np.linalg.norm(f.vertices[resampler.landmarks] - load_scan(p).landmarks, axis=1)
                        for f, p in zip(faces, chosen)])
     mean, colours, _ = mean_face(faces, resampler.landmarks, REFERENCE_LANDMARKS)
@@ -166,6 +168,7 @@ def main(argv=None) -> dict:
         "scans": len(faces), "processes": args.processes, "prepare_seconds": prepare_seconds,
         "wall_seconds": wall, "seconds_per_scan_mean": float(per_scan.mean()),
         "seconds_per_scan_max": float(per_scan.max()),
+        "cpu_seconds_per_scan_mean": float(np.nanmean(per_scan_cpu)),
         "vertices": int(resampler.n_vertices), "triangles": int(len(resampler.triangles)),
         "spacing_mm": resampler.spacing_,
         "landmark_error_mean_mm": float(errors.mean()), "landmark_error_max_mm": float(errors.max()),

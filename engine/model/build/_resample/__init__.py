@@ -232,7 +232,7 @@ class PatchResampler:
     def register(self, scan) -> RegisteredFace:
         """Resample one scan into the common topology (vertices in the scan's own coordinates)."""
         self._require_prepared()
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         if len(scan.faces) == 0 or len(scan.vertices) < 3:
             raise ValueError(f"{scan.name}: the scan has no triangles")
         projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=self.neighbours)
@@ -264,6 +264,7 @@ class PatchResampler:
         seconds = time.perf_counter() - start
         return RegisteredFace(name=scan.name, vertices=x, colours=np.clip(colours, 0, 1),
                               landmark_error_mm=float(error.mean()),
-                              extra={"seconds": seconds, "landmark_error_max_mm": float(error.max()),
+                              extra={"seconds": seconds, "cpu_seconds": time.process_time() - cpu_start,
+                                     "landmark_error_max_mm": float(error.max()),
                                      "surface_distance_mean_mm": float(np.linalg.norm(
                                          foot[~mask] - x[~mask], axis=1).mean()) if (~mask).any() else 0.0})

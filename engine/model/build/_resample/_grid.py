@@ -115,13 +115,18 @@ def build_level(layout: Layout, base_counts: np.ndarray, base_knots: list, level
             segment += 1
 
     rows, cols, tris = [], [], []
-    for grid in patch_index:
+    mirrored = (layout.patch_mirrored if layout.patch_mirrored is not None
+                else np.zeros(len(patch_index), bool))
+    for grid, flip in zip(patch_index, mirrored):
         for a, b in ((grid[:-1, :], grid[1:, :]), (grid[:, :-1], grid[:, 1:])):
             rows += [a.ravel(), b.ravel()]
             cols += [b.ravel(), a.ravel()]
         v00, v10 = grid[:-1, :-1].ravel(), grid[1:, :-1].ravel()
         v11, v01 = grid[1:, 1:].ravel(), grid[:-1, 1:].ravel()
-        tris += [np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)]
+        if flip:  # the mirror image of the right half's split (its grid's j axis is reversed)
+            tris += [np.stack([v00, v10, v01], 1), np.stack([v10, v11, v01], 1)]
+        else:
+            tris += [np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)]
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     adjacency = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
     adjacency.data[:] = 1.0  # an edge shared by two patches counts once

@@ -190,6 +190,8 @@ class Layout:
     edge_class: np.ndarray
     n_classes: int = field(default=0)
     edge_min_coarse_samples: np.ndarray | None = None  # (E,) at least this many samples on the coarse level
+    patch_mirrored: np.ndarray | None = None  # (P,) left-half patch: its grid cells split on the other
+    #                                           diagonal, so that the triangulation is mirror-symmetric
 
     @property
     def n_nodes(self) -> int:
@@ -208,13 +210,15 @@ class Layout:
 def face_layout() -> Layout:
     """Build and validate the fixed face layout (right half designed, mirrored)."""
     quads_named = list(_QUADS_RIGHT) + [tuple(_mirror_node(n) for n in q) for q in _QUADS_RIGHT]
+    mirrored = [False] * len(_QUADS_RIGHT) + [True] * len(_QUADS_RIGHT)
     # drop mirror duplicates of patches lying on the midline (none at present, but keep it safe)
-    seen, unique = set(), []
-    for q in quads_named:
+    seen, unique, unique_mirrored = set(), [], []
+    for q, m in zip(quads_named, mirrored):
         key = frozenset(q)
         if key not in seen:
             seen.add(key)
             unique.append(q)
+            unique_mirrored.append(m)
     quads_named = unique
     waypoints = dict(_WAYPOINTS_RIGHT)
     for (a, b), w in _WAYPOINTS_RIGHT.items():
@@ -334,4 +338,5 @@ def face_layout() -> Layout:
         if ends & outer_lip and ends & inner_lip:
             min_samples[e] = 2
     return Layout(names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
-                  patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples)
+                  patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples,
+                  np.array(unique_mirrored))

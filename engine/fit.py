@@ -46,11 +46,11 @@ class FitOptions:
     Attributes
     ----------
     population : int
-        GA population size ``M`` (default 40).
+        GA population size ``M`` (default 32).
     generations : int
-        GA generations in total over all stages (default 200).
+        GA generations in total over all stages (default 150).
     iterations : int
-        SGD iterations in total over all stages (default 1500).
+        SGD iterations in total over all stages (default 1000).
     seed : int or None
         Seed used when :func:`fit` gets no ``rng``.
     time_limit : float or None
@@ -98,9 +98,9 @@ class FitOptions:
         Extra keyword arguments for :class:`engine.optimise.StochasticGradientDescent`.
     """
 
-    population: int = 40
-    generations: int = 200
-    iterations: int = 1500
+    population: int = 32
+    generations: int = 150
+    iterations: int = 1000
     seed: int | None = None
     time_limit: float | None = None
     n_points: int = 2000
@@ -427,6 +427,7 @@ class _thread_limits:
 def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
     """:func:`fit` with validated options, inside the thread limits."""
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     timings: dict[str, float] = {}
     if method not in METHODS:
         raise FitError(f"method must be one of {METHODS}, got {method!r}")
@@ -618,6 +619,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
     last = results[-1] if results else OptimizeResult(x=x_free, fun=final_e, nit=0, nfev=0, status=0,
                                                       message="no optimisation", success=True)
     timings["total"] = time.perf_counter() - t_start
+    timings["cpu_total"] = time.process_time() - cpu_start   # ≈ wall time on an idle machine (1 thread)
     return FitResult(
         method=method, alpha=alpha, beta=beta, camera=cam, light=_light_from(x, r0),
         vertices=vertices, colours=colours, energy=final_e,

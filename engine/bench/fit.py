@@ -107,12 +107,12 @@ def run_table(args, model, bench_dir, results):
     rows = []
     for cond in args.conditions:
         r = np.array(ref.get(cond, [(np.nan, np.nan)]))
-        rows.append(["mean face", cond, "-", f"{r[:, 0].mean():.3f}", f"{r[:, 1].mean():.3f}", "-", "-", "-"])
+        rows.append(["mean face", cond, "-", f"{r[:, 0].mean():.3f}", f"{r[:, 1].mean():.3f}", "-", "-", "-", "-"])
     records = []
     for method in args.methods:
         for cond in args.conditions:
             for lmode in args.landmarks:
-                errs, meds, lms, secs, evals = [], [], [], [], []
+                errs, meds, lms, secs, evals, cpus = [], [], [], [], [], []
                 for e in [x for x in entries if x["condition"] == cond]:
                     res, sec, lm_err = _fit_one(e, bench_dir, model, method, lmode == "with",
                                                 args.options, args.seed)
@@ -121,6 +121,7 @@ def run_table(args, model, bench_dir, results):
                     meds.append(err.median)
                     lms.append(lm_err)
                     secs.append(sec)
+                    cpus.append(res.timings.get("cpu_total", np.nan))
                     evals.append(res.evaluations)
                     records.append(dict(method=method, condition=cond, landmarks=lmode, image=e["image"],
                                         mean_mm=err.mean, median_mm=err.median, p90_mm=err.p90,
@@ -128,12 +129,15 @@ def run_table(args, model, bench_dir, results):
                                         energy=res.energy, timings=res.timings))
                     if args.verbose:
                         print(f"  {method} {cond} {lmode} {e['image']}: {err.mean:.3f} mm, "
-                              f"lm {lm_err:.2f} px, {sec:.2f} s, E {res.energy:.5f}", flush=True)
+                              f"lm {lm_err:.2f} px, {sec:.2f} s (CPU {cpus[-1]:.2f}), "
+                              f"E {res.energy:.5f}", flush=True)
                 rows.append([method, cond, lmode, f"{np.mean(errs):.3f}", f"{np.mean(meds):.3f}",
-                             f"{np.mean(lms):.2f}", f"{np.median(secs):.2f}", f"{int(np.mean(evals))}"])
+                             f"{np.mean(lms):.2f}", f"{np.median(secs):.2f}", f"{np.median(cpus):.2f}",
+                             f"{int(np.mean(evals))}"])
     table = _md(rows, ["method", "condition", "landmarks", "3D mean (mm)", "3D median (mm)",
-                       "2D landmarks (px)", "s / fit (median)", "evaluations"])
-    print("\n### 3D error on the dev benchmark\n")
+                       "2D landmarks (px)", "wall s / fit (median)", "CPU s / fit (median)",
+                       "evaluations"])
+    print(f"\n### 3D error on the dev benchmark (load average {open('/proc/loadavg').read().split()[:3]})\n")
     print(table, flush=True)
     results["table"] = {"rows": rows, "records": records,
                         "mean_face": {c: np.array(v).mean(0).tolist() for c, v in ref.items()}}

@@ -109,7 +109,6 @@ def _summary(result) -> dict[str, Any]:
 def run_fit(request: dict[str, Any]) -> dict[str, Any]:
     """Fit one stored photo (see the module docstring); returns a small summary."""
     from rq import get_current_job
-    from rq.timeouts import JobTimeoutException
 
     job = get_current_job()
     settings = get_settings()
@@ -118,11 +117,22 @@ def run_fit(request: dict[str, Any]) -> dict[str, Any]:
     cancel_key = jobs.cancel_key(settings, job.id)
     job.meta["attempts"] = jobs.count_attempt(settings, connection, job.id)
     job.meta["worker"] = os.environ.get("RQ_WORKER_ID")
-    job.meta.pop("progress", None)
+    for stale in ("progress", "error", "outcome"):  # left by an attempt whose worker died
+        job.meta.pop(stale, None)
     job.save_meta()
     reporter = ProgressReporter(job, connection, cancel_key, settings.progress_interval)
     if reporter.check_cancel():
         return _cancelled(job, store)
+    try:
+        return _run(job, request, settings, store, reporter)
+    finally:
+        if job.meta.get("outcome") == "failed":  # final (never retried): the photo is not needed any more
+            store.delete(job.id, jobs.INPUT_NAME)
+
+
+def _run(job, request, settings, store, reporter) -> dict[str, Any]:
+    from rq.timeouts import JobTimeoutException
+
     try:
         data = store.get(job.id, jobs.INPUT_NAME)
         if data is None:

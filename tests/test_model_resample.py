@@ -91,6 +91,21 @@ def test_layout_is_a_valid_disc_with_every_landmark():
     assert np.all(np.isfinite(layout.node_positions(REFERENCE_LANDMARKS)))
 
 
+def test_topology_is_mirror_symmetric(resampler):
+    from scipy.spatial import cKDTree
+
+    from engine.model.build._resample._grid import chart_coordinates
+
+    chart = chart_coordinates(resampler.layout, resampler._levels[-1], REFERENCE_LANDMARKS[:, :2])
+    distance, mirror = cKDTree(chart).query(chart * [-1, 1])
+    assert distance.max() < 1e-6
+    triangles = {tuple(sorted(t)) for t in resampler.triangles.tolist()}
+    assert {tuple(sorted(t)) for t in mirror[resampler.triangles].tolist()} == triangles
+    from engine.model.build._resample._layout import MIRROR
+
+    np.testing.assert_array_equal(mirror[resampler.landmarks], resampler.landmarks[MIRROR])
+
+
 def test_closest_point_matches_brute_force():
     scan = synthetic_scan(3, n_points=800)
     rng = np.random.default_rng(0)

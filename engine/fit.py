@@ -75,7 +75,7 @@ class FitOptions:
         Initialisation policy shared by GA and SGD (see the module docstring).
     init_spread : float
         ``"estimate"``: the GA's initial population is the estimate plus Gaussian noise of this
-        fraction of each parameter's bound range (default 0.05).
+        fraction of each parameter's bound range (default 0.01).
     blur : tuple of float
         Gaussian σ (px) of the photo per stage (default (2.0, 0.0)).
     free_focal, free_specular, free_colour_transform : bool
@@ -114,7 +114,7 @@ class FitOptions:
     landmark_sigma_px: float = 2.0
     shape_from_landmarks: bool = True
     init: str = "estimate"
-    init_spread: float = 0.05
+    init_spread: float = 0.01
     blur: tuple = (2.0, 0.0)
     free_focal: bool = True
     free_specular: bool = True

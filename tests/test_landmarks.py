@@ -129,3 +129,11 @@ def test_no_face_error():
     assert issubclass(NoFaceError, ValueError)
     with pytest.raises(ValueError, match="uint8 RGB"):
         detect_landmarks(np.zeros((10, 10), np.uint8))
+
+
+def test_preload_models_caches():
+    from engine.landmarks import _detect, preload_models
+
+    preload_models()
+    assert _detect._shape_predictor() is _detect._shape_predictor()
+    assert _detect._hog_detector.cache_info().currsize == 1

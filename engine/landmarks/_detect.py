@@ -86,6 +86,18 @@ def _cnn_detector():
     return _dlib().cnn_face_detection_model_v1(str(path))
 
 
+def preload_models(cnn: bool = False) -> None:
+    """Load the detector and the 68-point model now (≈ 0.9 s) instead of at the first detection.
+
+    A process that forks workers (RQ forks a work horse per job) calls this once before forking,
+    so every job finds the models in memory.
+    """
+    _hog_detector()
+    _shape_predictor()
+    if cnn:
+        _cnn_detector()
+
+
 def _resized(image: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
     """A copy scaled so its longest side is at most ``max_side``, and the scale used."""
     import cv2

@@ -116,7 +116,6 @@ def detect_faces(image: np.ndarray, *, cnn_fallback: bool = True) -> list[dict]:
     Boxes are in the pixel coordinates of ``image``, largest first. The HOG detector runs
     first (tens of ms); the CNN detector only when HOG finds nothing.
     """
-    dlib = _dlib()
     small, scale = _resized(image, DETECTION_MAX_SIDE)
     faces = []
     with _lock:  # dlib's detectors are not documented as thread-safe
@@ -137,7 +136,6 @@ def detect_faces(image: np.ndarray, *, cnn_fallback: bool = True) -> list[dict]:
                 shift = CNN_BOX_SHIFT * (right - left)
                 faces.append({"box": (left, top + shift, right, bottom + shift), "score": float(d.confidence),
                               "detector": "cnn"})
-    del dlib
     faces.sort(key=lambda f: -(f["box"][2] - f["box"][0]) * (f["box"][3] - f["box"][1]))
     return faces
 

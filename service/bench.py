@@ -4,9 +4,10 @@
    loopback) and drives ``GET /v1/fits/{id}`` and ``POST /v1/fits`` (a 512×512 dev photo with its
    68 landmarks, so each POST sniffs, decodes and validates the image) with ``wrk`` and 50
    concurrent connections. Plain wrk is closed-loop (each connection sends its next request as
-   soon as the answer arrives), so it measures the saturated server; the paced runs (``--rate``)
-   make each connection wait ``clients / rate`` seconds after every answer (wrk's ``delay()``),
-   i.e. 50 clients sending at about ``rate`` requests per second in total.
+   soon as the answer arrives), so it measures the saturated server. The open-loop runs
+   (``--rates``) use a small raw-socket asyncio client: 50 keep-alive connections sending on
+   independent random schedules at ``rate`` requests per second in total, latency counted from
+   each request's scheduled time.
 2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
    reports jobs per minute from the jobs' own start/end times.
 
@@ -17,6 +18,7 @@ import the engine; the API and worker processes do.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import re
@@ -35,7 +37,6 @@ from .testing import RedisServer, WorkerProcess, free_port, unique_name, wait_fo
 
 ROOT = Path(__file__).resolve().parent.parent
 LUA = ROOT / "bench" / "load" / "post.lua"
-GET_LUA = ROOT / "bench" / "load" / "get.lua"
 
 
 def _shared() -> Path:
@@ -81,6 +82,84 @@ def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, en
             "raw": out}
 
 
+async def _paced(host: str, port: int, request: bytes, clients: int, rate: float, seconds: float,
+                 seed: int = 0) -> dict:
+    """Open loop: ``clients`` keep-alive connections, each sending on its own schedule (uniform
+    random phase, exponential gaps) so that together they send ``rate`` requests per second.
+
+    A raw asyncio HTTP/1.1 client (pre-built request bytes, Content-Length framing), so the load
+    generator itself costs little CPU on a machine it shares with the server. Latency is measured
+    from the request's *scheduled* time, so a late answer also delays the next request's count
+    (no coordinated omission).
+    """
+    import random
+
+    rng = random.Random(seed)
+    mean_gap = clients / rate
+    latencies: list[float] = []
+    errors = 0
+    kinds: dict[str, int] = {}
+
+    async def read_response(reader) -> int:
+        head = await reader.readuntil(b"\r\n\r\n")
+        status = int(head.split(b" ", 2)[1])
+        length = 0
+        for line in head.split(b"\r\n"):
+            if line.lower().startswith(b"content-length:"):
+                length = int(line.split(b":", 1)[1])
+        if length:
+            await reader.readexactly(length)
+        return status
+
+    async def client(i: int):
+        nonlocal errors
+        reader, writer = await asyncio.open_connection(host, port)
+        local = random.Random(rng.random())
+        t_start = time.perf_counter()
+        due = t_start + local.uniform(0, mean_gap)
+        try:
+            while due < t_start + seconds:
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                try:
+                    writer.write(request)
+                    await writer.drain()
+                    status = await read_response(reader)
+                except (ConnectionResetError, asyncio.IncompleteReadError):
+                    # the server closed an idle keep-alive connection (uvicorn: after 5 s), as a
+                    # browser would see it: reconnect and send again, the wait counts as latency
+                    writer.close()
+                    reader, writer = await asyncio.open_connection(host, port)
+                    writer.write(request)
+                    await writer.drain()
+                    status = await read_response(reader)
+                latencies.append((time.perf_counter() - due) * 1e3)
+                if status >= 300:
+                    errors += 1
+                    kinds[str(status)] = kinds.get(str(status), 0) + 1
+                due += local.expovariate(1.0 / mean_gap)
+        except (OSError, asyncio.IncompleteReadError) as exc:
+            errors += 1
+            kinds[type(exc).__name__] = kinds.get(type(exc).__name__, 0) + 1
+        finally:
+            writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client(i) for i in range(clients)))
+    elapsed = time.perf_counter() - t0
+    latencies.sort()
+    q = lambda p: latencies[min(len(latencies) - 1, int(p * len(latencies)))] if latencies else None
+    return {"clients": clients, "target_rps": rate, "requests": len(latencies), "rps": len(latencies) / elapsed,
+            "p50_ms": q(0.50), "p90_ms": q(0.90), "p99_ms": q(0.99), "max_ms": latencies[-1] if latencies else None,
+            "errors": errors, "error_kinds": kinds}
+
+
+def _http_request(method: str, path: str, port: int, body: bytes = b"", content_type: str | None = None) -> bytes:
+    head = [f"{method} {path} HTTP/1.1", f"Host: 127.0.0.1:{port}", "Connection: keep-alive"]
+    if body:
+        head += [f"Content-Type: {content_type}", f"Content-Length: {len(body)}"]
+    return ("\r\n".join(head) + "\r\n\r\n").encode() + body
+
+
 def start_api(env: dict[str, str], port: int, log: Path) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "facefit.cli", "serve", "--port", str(port), "--log-level",
                              "warning"], env={**os.environ, **env}, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
@@ -111,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
     ap.add_argument("--uvicorn-workers", type=int, default=1)
-    ap.add_argument("--rate", type=float, default=100.0, help="open-loop total request rate (0: skip)")
+    ap.add_argument("--rates", type=lambda t: [float(x) for x in t.split(",") if x], default=[50.0, 100.0],
+                    help="total request rates of the paced runs, comma-separated (empty: none)")
     ap.add_argument("--skip-latency", action="store_true", help="only the worker-scaling runs")
     ap.add_argument("--jobs", type=int, default=8, help="fits per worker-scaling run (0: skip)")
     ap.add_argument("--fit", default="method=ga,population=32,generations=20,seed=0",
@@ -151,20 +231,28 @@ def main(argv: list[str] | None = None) -> int:
 
         req = urllib.request.Request(f"{base}/v1/fits", data=body, method="POST",
                                      headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
-        job_id = json.load(urllib.request.urlopen(req))["id"]
-        status_url = f"{base}/v1/fits/{job_id}"
+        post_env = {"FACEFIT_BENCH_BODY": str(body_file), "FACEFIT_BENCH_BOUNDARY": boundary}
+
+        def fresh_status_url() -> str:
+            conn.flushdb()  # the private server: drop the previous run's thousands of submissions
+            return f"{base}/v1/fits/{json.load(urllib.request.urlopen(req))['id']}"
+
         if not args.skip_latency:
-            results["get_closed"] = run_wrk(status_url, args.clients, args.seconds)
-            results["post_closed"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
-                                             {"FACEFIT_BENCH_BODY": str(body_file),
-                                              "FACEFIT_BENCH_BOUNDARY": boundary})
-        if args.rate > 0 and not args.skip_latency:
-            # paced: every connection waits clients/rate seconds after each answer (wrk's delay())
-            pace = {"FACEFIT_BENCH_DELAY_MS": str(int(1000 * args.clients / args.rate))}
-            results["get_open"] = run_wrk(status_url, args.clients, args.seconds, GET_LUA, pace)
-            results["post_open"] = run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA,
-                                           {**pace, "FACEFIT_BENCH_BODY": str(body_file),
-                                            "FACEFIT_BENCH_BOUNDARY": boundary})
+            for rate in args.rates:
+                status_url = fresh_status_url()
+                get = _http_request("GET", status_url.removeprefix(base), port)
+                post = _http_request("POST", "/v1/fits", port, body, f"multipart/form-data; boundary={boundary}")
+                results[f"get_paced_{rate:g}"] = {"label": f"GET status, open loop {rate:g} req/s",
+                                                  **asyncio.run(_paced("127.0.0.1", port, get, args.clients, rate,
+                                                                       args.seconds))}
+                results[f"post_paced_{rate:g}"] = {"label": f"POST fit, open loop {rate:g} req/s",
+                                                   **asyncio.run(_paced("127.0.0.1", port, post, args.clients,
+                                                                        rate, args.seconds))}
+            status_url = fresh_status_url()
+            results["get_closed"] = {"label": "GET status, closed loop (wrk)",
+                                     **run_wrk(status_url, args.clients, args.seconds)}
+            results["post_closed"] = {"label": "POST fit, closed loop (wrk)",
+                                      **run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA, post_env)}
         from rq import Queue
 
         Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions
@@ -211,13 +299,9 @@ def main(argv: list[str] | None = None) -> int:
               f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
         print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
         print("|---|---|---|---|---|---|---|")
-    for key, label in (("get_closed", "GET status, closed loop (wrk)"), ("post_closed", "POST fit, closed loop (wrk)"),
-                       ("get_open", f"GET status, paced to ~{args.rate:g} req/s (wrk)"),
-                       ("post_open", f"POST fit, paced to ~{args.rate:g} req/s (wrk)")):
-        r = results.get(key)
-        if r:
-            rps = r["rps"]
-            print(f"| {label} | {r['requests']} | {rps:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
+    for key, r in results.items():
+        if isinstance(r, dict) and "label" in r and r.get("p99_ms") is not None:
+            print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
                   f"{r['p99_ms']:.1f} | {r['errors']} |")
     if "scaling" in results:
         s = results["scaling"]

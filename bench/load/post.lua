@@ -1,12 +1,6 @@
 -- wrk script: POST the multipart body prepared by `python -m service.bench` to /v1/fits.
--- FACEFIT_BENCH_DELAY_MS > 0 paces each connection (it waits that long after each answer).
 local f = assert(io.open(os.getenv("FACEFIT_BENCH_BODY"), "rb"))
 wrk.method = "POST"
 wrk.body = f:read("*all")
 f:close()
 wrk.headers["Content-Type"] = "multipart/form-data; boundary=" .. os.getenv("FACEFIT_BENCH_BOUNDARY")
-
-local pause = tonumber(os.getenv("FACEFIT_BENCH_DELAY_MS") or "0")
-function delay()
-  return pause
-end

@@ -11,10 +11,12 @@ export FACEFIT_MODEL_DIR ?= $(abspath $(MODELS))
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml tools/gltf-validate/package-lock.json
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
+	# the Khronos glTF validator (npm) checks exported meshes in the tests; skipped where npm is absent
+	if command -v npm >/dev/null 2>&1; then npm ci --prefix tools/gltf-validate --silent --no-audit --no-fund; fi
 	touch $@
 
 ## the default morphable model (a build output, git-ignored)

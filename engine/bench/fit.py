@@ -74,6 +74,12 @@ def _fit_one(entry, bench_dir, model, method, with_lm, options, seed):
     from engine.fit import fit
     from engine.io import load_image, read_pts
 
+    if method == "init":  # the initial estimate only (pose + linear landmark shape + LS light)
+        options = dict(options or {}, generations=2, population=4, blur=[0.0])
+        method = "ga"
+    if method == "ga-no-linear":  # GA without the linear landmark shape fit as start (α from 0)
+        options = dict(options or {}, shape_from_landmarks=False)
+        method = "ga"
     if method == "ga-paper":  # the paper's GA exactly, without the elite local refinement
         options = dict(options or {})
         options["ga"] = {"strategy": "paper", "c_max": "initial", **options.get("ga", {})}
@@ -276,7 +282,9 @@ def run_speed(args, model, results):
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m engine.bench.fit", description=__doc__.split("\n")[0])
-    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd", "ga-paper"])
+    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd", "ga-paper", "init", "ga-no-linear"],
+                   help="ga-paper: the paper's GA exactly; init: the initial estimate only; "
+                        "ga-no-linear: GA without the linear landmark shape start")
     p.add_argument("--conditions", nargs="+", default=["frontal", "turned"], choices=["frontal", "turned"])
     p.add_argument("--landmarks", nargs="+", default=["with", "without"], choices=["with", "without"])
     p.add_argument("--limit", type=int, default=None, help="first N faces only")

@@ -56,8 +56,8 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
 
 
 class Progress(BaseModel):
-    fraction: float = Field(description="0..1, how much of the optimiser's budget is used")
-    iteration: int = Field(description="GA generation or SGD iteration reached")
+    fraction: float = Field(0.0, description="0..1, how much of the optimiser's budget is used")
+    iteration: int = Field(0, description="GA generation or SGD iteration reached")
     best_energy: float | None = Field(None, description="best objective value E so far")
     evaluations: int | None = Field(None, description="objective evaluations so far")
     seconds: float | None = Field(None, description="seconds the optimiser has run")

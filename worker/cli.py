@@ -44,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
             log.info("model %s: %s", name, state)
         if not models.loaded():
             log.warning("no model loaded from %s; jobs will fail until one is there", settings.model_dir)
+        for what, seconds in models.preload_engine().items():
+            log.info("preloaded %s in %.2f s", what, seconds)
     import socket
 
     name = args.name or f"{socket.gethostname()}.{os.getpid()}"

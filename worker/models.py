@@ -63,5 +63,35 @@ def preload(model_dir: Path) -> dict[str, str]:
     return report
 
 
+def preload_engine() -> dict[str, float]:
+    """Import the fitting and output code and load the landmark detector now, in the worker.
+
+    RQ forks a fresh work-horse for every job, so whatever a job imports or loads is thrown away
+    when it ends: without this every fit would pay about a second of imports (numba, scipy,
+    trimesh, the dlib models). Only imports and file loads happen here, no computation, so no
+    thread pool is started before the fork.
+    """
+    import importlib
+    import time
+
+    seconds: dict[str, float] = {}
+    for name in ("engine.fit", "engine.output", "engine.landmarks"):
+        t0 = time.perf_counter()
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            log.warning("cannot preload %s: %s", name, exc)
+        seconds[name] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        from engine.landmarks import preload_models as preload_detector
+
+        preload_detector()
+    except Exception as exc:  # detection is optional (a request may bring its landmarks)
+        log.warning("landmark detector not preloaded: %s", exc)
+    seconds["landmark detector"] = time.perf_counter() - t0
+    return seconds
+
+
 def loaded() -> list[str]:
     return sorted(_CACHE)

@@ -166,7 +166,10 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
         summary = _summary(result)
         job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary)
-        job.meta["progress"] = {**(job.meta.get("progress") or {}), "fraction": 1.0}
+        last = job.meta.get("progress") or {}
+        job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0,
+                                "iteration": _number(getattr(result, "nit", None), int) or last.get("iteration") or 0,
+                                "best_energy": summary["energy"], "evaluations": summary["evaluations"]}
         job.save_meta()
         store.delete(job.id, jobs.INPUT_NAME)
         return summary

@@ -114,11 +114,27 @@ def mean_face(faces, landmark_ids: np.ndarray, reference: np.ndarray, iterations
     return mean, colours, aligned
 
 
+def folded_triangles(resampler, scan, face) -> int:
+    """Triangles of surface patches whose normal opposes the scan's at the closest point (grid folds)."""
+    from engine.model.build._resample._surface import SurfaceProjector
+
+    tri, v = resampler.triangles, face.vertices
+    normal = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    _, face_ids, _ = SurfaceProjector(scan.vertices, scan.faces, k=2).closest(v[tri].mean(1))
+    sv, sf = scan.vertices, scan.faces[face_ids]
+    scan_normal = np.cross(sv[sf[:, 1]] - sv[sf[:, 0]], sv[sf[:, 2]] - sv[sf[:, 0]])
+    on_surface = resampler._surface_mask[-1][tri].all(1)
+    return int(((np.einsum("ij,ij->i", normal, scan_normal) < 0) & on_surface).sum())
+
+
 def _register_worker(args):
     resampler, path = args
     from engine.io import load_scan
 
-    return resampler.register(load_scan(path))
+    scan = load_scan(path)
+    face = resampler.register(scan)
+    face.extra["folded_triangles"] = folded_triangles(resampler, scan, face)
+    return face
 
 
 def main(argv=None) -> dict:
@@ -153,6 +169,7 @@ def main(argv=None) -> dict:
     wall = time.perf_counter() - t0
     per_scan = np.array([f.extra["seconds"] for f in faces])
     per_scan_cpu = np.array([f.extra.get("cpu_seconds", np.nan) for f in faces])
+    folds = np.array([f.extra["folded_triangles"] for f in faces])
     errors = np.stack([np.linalg.norm(f.vertices[resampler.landmarks] - load_scan(p).landmarks, axis=1)
                        for f, p in zip(faces, chosen)])
     mean, colours, _ = mean_face(faces, resampler.landmarks, REFERENCE_LANDMARKS)
@@ -163,6 +180,19 @@ def main(argv=None) -> dict:
             path = out / f"resample_mean_{kind}_{view}.png"
             save_png(path, render_orthographic(mean, resampler.triangles, col, view=view, size=640))
             renders[f"{kind}_{view}"] = str(path)
+    # examples: the widest-open and the most closed mouth, registered (layout edges in red) beside the scan
+    gaps = [np.linalg.norm(np.diff(load_scan(p).landmarks[[62, 66]], axis=0)) for p in chosen]
+    tiles = []
+    for i in dict.fromkeys([int(np.argmax(gaps)), int(np.argmin(gaps))]):
+        scan = load_scan(chosen[i])
+        s, r, t = similarity_transform(scan.landmarks, REFERENCE_LANDMARKS)
+        colours_i = faces[i].colours.copy()
+        for ids in resampler._levels[-1].edge_ids:
+            colours_i[ids] = [0.9, 0.0, 0.0]
+        tiles.append(render_orthographic(s * faces[i].vertices @ r.T + t, resampler.triangles, colours_i, size=400))
+        tiles.append(render_orthographic(s * scan.vertices @ r.T + t, scan.faces, scan.colours, size=400))
+    save_png(out / "resample_examples.png", np.hstack(tiles))
+    renders["examples"] = str(out / "resample_examples.png")
     inner = errors[:, 17:]
     result = {
         "scans": len(faces), "processes": args.processes, "prepare_seconds": prepare_seconds,
@@ -175,6 +205,8 @@ def main(argv=None) -> dict:
         "landmark_error_p95_mm": float(np.percentile(errors, 95)),
         "inner_landmark_error_mean_mm": float(inner.mean()),
         "worst_landmarks": [int(i) for i in np.argsort(errors.mean(0))[::-1][:5]],
+        "folded_triangles_median": float(np.median(folds)), "folded_triangles_max": int(folds.max()),
+        "most_folded_scan": faces[int(np.argmax(folds))].name,
         "renders": renders,
     }
     print("| measure | value |\n|---|---|")

@@ -79,3 +79,12 @@ def test_progress_reporter_throttles_and_sees_cancel(job_and_conn):
     assert reporter(step(3)) is True and reporter.cancelled
     job.refresh()
     assert job.meta["progress"]["iteration"] == 3
+
+
+def test_status_document_accepts_partial_progress():
+    # a fit that finished before its first progress callback leaves only the final fraction
+    from service.schemas import FitStatus
+
+    doc = FitStatus.model_validate({"id": "x", "status": "succeeded", "progress": {"fraction": 1.0},
+                                    "timings": {}, "links": {"self": "/v1/fits/x"}})
+    assert doc.progress.fraction == 1.0 and doc.progress.iteration == 0

@@ -161,7 +161,7 @@ def test_landmark_vertices_land_on_the_landmarks(resampler):
     scan = synthetic_scan(8, rigid=(rot, shift))
     face = resampler.register(scan)
     error = np.linalg.norm(face.vertices[resampler.landmarks] - scan.landmarks, axis=1)
-    assert error.max() < 1e-6  # landmarks are mesh vertices here, so exactly on the surface
+    assert error.max() < 1e-4  # landmarks are mesh vertices here: exact (to float32 barycentrics)
     assert face.landmark_error_mm == pytest.approx(error.mean())
 
 

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from ._boundary import straight_segments, trace_boundaries
+from ._boundary import mesh_graph, shortest_path_segments, straight_segments, trace_boundaries
 from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, cylindrical_chart, upsample
 from ._layout import REFERENCE_LANDMARKS, Layout, face_layout
 from ._relax import even_out_grid_lines, relax
@@ -74,6 +74,10 @@ class PatchResampler:
         the surface, search 1).
     prepare_scans : int
         How many scans :meth:`prepare` wants (``build_model`` spreads them over the set).
+    geodesic_start : bool
+        Start the boundary curves on the coarse level from the shortest paths on the scan's edge graph
+        between their knots (else from the straight chords, the default: on 10 scans the shortest-path
+        start gave the same number of folded triangles, 811 against 816, for 30 % more time).
     even_lines : bool
         After the spring relaxation of each level, re-space every grid line to uniform arc length
         (see :func:`._relax.even_out_grid_lines`).
@@ -86,7 +90,8 @@ class PatchResampler:
 
     def __init__(self, *, spacing: float | None = None, density: float = 1.0, levels: int = 2,
                  relax_iterations=(30, 10, 3), boundary_iterations=(4, 2, 1), neighbours: int = 2,
-                 prepare_scans: int = 8, max_stretch: float = 2.0, even_lines: bool = True):
+                 prepare_scans: int = 8, max_stretch: float = 2.0, even_lines: bool = True,
+                 geodesic_start: bool = False):
         if spacing is not None and not spacing > 0:
             raise ValueError(f"spacing must be a positive number of mm, not {spacing!r}")
         if not density > 0:
@@ -104,6 +109,7 @@ class PatchResampler:
             raise ValueError(f"max_stretch must be >= 1, not {max_stretch!r}")
         self.max_stretch = float(max_stretch)
         self.even_lines = bool(even_lines)
+        self.geodesic_start = bool(geodesic_start)
         self.layout = face_layout()
         self.triangles: np.ndarray | None = None
         self.landmarks: np.ndarray | None = None
@@ -129,7 +135,11 @@ class PatchResampler:
         for scan in scans:
             projector = SurfaceProjector(scan.vertices, scan.faces, None, k=self.neighbours)
             x = self._initial_nodes(scan, projector, probe)
-            straight_segments(x, probe)
+            if self.geodesic_start:
+                shortest_path_segments(x, probe, projector.vertices, mesh_graph(scan.vertices, scan.faces),
+                                       projector.tree)
+            else:
+                straight_segments(x, probe)
             trace_boundaries(x, probe, projector.project, iterations=3)
             for e in range(n_edges):
                 p = x[probe.edge_ids[e]]
@@ -197,7 +207,7 @@ class PatchResampler:
 
     def parameters(self) -> dict:
         """Build parameters for the model's provenance (JSON-serialisable)."""
-        return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch, "even_lines": self.even_lines,
+        return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch, "even_lines": self.even_lines, "geodesic_start": self.geodesic_start,
                 "relax_iterations": list(self.relax_iterations),
                 "boundary_iterations": list(self.boundary_iterations),
                 "patches": int(len(self.layout.quads)), "layout_nodes": int(self.layout.n_nodes),
@@ -239,7 +249,11 @@ class PatchResampler:
         project = projector.project
         topo = self._levels[0]
         x = self._initial_nodes(scan, projector, topo)
-        straight_segments(x, topo)
+        if self.geodesic_start:
+            shortest_path_segments(x, topo, projector.vertices, mesh_graph(scan.vertices, scan.faces),
+                                   projector.tree)
+        else:
+            straight_segments(x, topo)
         trace_boundaries(x, topo, project, iterations=self._iterations(self.boundary_iterations, 0))
         coons_fill(x, topo)
         mask = self._surface_mask[0]

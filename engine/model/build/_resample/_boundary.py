@@ -100,3 +100,55 @@ def trace_boundaries(x: np.ndarray, topo: LevelTopology, project, iterations: in
         x[ids] = project(x[ids])
         uniform_arclength(x, topo)
     x[ids] = project(x[ids])
+
+
+def mesh_graph(vertices: np.ndarray, faces: np.ndarray):
+    """The scan's edge graph weighted by edge length (sparse, symmetric)."""
+    import scipy.sparse as sp
+
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    n = len(vertices)
+    graph = sp.coo_matrix((np.r_[length, length], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                          shape=(n, n))
+    return graph.tocsr()
+
+
+def shortest_path_segments(x: np.ndarray, topo: LevelTopology, vertices: np.ndarray, graph, tree) -> None:
+    """Initialise every surface knot segment (in place) along the shortest path on the scan's edge graph
+    between its knots' nearest vertices, re-sampled to uniform arc length; off-surface segments straight.
+
+    A better start than the straight chord where the surface bends sharply between two knots (the nose
+    side and wing, the nostril rim): there the projected chord can jump into the nostril or across the
+    alar groove and the curve-shortening flow cannot get it out again.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    straight_segments(x, topo)
+    ids, seg = topo.seg_ids, topo.seg_of
+    starts = np.r_[0, np.flatnonzero(np.diff(seg)) + 1]
+    ends = np.r_[starts[1:] - 1, len(seg) - 1]
+    surface = topo.seg_on_surface[starts]
+    starts, ends = starts[surface], ends[surface]
+    if len(starts) == 0:
+        return
+    p, q = x[ids[starts]], x[ids[ends]]
+    source = tree.query(p)[1]
+    target = tree.query(q)[1]
+    sources, which = np.unique(source, return_inverse=True)
+    limit = 3.0 * float(np.max(np.linalg.norm(p - q, axis=1))) + 5.0
+    _, predecessors = dijkstra(graph, indices=sources, limit=limit, return_predecessors=True)
+    for k, (s0, s1) in enumerate(zip(starts, ends)):
+        path = [target[k]]
+        row = predecessors[which[k]]
+        while path[-1] != source[k] and path[-1] >= 0 and len(path) < 10000:
+            path.append(row[path[-1]])
+        if path[-1] < 0:
+            continue  # not reachable within the limit: keep the straight chord
+        polyline = np.vstack([p[k], vertices[path[::-1]], q[k]])
+        step = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(polyline, axis=0), axis=1))]
+        if step[-1] <= 0:
+            continue
+        t = np.linspace(0.0, step[-1], s1 - s0 + 1)[1:-1]
+        x[ids[s0 + 1:s1]] = np.column_stack([np.interp(t, step, polyline[:, d]) for d in range(3)])

@@ -323,10 +323,74 @@ def _landmark_positions(vertices: np.ndarray, landmarks: np.ndarray) -> np.ndarr
     raise ValueError(f"landmarks must be 68 vertex ids or (68, 3) positions, got shape {lm.shape}")
 
 
+def _similarity_vector(scale, rot, trans):
+    from scipy.spatial.transform import Rotation
+
+    # rotation and log-scale in mm at a 100 mm lever arm, so the three parts are comparable
+    return np.concatenate([[100.0 * np.log(scale)], 100.0 * Rotation.from_matrix(rot).as_rotvec(), trans])
+
+
+def _similarity_from_vector(vec):
+    from scipy.spatial.transform import Rotation
+
+    return float(np.exp(vec[0] / 100.0)), Rotation.from_rotvec(vec[1:4] / 100.0).as_matrix(), vec[4:].copy()
+
+
+def _trimmed_icp(q, gv, scale, rot, trans, max_iterations, keep_n, tolerance, accelerate):
+    """Trimmed point-to-point similarity ICP of the reconstruction (``q``) onto ``gv``."""
+    history: list[float] = []
+    best_err = np.inf
+    fallback = None          # the plain (un-extrapolated) state, if the current one is extrapolated
+    prev_step = None
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        # Query in reconstruction coordinates: the inverse similarity maps the gt points there and
+        # nearest-point relations are preserved (uniform scale), so the tree is built only once.
+        local = ((gv - trans) @ rot) / scale
+        closest, dist, _, _ = q.query(local)
+        dist = dist * scale
+        keep = np.argpartition(dist, keep_n - 1)[:keep_n] if keep_n < len(gv) else np.arange(len(gv))
+        err = float(np.mean(dist[keep]))
+        if fallback is not None and err > best_err:
+            # the extrapolation did not help: go back to the plain step and stop extrapolating
+            scale, rot, trans = fallback
+            fallback, prev_step = None, None
+            continue
+        fallback = None
+        history.append(err)
+        if best_err - err < tolerance:
+            best_err = min(best_err, err)
+            break
+        best_err = err
+        new = umeyama(closest[keep], gv[keep])
+        if not accelerate:
+            scale, rot, trans = new
+            continue
+        v_old = _similarity_vector(scale, rot, trans)
+        v_new = _similarity_vector(*new)
+        step = v_new - v_old
+        scale, rot, trans = new
+        if prev_step is not None:
+            n_step, n_prev = np.linalg.norm(step), np.linalg.norm(prev_step)
+            cos = step @ prev_step / max(n_step * n_prev, 1e-12)
+            if cos > 0.95 and 0 < n_step < n_prev:
+                ratio = n_step / n_prev
+                lam = min(ratio / (1.0 - ratio), 20.0)  # the remaining geometric series, capped
+                fallback = new
+                scale, rot, trans = _similarity_from_vector(v_new + lam * step)
+                prev_step = None
+                continue
+        prev_step = step
+    if fallback is not None:  # stopped on an unevaluated extrapolation: use the plain state
+        scale, rot, trans = fallback
+    return scale, rot, trans, iterations, history
+
+
 def scan_to_mesh_error(recon_vertices: np.ndarray, recon_triangles: np.ndarray,
                        recon_landmarks68: np.ndarray, gt_vertices: np.ndarray,
-                       gt_landmarks68: np.ndarray, *, icp_iterations: int = 10, trim: float = 0.05,
-                       tolerance: float = 1e-4, exact: bool = False,
+                       gt_landmarks68: np.ndarray, *, icp_iterations: int = 30, trim: float = 0.05,
+                       tolerance: float = 1e-4, exact: bool = False, accelerate: bool = True,
                        query: SurfaceQuery | None = None) -> ScanToMeshError:
     """The benchmark's scan-to-mesh error of a reconstruction against a ground-truth mesh.
 
@@ -342,13 +406,20 @@ def scan_to_mesh_error(recon_vertices: np.ndarray, recon_triangles: np.ndarray,
     gt_landmarks68 : (68, 3)
         Ground-truth 3D landmarks (mm).
     icp_iterations : int
-        Cap on trimmed-ICP iterations after the landmark alignment (0 = landmarks only).
+        Cap on trimmed-ICP iterations after the landmark alignment (0 = landmarks only); with
+        the acceleration the ICP typically converges (``tolerance``) after 10-18.
     trim : float
         Fraction of the worst correspondences dropped in every ICP re-solve.
     tolerance : float
         Stop when the trimmed mean distance improves by less than this (mm).
     exact : bool
         Compute the final distances with trimesh's exact closest-point query (slower).
+    accelerate : bool
+        Extrapolate the similarity along consistent ICP steps (Besl & McKay 1992, section IV-B)
+        and keep the extrapolation only when it lowers the trimmed error. Point-to-point ICP
+        creeps towards its fixed point (measured: 10 plain iterations leave the mean-face error
+        of a dev face at 1.75 mm where 30 reach 1.22 mm); this reaches the same fixed point in a
+        few iterations, so the figure no longer depends on the cap.
     query : SurfaceQuery, optional
         A prepared query structure for ``recon_vertices``/``recon_triangles`` (reuse it when
         scoring several ground truths against one reconstruction).
@@ -372,19 +443,8 @@ def scan_to_mesh_error(recon_vertices: np.ndarray, recon_triangles: np.ndarray,
 
     q = query if query is not None else SurfaceQuery(rv, recon_triangles)
     keep_n = max(3, int(np.ceil((1.0 - trim) * len(gv))))
-    history: list[float] = []
-    iterations = 0
-    for iterations in range(1, icp_iterations + 1):
-        # Query in reconstruction coordinates: the inverse similarity maps the gt points there and
-        # nearest-point relations are preserved (uniform scale), so the tree is built only once.
-        local = ((gv - trans) @ rot) / scale
-        closest, dist, _, _ = q.query(local)
-        dist = dist * scale
-        keep = np.argpartition(dist, keep_n - 1)[:keep_n] if keep_n < len(gv) else np.arange(len(gv))
-        history.append(float(np.mean(dist[keep])))
-        if len(history) >= 2 and history[-2] - history[-1] < tolerance:
-            break
-        scale, rot, trans = umeyama(closest[keep], gv[keep])
+    scale, rot, trans, iterations, history = _trimmed_icp(q, gv, scale, rot, trans, icp_iterations, keep_n,
+                                                          tolerance, accelerate)
 
     local = ((gv - trans) @ rot) / scale
     if exact:

@@ -95,6 +95,7 @@ def test_unavailable_registration_fails_clearly(monkeypatch):
         build_model("/nonexistent", method="warp")
 
 
+@pytest.mark.slow
 def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
     out = tmp_path / "small.npz"
     reg_dir = tmp_path / "registered"

@@ -167,3 +167,21 @@ def child_pids(pid: int) -> list[int]:
         if int(fields[1]) == pid:
             out.append(int(entry.name))
     return out
+
+
+def cleanup_queue(connection: redis.Redis, queue_name: str, key_prefix: str | None = None) -> int:
+    """Remove every trace of a test queue from a shared Redis: its jobs (whatever their state),
+    RQ's registries and results for them, and facefit's keys under ``key_prefix``."""
+    n = 0
+    for key in connection.scan_iter(match="rq:job:*", count=1000):
+        if key.count(b":") != 2:
+            continue
+        if connection.hget(key, "origin") == queue_name.encode():
+            job_id = key.decode().rsplit(":", 1)[1]
+            n += delete_keys(connection, f"rq:job:{job_id}*", f"rq:results:{job_id}*",
+                             f"rq:executions:{job_id}*", f"rq:execution:{job_id}*")
+    n += delete_keys(connection, f"*:{queue_name}", f"*:{queue_name}:*")
+    if key_prefix:
+        n += delete_keys(connection, f"{key_prefix}:*")
+    connection.srem("rq:queues", f"rq:queue:{queue_name}")
+    return n

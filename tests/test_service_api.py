@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from engine.model import synthetic_model
 from service.app import create_app
 from service.settings import Settings
-from service.testing import delete_keys, unique_name
+from service.testing import cleanup_queue, unique_name
 
 PROBLEM = "application/problem+json"
 
@@ -32,12 +32,7 @@ def settings(tmp_path_factory):
     name = unique_name("api")
     s = Settings(redis_url="redis://127.0.0.1:6379/0", model_dir=folder, queue_name=name, key_prefix=name)
     yield s
-    conn = redis.Redis.from_url(s.redis_url)
-    from rq import Queue
-
-    for job_id in Queue(name, connection=conn).get_job_ids():
-        delete_keys(conn, f"rq:job:{job_id}*", f"rq:results:{job_id}*", f"rq:executions:{job_id}*")
-    delete_keys(conn, f"*{name}*")
+    cleanup_queue(redis.Redis.from_url(s.redis_url), name, name)
 
 
 @pytest.fixture(scope="module")
@@ -255,3 +250,4 @@ def test_someone_elses_job_is_not_visible(client, settings):
     finally:
         job.delete()
         other.delete(delete_jobs=True)
+        cleanup_queue(other.connection, other.name)

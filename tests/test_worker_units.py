@@ -11,7 +11,7 @@ import redis
 from rq import Queue
 
 from engine.model import synthetic_model
-from service.testing import delete_keys, unique_name
+from service.testing import cleanup_queue, unique_name
 from worker import models
 from worker.runner import FacefitWorker
 from worker.tasks import ProgressReporter, _progress_dict
@@ -62,7 +62,7 @@ def job_and_conn():
     job = Queue(name, connection=conn).enqueue_call("builtins.print", ttl=60)
     yield job, conn, name
     job.delete()
-    delete_keys(conn, f"*{name}*")
+    cleanup_queue(conn, name, name)
 
 
 def test_progress_reporter_throttles_and_sees_cancel(job_and_conn):

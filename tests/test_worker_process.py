@@ -139,3 +139,24 @@ def test_killed_worker_without_retries_fails_with_reason(env, worker, photo, tmp
     replacement = WorkerProcess(environment, victim.name + "-b", tmp_path / "b.log").start()
     worker["proc"] = replacement
     replacement.wait_registered(redis.Redis.from_url(server.url), environment["FACEFIT_QUEUE_NAME"], 90)
+
+
+def test_filesystem_result_store_end_to_end(env, photo, tmp_path):
+    environment, folder, server = env
+    name = unique_name("fsstore")
+    fs_env = {**environment, "FACEFIT_QUEUE_NAME": name, "FACEFIT_KEY_PREFIX": name,
+              "FACEFIT_RESULT_STORE": "filesystem", "FACEFIT_RESULT_DIR": str(tmp_path / "results")}
+    proc = WorkerProcess(fs_env, unique_name("fsw"), tmp_path / "fsw.log").start()
+    try:
+        proc.wait_registered(redis.Redis.from_url(server.url), name, 90)
+        values = {k.removeprefix("FACEFIT_").lower(): v for k, v in fs_env.items()}
+        with TestClient(create_app(Settings(**values)), raise_server_exceptions=False) as c:
+            job_id = submit(c, photo, generations=2, population=8)
+            done = wait_status(c, job_id, TERMINAL, 60)
+            assert done["status"] == "succeeded", done
+            glb = c.get(f"/v1/fits/{job_id}/mesh.glb")
+            assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+        stored = sorted(p.name for p in (tmp_path / "results" / job_id).iterdir())
+        assert stored == [".expires", "mesh.glb", "overlay.png", "report.json"]  # the photo is gone
+    finally:
+        proc.stop()

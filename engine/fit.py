@@ -315,22 +315,40 @@ def _initial_light(obj: Objective, x: np.ndarray) -> np.ndarray:
     return x
 
 
-def _search_pose(obj: Objective, layout: ParameterLayout, sigma: float) -> np.ndarray:
-    """Grid search (one batched energy call per block) over translation x/y/z and yaw with the
-    mean face and the default light, on the photo blurred by ``sigma``; returns the best full x."""
+def _search_pose(obj: Objective, layout: ParameterLayout, sigma: float, n_relit: int = 32) -> np.ndarray:
+    """Find the face without landmarks: grid search over translation x/y/z and yaw with the mean face.
+
+    Coarse grid 7 × 7 × 5 × 9 (yaw ±0.6 rad) with the default light, on the photo blurred by
+    ``sigma`` (batched energy calls of ≤ 512 candidates); the ``n_relit`` best candidates are then
+    re-ranked with their own visible sample points and least-squares light (with the default light
+    a face shrunk inside the skin region can beat the true pose; with its light it cannot), and a
+    fine grid 5 × 5 × 3 × 5 around the winner, with its light, gives the result (a full x).
+    """
     obj.set_blur(sigma)
     lo, hi = layout.lower, layout.upper
-    ix, iy, iz, iyaw = (layout.index(n) for n in ("trans_x", "trans_y", "trans_z", "rot_y"))
-    gx = np.linspace(lo[ix], hi[ix], 9)
-    gy = np.linspace(lo[iy], hi[iy], 9)
-    gz = np.linspace(lo[iz], hi[iz], 7)
-    gyaw = np.linspace(-0.3, 0.3, 5)
-    grid = np.stack(np.meshgrid(gx, gy, gz, gyaw, indexing="ij"), -1).reshape(-1, 4)
-    X = np.broadcast_to(layout.x_init, (len(grid), layout.size)).copy()
-    X[:, [ix, iy, iz, iyaw]] = grid
-    energies = np.concatenate([obj.energy_full(X[i:i + 512]) for i in range(0, len(X), 512)])
-    best = X[int(np.argmin(energies))]
-    return best
+    idx = [layout.index(n) for n in ("trans_x", "trans_y", "trans_z", "rot_y")]
+
+    def evaluate(base, axes):
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 4)
+        X = np.broadcast_to(base, (len(grid), layout.size)).copy()
+        X[:, idx] = grid
+        energies = np.concatenate([obj.energy_full(X[i:i + 512]) for i in range(0, len(X), 512)])
+        return X, energies
+
+    coarse = [np.linspace(lo[idx[0]], hi[idx[0]], 7), np.linspace(lo[idx[1]], hi[idx[1]], 7),
+              np.linspace(lo[idx[2]], hi[idx[2]], 5), np.linspace(-0.6, 0.6, 9)]
+    X, energies = evaluate(layout.x_init, coarse)
+    best, best_e = X[int(np.argmin(energies))], np.inf
+    for i in np.argsort(energies)[:n_relit]:
+        obj.resample(X[i], n_points=500)
+        lit = _initial_light(obj, X[i])
+        e = float(obj.energy_full(lit[None])[0])
+        if e < best_e:
+            best, best_e = lit, e
+    obj.resample(best, n_points=obj.n_points)
+    fine = [best[i] + np.linspace(-1, 1, n) * (c[1] - c[0]) for i, n, c in zip(idx, (5, 5, 3, 5), coarse)]
+    X, energies = evaluate(best, fine)
+    return X[int(np.argmin(energies))]
 
 
 def _light_from(x: np.ndarray, r0: int) -> Light:
@@ -496,7 +514,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
         camera0 = obj.camera_for(x_found)
         layout = ParameterLayout(ns, nc, free=layout.free)
         for name in ("rot_x", "rot_y", "rot_z"):
-            layout.set(name, 0.0, lower=-0.3, upper=0.3)
+            layout.set(name, 0.0, lower=-0.25, upper=0.25)
         for name in ("trans_x", "trans_y"):
             layout.set(name, 0.0, lower=-20.0, upper=20.0)
         layout.set("trans_z", 0.0, lower=-80.0, upper=80.0)

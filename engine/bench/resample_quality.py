@@ -85,6 +85,35 @@ def save_png(path: str | Path, image_rgb: np.ndarray) -> None:
     cv2.imwrite(str(path), image_rgb[:, :, ::-1])
 
 
+def draw_layout(path: str | Path, size: int = 800) -> None:
+    """The patch layout on its chart: corners (blue, named), edges (red where landmarks lie on them)."""
+    import cv2
+
+    from engine.model.build._resample._layout import REFERENCE_LANDMARKS, face_layout
+
+    layout = face_layout()
+    img = np.full((size, size, 3), 255, np.uint8)
+    scale = size / 180.0
+
+    def px(p):
+        return int(size / 2 + p[0] * scale), int(size * 0.52 - p[1] * scale)
+
+    for e, (a, b) in enumerate(layout.edges):
+        pts = ([layout.node_chart[a]] + [REFERENCE_LANDMARKS[w, :2] for w in layout.edge_waypoints[e]]
+               + [layout.node_chart[b]])
+        colour = (0, 0, 220) if layout.edge_waypoints[e] else (0, 0, 0)
+        for p, q in zip(pts[:-1], pts[1:]):
+            cv2.line(img, px(p), px(q), colour, 1, cv2.LINE_AA)
+    for p in REFERENCE_LANDMARKS:
+        cv2.circle(img, px(p), 2, (0, 0, 220), -1)
+    for i, name in enumerate(layout.node_names):
+        cv2.circle(img, px(layout.node_chart[i]), 3, (200, 0, 0), -1)
+        cv2.putText(img, str(name), px(layout.node_chart[i] + [1, 1]), cv2.FONT_HERSHEY_SIMPLEX, 0.3,
+                    (0, 110, 0), 1, cv2.LINE_AA)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
+
+
 def similarity_transform(source: np.ndarray, target: np.ndarray):
     """Umeyama: ``scale, rotation, translation`` with ``scale * source @ rotation.T + translation ≈ target``."""
     mu_s, mu_t = source.mean(0), target.mean(0)
@@ -193,6 +222,8 @@ def main(argv=None) -> dict:
         tiles.append(render_orthographic(s * scan.vertices @ r.T + t, scan.faces, scan.colours, size=400))
     save_png(out / "resample_examples.png", np.hstack(tiles))
     renders["examples"] = str(out / "resample_examples.png")
+    draw_layout(out / "resample_layout.png")
+    renders["layout"] = str(out / "resample_layout.png")
     inner = errors[:, 17:]
     result = {
         "scans": len(faces), "processes": args.processes, "prepare_seconds": prepare_seconds,

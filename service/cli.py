@@ -32,7 +32,15 @@ def run(args: argparse.Namespace) -> int:
     from .settings import get_settings
 
     get_settings.cache_clear()
-    settings = get_settings()  # fail here, with pydantic's message, on a bad setting
+    try:
+        settings = get_settings()
+    except ValueError as exc:  # pydantic's ValidationError: name the variable and what is wrong
+        import sys
+
+        from service.settings import describe_settings_error
+
+        print(f"facefit: {describe_settings_error(exc)}", file=sys.stderr)
+        return 2
     uvicorn.run("service.app:app", host=settings.host, port=settings.port, workers=settings.workers,
                 log_level=args.log_level, proxy_headers=True, access_log=False)
     return 0

@@ -93,6 +93,19 @@ class Settings(BaseSettings):
         return ":".join((self.key_prefix, *parts))
 
 
+def describe_settings_error(exc: Exception) -> str:
+    """One line per bad setting, named by its environment variable."""
+    errors = getattr(exc, "errors", None)
+    if not callable(errors):
+        return str(exc)
+    parts = []
+    for err in errors():
+        loc = [str(p) for p in err.get("loc", ())]
+        name = f"FACEFIT_{loc[0].upper()}" if loc else "settings"
+        parts.append(f"{name}: {err.get('msg')} (got {err.get('input')!r})" if loc else str(err.get("msg")))
+    return "bad setting: " + "; ".join(parts)
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
     """The process's settings, read from the environment once."""

@@ -86,3 +86,12 @@ def test_settings_refuse_inconsistent_limits():
         Settings(job_timeout=10, max_time_limit=60)
     with pytest.raises(ValueError):
         Settings(result_store="s3")
+
+
+def test_cli_refuses_a_bad_setting_in_one_line(monkeypatch, capsys):
+    from facefit.cli import main
+
+    monkeypatch.setenv("FACEFIT_PORT", "abc")
+    assert main(["serve"]) == 2
+    err = capsys.readouterr().err
+    assert "FACEFIT_PORT" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

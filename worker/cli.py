@@ -32,7 +32,15 @@ def run(args: argparse.Namespace) -> int:
     from service.settings import get_settings
 
     get_settings.cache_clear()
-    settings = get_settings()
+    try:
+        settings = get_settings()
+    except ValueError as exc:  # pydantic's ValidationError: name the variable and what is wrong
+        import sys
+
+        from service.settings import describe_settings_error
+
+        print(f"facefit: {describe_settings_error(exc)}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     log = logging.getLogger("facefit.worker")
 

@@ -203,12 +203,16 @@ def main(argv=None) -> dict:
                        for f, p in zip(faces, chosen)])
     mean, colours, _ = mean_face(faces, resampler.landmarks, REFERENCE_LANDMARKS)
     out = Path(args.out)
-    renders = {}
-    for view in ("front", "profile"):
-        for kind, col in (("shape", None), ("colour", colours)):
+    renders, panels = {}, []
+    for kind, col in (("shape", None), ("colour", colours)):
+        for view in ("front", "profile"):
             path = out / f"resample_mean_{kind}_{view}.png"
-            save_png(path, render_orthographic(mean, resampler.triangles, col, view=view, size=640))
+            image = render_orthographic(mean, resampler.triangles, col, view=view, size=640)
+            save_png(path, image)
             renders[f"{kind}_{view}"] = str(path)
+            panels.append(image)
+    save_png(out / "resample_mean.png", np.hstack(panels))  # the four views side by side
+    renders["mean"] = str(out / "resample_mean.png")
     # examples: the widest-open and the most closed mouth, registered (layout edges in red) beside the scan
     gaps = [np.linalg.norm(np.diff(load_scan(p).landmarks[[62, 66]], axis=0)) for p in chosen]
     tiles = []

@@ -280,5 +280,5 @@ class PatchResampler:
                               landmark_error_mm=float(error.mean()),
                               extra={"seconds": seconds, "cpu_seconds": time.process_time() - cpu_start,
                                      "landmark_error_max_mm": float(error.max()),
-                                     "surface_distance_mean_mm": float(np.linalg.norm(
+                                     "interpolated_to_surface_mean_mm": float(np.linalg.norm(
                                          foot[~mask] - x[~mask], axis=1).mean()) if (~mask).any() else 0.0})

@@ -17,7 +17,7 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
     Decoding the whole image here (a few ms for a phone photo) is what lets the API refuse a
     truncated or corrupt file with a 422 at once instead of a failed job minutes later.
     """
-    from engine.io import ImageError, load_image
+    from engine.io import ImageError, load_image, read_image_header, sniff_format
 
     if len(data) == 0:
         raise Problem(422, "empty-image", "Empty image",
@@ -25,23 +25,18 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
     if len(data) > max_bytes:
         raise _too_large(max_bytes)
     try:
-        from engine.io._image import read_image_header, sniff_format
-
         sniff_format(data)
     except ImageError as exc:
         raise Problem(415, "unsupported-image-type", "Unsupported image type", str(exc)) from None
-    except ImportError:  # older engine without the header helpers: load_image still checks everything
-        read_image_header = None
-    if read_image_header is not None:
-        try:
-            header = read_image_header(data)
-        except ImageError as exc:
-            raise Problem(422, "invalid-image", "Invalid image", str(exc)) from None
-        if header.pixels > max_pixels:
-            raise Problem(422, "image-too-many-pixels", "Image has too many pixels",
-                          f"the image is {header.width}x{header.height} = {header.pixels / 1e6:.1f} megapixels, "
-                          f"more than the limit of {max_pixels / 1e6:g} megapixels; downscale it and upload again",
-                          width=header.width, height=header.height, max_pixels=max_pixels)
+    try:
+        header = read_image_header(data)
+    except ImageError as exc:
+        raise Problem(422, "invalid-image", "Invalid image", str(exc)) from None
+    if header.pixels > max_pixels:
+        raise Problem(422, "image-too-many-pixels", "Image has too many pixels",
+                      f"the image is {header.width}x{header.height} = {header.pixels / 1e6:.1f} megapixels, "
+                      f"more than the limit of {max_pixels / 1e6:g} megapixels; downscale it and upload again",
+                      width=header.width, height=header.height, max_pixels=max_pixels)
     try:
         image = load_image(data, max_pixels=max_pixels)
     except ImageError as exc:

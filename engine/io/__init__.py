@@ -2,6 +2,7 @@
 
 from ._scan import Scan, load_scan, read_landmarks3d, list_scans
 from ._pts import read_pts, write_pts
-from ._image import load_image, ImageError
+from ._image import ImageError, load_image, read_image_header, sniff_format
 
-__all__ = ["Scan", "load_scan", "read_landmarks3d", "list_scans", "read_pts", "write_pts", "load_image", "ImageError"]
+__all__ = ["Scan", "load_scan", "read_landmarks3d", "list_scans", "read_pts", "write_pts", "load_image", "ImageError",
+           "read_image_header", "sniff_format"]

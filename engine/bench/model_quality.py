@@ -2,6 +2,7 @@
 
     python -m engine.bench.model_quality --models models/default.npz models/nricp.npz \\
         [--registered out/registered_resample out/registered_nricp] [--samples 1000]
+    python -m engine.bench.model_quality --merge bench/results/a.json bench/results/b.json
 
 * **compactness** — fraction of the training variance explained by the first k components
   (k = 1, 5, 10, 20, 50, 99), from the model's ``shape_total_variance``;
@@ -197,19 +198,25 @@ def markdown_table(results: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m engine.bench.model_quality", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", nargs="+", required=True, help="model files (.npz)")
+    parser.add_argument("--models", nargs="+", default=[], help="model files (.npz)")
+    parser.add_argument("--merge", nargs="*", default=[],
+                        help="earlier results JSON files whose columns are added to the table")
     parser.add_argument("--registered", nargs="*", default=None,
                         help="registered-scan folders, one per model in the same order ('-' = none)")
     parser.add_argument("--bench", default=None, help="benchmark folder (default <shared>/data/benchmark/dev)")
     parser.add_argument("--samples", type=int, default=1000, help="random samples for specificity")
     parser.add_argument("--out", default=str(PROJECT_DIR / "bench" / "results" / "model_quality.json"))
     args = parser.parse_args(argv)
+    if not args.models and not args.merge:
+        parser.error("give --models (and/or --merge earlier results)")
     registered = args.registered or []
     if registered and len(registered) != len(args.models):
         parser.error("--registered needs one folder (or '-') per model")
     bench_dir = Path(args.bench) if args.bench else shared_dir() / "data" / "benchmark" / "dev"
-    gt_faces = load_gt_faces(bench_dir)
+    gt_faces = load_gt_faces(bench_dir) if args.models else []
     results = []
+    for path in args.merge:
+        results.extend(json.loads(Path(path).read_text())["results"])
     for i, path in enumerate(args.models):
         model = MorphableModel.load(path)
         reg = registered[i] if registered else "-"

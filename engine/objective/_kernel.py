@@ -10,7 +10,7 @@ caller then uses its numpy path (same formulas, tested to agree).
 
 from __future__ import annotations
 
-import math
+import os
 
 import numpy as np
 
@@ -21,13 +21,18 @@ except Exception:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
 
 
+# cache the compiled kernel next to this file when that is writable (or where NUMBA_CACHE_DIR says);
+# a read-only install compiles once per process instead of failing
+_CACHE = os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK) or bool(os.environ.get("NUMBA_CACHE_DIR"))
+_BROKEN: list[str] = []
+
 _ONE = np.float32(1.0)
 _TWO = np.float32(2.0)
 _ZERO = np.float32(0.0)
 _ZMIN = np.float32(1e-3)
 
 if HAVE_NUMBA:
-    @njit(parallel=True, fastmath=True, cache=True)
+    @njit(parallel=True, fastmath=True, cache=_CACHE)
     def _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
                        umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
@@ -117,12 +122,18 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z); the rest are
     per-member parameters (float32) and the ``(3, K)`` object-space normals.
     """
-    if not HAVE_NUMBA:
+    if not HAVE_NUMBA or _BROKEN:
         return None
     P = S.shape[0]
     out_e = np.empty(P, np.float64)
     out_vis = np.empty(P, np.float64)
     f32 = np.float32
-    _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
-                   f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+    try:
+        _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
+                       f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+    except Exception as exc:  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
+        import warnings
+        _BROKEN.append(repr(exc))
+        warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
+        return None
     return out_e, out_vis

@@ -149,3 +149,26 @@ def test_cli_info_flags_bad_files(tmp_path, capsys):
     np.savez(bad, x=np.zeros(3))
     assert facefit_main(["model", "info", str(bad)]) == 2
     assert "not a facefit model" in capsys.readouterr().err
+
+
+def test_fill_hole_closes_a_loop_consistently(tiny_model):
+    from engine.model.build._nricp import boundary_loops, fill_hole
+
+    vertices = tiny_model.shape_mean.astype(np.float64)
+    keep = np.ones(len(vertices), bool)
+    # punch an elongated hole (like an eye opening) into the synthetic face
+    centre = vertices[tiny_model.landmarks[36:42]].mean(0)
+    keep[(np.abs(vertices[:, 0] - centre[0]) < 14) & (np.abs(vertices[:, 1] - centre[1]) < 5)] = False
+    triangles = tiny_model.triangles[np.all(keep[tiny_model.triangles], axis=1)]
+    loops = boundary_loops(triangles, len(vertices))
+    assert len(loops) == 2
+    hole = min(loops, key=len)
+    new_v, new_t = fill_hole(vertices, hole)
+    all_v = np.concatenate([vertices, new_v])
+    all_t = np.concatenate([triangles, new_t])
+    assert len(boundary_loops(all_t, len(all_v))) == 1           # only the outer border is left
+    mesh = trimesh.Trimesh(all_v, all_t, process=False)
+    assert mesh.is_winding_consistent
+    assert np.bincount(all_t.ravel()).max() <= 12               # no high-valence fan centre
+    normals = trimesh.Trimesh(all_v, new_t, process=False).face_normals
+    assert np.all(normals[:, 2] > 0)                            # the fill faces outwards (+z)

@@ -30,10 +30,11 @@ _ONE = np.float32(1.0)
 _TWO = np.float32(2.0)
 _ZERO = np.float32(0.0)
 _ZMIN = np.float32(1e-3)
+_EDGE = np.float32(1e-3)
 
 if HAVE_NUMBA:
     @njit(parallel=True, fastmath=True, cache=_CACHE)
-    def _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
+    def _colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
                        umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
@@ -54,15 +55,15 @@ if HAVE_NUMBA:
             kp = ks[p]
             nup = nu[p]
             c = con[p]
+            use_spec = kp != _ZERO
+            # branch-free body (selects instead of `continue`) so that LLVM can vectorise it
             for k in range(K):
-                sx, sy, sz = S[p, k], S[p, K + k], S[p, 2 * K + k]
+                # the means are added here rather than by a separate pass over the GEMM output
+                sx, sy, sz = S[p, k] + Sm[k], S[p, K + k] + Sm[K + k], S[p, 2 * K + k] + Sm[2 * K + k]
                 Z = q20 * sx + q21 * sy + q22 * sz + t2
-                if Z <= _ZMIN:
-                    acc += penalty
-                    continue
                 X = q00 * sx + q01 * sy + q02 * sz + t0
                 Y = q10 * sx + q11 * sy + q12 * sz + t1
-                iz = _ONE / Z
+                iz = _ONE / max(Z, _ZMIN)
                 u = fp * X * iz + cx
                 v = fp * Y * iz + cy
                 n0x, n0y, n0z = normals[0, k], normals[1, k], normals[2, k]
@@ -70,35 +71,29 @@ if HAVE_NUMBA:
                 ny = q10 * n0x + q11 * n0y + q12 * n0z
                 nz = q20 * n0x + q21 * n0y + q22 * n0z
                 nX = nx * X + ny * Y + nz * Z
-                if u < _ZERO or u > umax or v < _ZERO or v > vmax or nX >= _ZERO:
-                    acc += penalty
-                    continue
-                nvis += 1
+                ok = (Z > _ZMIN) & (u >= _ZERO) & (u <= umax) & (v >= _ZERO) & (v <= vmax) & (nX < _ZERO)
                 ndl = nx * dx + ny * dy + nz * dz
-                lam = ndl if ndl > _ZERO else _ZERO
+                lam = max(ndl, _ZERO)
                 spec = _ZERO
-                if kp != _ZERO:
+                if use_spec:
                     il = _ONE / np.sqrt(X * X + Y * Y + Z * Z)
-                    rv = (dx * X + dy * Y + dz * Z - _TWO * ndl * nX) * il
-                    if rv > _ZERO:
-                        spec = kp * rv ** nup
-                x0 = int(u)
-                y0 = int(v)
-                if x0 >= width - 1:
-                    x0 = width - 2
-                if y0 >= vmax:
-                    y0 = int(vmax) - 1
-                fx = u - np.float32(x0)
-                fy = v - np.float32(y0)
+                    rv = max((dx * X + dy * Y + dz * Z - _TWO * ndl * nX) * il, _ZERO)
+                    spec = kp * rv ** nup
+                uc = min(max(u, _ZERO), umax - _EDGE)
+                vc = min(max(v, _ZERO), vmax - _EDGE)
+                x0 = int(uc)
+                y0 = int(vc)
+                fx = uc - np.float32(x0)
+                fy = vc - np.float32(y0)
                 i00 = y0 * width + x0
                 i10 = i00 + width
                 w00 = (_ONE - fx) * (_ONE - fy)
                 w01 = fx * (_ONE - fy)
                 w10 = (_ONE - fx) * fy
                 w11 = fx * fy
-                g0 = h0 * (C[p, k] * (a0 + e0 * lam) + e0 * spec)
-                g1 = h1 * (C[p, K + k] * (a1 + e1 * lam) + e1 * spec)
-                g2 = h2 * (C[p, 2 * K + k] * (a2 + e2 * lam) + e2 * spec)
+                g0 = h0 * ((C[p, k] + Cm[k]) * (a0 + e0 * lam) + e0 * spec)
+                g1 = h1 * ((C[p, K + k] + Cm[K + k]) * (a1 + e1 * lam) + e1 * spec)
+                g2 = h2 * ((C[p, 2 * K + k] + Cm[2 * K + k]) * (a2 + e2 * lam) + e2 * spec)
                 if c != _ONE:
                     lg = (_ONE - c) * (lum[0] * g0 + lum[1] * g1 + lum[2] * g2)
                     g0 = c * g0 + lg
@@ -110,16 +105,19 @@ if HAVE_NUMBA:
                       + w11 * img[i10 + 1, 1]) - g1 - o1
                 r2 = (w00 * img[i00, 2] + w01 * img[i00 + 1, 2] + w10 * img[i10, 2]
                       + w11 * img[i10 + 1, 2]) - g2 - o2
-                acc += r0 * r0 + r1 * r1 + r2 * r2
+                sq = r0 * r0 + r1 * r1 + r2 * r2
+                acc += sq if ok else penalty
+                nvis += 1 if ok else 0
             out_e[p] = acc / K
             out_vis[p] = nvis / K
 
 
-def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
+def colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
                   cx, cy, penalty, lum):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
 
-    ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z); the rest are
+    ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) *without* their
+    means ``Sm``/``Cm`` ``(3K,)``, which the kernel adds; the rest are
     per-member parameters (float32) and the ``(3, K)`` object-space normals.
     """
     if not HAVE_NUMBA or _BROKEN:
@@ -129,7 +127,7 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     out_vis = np.empty(P, np.float64)
     f32 = np.float32
     try:
-        _colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
+        _colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
                        f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
         import warnings

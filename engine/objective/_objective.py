@@ -238,12 +238,9 @@ class Objective:
         rho = X[:, r0:]
         f32 = np.float32
         # shape and colour at the sample points: two GEMMs, planar (P, 3, K)
+        # (the means are added by the fused kernel, or below for the numpy path)
         S = X[:, :ns].astype(f32) @ self.s_basis32 if ns else np.zeros((P, 3 * K), f32)
-        S += self.s_mean32
-        S = S.reshape(P, 3, K)
         C = X[:, ns:ns + nc].astype(f32) @ self.c_basis32 if nc else np.zeros((P, 3 * K), f32)
-        C += self.c_mean32
-        C = C.reshape(P, 3, K)
         Q = (euler_matrices(rho[:, 0:3]) @ self.R0).astype(f32)     # (P, 3, 3)
         T = (self.T0 + rho[:, 3:6]).astype(f32)
         f = (self.f0 * np.exp(rho[:, _R["log_focal"]])).astype(f32)[:, None]
@@ -257,7 +254,7 @@ class Objective:
         con = rho[:, _R["contrast"]].astype(f32)
         fused = None
         if self.use_kernel:
-            fused = colour_energy(S.reshape(P, 3 * K), C.reshape(P, 3 * K), np.ascontiguousarray(Q),
+            fused = colour_energy(S, C, self.s_mean32, self.c_mean32, np.ascontiguousarray(Q),
                                   np.ascontiguousarray(T), np.ascontiguousarray(f[:, 0]), d, amb, dif,
                                   ks, nu, gain, off, con, self._normals32, self._img_flat,
                                   self.width, self.height, self.camera0.cx, self.camera0.cy,
@@ -265,6 +262,8 @@ class Objective:
         if fused is not None:
             e_col, vis = fused
         else:
+            S = (S + self.s_mean32).reshape(P, 3, K)
+            C = (C + self.c_mean32).reshape(P, 3, K)
             e_col, vis = self._colour_energy_numpy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con)
         e_prior = (self.shape_prior * np.sum(X[:, :ns] ** 2, 1)
                    + self.colour_prior * np.sum(X[:, ns:ns + nc] ** 2, 1))

@@ -170,7 +170,7 @@ def fill_hole(vertices: np.ndarray, loop: np.ndarray, rings: int = 3,
     return np.concatenate(new_pos), np.concatenate(tris)
 
 
-def _fill_eye_holes(vertices, triangles, landmark_positions):
+def _fill_eye_holes(vertices, triangles, landmark_positions, strip_rings=1):
     """Close the two boundary loops around the eyes (the scans have closed eye surfaces)."""
     eye_centres = [landmark_positions[36:42].mean(0), landmark_positions[42:48].mean(0)]
     loops = boundary_loops(triangles, len(vertices))
@@ -178,6 +178,12 @@ def _fill_eye_holes(vertices, triangles, landmark_positions):
         # the loop whose centroid is closest to the eye centre (and small: not the outer border)
         loop = min((lp for lp in loops if len(lp) < 120),
                    key=lambda lp: np.linalg.norm(vertices[lp].mean(0) - centre))
+        # the ICT eyelid margin curls into the eye socket; cut away the triangles on it so the
+        # fill starts from the outer lid surface (no crease where lid and fill meet)
+        for _ in range(strip_rings):
+            triangles = triangles[~np.any(np.isin(triangles, loop), axis=1)]
+            loop = min((lp for lp in boundary_loops(triangles, len(vertices)) if len(lp) < 120),
+                       key=lambda lp: np.linalg.norm(vertices[lp].mean(0) - centre))
         new_v, new_t = fill_hole(vertices, loop)
         vertices = np.concatenate([vertices, new_v])
         triangles = np.concatenate([triangles, new_t])
@@ -259,13 +265,20 @@ class NricpRegistration:
         template normal.
     prepare_scans : int
         How many scans :meth:`prepare` registers to decide the crop.
+    rigid_iterations : int
+        Trimmed similarity-ICP steps before the non-rigid stage.
+    crop_smoothing : int
+        Rounds of neighbour averaging of the per-vertex coverage before thresholding it.
+    border_erosion : int
+        Rings of triangles removed along the cropped outer border.
     """
 
     name = "nricp"
 
     def __init__(self, template_dir: str | Path | None = None, *, area: str = "full",
                  schedule=DEFAULT_SCHEDULE, coverage: float = 0.5, normal_threshold: float = 0.3,
-                 prepare_scans: int = 8, rigid_iterations: int = 3):
+                 prepare_scans: int = 8, rigid_iterations: int = 3, crop_smoothing: int = 4,
+                 border_erosion: int = 1):
         self.template_dir = None if template_dir is None else str(template_dir)
         self.area = area
         self.schedule = tuple(tuple(s) for s in schedule)
@@ -273,6 +286,8 @@ class NricpRegistration:
         self.normal_threshold = float(normal_threshold)
         self.prepare_scans = int(prepare_scans)
         self.rigid_iterations = int(rigid_iterations)
+        self.crop_smoothing = int(crop_smoothing)
+        self.border_erosion = int(border_erosion)
         self.template: np.ndarray | None = None
         self.triangles: np.ndarray | None = None
         self.landmarks: np.ndarray | None = None
@@ -285,6 +300,7 @@ class NricpRegistration:
                 "schedule (alpha, beta, max_distance_mm, iterations)": [list(s) for s in self.schedule],
                 "coverage": self.coverage, "normal_threshold": self.normal_threshold,
                 "prepare_scans": self.prepare_scans, "rigid_iterations": self.rigid_iterations,
+                "crop_smoothing": self.crop_smoothing, "border_erosion": self.border_erosion,
                 "template_vertices": None if self.template is None else int(len(self.template))}
 
     # ----------------------------------------------------------------- topology
@@ -315,7 +331,15 @@ class NricpRegistration:
             x, _, valid = self._register_vertices(scan, _ScanSurface(scan), landmark_subset=trusted)
             hits += valid
             lm_dist += np.linalg.norm(x[None, :, :] - scan.landmarks[:, None, :], axis=2)
-        covered = hits >= self.coverage * len(scans)
+        # a few rounds of neighbour averaging of the coverage, so the crop line is smooth rather
+        # than following single vertices (a ragged border of spikes otherwise)
+        frac = hits / len(scans)
+        lap = self._laplacian
+        degree = lap.diagonal()
+        adjacency = sp.diags(degree) - lap
+        for _ in range(self.crop_smoothing):
+            frac = 0.5 * frac + 0.5 * (adjacency @ frac) / np.maximum(degree, 1)
+        covered = frac >= self.coverage
         # Remove only uncovered regions reachable from the template's outer border: the inner
         # lips are "uncovered" too (their closest scan point is on the mouth hole's rim), but
         # they belong to the face.
@@ -329,6 +353,11 @@ class NricpRegistration:
         outside_labels = np.unique(label[outer[~covered[outer]]])
         keep = covered | ~np.isin(label, outside_labels)
         tri = tri[np.all(keep[tri], axis=1)]
+        # erode the outer border by one ring: its vertices have scan data in only some scans and
+        # elsewhere are extrapolated by the membrane alone, which leaves spikes along the border
+        for _ in range(self.border_erosion):
+            outer_loop = max(boundary_loops(tri, n), key=len)
+            tri = tri[~np.any(np.isin(tri, outer_loop), axis=1)]
         # the largest connected piece (cropping can leave islands)
         adj = sp.coo_matrix((np.ones(len(tri) * 3), (tri.ravel(), np.roll(tri, 1, 1).ravel())), shape=(n, n))
         _, label = connected_components(adj, directed=False)

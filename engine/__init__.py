@@ -25,8 +25,10 @@ _PUBLIC = {
     "detect_landmarks": "engine.landmarks", "validate_landmarks": "engine.landmarks",
     "parse_landmarks": "engine.landmarks", "NoFaceError": "engine.landmarks",
     # fitting
-    "fit": "engine.fit", "FitOptions": "engine.fit", "FitResult": "engine.fit",
-    "FitProgress": "engine.fit", "FitError": "engine.fit",
+    "fit": "engine.fitting", "FitOptions": "engine.fitting", "FitResult": "engine.fitting",
+    "FitProgress": "engine.fitting", "FitError": "engine.fitting",
+    "Camera": "engine.render", "Light": "engine.render", "render": "engine.render",
+    "project": "engine.render", "estimate_pose": "engine.pose",
     "GeneticOptimizer": "engine.optimise", "genetic_minimize": "engine.optimise",
     "StochasticGradientDescent": "engine.optimise", "sgd_minimize": "engine.optimise",
     # output and evaluation

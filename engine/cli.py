@@ -134,7 +134,7 @@ def _run_fit(args: argparse.Namespace) -> int:
                                             ("seed", args.seed)) if value is not None}
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
-    from engine.fit import FitError, FitOptions, fit
+    from engine.fitting import FitError, FitOptions, fit
     from engine.output import write_outputs
 
     try:

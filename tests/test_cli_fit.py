@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import cv2
@@ -14,9 +13,6 @@ from engine.io import write_pts
 from engine.model import synthetic_model
 from engine.render import Camera, Light, render
 from facefit.cli import main
-
-HAVE_FIT = importlib.util.find_spec("engine.fit") is not None
-needs_fit = pytest.mark.skipif(not HAVE_FIT, reason="engine.fit (H3) is not there yet")
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +91,6 @@ def test_bench_dispatch(monkeypatch, capsys):
     assert seen["argv"] == ["--no-cnn", "--repeat", "1"]
 
 
-@needs_fit
 def test_faceless_photo(case, capsys, tmp_path):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((200, 200, 3), 127, np.uint8))
@@ -104,7 +99,6 @@ def test_faceless_photo(case, capsys, tmp_path):
     assert _error_line(capsys).startswith(f"facefit fit: error: {blank}: no face found")
 
 
-@needs_fit
 @pytest.mark.parametrize("method, extra", [("ga", ["--population", "16", "--generations", "4"]),
                                            ("sgd", ["--iterations", "10"])])
 def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
@@ -126,7 +120,6 @@ def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
     assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
 
 
-@needs_fit
 def test_fit_photo_only(case, capsys, tmp_path):
     out = tmp_path / "out"
     code = main(["fit", str(case["photo"]), "--no-landmarks", "--model", str(case["model"]), "--quiet",
@@ -136,7 +129,6 @@ def test_fit_photo_only(case, capsys, tmp_path):
     assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
 
 
-@needs_fit
 def test_bad_option(case, capsys, tmp_path):
     code = main(["fit", str(case["photo"]), "--landmarks", str(case["pts"]), "--model", str(case["model"]),
                  "--population", "2", "--out", str(tmp_path / "o")])

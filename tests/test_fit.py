@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from engine.fit import FitError, FitOptions, FitProgress, FitResult, fit
+from engine.fitting import FitError, FitOptions, FitProgress, FitResult, fit
 from engine.render import Camera, Light, render
 
 FAST = {"population": 30, "generations": 60, "iterations": 300, "n_points": 1000}

@@ -7,7 +7,6 @@ import json
 import shutil
 import struct
 import subprocess
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -17,33 +16,10 @@ import trimesh
 from engine.model import synthetic_model
 from engine.output import (REPORT_KEYS, bake_texture, export_glb, make_report, overlay_image, render_overlay,
                            srgb_to_linear, write_outputs)
+from engine.fitting import FitResult
 from engine.render import Camera, Light, render
 
 VALIDATOR_DIR = Path(__file__).resolve().parent.parent / "tools" / "gltf-validate"
-
-
-@dataclass
-class StandInFitResult:
-    """The fields of engine.fit's FitResult (INTERFACES.md §5) that the outputs read."""
-
-    method: str
-    alpha: np.ndarray
-    beta: np.ndarray
-    camera: Camera
-    light: Light
-    vertices: np.ndarray
-    colours: np.ndarray
-    energy: float
-    energy_history: np.ndarray
-    history: dict
-    evaluations: int
-    seconds: float
-    timings: dict
-    landmarks2d_input: np.ndarray | None
-    landmarks2d_fitted: np.ndarray
-    landmark_residuals_px: np.ndarray | None
-    options: dict = field(default_factory=dict)
-    stopped: bool = False
 
 
 def frontal_camera(size=256):
@@ -51,18 +27,10 @@ def frontal_camera(size=256):
     return Camera(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 600.0], 500.0, size / 2 - 0.5, size / 2 - 0.5, size, size)
 
 
-try:  # the real FitResult (H3) when it is there, so a change of its fields shows up here
-    from engine.fit import FitResult as _RealFitResult
-except ImportError:  # pragma: no cover - before engine.fit exists
-    _RealFitResult = None
-
-
 def make_result(**fields):
-    if _RealFitResult is None:
-        return StandInFitResult(**fields)
     from scipy.optimize import OptimizeResult
 
-    return _RealFitResult(**fields, optimizer_result=OptimizeResult(x=np.zeros(3), fun=fields["energy"]),
+    return FitResult(**fields, optimizer_result=OptimizeResult(x=np.zeros(3), fun=fields["energy"]),
                           parameters={"focal": 500.0})
 
 

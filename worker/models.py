@@ -75,7 +75,7 @@ def preload_engine() -> dict[str, float]:
     import time
 
     seconds: dict[str, float] = {}
-    for name in ("engine.fit", "engine.output", "engine.landmarks"):
+    for name in ("engine.fitting", "engine.output", "engine.landmarks"):
         t0 = time.perf_counter()
         try:
             importlib.import_module(name)

@@ -35,7 +35,7 @@ log = logging.getLogger("facefit.worker")
 
 
 def _engine():
-    fit_module = importlib.import_module("engine.fit")
+    fit_module = importlib.import_module("engine.fitting")
     output = importlib.import_module("engine.output")
     return fit_module.fit, output
 

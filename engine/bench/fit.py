@@ -71,7 +71,7 @@ def _error(model, vertices, gt):
 
 
 def _fit_one(entry, bench_dir, model, method, with_lm, options, seed):
-    from engine.fit import fit
+    from engine.fitting import fit
     from engine.io import load_image, read_pts
 
     if method == "init":  # the initial estimate only (pose + linear landmark shape + LS light)

@@ -135,7 +135,7 @@ def markdown(results: dict) -> str:
 def fit_photos(shared: Path, model_path: Path, *, method: str = "ga", modes=("given", "detected"),
                overlay_dir: Path | None = None, options: dict | None = None, seed: int = 0) -> dict:
     """Fit every real photo; landmark reprojection error against the annotation (see module doc)."""
-    from engine.fit import fit
+    from engine.fitting import fit
     from engine.model import MorphableModel
     from engine.output import render_overlay
 

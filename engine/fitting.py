@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy.optimize import Bounds, OptimizeResult
 
-from .objective import Objective, ParameterLayout, RHO, direction_angles, light_direction
+from .objective import Objective, ParameterLayout, RHO, light_direction
 from .render import Camera, Light
 
 __all__ = ["fit", "FitOptions", "FitProgress", "FitResult", "FitError"]

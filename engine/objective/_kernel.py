@@ -5,7 +5,21 @@ rigid transform, projection, normal rotation, Phong shading, colour transform, b
 of the photo, visibility test and the squared residual — is a few dozen flops per point. In numpy
 that is ~100 passes over ``(P, K)`` temporaries (memory bound, ~5x slower than the GEMMs); fused
 here it is one pass. :func:`colour_energy` falls back to ``None`` when numba is missing, and the
-caller then uses its numpy path (same formulas, tested to agree).
+caller then uses its numpy path (same formulas, tested to agree). :func:`landmark_energy` does the
+same for the 68 landmarks (float64, like the numpy path and the gradient).
+
+What made the kernel fast (measured at P = 100, K = 2000, 1 thread, CPU time):
+
+* the Phong power ``r·v ** ν`` was half of the kernel's time (``powf`` is a scalar libm call, so
+  the loop could not use SIMD). ``ν`` is fixed at 20 by default and the GA keeps it integer, so
+  when every member's ``ν`` is an integer in [0, 64) a second compiled version of the loop takes
+  the power by squaring with branch-free selects (5 squarings, 6 selects; within a few float32
+  ulps of ``powf``); any non-integer ``ν`` uses the ``powf`` version. 3.0 → 2.1 ms.
+* float32 accumulator and int32 pixel indices (narrower vector lanes), the means folded into the
+  GEMMs by the caller (a column of ones, so the kernel reads 6 streams instead of 12):
+  2.1 → 1.9 ms.
+* ``parallel=True`` stays even for one thread: the same loop compiled without ``prange`` was 2x
+  slower (LLVM vectorised the gufunc body better).
 """
 
 from __future__ import annotations
@@ -31,17 +45,24 @@ _TWO = np.float32(2.0)
 _ZERO = np.float32(0.0)
 _ZMIN = np.float32(1e-3)
 _EDGE = np.float32(1e-3)
+_MAX_INT_EXPONENT = 64          # 6 bits: r, r², r⁴, …, r³²
 
-if HAVE_NUMBA:
+
+def _make_colour_kernel(integer_exponent: bool):
+    """The fused kernel; ``integer_exponent`` (a compile-time constant of the closure, part of
+    numba's cache key) selects the power-by-squaring specular term instead of ``powf``."""
+
     @njit(parallel=True, fastmath=True, cache=_CACHE)
-    def _colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
-                       umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
+    def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
+               umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
         K = normals.shape[1]
+        W32 = np.int32(width)
+        W3 = np.int32(3) * W32
         for p in prange(P):
-            acc = 0.0
-            nvis = 0
+            acc = _ZERO
+            nvis = np.int32(0)
             q00, q01, q02 = Q[p, 0, 0], Q[p, 0, 1], Q[p, 0, 2]
             q10, q11, q12 = Q[p, 1, 0], Q[p, 1, 1], Q[p, 1, 2]
             q20, q21, q22 = Q[p, 2, 0], Q[p, 2, 1], Q[p, 2, 2]
@@ -56,10 +77,13 @@ if HAVE_NUMBA:
             nup = nu[p]
             c = con[p]
             use_spec = kp != _ZERO
+            # bits of an integer exponent (unused by the powf version)
+            n_int = int(nup)
+            b0, b1, b2 = (n_int & 1) != 0, (n_int & 2) != 0, (n_int & 4) != 0
+            b3, b4, b5 = (n_int & 8) != 0, (n_int & 16) != 0, (n_int & 32) != 0
             # branch-free body (selects instead of `continue`) so that LLVM can vectorise it
             for k in range(K):
-                # the means are added here rather than by a separate pass over the GEMM output
-                sx, sy, sz = S[p, k] + Sm[k], S[p, K + k] + Sm[K + k], S[p, 2 * K + k] + Sm[2 * K + k]
+                sx, sy, sz = S[p, k], S[p, K + k], S[p, 2 * K + k]
                 Z = q20 * sx + q21 * sy + q22 * sz + t2
                 X = q00 * sx + q01 * sy + q02 * sz + t0
                 Y = q10 * sx + q11 * sy + q12 * sz + t1
@@ -78,47 +102,90 @@ if HAVE_NUMBA:
                 if use_spec:
                     il = _ONE / np.sqrt(X * X + Y * Y + Z * Z)
                     rv = max((dx * X + dy * Y + dz * Z - _TWO * ndl * nX) * il, _ZERO)
-                    spec = kp * rv ** nup
+                    if integer_exponent:
+                        r2 = rv * rv
+                        r4 = r2 * r2
+                        r8 = r4 * r4
+                        r16 = r8 * r8
+                        r32 = r16 * r16
+                        pw = (((rv if b0 else _ONE) * (r2 if b1 else _ONE))
+                              * ((r4 if b2 else _ONE) * (r8 if b3 else _ONE))
+                              * ((r16 if b4 else _ONE) * (r32 if b5 else _ONE)))
+                        spec = kp * pw
+                    else:
+                        spec = kp * rv ** nup
                 uc = min(max(u, _ZERO), umax - _EDGE)
                 vc = min(max(v, _ZERO), vmax - _EDGE)
-                x0 = int(uc)
-                y0 = int(vc)
+                x0 = np.int32(uc)
+                y0 = np.int32(vc)
                 fx = uc - np.float32(x0)
                 fy = vc - np.float32(y0)
-                i00 = y0 * width + x0
-                i10 = i00 + width
+                # img is the (H·W·3,) interleaved photo: pixel (x, y) channel ch at 3 (y W + x) + ch
+                i00 = np.int32(3) * (y0 * W32 + x0)
+                i10 = i00 + W3
                 w00 = (_ONE - fx) * (_ONE - fy)
                 w01 = fx * (_ONE - fy)
                 w10 = (_ONE - fx) * fy
                 w11 = fx * fy
-                g0 = h0 * ((C[p, k] + Cm[k]) * (a0 + e0 * lam) + e0 * spec)
-                g1 = h1 * ((C[p, K + k] + Cm[K + k]) * (a1 + e1 * lam) + e1 * spec)
-                g2 = h2 * ((C[p, 2 * K + k] + Cm[2 * K + k]) * (a2 + e2 * lam) + e2 * spec)
+                g0 = h0 * (C[p, k] * (a0 + e0 * lam) + e0 * spec)
+                g1 = h1 * (C[p, K + k] * (a1 + e1 * lam) + e1 * spec)
+                g2 = h2 * (C[p, 2 * K + k] * (a2 + e2 * lam) + e2 * spec)
                 if c != _ONE:
                     lg = (_ONE - c) * (lum[0] * g0 + lum[1] * g1 + lum[2] * g2)
                     g0 = c * g0 + lg
                     g1 = c * g1 + lg
                     g2 = c * g2 + lg
-                r0 = (w00 * img[i00, 0] + w01 * img[i00 + 1, 0] + w10 * img[i10, 0]
-                      + w11 * img[i10 + 1, 0]) - g0 - o0
-                r1 = (w00 * img[i00, 1] + w01 * img[i00 + 1, 1] + w10 * img[i10, 1]
-                      + w11 * img[i10 + 1, 1]) - g1 - o1
-                r2 = (w00 * img[i00, 2] + w01 * img[i00 + 1, 2] + w10 * img[i10, 2]
-                      + w11 * img[i10 + 1, 2]) - g2 - o2
-                sq = r0 * r0 + r1 * r1 + r2 * r2
+                r0 = (w00 * img[i00] + w01 * img[i00 + 3] + w10 * img[i10]
+                      + w11 * img[i10 + 3]) - g0 - o0
+                r1 = (w00 * img[i00 + 1] + w01 * img[i00 + 4] + w10 * img[i10 + 1]
+                      + w11 * img[i10 + 4]) - g1 - o1
+                r2_ = (w00 * img[i00 + 2] + w01 * img[i00 + 5] + w10 * img[i10 + 2]
+                       + w11 * img[i10 + 5]) - g2 - o2
+                sq = r0 * r0 + r1 * r1 + r2_ * r2_
                 acc += sq if ok else penalty
-                nvis += 1 if ok else 0
+                nvis += np.int32(1) if ok else np.int32(0)
             out_e[p] = acc / K
             out_vis[p] = nvis / K
 
+    return kernel
 
-def colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
+
+if HAVE_NUMBA:
+    _colour_kernel_powf = _make_colour_kernel(False)
+    _colour_kernel_int = _make_colour_kernel(True)
+
+    @njit(cache=_CACHE)
+    def _landmark_kernel(L, Q, T, f, cx, cy, target, weight, scale2, out):  # pragma: no cover - compiled
+        # L: (P, 3·68) planar landmark positions (pivot-centred, object space), float64
+        P = L.shape[0]
+        n = target.shape[0]
+        for p in range(P):
+            acc = 0.0
+            for j in range(n):
+                lx, ly, lz = L[p, j], L[p, n + j], L[p, 2 * n + j]
+                X = Q[p, 0, 0] * lx + Q[p, 0, 1] * ly + Q[p, 0, 2] * lz + T[p, 0]
+                Y = Q[p, 1, 0] * lx + Q[p, 1, 1] * ly + Q[p, 1, 2] * lz + T[p, 1]
+                Z = Q[p, 2, 0] * lx + Q[p, 2, 1] * ly + Q[p, 2, 2] * lz + T[p, 2]
+                z = max(Z, 1e-3)
+                du = f[p] * X / z + cx - target[j, 0]
+                dv = f[p] * Y / z + cy - target[j, 1]
+                acc += (du * du + dv * dv) * weight[j]
+            out[p] = acc / scale2
+
+
+def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
+    import warnings
+    _BROKEN.append(repr(exc))
+    warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
+
+
+def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
                   cx, cy, penalty, lum):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
 
-    ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) *without* their
-    means ``Sm``/``Cm`` ``(3K,)``, which the kernel adds; the rest are
-    per-member parameters (float32) and the ``(3, K)`` object-space normals.
+    ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) shape (pivot-
+    centred) and albedo *including* their means; ``img`` is the ``(H·W, 3)`` float32 photo; the rest
+    are per-member parameters (float32) and the ``(3, K)`` object-space normals.
     """
     if not HAVE_NUMBA or _BROKEN:
         return None
@@ -126,12 +193,29 @@ def colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, no
     out_e = np.empty(P, np.float64)
     out_vis = np.empty(P, np.float64)
     f32 = np.float32
+    integer = bool(np.all((nu == np.floor(nu)) & (nu >= 0) & (nu < _MAX_INT_EXPONENT)))
+    kernel = _colour_kernel_int if integer else _colour_kernel_powf
     try:
-        _colour_energy(S, C, Sm, Cm, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, int(width),
-                       f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
-    except Exception as exc:  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
-        import warnings
-        _BROKEN.append(repr(exc))
-        warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
+        kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1), int(width),
+               f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+    except Exception as exc:  # pragma: no cover
+        _fail(exc)
         return None
     return out_e, out_vis
+
+
+def landmark_energy(L, Q, T, f, cx, cy, target, weight, scale2):
+    """``Σ_j w_j ‖π(Q L_j + T) − target_j‖² / scale2`` per member (float64), or ``None`` without numba.
+
+    ``L`` ``(P, 3·68)`` planar landmark positions, ``Q`` ``(P, 3, 3)``, ``T`` ``(P, 3)``, ``f``
+    ``(P,)``, ``target`` ``(68, 2)`` px, ``weight`` ``(68,)``.
+    """
+    if not HAVE_NUMBA or _BROKEN:
+        return None
+    out = np.empty(L.shape[0], np.float64)
+    try:
+        _landmark_kernel(L, Q, T, f, float(cx), float(cy), target, weight, float(scale2), out)
+    except Exception as exc:  # pragma: no cover
+        _fail(exc)
+        return None
+    return out

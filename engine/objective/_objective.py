@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..render import LUMINANCE, Camera, rasterise, vertex_normals
-from ._kernel import HAVE_NUMBA, colour_energy
+from ._kernel import HAVE_NUMBA, colour_energy, landmark_energy
 from ._params import RHO, ParameterLayout, light_direction
 
 _R = RHO
@@ -129,6 +129,8 @@ class Objective:
         lm = model.landmarks
         self.lm_mean = (model.shape_mean[lm] - self.pivot).T.astype(np.float64)          # (3, 68)
         self.lm_basis = self._shape_basis[:, lm, :].transpose(0, 2, 1).astype(np.float64)  # (k, 3, 68)
+        self._lm_basis_flat = np.ascontiguousarray(self.lm_basis.reshape(self.ns, 3 * len(lm)))  # (k, 3·68)
+        self._lm_mean_flat = np.ascontiguousarray(self.lm_mean.reshape(-1))
         if self.landmarks2d is not None:
             if self.landmarks2d.shape != (len(lm), 2):
                 raise ValueError(f"landmarks2d must be ({len(lm)}, 2), got {self.landmarks2d.shape}")
@@ -211,11 +213,18 @@ class Objective:
         self.s_mean = smu - self.pivot[:, None]           # centred at the pivot, (3, K)
         self.s_basis = sb                                 # (ns, 3, K) float64 (gradient path)
         self.c_mean, self.c_basis = cmu, cb
-        # float32 planar GEMM operands for the batched path
-        self.s_mean32 = self.s_mean.reshape(-1).astype(np.float32)
-        self.s_basis32 = np.ascontiguousarray(sb.reshape(self.ns, -1), dtype=np.float32)
-        self.c_mean32 = cmu.reshape(-1).astype(np.float32)
-        self.c_basis32 = np.ascontiguousarray(cb.reshape(self.nc, -1), dtype=np.float32)
+        # float32 planar GEMM operands for the batched path. The mean is the last row of the
+        # augmented basis, so `[x, 1] @ basis_aug` gives mean + x·basis in the GEMM itself (free:
+        # k = 100 instead of 99) and the fused kernel reads half as many streams;
+        # `s_basis32`/`c_basis32` are views of the first rows.
+        self._s_aug32 = np.empty((self.ns + 1, 3 * k), np.float32)
+        self._s_aug32[:self.ns] = sb.reshape(self.ns, 3 * k)
+        self._s_aug32[self.ns] = self.s_mean.reshape(-1)
+        self._c_aug32 = np.empty((self.nc + 1, 3 * k), np.float32)
+        self._c_aug32[:self.nc] = cb.reshape(self.nc, 3 * k)
+        self._c_aug32[self.nc] = cmu.reshape(-1)
+        self.s_basis32, self.s_mean32 = self._s_aug32[:self.ns], self._s_aug32[self.ns]
+        self.c_basis32, self.c_mean32 = self._c_aug32[:self.nc], self._c_aug32[self.nc]
         vn = vertex_normals(ref_shape, m.triangles)
         n = np.einsum("kj,kjc->kc", bary, vn[corners])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -237,39 +246,50 @@ class Objective:
         K = self.K
         rho = X[:, r0:]
         f32 = np.float32
-        # shape and colour at the sample points: two GEMMs, planar (P, 3, K)
-        # (the means are added by the fused kernel, or below for the numpy path)
-        S = X[:, :ns].astype(f32) @ self.s_basis32 if ns else np.zeros((P, 3 * K), f32)
-        C = X[:, ns:ns + nc].astype(f32) @ self.c_basis32 if nc else np.zeros((P, 3 * K), f32)
-        Q = (euler_matrices(rho[:, 0:3]) @ self.R0).astype(f32)     # (P, 3, 3)
-        T = (self.T0 + rho[:, 3:6]).astype(f32)
-        f = (self.f0 * np.exp(rho[:, _R["log_focal"]])).astype(f32)[:, None]
+        # shape and colour at the sample points, means included: two GEMMs `[x, 1] @ basis_aug`,
+        # planar (P, 3K) float32
+        A = np.empty((P, ns + 1 + nc + 1), f32)
+        A[:, :ns] = X[:, :ns]
+        A[:, ns + 1:ns + 1 + nc] = X[:, ns:ns + nc]
+        A[:, ns] = 1.0
+        A[:, ns + 1 + nc] = 1.0
+        S = A[:, :ns + 1] @ self._s_aug32
+        C = A[:, ns + 1:] @ self._c_aug32
+        Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
+        T64 = self.T0 + rho[:, 3:6]
+        f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
+        Q, T, f = Q64.astype(f32), T64.astype(f32), f64.astype(f32)
         d = light_direction(rho[:, _R["light_azimuth"]], rho[:, _R["light_elevation"]]).astype(f32)
-        amb = np.ascontiguousarray(rho[:, _R["ambient_r"]:_R["ambient_r"] + 3], dtype=f32)
-        dif = np.ascontiguousarray(rho[:, _R["diffuse_r"]:_R["diffuse_r"] + 3], dtype=f32)
-        ks = rho[:, _R["specular"]].astype(f32)
-        nu = rho[:, _R["shininess"]].astype(f32)
-        gain = np.ascontiguousarray(rho[:, _R["gain_r"]:_R["gain_r"] + 3], dtype=f32)
-        off = np.ascontiguousarray(rho[:, _R["offset_r"]:_R["offset_r"] + 3], dtype=f32)
-        con = rho[:, _R["contrast"]].astype(f32)
+        r32 = rho.astype(f32)
+        amb = np.ascontiguousarray(r32[:, _R["ambient_r"]:_R["ambient_r"] + 3])
+        dif = np.ascontiguousarray(r32[:, _R["diffuse_r"]:_R["diffuse_r"] + 3])
+        ks = np.ascontiguousarray(r32[:, _R["specular"]])
+        nu = np.ascontiguousarray(r32[:, _R["shininess"]])
+        gain = np.ascontiguousarray(r32[:, _R["gain_r"]:_R["gain_r"] + 3])
+        off = np.ascontiguousarray(r32[:, _R["offset_r"]:_R["offset_r"] + 3])
+        con = np.ascontiguousarray(r32[:, _R["contrast"]])
         fused = None
         if self.use_kernel:
-            fused = colour_energy(S, C, self.s_mean32, self.c_mean32, np.ascontiguousarray(Q),
-                                  np.ascontiguousarray(T), np.ascontiguousarray(f[:, 0]), d, amb, dif,
-                                  ks, nu, gain, off, con, self._normals32, self._img_flat,
-                                  self.width, self.height, self.camera0.cx, self.camera0.cy,
-                                  self.penalty, self._lum32)
+            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, self._normals32,
+                                  self._img_flat, self.width, self.height, self.camera0.cx,
+                                  self.camera0.cy, self.penalty, self._lum32)
         if fused is not None:
             e_col, vis = fused
         else:
-            S = (S + self.s_mean32).reshape(P, 3, K)
-            C = (C + self.c_mean32).reshape(P, 3, K)
-            e_col, vis = self._colour_energy_numpy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con)
+            e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Q, T,
+                                                   f[:, None], d, amb, dif, ks, nu, gain, off, con)
         e_prior = (self.shape_prior * np.sum(X[:, :ns] ** 2, 1)
                    + self.colour_prior * np.sum(X[:, ns:ns + nc] ** 2, 1))
         e_lm = np.zeros(P)
         if self.landmarks2d is not None and self.landmark_weight > 0:
-            e_lm = self.landmark_weight * self._landmark_energy(X, Q.astype(np.float64), T, f)
+            e_lm = None
+            if self.use_kernel:
+                L = X[:, :ns] @ self._lm_basis_flat + self._lm_mean_flat       # (P, 3·68) float64
+                e_lm = landmark_energy(L, Q64, T64, f64, self.camera0.cx, self.camera0.cy,
+                                       self.landmarks2d, self.lm_w, self.lm_scale2)
+            if e_lm is None:
+                e_lm = self._landmark_energy(X, Q64, T64, f64[:, None])
+            e_lm = self.landmark_weight * e_lm
         total = e_col + e_prior + e_lm
         total = np.where(np.isfinite(total), total, np.inf)
         if parts:

@@ -25,6 +25,7 @@ What made the kernel fast (measured at P = 100, K = 2000, 1 thread, CPU time):
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -46,6 +47,35 @@ _ZERO = np.float32(0.0)
 _ZMIN = np.float32(1e-3)
 _EDGE = np.float32(1e-3)
 _MAX_INT_EXPONENT = 64          # 6 bits: r, r², r⁴, …, r³²
+_U1, _U2, _U3, _U4, _U5 = (np.uint32(i) for i in range(1, 6))
+
+# LLVM's cost model picks 4 lanes for the kernel's loop (its 64-bit index arithmetic and gathers
+# look expensive); forcing 16 float32 lanes x 2 interleaved on an AVX-512 CPU halves the kernel's
+# time (P = 100, K = 2000, 1 thread: 1.8 → 1.0 ms CPU). These are process-wide LLVM options, so
+# they are set only around the first call of each colour kernel (which compiles it, or loads it
+# from numba's cache — the cached machine code keeps the width) and reset to LLVM's defaults
+# ("0" = let the cost model choose) straight after. Without AVX-512 the defaults are kept.
+_WIDE_VECTOR_OPTIONS = (("-force-vector-width=16", "-force-vector-width=0"),
+                        ("-force-vector-interleave=2", "-force-vector-interleave=0"))
+
+
+@contextmanager
+def _wide_vectors():
+    try:
+        import llvmlite.binding as llvm
+        wide = "+avx512f" in llvm.get_host_cpu_features().flatten().split(",")
+    except Exception:  # pragma: no cover - no llvmlite features query: keep the defaults
+        wide = False
+    if not wide:
+        yield
+        return
+    for on, _ in _WIDE_VECTOR_OPTIONS:
+        llvm.set_option("", on)
+    try:
+        yield
+    finally:
+        for _, off in _WIDE_VECTOR_OPTIONS:
+            llvm.set_option("", off)
 
 
 def _make_colour_kernel(integer_exponent: bool):
@@ -59,7 +89,8 @@ def _make_colour_kernel(integer_exponent: bool):
         P = S.shape[0]
         K = normals.shape[1]
         W32 = np.int32(width)
-        W3 = np.int32(3) * W32
+        W3 = np.uint32(3 * width)
+        MASK = np.uint32(0x7FFFFFFF)
         for p in prange(P):
             acc = _ZERO
             nvis = np.int32(0)
@@ -120,9 +151,11 @@ def _make_colour_kernel(integer_exponent: bool):
                 y0 = np.int32(vc)
                 fx = uc - np.float32(x0)
                 fy = vc - np.float32(y0)
-                # img is the (H·W·3,) interleaved photo: pixel (x, y) channel ch at 3 (y W + x) + ch
-                i00 = np.int32(3) * (y0 * W32 + x0)
-                i10 = i00 + W3
+                # img is the (H·W·3,) interleaved photo: pixel (x, y) channel ch at 3 (y W + x) + ch.
+                # Unsigned indices skip numba's negative-index wrap-around, and the mask tells LLVM
+                # they fit in 31 bits: base + 32-bit-index gathers instead of 64-bit pointers.
+                i00 = np.uint32(np.int32(3) * (y0 * W32 + x0)) & MASK
+                i10 = (i00 + W3) & MASK
                 w00 = (_ONE - fx) * (_ONE - fy)
                 w01 = fx * (_ONE - fy)
                 w10 = (_ONE - fx) * fy
@@ -135,12 +168,12 @@ def _make_colour_kernel(integer_exponent: bool):
                     g0 = c * g0 + lg
                     g1 = c * g1 + lg
                     g2 = c * g2 + lg
-                r0 = (w00 * img[i00] + w01 * img[i00 + 3] + w10 * img[i10]
-                      + w11 * img[i10 + 3]) - g0 - o0
-                r1 = (w00 * img[i00 + 1] + w01 * img[i00 + 4] + w10 * img[i10 + 1]
-                      + w11 * img[i10 + 4]) - g1 - o1
-                r2_ = (w00 * img[i00 + 2] + w01 * img[i00 + 5] + w10 * img[i10 + 2]
-                       + w11 * img[i10 + 5]) - g2 - o2
+                r0 = (w00 * img[i00] + w01 * img[i00 + _U3] + w10 * img[i10]
+                      + w11 * img[i10 + _U3]) - g0 - o0
+                r1 = (w00 * img[i00 + _U1] + w01 * img[i00 + _U4] + w10 * img[i10 + _U1]
+                      + w11 * img[i10 + _U4]) - g1 - o1
+                r2_ = (w00 * img[i00 + _U2] + w01 * img[i00 + _U5] + w10 * img[i10 + _U2]
+                       + w11 * img[i10 + _U5]) - g2 - o2
                 sq = r0 * r0 + r1 * r1 + r2_ * r2_
                 acc += sq if ok else penalty
                 nvis += np.int32(1) if ok else np.int32(0)
@@ -195,9 +228,14 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     f32 = np.float32
     integer = bool(np.all((nu == np.floor(nu)) & (nu >= 0) & (nu < _MAX_INT_EXPONENT)))
     kernel = _colour_kernel_int if integer else _colour_kernel_powf
+    args = (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1), int(width),
+            f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
     try:
-        kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1), int(width),
-               f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+        if kernel.signatures:
+            kernel(*args)
+        else:                   # first call: compiles (or loads from the cache) with wide vectors
+            with _wide_vectors():
+                kernel(*args)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None

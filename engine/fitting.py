@@ -31,8 +31,17 @@ __all__ = ["fit", "FitOptions", "FitProgress", "FitResult", "FitError"]
 
 METHODS = ("ga", "sgd")
 
-#: GA settings used by the fit unless ``FitOptions.ga`` overrides them (see ``docs/optimise.md``).
-GA_DEFAULTS = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10, "local_samples": 3}
+#: GA settings used by the fit unless ``FitOptions.ga`` overrides them (see ``docs/optimise.md``):
+#: the paper's GA operators plus a batched evolution-strategy step on the elite whose 1 + 64 rows
+#: ride along in the children's evaluation call (one large call per generation instead of H4's
+#: 1 + 10 small ones), with a per-gene metric from one batched curvature probe per stage, and the
+#: coarse (blurred) stage on 500 sample points. ``coarse_points`` is consumed by :func:`fit`; the
+#: rest goes to :class:`engine.optimise.GeneticOptimizer`. The previous default (H4's sequential
+#: local refinement) is ``{"strategy": "paper+local", "local_steps": 10, "local_samples": 3,
+#: "coarse_points": None}`` with ``generations=150``; the paper's GA exactly is
+#: ``{"strategy": "paper", "c_max": "initial", "coarse_points": None}``.
+GA_DEFAULTS = {"strategy": "paper+es", "c_max": "generation", "es_samples": 64, "es_sigma": 1.0,
+               "es_scale": "curvature", "coarse_points": 500}
 
 
 class FitError(ValueError):
@@ -48,7 +57,7 @@ class FitOptions:
     population : int
         GA population size ``M`` (default 32).
     generations : int
-        GA generations in total over all stages (default 150).
+        GA generations in total over all stages (default 300; each costs one batched call).
     iterations : int
         SGD iterations in total over all stages (default 1000).
     seed : int or None
@@ -91,15 +100,16 @@ class FitOptions:
         oversubscribed BLAS threads slow the small GEMMs down many times).
     ga : dict
         Keyword arguments for :class:`engine.optimise.GeneticOptimizer`, on top of
-        :data:`GA_DEFAULTS` (the paper's GA plus H4's elite local refinement, which halves the
-        final E at equal time; pass ``{"strategy": "paper", "c_max": "initial"}`` for the paper's
-        GA exactly).
+        :data:`GA_DEFAULTS` (the paper's GA plus a batched ES step on the elite), and
+        ``coarse_points`` (sample points of every stage but the last; None: ``n_points``). Pass
+        ``{"strategy": "paper", "c_max": "initial", "coarse_points": None}`` for the paper's GA
+        exactly.
     sgd : dict
         Extra keyword arguments for :class:`engine.optimise.StochasticGradientDescent`.
     """
 
     population: int = 32
-    generations: int = 150
+    generations: int = 300
     iterations: int = 1000
     seed: int | None = None
     time_limit: float | None = None
@@ -544,11 +554,15 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
     energy_history: list[np.ndarray] = []
     done_units = 0
     population = None
+    es_state: dict = {}
 
-    def remaining_time():
+    def remaining_time(stage_units: int, units_left: int):
+        """This stage's share of the time left, in proportion to its units (so a time limit that
+        binds still runs every coarse-to-fine stage, ending on the finest photo)."""
         if opts.time_limit is None:
             return None
-        return max(opts.time_limit - (time.perf_counter() - t_opt), 1e-3)
+        left = max(opts.time_limit - (time.perf_counter() - t_opt), 1e-3)
+        return max(left * stage_units / max(units_left, 1), 1e-3)
 
     from .optimise import GeneticOptimizer
     from .optimise.sgd import StochasticGradientDescent
@@ -557,8 +571,17 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
         if units < 2 and method == "ga":
             continue
         obj.set_blur(sigma)
-        if stage > 0:
-            obj.resample(layout.to_full(x_free))
+        stage_points = None
+        if method == "ga":
+            # the GA's coarse stages may use fewer sample points (cheaper rows, more generations per
+            # second); the last stage, whose energy is the result, always uses n_points
+            coarse = {**GA_DEFAULTS, **opts.ga}.get("coarse_points")
+            if coarse is not None:
+                if isinstance(coarse, bool) or not isinstance(coarse, (int, np.integer)) or coarse < 50:
+                    raise ValueError(f"option ga.coarse_points: an integer >= 50 or None, got {coarse!r}")
+                stage_points = opts.n_points if stage == n_stages - 1 else min(int(coarse), opts.n_points)
+        if stage > 0 or (stage_points is not None and stage_points != obj.K):
+            obj.resample(layout.to_full(x_free), n_points=stage_points)
         offset = done_units
         progress_every = 1 if method == "ga" else 10
 
@@ -588,11 +611,22 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
             else:
                 init = population
                 init[0] = x_free
+            ga_kwargs = {**GA_DEFAULTS, **opts.ga, **es_state}   # later stages continue the ES
+            ga_kwargs.pop("coarse_points", None)
+            if isinstance(ga_kwargs.get("es_scale"), str) and ga_kwargs["es_scale"] == "curvature" \
+                    and "es_probe" not in ga_kwargs:
+                # probe the curvature with steps of the initial spread at every stage (the
+                # population may have collapsed by the second stage)
+                ga_kwargs["es_probe"] = np.maximum(opts.init_spread, 1e-3) * (upper - lower)
             solver = GeneticOptimizer(obj, bounds, population_size=opts.population, generations=units,
                                       init=init, rng=opt_rng, callback=stage_callback,
-                                      time_limit=remaining_time(), **{**GA_DEFAULTS, **opts.ga})
+                                      time_limit=remaining_time(units, total_units - done_units), **ga_kwargs)
             res = solver.solve()
             population = np.asarray(res.get("population"), np.float64) if "population" in res else None
+            if "es_sigma" in res:   # "paper+es": the next stage continues the ES's step size and scale
+                es_state = {"es_sigma": res.es_sigma, "es_scale": res.es_scale}
+                if isinstance(opts.ga.get("es_scale", GA_DEFAULTS.get("es_scale")), str):
+                    es_state.pop("es_scale")   # re-measured on the next stage's photo
             energy_history.append(np.asarray(res.history.get("best", [res.fun])))
         else:
             pool = obj.K
@@ -605,7 +639,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
                 return e, g[layout.free_index]
 
             kwargs = dict(full_func=obj, groups=_groups(layout), iterations=units, rng=opt_rng,
-                          callback=stage_callback, time_limit=remaining_time())
+                          callback=stage_callback, time_limit=remaining_time(units, total_units - done_units))
             kwargs.update(opts.sgd)
             res = StochasticGradientDescent(func_grad, np.clip(x_free, lower, upper), bounds, **kwargs).solve()
             energy_history.append(np.asarray(res.history.get("energy", [res.fun])))
@@ -618,8 +652,11 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
             break
     timings["optimise"] = time.perf_counter() - t_opt
 
-    # 5. result
+    # 5. result (the energy on the finest stage's photo, whichever stage a time limit ended in)
     x = layout.to_full(x_free)
+    if obj.blur_sigma != opts.blur[-1]:
+        obj.set_blur(opts.blur[-1])
+        obj.resample(x)
     final_e = float(obj.energy_full(x[None])[0])
     alpha, beta = x[:ns].copy(), x[ns:ns + nc].copy()
     cam = obj.camera_for(x)

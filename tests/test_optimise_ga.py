@@ -10,7 +10,9 @@ from scipy.optimize import Bounds
 from engine.optimise import STATUS_CALLBACK, STATUS_TIME_LIMIT, GeneticOptimizer, genetic_minimize
 from engine.optimise._operators import (
     AdaptationRule,
+    DiagonalES,
     adapt_probabilities,
+    diagonal_curvature,
     arithmetic_crossover,
     fitness_correlation,
     fitness_from_energy,
@@ -298,6 +300,102 @@ def test_paper_plus_local_strategy_improves_the_sphere():
     assert np.all(np.diff(steps.history["best"]) <= 0)
 
 
+# -- "paper+es": the batched evolution-strategy step (not the paper) --------------------------------
+
+D_ES = 60
+SHIFT_ES = np.linspace(-1.5, 2.0, D_ES)
+BOX_ES = Bounds(np.full(D_ES, -5.0), np.full(D_ES, 5.0))
+CURVATURE_ES = np.logspace(0, 2, D_ES)          # ellipsoid: curvatures 1 ... 100 (condition 100)
+
+
+def ellipsoid_es(X):
+    return 0.5 * np.sum(CURVATURE_ES * (X - SHIFT_ES) ** 2, axis=1)
+
+
+def near_start(population, seed):
+    # the fit's situation: an estimate off the optimum, the population a small spread around it
+    rng = np.random.default_rng(seed)
+    estimate = SHIFT_ES + 0.5 * rng.standard_normal(D_ES)
+    return np.clip(estimate + 0.1 * rng.standard_normal((population, D_ES)), -5, 5)
+
+
+def test_diagonal_curvature_is_exact_on_a_quadratic_with_unequal_steps():
+    h = np.array([2.0, 0.5, 1.0, 3.0])
+    x, hp, hm = np.array([0.3, -1.0, 2.0, 0.0]), np.array([0.1, 0.2, 0.3, 0.4]), np.array([0.2, 0.2, 0.05, 0.0])
+    f = lambda X: 0.5 * np.sum(h * X ** 2, axis=-1) + X @ np.array([1.0, -2.0, 0.5, 0.0])  # noqa: E731
+    curv = diagonal_curvature(f(x + np.diag(hp)), f(x - np.diag(hm)), f(x), hp, hm)
+    np.testing.assert_allclose(curv[:3], h[:3], rtol=1e-9)
+    assert np.isnan(curv[3])                       # one-sided (clipped at a bound): unknown
+
+
+def test_es_batches_into_one_call_per_generation_and_beats_paper_and_local_at_equal_evaluations():
+    calls = []
+
+    def counted(X):
+        calls.append(X.shape[0])
+        return ellipsoid_es(X)
+
+    P, T = 20, 60
+    es = genetic_minimize(counted, BOX_ES, rng=3, generations=T, init=near_start(P, 0), strategy="paper+es",
+                          es_samples=20, c_max="generation", es_scale="curvature")
+    # one func call per generation (the ES rows ride along with the children: P + 1 + λ rows), plus
+    # the one curvature probe (2 D rows) after the initial population
+    assert len(calls) == T + 1 and calls[:2] == [P, 2 * D_ES] and set(calls[2:]) == {P + 1 + 20}
+    assert es.nfev == sum(calls)
+    assert np.all(np.diff(es.history["best"]) <= 0)
+    budget = es.nfev
+    paper = genetic_minimize(ellipsoid_es, BOX_ES, rng=3, generations=budget // P, init=near_start(P, 0),
+                             c_max="generation")
+    local = genetic_minimize(ellipsoid_es, BOX_ES, rng=3, generations=budget // (P + 30), init=near_start(P, 0),
+                             c_max="generation", strategy="paper+local", local_steps=10, local_samples=3)
+    assert paper.nfev <= budget and local.nfev <= budget
+    start = ellipsoid_es(near_start(P, 0)).min()
+    # at equal evaluations (and with 11x fewer func calls than paper+local) it ends lower
+    assert es.fun < 0.7 * local.fun and es.fun < 0.1 * paper.fun and es.fun < 0.01 * start
+
+
+def test_es_curvature_scale_follows_one_over_sqrt_curvature():
+    calls = []
+
+    def counted(X):
+        calls.append(X.shape[0])
+        return ellipsoid_es(X)
+
+    res = genetic_minimize(counted, BOX_ES, rng=0, generations=2, init=near_start(10, 1), strategy="paper+es",
+                           es_scale="curvature", es_probe=np.full(D_ES, 0.1), es_adapt_scale=False)
+    assert calls[1] == 2 * D_ES                     # the probe: ONE call of 2 D axis steps
+    ratio = res.es_scale / (1.0 / np.sqrt(CURVATURE_ES))
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-6)   # exact for a quadratic, up to normalisation
+    # and it pays on the ill-conditioned ellipsoid at the same budget
+    plain = genetic_minimize(ellipsoid_es, BOX_ES, rng=4, generations=60, init=near_start(20, 2),
+                             strategy="paper+es", es_samples=20)
+    curved = genetic_minimize(ellipsoid_es, BOX_ES, rng=4, generations=60, init=near_start(20, 2),
+                              strategy="paper+es", es_samples=20, es_scale="curvature")
+    assert curved.fun < 0.5 * plain.fun
+
+
+@pytest.mark.parametrize("rule", ["msr", "csa"])
+def test_es_step_size_grows_when_too_small_and_shrinks_when_too_large(rule):
+    rng = np.random.default_rng(0)
+    sphere = lambda X: np.sum(X ** 2, axis=1)  # noqa: E731
+    lower, upper = np.full(D_ES, -1e6), np.full(D_ES, 1e6)
+    small = DiagonalES(np.full(D_ES, 3.0), np.ones(D_ES), 1e-4, 20, adapt_scale=False, step_rule=rule)
+    large = DiagonalES(np.full(D_ES, 3.0), np.ones(D_ES), 1e3, 20, adapt_scale=False, step_rule=rule)
+    for _ in range(40):
+        for es in (small, large):
+            es.tell(sphere(es.ask(rng, lower, upper)), lower, upper)
+    assert small.sigma > 3e-4 and large.sigma < 3e2
+
+
+def test_es_run_is_deterministic_and_continues_from_its_state():
+    kw = dict(rng=7, generations=30, init=near_start(12, 3), strategy="paper+es", es_scale="curvature")
+    a, b = genetic_minimize(ellipsoid_es, BOX_ES, **kw), genetic_minimize(ellipsoid_es, BOX_ES, **kw)
+    assert a.fun == b.fun and np.array_equal(a.x, b.x) and a.es_sigma == b.es_sigma
+    more = genetic_minimize(ellipsoid_es, BOX_ES, rng=8, generations=30, init=a.population, strategy="paper+es",
+                            es_sigma=a.es_sigma, es_scale=a.es_scale)
+    assert more.fun <= a.fun
+
+
 def test_operators_never_leave_the_bounds_in_a_run():
     lower, upper = np.arange(D) - 1.0, np.arange(D) + 0.5
 
@@ -316,6 +414,10 @@ def test_operators_never_leave_the_bounds_in_a_run():
     (dict(generations=0), "generations"),
     (dict(c_max="huge"), "c_max"),
     (dict(strategy="best1bin"), "strategy"),
+    (dict(strategy="paper+es", es_step_rule="1/5"), "es_step_rule"),
+    (dict(strategy="paper+es", es_scale="hessian"), "es_scale"),
+    (dict(strategy="paper+es", es_sigma=0.0), "es_sigma"),
+    (dict(strategy="paper+es", es_scale=np.array([1.0, -1.0, 1.0])), "es_scale"),
     (dict(x0=np.full(3, 9.0)), "outside the bounds"),
     (dict(init=np.zeros((4, 2))), r"shape \(P >= 2, 3\)"),
 ])

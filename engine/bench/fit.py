@@ -82,7 +82,7 @@ def _fit_one(entry, bench_dir, model, method, with_lm, options, seed):
         method = "ga"
     if method == "ga-paper":  # the paper's GA exactly, without the elite local refinement
         options = dict(options or {})
-        options["ga"] = {"strategy": "paper", "c_max": "initial", **options.get("ga", {})}
+        options["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **options.get("ga", {})}
         method = "ga"
     img = load_image(bench_dir / entry["image"])
     pts = read_pts(bench_dir / entry["landmarks"])

@@ -186,3 +186,103 @@ def adapt_probabilities(t: float, generations: float, r_before: float, r_now: fl
     else:
         pm = rule.pm0
     return rule.pc0, pm
+
+
+# -- the batched evolution-strategy step of the "paper+es" strategy (not the paper) -----------------
+@dataclass
+class DiagonalES:
+    """State of a (μ/μ_w, λ) evolution strategy with a diagonal metric (sep-CMA-ES without rank-one).
+
+    Used by ``strategy="paper+es"``: every generation ``λ`` samples ``m + σ s ⊙ z`` (``z ~ N(0, I)``)
+    are evaluated in the *same* ``func`` call as the GA's children, and the mean moves to the
+    log-weighted recombination of the best ``μ = λ/2`` of them. Recombining ``μ`` samples makes
+    progress per generation grow about linearly with ``λ`` (for ``λ`` well below the dimension),
+    where the best of ``λ`` perturbations of the elite grows only like ``sqrt(ln λ)`` -- so one
+    large batched call replaces many small sequential ones. ``σ`` follows cumulative step-size
+    adaptation (Hansen & Ostermeier 2001; ``step_rule="csa"``) or, by default, the median
+    success rule (Ait ElHara, Auger & Hansen 2013; ``step_rule="msr"``: σ grows when more than
+    half of this generation's samples beat the ``0.3 λ``-th best of the previous one), which needs
+    no evolution path and so tolerates the mean being moved to the GA's elite or clipped at a bound.
+    The per-gene scale ``s`` follows the diagonal rank-μ update (Ros & Hansen 2008) when
+    ``adapt_scale`` is set.
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+    sigma: float
+    samples: int
+    adapt_scale: bool = True
+    step_rule: str = "msr"
+
+    def __post_init__(self) -> None:
+        n = self.mean.shape[0]
+        self.mean = np.array(self.mean, dtype=np.float64)
+        self.scale = np.array(self.scale, dtype=np.float64)
+        mu = max(1, self.samples // 2)
+        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+        self.weights = w / w.sum()
+        self.mu_eff = float(1.0 / np.sum(self.weights ** 2))
+        self.c_sigma = (self.mu_eff + 2.0) / (n + self.mu_eff + 5.0)
+        self.d_sigma = 1.0 + 2.0 * max(0.0, np.sqrt((self.mu_eff - 1.0) / (n + 1.0)) - 1.0) + self.c_sigma
+        self.chi_n = np.sqrt(n) * (1.0 - 1.0 / (4.0 * n) + 1.0 / (21.0 * n * n))
+        c_mu_full = min(1.0, 2.0 * (self.mu_eff - 2.0 + 1.0 / self.mu_eff) / ((n + 2.0) ** 2 + self.mu_eff))
+        self.c_mu = min(1.0, max(0.0, c_mu_full * (n + 2.0) / 3.0)) if self.adapt_scale else 0.0
+        self.path = np.zeros(n)
+        if self.step_rule not in ("msr", "csa"):
+            raise ValueError(f"es step rule: 'msr' or 'csa', got {self.step_rule!r}")
+        self.previous_sorted = None          # msr: the previous generation's sorted sample energies
+        self.success_average = 0.0           # msr: smoothed success measure in [-1, 1]
+        self.mean_energy = np.inf
+        self._z = None
+
+    def ask(self, rng: np.random.Generator, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """``(1 + λ, D)`` rows: the current mean (so its energy is known), then the λ samples."""
+        z = rng.standard_normal((self.samples, self.mean.shape[0]))
+        trials = np.clip(self.mean + (self.sigma * self.scale) * z, lower, upper)
+        # the step actually taken (after clipping) drives the update
+        self._z = (trials - self.mean) / (self.sigma * self.scale)
+        return np.vstack([self.mean[None], trials])
+
+    def tell(self, energy: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Update mean, σ and scale from the energies of the rows :meth:`ask` returned."""
+        self.mean_energy = float(energy[0])
+        order = np.argsort(energy[1:], kind="stable")[: self.weights.size]
+        z_w = self.weights @ self._z[order]
+        self.mean = np.clip(self.mean + (self.sigma * self.scale) * z_w, lower, upper)
+        if self.c_mu > 0:
+            self.scale *= np.sqrt(1.0 - self.c_mu + self.c_mu * (self.weights @ self._z[order] ** 2))
+        if self.step_rule == "csa":
+            self.path = (1.0 - self.c_sigma) * self.path + np.sqrt(
+                self.c_sigma * (2.0 - self.c_sigma) * self.mu_eff) * z_w
+            self.sigma *= float(np.exp(min(1.0, (self.c_sigma / self.d_sigma)
+                                           * (np.linalg.norm(self.path) / self.chi_n - 1.0))))
+            return
+        samples = np.sort(energy[1:])
+        if self.previous_sorted is not None:
+            n = self.mean.shape[0]
+            reference = self.previous_sorted[int(0.3 * (samples.size - 1))]
+            successes = int(np.sum(samples < reference))
+            z = 2.0 / samples.size * (successes - (samples.size + 1) / 2.0)
+            self.success_average = 0.7 * self.success_average + 0.3 * z
+            self.sigma *= float(np.exp(self.success_average / (2.0 - 2.0 / n)))
+        self.previous_sorted = samples
+
+    def recentre(self, x: np.ndarray, energy: float) -> None:
+        """Move the mean to a better point found elsewhere (the GA's elite)."""
+        self.mean = np.array(x, dtype=np.float64)
+        self.mean_energy = float(energy)
+
+
+def diagonal_curvature(energy_plus: np.ndarray, energy_minus: np.ndarray, energy_centre: float,
+                       step_plus: np.ndarray, step_minus: np.ndarray) -> np.ndarray:
+    """Second differences ``∂²E/∂x_k²`` from ``E(x + h⁺_k e_k)``, ``E(x - h⁻_k e_k)`` and ``E(x)``.
+
+    Unequal steps (clipped at a bound) use the three-point formula
+    ``2 [(E⁺ - E)/h⁺ + (E⁻ - E)/h⁻] / (h⁺ + h⁻)``; a zero step on one side leaves one-sided data,
+    for which the curvature is unknown (NaN).
+    """
+    hp, hm = np.asarray(step_plus, np.float64), np.asarray(step_minus, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curv = 2.0 * ((energy_plus - energy_centre) / hp + (energy_minus - energy_centre) / hm) / (hp + hm)
+    curv[~((hp > 0) & (hm > 0)) | ~np.isfinite(curv)] = np.nan
+    return curv

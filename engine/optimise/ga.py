@@ -41,7 +41,9 @@ from ._common import (
 )
 from ._operators import (
     AdaptationRule,
+    DiagonalES,
     adapt_probabilities,
+    diagonal_curvature,
     arithmetic_crossover,
     fitness_correlation,
     fitness_from_energy,
@@ -54,8 +56,12 @@ __all__ = ["GeneticOptimizer", "genetic_minimize", "STRATEGIES"]
 #: Named strategies. ``"paper"`` is the paper's GA exactly; ``"paper+local"`` adds, after every
 #: generation, one extra batched evaluation of ``local_samples`` Gaussian perturbations of the elite
 #: (scale: the population's per-gene spread times a success-adapted factor), keeping the best -- a
-#: cheap local refinement (an evolution-strategy step on the elite).
-STRATEGIES = ("paper", "paper+local")
+#: cheap local refinement (an evolution-strategy step on the elite). ``"paper+es"`` appends to every
+#: generation's children ``1 + es_samples`` rows of a (μ/μ_w, λ) evolution strategy
+#: (:class:`~engine.optimise._operators.DiagonalES`) and evaluates both in the SAME ``func`` call:
+#: the GA's operators are untouched, the batched objective sees one large call per generation, and
+#: the ES's best sample competes for the elite (and, when better, replaces the worst child).
+STRATEGIES = ("paper", "paper+local", "paper+es")
 
 #: How the fitness vectors of successive generations are paired for the correlation ``R``.
 ALIGNMENTS = ("parent", "sorted", "index")
@@ -120,6 +126,24 @@ class GeneticOptimizer:
     local_steps : int, default 1
         Successive local steps per generation for ``"paper+local"`` (each starts from the elite the
         previous one left; sequential steps progress faster than more samples in one step).
+    es_samples : int, default ``population_size``
+        ``λ``, ES samples per generation for ``"paper+es"`` (plus one row for the ES mean).
+    es_sigma : float, default 1.0
+        Initial ES step size ``σ`` for ``"paper+es"``, in units of ``es_scale``.
+    es_scale : None, "population", "curvature" or (D,) array, default None
+        Per-gene ES scale ``s`` for ``"paper+es"``. None: the initial population's standard
+        deviation per gene (at least 1e-9 of the bound range), then adapted (``es_adapt_scale``);
+        ``"population"``: the current population's standard deviation, every generation;
+        ``"curvature"``: ``∝ 1/sqrt(∂²E/∂x_k²)``, measured once at the start by ONE batched call of
+        ``2 D`` axis probes ``best ± es_probe_k e_k`` (a diagonal Newton metric; see
+        :meth:`_curvature_scale`), then adapted; an array: that scale, then adapted.
+    es_probe : (D,) array, optional
+        Probe steps for ``es_scale="curvature"`` (default: the initial population's standard
+        deviation per gene).
+    es_adapt_scale : bool, default True
+        ``"paper+es"``: adapt the per-gene scale (diagonal rank-μ update) as well as ``σ``.
+    es_step_rule : {"msr", "csa"}, default "msr"
+        ``"paper+es"``: σ by the median success rule or by cumulative step-size adaptation.
     init : "random" or (P, D) array, default "random"
         Initial population: uniform in the bounds, or given.
     x0 : (D,) array, optional
@@ -141,7 +165,10 @@ class GeneticOptimizer:
                  corr_drop_threshold: float = 0.05, corr_rise_threshold: float = 0.05, adaptive: bool = True,
                  nonuniformity: float = 2.0, mutation: str = "gene", c_max: float | str = "initial",
                  c_max_margin: float = 0.0, correlation_alignment: str = "parent", strategy: str = "paper",
-                 local_samples: int | None = None, local_steps: int = 1, init: str | np.ndarray = "random", x0: np.ndarray | None = None,
+                 local_samples: int | None = None, local_steps: int = 1, es_samples: int | None = None,
+                 es_sigma: float = 1.0, es_scale: np.ndarray | str | None = None, es_probe: np.ndarray | None = None,
+                 es_adapt_scale: bool = True, es_step_rule: str = "msr",
+                 init: str | np.ndarray = "random", x0: np.ndarray | None = None,
                  rng: Any = None, callback: Callable[[OptimizeResult], Any] | None = None,
                  time_limit: float | None = None, args: tuple = ()):
         if not callable(func):
@@ -204,9 +231,37 @@ class GeneticOptimizer:
         self.local_samples = (max(2, self.population_size // 10) if local_samples is None
                               else check_positive_int("local_samples", local_samples))
         self.local_steps = check_positive_int("local_steps", local_steps)
+        self.es_samples = (self.population_size if es_samples is None
+                           else check_positive_int("es_samples", es_samples, minimum=2))
+        es_sigma = float(es_sigma)
+        if not (np.isfinite(es_sigma) and es_sigma > 0):
+            raise ValueError(f"es_sigma: a finite number > 0, got {es_sigma!r}")
+        self.es_sigma = es_sigma
+        self.es_scale = None
+        self.es_scale_mode = "adapt"
+        if isinstance(es_scale, str):
+            if es_scale not in ("population", "curvature"):
+                raise ValueError(f"es_scale: 'population', 'curvature' or a (D,) array, got {es_scale!r}")
+            self.es_scale_mode, es_scale = es_scale, None
+        if es_scale is not None:
+            es_scale = np.array(es_scale, dtype=np.float64).reshape(-1)
+            if es_scale.shape[0] != self.dim or not np.all(np.isfinite(es_scale) & (es_scale > 0)):
+                raise ValueError(f"es_scale: expected {self.dim} finite values > 0")
+            self.es_scale = es_scale
+        self.es_adapt_scale = bool(es_adapt_scale)
+        if es_step_rule not in ("msr", "csa"):
+            raise ValueError(f"es_step_rule: 'msr' or 'csa', got {es_step_rule!r}")
+        self.es_step_rule = es_step_rule
+        self.es_probe = None
+        if es_probe is not None:
+            es_probe = np.array(es_probe, dtype=np.float64).reshape(-1)
+            if es_probe.shape[0] != self.dim or not np.all(np.isfinite(es_probe) & (es_probe > 0)):
+                raise ValueError(f"es_probe: expected {self.dim} finite values > 0")
+            self.es_probe = es_probe
         self.rng = as_generator(rng)
         self.callback = callback
         self.time_limit = check_time_limit(time_limit)
+        self._es = None
 
     # -- helpers ---------------------------------------------------------------------------------
     def _check_inside(self, name: str, points: np.ndarray) -> None:
@@ -247,10 +302,13 @@ class GeneticOptimizer:
 
     def _result(self, status: int, nit: int, clock: Clock, final: bool = False) -> OptimizeResult:
         # intermediate results (for the callback) get read-only views of the history, the final one copies
+        extra = {}
+        if self._es is not None:   # so that a coarse-to-fine caller can continue the ES
+            extra = dict(es_sigma=float(self._es.sigma), es_scale=self._es.scale.copy())
         return make_result(x=self.best_x.copy(), fun=float(self.best_energy), nit=nit, nfev=self.nfev,
                            status=status, history=self.history.arrays() if final else self.history.view(),
                            seconds=clock.seconds, population=self.population.copy(),
-                           population_energies=self.energy.copy())
+                           population_energies=self.energy.copy(), **extra)
 
     def _local_refinement(self, population: np.ndarray, energy: np.ndarray) -> None:
         """``paper+local``: one batched evaluation of Gaussian perturbations of the elite.
@@ -273,6 +331,45 @@ class GeneticOptimizer:
             self._local_scale = min(self._local_scale * 2.0, 100.0)
         else:
             self._local_scale = max(self._local_scale * 0.84, 1e-3)
+
+    def _curvature_scale(self, probe: np.ndarray) -> np.ndarray:
+        """Per-gene ES scale ``∝ 1/sqrt(∂²E/∂x_k²)`` from ONE batched call of ``2 D`` axis probes.
+
+        The probes are ``best ± probe_k e_k`` (clipped to the box). The scale is normalised to the
+        probe's geometric mean and kept within ``[probe/30, 30 probe]`` (a flat or noisy direction
+        keeps its probe scale), so it only re-weights the genes: ``σ`` still sets the step length.
+        """
+        d = self.dim
+        eye = np.eye(d)
+        plus = np.minimum(self.best_x + eye * probe, self.upper)
+        minus = np.maximum(self.best_x - eye * probe, self.lower)
+        energies = self._evaluate(np.vstack([plus, minus]))
+        curv = diagonal_curvature(energies[:d], energies[d:], self.best_energy,
+                                  np.diag(plus) - self.best_x, self.best_x - np.diag(minus))
+        ok = np.isfinite(curv) & (curv > 0)
+        if not ok.any():
+            return probe
+        raw = np.where(ok, 1.0 / np.sqrt(np.where(ok, curv, 1.0)), np.nan)
+        log_gap = np.nanmean(np.log(raw[ok]) - np.log(probe[ok]))
+        raw = np.where(ok, raw * np.exp(-log_gap), probe)
+        return np.clip(raw, probe / 30.0, probe * 30.0)
+
+    def _es_step(self, es_rows: np.ndarray, es_energy: np.ndarray, children: np.ndarray,
+                 child_energy: np.ndarray, c_max: float) -> None:
+        """``paper+es``: update the ES; its best row competes for the elite (in place on the children).
+
+        A best ES row that beats the best ever becomes the elite and replaces the worst child (so the
+        GA breeds from it). If the GA's children did better than every ES row, the ES mean moves to
+        the elite (the two searches share one incumbent; an ES that stalls restarts from the best).
+        """
+        self._es.tell(es_energy, self.lower, self.upper)
+        best_es = int(np.argmin(es_energy))
+        if es_energy[best_es] < self.best_energy:
+            self.best_x, self.best_energy = es_rows[best_es].copy(), float(es_energy[best_es])
+            worst = int(np.argmax(child_energy))
+            children[worst], child_energy[worst] = self.best_x, self.best_energy
+        elif self.best_energy < es_energy[best_es]:
+            self._es.recentre(self.best_x, self.best_energy)
 
     # -- the run ---------------------------------------------------------------------------------
     def solve(self) -> OptimizeResult:
@@ -299,6 +396,16 @@ class GeneticOptimizer:
         best = int(np.argmin(energy))
         self.best_x, self.best_energy = population[best].copy(), float(energy[best])
         self.population, self.energy = population, energy
+        self._es = None
+        if self.strategy == "paper+es":
+            scale = self.es_scale
+            if scale is None:
+                scale = population.std(axis=0)
+            scale = np.maximum(scale, 1e-9 * (self.upper - self.lower))
+            if self.es_scale_mode == "curvature":
+                scale = self._curvature_scale(scale if self.es_probe is None else self.es_probe)
+            self._es = DiagonalES(self.best_x, scale, self.es_sigma, self.es_samples, self.es_adapt_scale,
+                                  self.es_step_rule)
         pc, pm = rule.pc0, rule.pm0
         correlation_before = correlation = np.nan
         status = STATUS_COMPLETED
@@ -327,7 +434,14 @@ class GeneticOptimizer:
             children, order = arithmetic_crossover(population[selected], pc, rng)
             children, _ = nonuniform_mutation(children, self.lower, self.upper, t, T, pm, self.nonuniformity, rng,
                                               self.mutation)
-            child_energy = self._evaluate(children)
+            if self._es is None:
+                child_energy = self._evaluate(children)
+            else:   # the ES rows ride along in the same func call as the children
+                if self.es_scale_mode == "population":   # the GA's spread as the ES metric
+                    self._es.scale = np.maximum(population.std(axis=0), 1e-9 * (self.upper - self.lower))
+                es_rows = self._es.ask(rng, self.lower, self.upper)
+                both = self._evaluate(np.vstack([children, es_rows]))
+                child_energy, es_energy = both[:self.population_size], both[self.population_size:]
             child_fitness = fitness_from_energy(child_energy, c_max)
             # -- the correlation R of successive generations' fitness ------------------------------
             if self.correlation_alignment == "parent":
@@ -342,6 +456,9 @@ class GeneticOptimizer:
                 worst = int(np.argmax(child_energy))
                 children[worst], child_energy[worst] = self.best_x, self.best_energy
                 child_fitness[worst] = fitness_from_energy(np.array([self.best_energy]), c_max)[0]
+            if self._es is not None:
+                self._es_step(es_rows, es_energy, children, child_energy, c_max)
+                child_fitness = fitness_from_energy(child_energy, c_max)
             if self.correlation_alignment == "index":
                 correlation = fitness_correlation(child_fitness, fitness)
             if self.adaptive:

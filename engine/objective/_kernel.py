@@ -40,6 +40,7 @@ except Exception:  # pragma: no cover - exercised only without numba
 # a read-only install compiles once per process instead of failing
 _CACHE = os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK) or bool(os.environ.get("NUMBA_CACHE_DIR"))
 _BROKEN: list[str] = []
+_CALLED: set = set()            # colour kernels that have been compiled/loaded in this process
 
 _ONE = np.float32(1.0)
 _TWO = np.float32(2.0)
@@ -72,10 +73,37 @@ def _wide_vectors():
     for on, _ in _WIDE_VECTOR_OPTIONS:
         llvm.set_option("", on)
     try:
-        yield
+        with _without_llvm_remarks():
+            yield
     finally:
         for _, off in _WIDE_VECTOR_OPTIONS:
             llvm.set_option("", off)
+
+
+@contextmanager
+def _without_llvm_remarks():
+    """Drop LLVM's "remark: … loop not vectorized" lines (written to fd 2 for the loops of numba's
+    parallel wrapper that cannot take the forced width; harmless) and pass anything else through."""
+    import sys
+    import tempfile
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        tmp = tempfile.TemporaryFile()
+        os.dup2(tmp.fileno(), 2)
+    except Exception:  # pragma: no cover - no usable fd 2: nothing to filter
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        tmp.seek(0)
+        kept = [line for line in tmp.read().splitlines(True) if not line.startswith(b"remark:")]
+        tmp.close()
+        if kept:
+            os.write(2, b"".join(kept))
 
 
 def _make_colour_kernel(integer_exponent: bool):
@@ -231,11 +259,12 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     args = (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1), int(width),
             f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
     try:
-        if kernel.signatures:
+        if kernel in _CALLED:   # (a set lookup: `kernel.signatures` costs ~60 µs)
             kernel(*args)
         else:                   # first call: compiles (or loads from the cache) with wide vectors
             with _wide_vectors():
                 kernel(*args)
+            _CALLED.add(kernel)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None

@@ -278,7 +278,7 @@ class NricpRegistration:
     def __init__(self, template_dir: str | Path | None = None, *, area: str = "full",
                  schedule=DEFAULT_SCHEDULE, coverage: float = 0.5, normal_threshold: float = 0.3,
                  prepare_scans: int = 8, rigid_iterations: int = 3, crop_smoothing: int = 4,
-                 border_erosion: int = 1):
+                 border_erosion: int = 0):
         self.template_dir = None if template_dir is None else str(template_dir)
         self.area = area
         self.schedule = tuple(tuple(s) for s in schedule)

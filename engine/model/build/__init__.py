@@ -210,6 +210,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     n_prepare = getattr(registration, "prepare_scans", 10)
     n_prepare = len(paths) if n_prepare is None else max(0, min(int(n_prepare), len(paths)))
     pick = np.unique(np.linspace(0, len(paths) - 1, n_prepare).round().astype(int)) if n_prepare else []
+    if getattr(registration, "reference", False) is None:  # resample: reference face from all scans' landmarks
+        registration.use_reference_landmark_files([p.with_suffix(".lmk.txt") for p in list_scans(scan_dir)])
     registration.prepare([load_scan(paths[i]) for i in pick])
 
     from tqdm import tqdm

@@ -11,7 +11,7 @@ gives per-vertex texture coordinates.
 Usage::
 
     resampler = PatchResampler()
-    resampler.prepare(scans[:8])          # fixes the common topology from a few scans
+    resampler.prepare(scans[:8])          # reference face, layout and common topology from a few scans
     face = resampler.register(scan)       # RegisteredFace in the scan's own coordinates
     resampler.triangles, resampler.landmarks, resampler.uv
 """
@@ -24,7 +24,7 @@ import numpy as np
 
 from ._boundary import mesh_graph, shortest_path_segments, straight_segments, trace_boundaries
 from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, cylindrical_chart, upsample
-from ._layout import REFERENCE_LANDMARKS, Layout, face_layout
+from ._layout import Layout, check_reference, face_layout, reference_landmarks
 from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
 
@@ -42,7 +42,7 @@ except ImportError:  # pragma: no cover
         extra: dict | None = None
 
 
-__all__ = ["PatchResampler", "face_layout", "Layout"]
+__all__ = ["PatchResampler", "face_layout", "Layout", "reference_landmarks"]
 
 
 def _median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -84,6 +84,17 @@ class PatchResampler:
     max_stretch : float
         No patch side is sampled more than this many times coarser than ``spacing`` (see
         :meth:`prepare`: the sample count of a chord class of edges follows its typical edge).
+    reference : (68, 3) array_like, optional
+        The reference face the layout is built on (:func:`._layout.reference_landmarks`). ``None``:
+        :meth:`prepare` computes it from the landmarks of the scans it is given, unless
+        :meth:`use_reference_landmarks` has been called (``build_model`` does, with all scans').
+
+    Attributes
+    ----------
+    layout : Layout
+        The patch layout, built by :meth:`prepare` (a RuntimeError before).
+    reference_ : (68, 3) ndarray or None
+        The reference face the layout was built on.
     """
 
     name = "resample"
@@ -91,7 +102,7 @@ class PatchResampler:
     def __init__(self, *, spacing: float | None = None, density: float = 1.0, levels: int = 2,
                  relax_iterations=(30, 10, 3), boundary_iterations=(4, 2, 1), neighbours: int = 2,
                  prepare_scans: int = 8, max_stretch: float = 2.0, even_lines: bool = True,
-                 geodesic_start: bool = False):
+                 geodesic_start: bool = False, reference=None):
         if spacing is not None and not spacing > 0:
             raise ValueError(f"spacing must be a positive number of mm, not {spacing!r}")
         if not density > 0:
@@ -110,7 +121,11 @@ class PatchResampler:
         self.max_stretch = float(max_stretch)
         self.even_lines = bool(even_lines)
         self.geodesic_start = bool(geodesic_start)
-        self.layout = face_layout()
+        # the layout is built in prepare() on the reference face of the scans' own landmarks (no
+        # committed, data-derived reference table)
+        self.reference = None if reference is None else check_reference(reference)
+        self.reference_: np.ndarray | None = None
+        self._layout: Layout | None = None
         self.triangles: np.ndarray | None = None
         self.landmarks: np.ndarray | None = None
         self.uv: np.ndarray | None = None
@@ -118,14 +133,78 @@ class PatchResampler:
         self._levels: list[LevelTopology] = []
 
     # ------------------------------------------------------------------ topology
+    @property
+    def layout(self) -> Layout:
+        """The patch layout (built by :meth:`prepare` on the reference face)."""
+        if self._layout is None:
+            raise RuntimeError("PatchResampler: call prepare(scans) first; the patch layout is built "
+                               "there from the reference face of the scans' landmarks")
+        return self._layout
+
+    def use_reference_landmarks(self, landmark_sets) -> None:
+        """Build the layout in :meth:`prepare` on the reference face of these landmarks (e.g. all the
+        scans of a build, read cheaply from their ``.lmk.txt``) instead of the prepare scans' own.
+
+        Parameters
+        ----------
+        landmark_sets : (S, 68, 3) array_like
+            The 68 3D landmarks of ``S`` faces, each in its own coordinates.
+        """
+        self.reference = reference_landmarks(landmark_sets)
+
+    def use_reference_landmark_files(self, paths) -> None:
+        """:meth:`use_reference_landmarks` with the landmarks read from ``.lmk.txt`` files; files that
+        cannot be read or do not hold 68 points are left out (their scans fail on their own later).
+
+        Parameters
+        ----------
+        paths : sequence of path
+            ``scan_XXX.lmk.txt`` files (68 lines ``x y z``).
+        """
+        from engine.io import read_landmarks3d
+
+        sets = []
+        for path in paths:
+            try:
+                landmarks = np.asarray(read_landmarks3d(path), np.float64)
+            except (OSError, ValueError):
+                continue
+            if landmarks.shape == (68, 3) and np.all(np.isfinite(landmarks)):
+                sets.append(landmarks)
+        if not sets:
+            raise ValueError("PatchResampler: none of the landmark files could be read as 68 3D points")
+        self.use_reference_landmarks(np.stack(sets))
+
     def prepare(self, scans) -> None:
-        """Fix the common topology: measure the layout's edge lengths on ``scans`` (the paper's
-        "statistics of all rectangle side lengths"), give every chord class of edges a sample count
-        that reaches the target spacing, and index all levels."""
+        """Fix the reference face, the layout and the common topology.
+
+        The reference face is :attr:`reference` if set, else the symmetric Procrustes mean of the
+        ``scans``' landmarks (:func:`._layout.reference_landmarks`); the layout is built on it. Then
+        the layout's edge lengths are measured on ``scans`` (the paper's "statistics of all rectangle
+        side lengths"), every chord class of edges gets a sample count that reaches the target
+        spacing, and all levels are indexed."""
         scans = list(scans)
         if not scans:
             raise ValueError("PatchResampler.prepare needs at least one scan")
-        layout = self.layout
+        if self.reference is not None:
+            reference = self.reference
+        else:
+            bad = [s.name for s in scans if np.shape(s.landmarks) != (68, 3)]
+            if bad:
+                raise ValueError(f"PatchResampler.prepare: scans {bad[:5]} have no (68, 3) landmarks")
+            reference = reference_landmarks(np.stack([np.asarray(s.landmarks, np.float64) for s in scans]))
+        try:
+            layout = face_layout(reference)
+        except ValueError as error:
+            if self.reference is not None:
+                raise
+            # the mean of very few faces can bend a patch corner reflex (the mouth corners: 5 of 100
+            # random sets of 5-10 scans; none of 20 or more)
+            raise ValueError(f"{error}: the reference face of these {len(scans)} scans' landmarks is not "
+                             f"typical enough; give the landmarks of more scans with "
+                             f"use_reference_landmarks() (build_model uses all scans')") from error
+        self._layout = layout
+        self.reference_ = layout.reference
         n_edges = len(layout.edges)
         # a measuring topology: 24 samples per edge, knots evenly spread (24 divides by 1..4 segments)
         probe_knots = [np.round(np.linspace(0, 24, len(w) + 2)).astype(int) for w in layout.edge_waypoints]
@@ -186,8 +265,8 @@ class PatchResampler:
         self.triangles = final.triangles
         self.landmarks = final.landmark_ids
         # texture chart: the layout unrolled around a vertical cylinder through the reference face
-        chart = chart_coordinates(layout, final, cylindrical_chart(REFERENCE_LANDMARKS),
-                                  cylindrical_chart(layout.node_weights @ REFERENCE_LANDMARKS))
+        chart = chart_coordinates(layout, final, cylindrical_chart(layout.reference),
+                                  cylindrical_chart(layout.node_weights @ layout.reference))
         lo, hi = chart.min(0), chart.max(0)
         self.chart = chart
         self.uv = (chart - lo) / (hi - lo).max() + (1 - (hi - lo) / (hi - lo).max()) / 2
@@ -210,7 +289,8 @@ class PatchResampler:
         return {"method": self.name, "spacing_mm": self.spacing_, "levels": self.levels, "max_stretch": self.max_stretch, "even_lines": self.even_lines, "geodesic_start": self.geodesic_start,
                 "relax_iterations": list(self.relax_iterations),
                 "boundary_iterations": list(self.boundary_iterations),
-                "patches": int(len(self.layout.quads)), "layout_nodes": int(self.layout.n_nodes),
+                "patches": None if self._layout is None else int(len(self._layout.quads)),
+                "layout_nodes": None if self._layout is None else int(self._layout.n_nodes),
                 "vertices": None if not self._levels else int(self._levels[-1].n_vertices),
                 "triangles": None if self.triangles is None else int(len(self.triangles))}
 

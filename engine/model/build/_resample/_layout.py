@@ -31,35 +31,96 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Mean of the 180 prototype scans' landmarks after rigid Procrustes, made left-right symmetric (mm;
-# x to the subject's left, y up, z out of the face, origin near the nose). Used only to design the
-# layout (the affine weights of the derived nodes, the chart, the orientation of patches).
-REFERENCE_LANDMARKS = np.array([
-    [-70.5, 19.3, -94.5], [-68.9, 0.3, -91.9], [-66.2, -16.8, -89.5], [-63.0, -32.7, -84.9],
-    [-57.6, -50.0, -76.3], [-48.0, -63.6, -61.5], [-36.4, -71.4, -43.4], [-21.3, -77.3, -25.3],
-    [0.0, -81.2, -17.8], [21.3, -77.3, -25.3], [36.4, -71.4, -43.4], [48.0, -63.6, -61.5],
-    [57.6, -50.0, -76.3], [63.0, -32.7, -84.9], [66.2, -16.8, -89.5], [68.9, 0.3, -91.9],
-    [70.5, 19.3, -94.5], [-52.7, 40.8, -36.1], [-44.8, 47.5, -25.4], [-34.9, 49.9, -17.8],
-    [-25.5, 49.2, -13.0], [-17.0, 46.5, -10.7], [17.0, 46.5, -10.7], [25.5, 49.2, -13.0],
-    [34.9, 49.9, -17.8], [44.8, 47.5, -25.4], [52.7, 40.8, -36.1], [0.0, 29.2, -7.3],
-    [0.0, 18.7, 1.6], [0.0, 8.3, 11.2], [0.0, -1.0, 14.2], [-12.3, -10.4, -6.9],
-    [-7.0, -11.1, -2.6], [0.0, -12.2, -0.7], [7.0, -11.1, -2.6], [12.3, -10.4, -6.9],
-    [-40.5, 27.6, -28.7], [-34.5, 31.9, -21.4], [-26.3, 32.4, -21.2], [-18.6, 28.1, -23.7],
-    [-25.6, 26.4, -21.3], [-34.2, 25.8, -23.1], [18.6, 28.1, -23.7], [26.3, 32.4, -21.2],
-    [34.5, 31.9, -21.4], [40.5, 27.6, -28.7], [34.2, 25.8, -23.1], [25.6, 26.4, -21.3],
-    [-26.3, -34.5, -21.4], [-17.9, -27.8, -8.5], [-6.1, -23.9, -1.4], [0.0, -24.8, -0.6],
-    [6.1, -23.9, -1.4], [17.9, -27.8, -8.5], [26.3, -34.5, -21.4], [16.6, -41.5, -11.6],
-    [8.8, -44.8, -6.5], [0.0, -45.7, -5.3], [-8.8, -44.8, -6.5], [-16.6, -41.5, -11.6],
-    [-24.4, -34.2, -20.8], [-8.3, -30.3, -5.8], [0.0, -30.0, -3.9], [8.3, -30.3, -5.8],
-    [24.4, -34.2, -20.8], [8.1, -37.8, -8.3], [0.0, -38.5, -7.0], [-8.1, -37.8, -8.3],
-])
-
 # iBUG-68 left/right mirror: MIRROR[i] is the landmark mirroring i.
 MIRROR = np.array([
     16, 15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 26, 25, 24, 23, 22, 21, 20, 19, 18, 17,
     27, 28, 29, 30, 35, 34, 33, 32, 31, 45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40, 54, 53, 52, 51,
     50, 49, 48, 59, 58, 57, 56, 55, 64, 63, 62, 61, 60, 67, 66, 65,
 ])
+
+
+# The reference frame's conventions (design choices, no data): the origin is the centroid of the nose
+# landmarks 27..35, x points to the subject's left (the normal of the mirror plane, from jaw landmark 0
+# towards 16), y up: perpendicular to x, along the line from the chin (8) to the middle of the brows
+# (midpoint of 19 and 24), z = x cross y, out of the face. The derived nodes below and the texture
+# cylinder (:func:`._grid.cylindrical_chart`) are placed in this frame.
+_ORIGIN_LANDMARKS = np.arange(27, 36)
+_UP_FROM, _UP_TO = 8, (19, 24)
+
+
+def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``source`` (n, 3) rotated and translated onto ``target`` in the least-squares sense (Kabsch, no
+    reflection)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    u, _, vt = np.linalg.svd((source - mu_s).T @ (target - mu_t))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rotation = u @ np.diag([1.0, 1.0, d]) @ vt  # source @ rotation ~ target
+    return (source - mu_s) @ rotation + mu_t
+
+
+def reference_landmarks(landmark_sets, *, tolerance: float = 1e-6, max_iterations: int = 100) -> np.ndarray:
+    """The reference face the layout is designed on, from the landmarks of the scans at hand.
+
+    Generalised rigid Procrustes mean of the 68 landmarks of ``S`` faces (no scaling: the layout's
+    derived nodes are in mm), made left-right symmetric with :data:`MIRROR` (the mean averaged with its
+    mirrored copy) and put in the frame the layout is designed in: origin at the centroid of the nose
+    landmarks 27..35, x to the subject's left, y up (the chin-to-mid-brow line, 8 to 19/24, is vertical),
+    z out of the face; mm. On the 180 prototype scans this is the table the layout was designed on
+    (within its 0.1 mm rounding); a handful of scans gives a mean within a few tenths of a mm of it.
+
+    Parameters
+    ----------
+    landmark_sets : (S, 68, 3) array_like
+        iBUG-68 3D landmarks of ``S >= 1`` faces, each in its own coordinates and pose.
+    tolerance : float
+        Stop when the mean moves less than this (mm, largest coordinate change).
+    max_iterations : int
+        Procrustes iterations at most (it converges in 3-5).
+
+    Returns
+    -------
+    (68, 3) float array
+    """
+    sets = np.asarray(landmark_sets, dtype=np.float64)
+    if sets.ndim != 3 or sets.shape[1:] != (68, 3) or len(sets) == 0:
+        raise ValueError(f"reference_landmarks needs an (S, 68, 3) array of landmarks with S >= 1, "
+                         f"got shape {sets.shape}")
+    if not np.all(np.isfinite(sets)):
+        bad = sorted(set(np.flatnonzero(~np.isfinite(sets).all(axis=(1, 2))).tolist()))
+        raise ValueError(f"reference_landmarks: landmark sets {bad[:10]} contain NaN or infinite values")
+    centred = sets - sets.mean(1, keepdims=True)
+    mean = centred[0]
+    for _ in range(max_iterations):
+        new = np.mean([_rigid_fit(shape, mean) for shape in centred], axis=0)
+        new = _rigid_fit(new, mean)  # keep the mean from drifting in orientation
+        moved = np.abs(new - mean).max()
+        mean = new
+        if moved < tolerance:
+            break
+    # the mirror plane: its normal is the principal direction of the left-right landmark differences
+    difference = mean - mean[MIRROR]
+    _, _, vt = np.linalg.svd(difference, full_matrices=False)
+    x_axis = vt[0] * np.sign(vt[0] @ (mean[16] - mean[0]))
+    middle = 0.5 * (mean + mean[MIRROR])
+    up = middle[list(_UP_TO)].mean(0) - middle[_UP_FROM]
+    y_axis = up - (up @ x_axis) * x_axis
+    norm = np.linalg.norm(y_axis)
+    if norm < 1e-6:
+        raise ValueError("reference_landmarks: degenerate landmarks (the chin-to-brow line is along x)")
+    y_axis /= norm
+    frame = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)])
+    shape = mean @ frame.T
+    shape = 0.5 * (shape + shape[MIRROR] * [-1.0, 1.0, 1.0])  # exactly symmetric about x = 0
+    return shape - shape[_ORIGIN_LANDMARKS].mean(0)
+
+
+def check_reference(reference) -> np.ndarray:
+    """``reference`` as a (68, 3) float array, or a ValueError saying what is wrong with it."""
+    ref = np.asarray(reference, dtype=np.float64)
+    if ref.shape != (68, 3) or not np.all(np.isfinite(ref)):
+        raise ValueError(f"the reference face must be 68 finite 3D landmarks (see reference_landmarks), "
+                         f"got shape {ref.shape}")
+    return ref
 
 # Derived nodes of the right half: position on the reference face (x, y chosen on the chart, z the median
 # height of 30 aligned scans' surfaces there). On every face a node is placed by the thin-plate spline that
@@ -133,7 +194,7 @@ def _mirror_node(node):
     return node  # midline
 
 
-def thin_plate_weights(points: np.ndarray, centres: np.ndarray = REFERENCE_LANDMARKS) -> np.ndarray:
+def thin_plate_weights(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Rows of weights (sum 1) that evaluate at ``points`` the 3D thin-plate spline (kernel ``r``)
     interpolating values given at ``centres``: ``f(points) = weights @ values``."""
     n = len(centres)
@@ -147,10 +208,12 @@ def thin_plate_weights(points: np.ndarray, centres: np.ndarray = REFERENCE_LANDM
 
 @dataclass
 class Layout:
-    """The patch layout as arrays (built once by :func:`face_layout`).
+    """The patch layout as arrays (built by :func:`face_layout` from a reference face).
 
     Attributes
     ----------
+    reference : (68, 3) float
+        The reference face's landmarks the layout was built on (:func:`reference_landmarks`).
     node_names : list
         Landmark index (int) or derived-node name (str) per node.
     node_weights : (n_nodes, 68) float
@@ -176,6 +239,7 @@ class Layout:
         Edges that must have the same number of samples (opposite sides of a patch, transitively).
     """
 
+    reference: np.ndarray
     node_names: list
     node_weights: np.ndarray
     node_projected: np.ndarray
@@ -207,8 +271,17 @@ class Layout:
         return [("node", int(a))] + [("lmk", int(w)) for w in self.edge_waypoints[e]] + [("node", int(b))]
 
 
-def face_layout() -> Layout:
-    """Build and validate the fixed face layout (right half designed, mirrored)."""
+def face_layout(reference) -> Layout:
+    """Build and validate the face layout (right half designed, mirrored) on a reference face.
+
+    Parameters
+    ----------
+    reference : (68, 3) array_like
+        The reference face's landmarks, in the frame of :func:`reference_landmarks` (which computes
+        it from the landmarks of the scans being registered). The derived nodes' thin-plate weights,
+        the chart and the patches' orientation come from it.
+    """
+    reference = check_reference(reference)
     quads_named = list(_QUADS_RIGHT) + [tuple(_mirror_node(n) for n in q) for q in _QUADS_RIGHT]
     mirrored = [False] * len(_QUADS_RIGHT) + [True] * len(_QUADS_RIGHT)
     # drop mirror duplicates of patches lying on the midline (none at present, but keep it safe)
@@ -244,8 +317,8 @@ def face_layout() -> Layout:
                 weights[i, k] = w
             projected[i] = False
         else:
-            weights[i] = thin_plate_weights(np.array([derived[n]], float))[0]
-    chart = (weights @ REFERENCE_LANDMARKS)[:, :2]
+            weights[i] = thin_plate_weights(np.array([derived[n]], float), reference)[0]
+    chart = (weights @ reference)[:, :2]
 
     quads = np.array([[index[n] for n in q] for q in quads_named])
     # counter-clockwise on the chart (x right, y up) = counter-clockwise seen from +z
@@ -298,7 +371,7 @@ def face_layout() -> Layout:
     # nostril corners) is harmless
     def leaving(a, b, e, fwd):
         way = edge_way[e] if fwd else edge_way[e][::-1]
-        target = REFERENCE_LANDMARKS[way[0], :2] if way else chart[b]
+        target = reference[way[0], :2] if way else chart[b]
         return target - chart[a]
 
     for p, q in enumerate(quads):
@@ -337,6 +410,6 @@ def face_layout() -> Layout:
         ends = {names[a], names[b]}
         if ends & outer_lip and ends & inner_lip:
             min_samples[e] = 2
-    return Layout(names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
+    return Layout(reference, names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
                   patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples,
                   np.array(unique_mirrored))

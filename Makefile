@@ -19,11 +19,15 @@ $(VENV)/.installed: pyproject.toml tools/gltf-validate/package-lock.json
 	if command -v npm >/dev/null 2>&1; then npm ci --prefix tools/gltf-validate --silent --no-audit --no-fund; fi
 	touch $@
 
-## the default morphable model (a build output, git-ignored)
-model: $(MODELS)/default.npz
+## the morphable models (build outputs, git-ignored). default = the NICP-registered model, which
+## fits the dev benchmark best (README, "Model building"); resample = the paper's patch resampling.
+model: $(MODELS)/default.npz $(MODELS)/resample.npz
 
 $(MODELS)/default.npz: | setup
-	$(VENV)/bin/facefit model build $(SHARED)/data/scans --out $@
+	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method nricp --out $@
+
+$(MODELS)/resample.npz: | setup
+	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method resample --out $@
 
 ## the main job: fit one benchmark photo, print where the mesh is
 demo: setup model

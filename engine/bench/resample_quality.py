@@ -85,13 +85,11 @@ def save_png(path: str | Path, image_rgb: np.ndarray) -> None:
     cv2.imwrite(str(path), image_rgb[:, :, ::-1])
 
 
-def draw_layout(path: str | Path, size: int = 800) -> None:
+def draw_layout(path: str | Path, layout, size: int = 800) -> None:
     """The patch layout on its chart: corners (blue, named), edges (red where landmarks lie on them)."""
     import cv2
 
-    from engine.model.build._resample._layout import REFERENCE_LANDMARKS, face_layout
-
-    layout = face_layout()
+    reference = layout.reference
     img = np.full((size, size, 3), 255, np.uint8)
     scale = size / 180.0
 
@@ -99,12 +97,12 @@ def draw_layout(path: str | Path, size: int = 800) -> None:
         return int(size / 2 + p[0] * scale), int(size * 0.52 - p[1] * scale)
 
     for e, (a, b) in enumerate(layout.edges):
-        pts = ([layout.node_chart[a]] + [REFERENCE_LANDMARKS[w, :2] for w in layout.edge_waypoints[e]]
+        pts = ([layout.node_chart[a]] + [reference[w, :2] for w in layout.edge_waypoints[e]]
                + [layout.node_chart[b]])
         colour = (0, 0, 220) if layout.edge_waypoints[e] else (0, 0, 0)
         for p, q in zip(pts[:-1], pts[1:]):
             cv2.line(img, px(p), px(q), colour, 1, cv2.LINE_AA)
-    for p in REFERENCE_LANDMARKS:
+    for p in reference:
         cv2.circle(img, px(p), 2, (0, 0, 220), -1)
     for i, name in enumerate(layout.node_names):
         cv2.circle(img, px(layout.node_chart[i]), 3, (200, 0, 0), -1)
@@ -170,7 +168,6 @@ def main(argv=None) -> dict:
     from engine._paths import shared_dir
     from engine.io import list_scans, load_scan
     from engine.model.build._resample import PatchResampler
-    from engine.model.build._resample._layout import REFERENCE_LANDMARKS
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--scans", default=str(shared_dir() / "data" / "scans"))
@@ -183,6 +180,8 @@ def main(argv=None) -> dict:
     paths = list_scans(args.scans)
     chosen = paths if args.limit is None or args.limit <= 0 else paths[:: max(1, len(paths) // args.limit)][: args.limit]
     resampler = PatchResampler()
+    # the reference face the layout is built on: all scans' landmarks (as build_model does)
+    resampler.use_reference_landmark_files([p.with_suffix(".lmk.txt") for p in paths])
     t0 = time.perf_counter()
     prepare_paths = paths[:: max(1, len(paths) // resampler.prepare_scans)][: resampler.prepare_scans]
     resampler.prepare([load_scan(p) for p in prepare_paths])
@@ -201,7 +200,7 @@ def main(argv=None) -> dict:
     folds = np.array([f.extra["folded_triangles"] for f in faces])
     errors = np.stack([np.linalg.norm(f.vertices[resampler.landmarks] - load_scan(p).landmarks, axis=1)
                        for f, p in zip(faces, chosen)])
-    mean, colours, _ = mean_face(faces, resampler.landmarks, REFERENCE_LANDMARKS)
+    mean, colours, _ = mean_face(faces, resampler.landmarks, resampler.reference_)
     out = Path(args.out)
     renders, panels = {}, []
     for kind, col in (("shape", None), ("colour", colours)):
@@ -218,7 +217,7 @@ def main(argv=None) -> dict:
     tiles = []
     for i in dict.fromkeys([int(np.argmax(gaps)), int(np.argmin(gaps))]):
         scan = load_scan(chosen[i])
-        s, r, t = similarity_transform(scan.landmarks, REFERENCE_LANDMARKS)
+        s, r, t = similarity_transform(scan.landmarks, resampler.reference_)
         colours_i = faces[i].colours.copy()
         for ids in resampler._levels[-1].edge_ids:
             colours_i[ids] = [0.9, 0.0, 0.0]
@@ -226,7 +225,7 @@ def main(argv=None) -> dict:
         tiles.append(render_orthographic(s * scan.vertices @ r.T + t, scan.faces, scan.colours, size=400))
     save_png(out / "resample_examples.png", np.hstack(tiles))
     renders["examples"] = str(out / "resample_examples.png")
-    draw_layout(out / "resample_layout.png")
+    draw_layout(out / "resample_layout.png", resampler.layout)
     renders["layout"] = str(out / "resample_layout.png")
     inner = errors[:, 17:]
     result = {

@@ -14,7 +14,8 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
-# dependencies first, so code edits do not re-install them
+# the project and its dependencies (the dlib and numba wheels are prebuilt; face-recognition-models
+# is a 100 MB source package of model files)
 COPY pyproject.toml README.md ./
 COPY engine ./engine
 COPY service ./service

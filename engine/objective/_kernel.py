@@ -8,18 +8,21 @@ here it is one pass. :func:`colour_energy` falls back to ``None`` when numba is 
 caller then uses its numpy path (same formulas, tested to agree). :func:`landmark_energy` does the
 same for the 68 landmarks (float64, like the numpy path and the gradient).
 
-What made the kernel fast (measured at P = 100, K = 2000, 1 thread, CPU time):
+What made the kernel fast (P = 100, K = 2000, 1 thread, CPU time of the kernel call; it was
+3.0 ms, 15 ns per point-member, before these changes):
 
-* the Phong power ``r·v ** ν`` was half of the kernel's time (``powf`` is a scalar libm call, so
-  the loop could not use SIMD). ``ν`` is fixed at 20 by default and the GA keeps it integer, so
-  when every member's ``ν`` is an integer in [0, 64) a second compiled version of the loop takes
-  the power by squaring with branch-free selects (5 squarings, 6 selects; within a few float32
-  ulps of ``powf``); any non-integer ``ν`` uses the ``powf`` version. 3.0 → 2.1 ms.
-* float32 accumulator and int32 pixel indices (narrower vector lanes), the means folded into the
-  GEMMs by the caller (a column of ones, so the kernel reads 6 streams instead of 12):
-  2.1 → 1.9 ms.
+* the Phong power ``r·v ** ν`` was half of the time (``powf`` is a scalar libm call, so LLVM could
+  not vectorise around it). ``ν`` is fixed at 20 by default, so when every member's ``ν`` is an
+  integer in [0, 64) a second compiled version of the loop takes the power by squaring with
+  branch-free selects (5 squarings, 6 selects; within a few float32 ulps of ``powf``); any
+  non-integer ``ν`` uses the ``powf`` version (2.2 ms). → 2.15 ms.
+* float32 accumulator, the means folded into the GEMMs by the caller (a column of ones, so the
+  kernel reads 6 streams instead of 12), unsigned 31-bit pixel indices into a flat image (no
+  negative-index wrap-around, base + index gathers): → 1.8 ms.
+* 16 float32 lanes x 2 interleaved forced on the inner loop (LLVM's cost model chose 4 lanes):
+  → 1.0 ms (5 ns per point-member). See ``_wide_vectors``.
 * ``parallel=True`` stays even for one thread: the same loop compiled without ``prange`` was 2x
-  slower (LLVM vectorised the gufunc body better).
+  slower.
 """
 
 from __future__ import annotations
@@ -51,8 +54,9 @@ _MAX_INT_EXPONENT = 64          # 6 bits: r, r², r⁴, …, r³²
 _U1, _U2, _U3, _U4, _U5 = (np.uint32(i) for i in range(1, 6))
 
 # LLVM's cost model picks 4 lanes for the kernel's loop (its 64-bit index arithmetic and gathers
-# look expensive); forcing 16 float32 lanes x 2 interleaved on an AVX-512 CPU halves the kernel's
-# time (P = 100, K = 2000, 1 thread: 1.8 → 1.0 ms CPU). These are process-wide LLVM options, so
+# look expensive); forcing 16 float32 lanes x 2 interleaved on an AVX-512 CPU nearly halves the
+# kernel's time (P = 100, K = 2000, 1 thread: 1.8 → 1.0 ms CPU; 16 x 1, 16 x 4 and 32 x 2 were
+# 1.2–1.3 ms). These are process-wide LLVM options, so
 # they are set only around the first call of each colour kernel (which compiles it, or loads it
 # from numba's cache — the cached machine code keeps the width) and reset to LLVM's defaults
 # ("0" = let the cost model choose) straight after. Without AVX-512 the defaults are kept.

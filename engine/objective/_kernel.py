@@ -28,6 +28,7 @@ What made the kernel fast (P = 100, K = 2000, 1 thread, CPU time of the kernel c
 from __future__ import annotations
 
 import os
+import threading
 from contextlib import contextmanager
 
 import numpy as np
@@ -44,6 +45,7 @@ except Exception:  # pragma: no cover - exercised only without numba
 _CACHE = os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK) or bool(os.environ.get("NUMBA_CACHE_DIR"))
 _BROKEN: list[str] = []
 _CALLED: set = set()            # colour kernels that have been compiled/loaded in this process
+_FIRST_CALL_LOCK = threading.Lock()
 
 _ONE = np.float32(1.0)
 _TWO = np.float32(2.0)
@@ -265,10 +267,16 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     try:
         if kernel in _CALLED:   # (a set lookup: `kernel.signatures` costs ~60 µs)
             kernel(*args)
-        else:                   # first call: compiles (or loads from the cache) with wide vectors
-            with _wide_vectors():
-                kernel(*args)
-            _CALLED.add(kernel)
+        else:
+            # first call: compiles (or loads from the cache) with wide vectors; the lock keeps two
+            # threads from interleaving the process-wide LLVM options and the fd-2 redirection
+            with _FIRST_CALL_LOCK:
+                if kernel in _CALLED:
+                    kernel(*args)
+                else:
+                    with _wide_vectors():
+                        kernel(*args)
+                    _CALLED.add(kernel)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None

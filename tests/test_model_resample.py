@@ -276,3 +276,21 @@ def test_real_scan_registers(shared):
     distance = np.linalg.norm(SurfaceProjector(scan.vertices, scan.faces, k=3).project(face.vertices[on])
                               - face.vertices[on], axis=1)
     assert np.percentile(distance, 99) < 0.05
+
+
+def test_derived_node_heights_are_measured_on_the_scans(reference):
+    from engine.model.build._resample._layout import _DERIVED_MID, _DERIVED_RIGHT, derived_node_heights
+
+    flat = synthetic_scan(reference, 13, n_points=4000)
+    moved = synthetic_scan(reference, 14, n_points=4000, rigid=_rigid())
+    # in the frame of the (unmoved) synthetic landmarks the surface is the height field: the moved scan
+    # is put back by its landmarks, and the node and its mirror image have the same height
+    heights = derived_node_heights([flat, moved], flat.landmarks)
+    points = _DERIVED_RIGHT | _DERIVED_MID
+    assert set(heights) == set(points)
+    expected = np.array([height(*points[n]) for n in heights])
+    np.testing.assert_allclose(list(heights.values()), expected, atol=0.3)
+    small = Scan(name="patch", vertices=flat.vertices[:50], faces=np.array([[0, 1, 2]]),
+                 colours=flat.colours[:50], landmarks=flat.landmarks)
+    with pytest.raises(ValueError, match="do not reach"):
+        derived_node_heights([small], flat.landmarks)

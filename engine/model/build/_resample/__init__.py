@@ -24,7 +24,7 @@ import numpy as np
 
 from ._boundary import mesh_graph, shortest_path_segments, straight_segments, trace_boundaries
 from ._grid import LevelTopology, build_level, chart_coordinates, coons_fill, cylindrical_chart, upsample
-from ._layout import Layout, check_reference, face_layout, reference_landmarks
+from ._layout import Layout, check_reference, derived_node_heights, face_layout, reference_landmarks
 from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
 
@@ -193,8 +193,9 @@ class PatchResampler:
             if bad:
                 raise ValueError(f"PatchResampler.prepare: scans {bad[:5]} have no (68, 3) landmarks")
             reference = reference_landmarks(np.stack([np.asarray(s.landmarks, np.float64) for s in scans]))
+        heights = derived_node_heights(scans, reference)
         try:
-            layout = face_layout(reference)
+            layout = face_layout(reference, heights)
         except ValueError as error:
             if self.reference is not None:
                 raise

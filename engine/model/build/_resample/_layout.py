@@ -122,26 +122,27 @@ def check_reference(reference) -> np.ndarray:
                          f"got shape {ref.shape}")
     return ref
 
-# Derived nodes of the right half: position on the reference face (x, y chosen on the chart, z the median
-# height of 30 aligned scans' surfaces there). On every face a node is placed by the thin-plate spline that
-# maps the reference landmarks onto that face's landmarks (a fixed linear combination of the 68 landmarks,
-# exact affine reproduction), then projected onto the surface.
+# Derived nodes of the right half: position (x, y) on the reference face's chart (a design choice, mm in
+# the frame of reference_landmarks); their height z is the median height of the prepare scans' surfaces
+# there (:func:`derived_node_heights`, measured at run time). On every face a node is placed by the
+# thin-plate spline that maps the reference landmarks onto that face's landmarks (a fixed linear
+# combination of the 68 landmarks, exact affine reproduction), then projected onto the surface.
 _DERIVED_RIGHT = {
-    "Di": (-13.0, 18.0, -10.9),     # beside the nose bridge, below the inner eye corner
-    "Do": (-47.0, 14.0, -27.1),     # below and outside the outer eye corner
-    "C1": (-40.0, -12.0, -17.4),    # middle of the cheek
-    "Y": (-35.0, -52.0, -24.8),     # below and outside the mouth corner
-    "K58": (-13.0, -59.0, -9.4),    # chin, below the lower lip
-    "Xb": (-67.0, 42.0, -67.3),     # side boundary at brow height
-    "Q": (-52.0, 23.5, -35.9),      # temple, outside the outer eye corner
-    "Tside": (-57.0, 68.0, -49.5),  # upper temple corner of the layout
-    "T17": (-40.0, 78.0, -30.6),    # forehead top
-    "T21": (-17.0, 82.0, -18.2),    # forehead top
+    "Di": (-13.0, 18.0),     # beside the nose bridge, below the inner eye corner
+    "Do": (-47.0, 14.0),     # below and outside the outer eye corner
+    "C1": (-40.0, -12.0),    # middle of the cheek
+    "Y": (-35.0, -52.0),     # below and outside the mouth corner
+    "K58": (-13.0, -59.0),   # chin, below the lower lip
+    "Xb": (-67.0, 42.0),     # side boundary at brow height
+    "Q": (-52.0, 23.5),      # temple, outside the outer eye corner
+    "Tside": (-57.0, 68.0),  # upper temple corner of the layout
+    "T17": (-40.0, 78.0),    # forehead top
+    "T21": (-17.0, 82.0),    # forehead top
 }
 _DERIVED_MID = {
-    "G": (0.0, 46.5, -8.6),         # glabella, between the brows
-    "K57": (0.0, -60.0, -6.4),      # mentolabial sulcus
-    "Tmid": (0.0, 83.0, -16.3),     # forehead top, midline
+    "G": (0.0, 46.5),        # glabella, between the brows
+    "K57": (0.0, -60.0),     # mentolabial sulcus
+    "Tmid": (0.0, 83.0),     # forehead top, midline
 }
 # Nodes given by explicit landmark weights, never projected onto the surface (inside the mouth hole).
 _INTERPOLATED_MID = {"M": {62: 0.5, 66: 0.5}}
@@ -192,6 +193,67 @@ def _mirror_node(node):
     if node in _DERIVED_RIGHT:
         return node + "_L"
     return node  # midline
+
+
+def _rigid_transform(source: np.ndarray, target: np.ndarray):
+    """``rotation, source_centre, target_centre`` with ``(x - source_centre) @ rotation + target_centre``
+    the least-squares rigid map of ``source`` onto ``target`` (Kabsch, no reflection)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    u, _, vt = np.linalg.svd((source - mu_s).T @ (target - mu_t))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return u @ np.diag([1.0, 1.0, d]) @ vt, mu_s, mu_t
+
+
+def surface_heights(vertices, faces, landmarks, reference, points_xy) -> np.ndarray:
+    """Height z of a scan's surface at chart points ``(x, y)`` of the reference frame.
+
+    The scan is moved rigidly onto the reference by its landmarks; the height is that of the front-most
+    triangle over each point, or NaN where no triangle is (outside the scan).
+    """
+    rotation, mu_s, mu_t = _rigid_transform(np.asarray(landmarks, np.float64), reference)
+    corners = ((np.asarray(vertices, np.float64) - mu_s) @ rotation + mu_t)[np.asarray(faces)]  # (F, 3, 3)
+    a = corners[:, 0, :2]
+    e1, e2 = corners[:, 1, :2] - a, corners[:, 2, :2] - a
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    usable = np.abs(det) > 1e-12
+    det = np.where(usable, det, 1.0)
+    d = np.asarray(points_xy, np.float64)[:, None, :] - a[None]  # (Q, F, 2)
+    u = (d[..., 0] * e2[:, 1] - d[..., 1] * e2[:, 0]) / det
+    w = (e1[:, 0] * d[..., 1] - e1[:, 1] * d[..., 0]) / det
+    inside = usable & (u >= 0) & (w >= 0) & (u + w <= 1)
+    z = corners[:, 0, 2] + u * (corners[:, 1, 2] - corners[:, 0, 2]) + w * (corners[:, 2, 2] - corners[:, 0, 2])
+    z = np.where(inside, z, -np.inf).max(1)
+    return np.where(np.isfinite(z), z, np.nan)
+
+
+def derived_node_heights(scans, reference) -> dict:
+    """The heights of the derived nodes on the reference face: for each node the median over ``scans``
+    (and over the node and its mirror image, so the layout stays symmetric) of the surface height there.
+
+    Parameters
+    ----------
+    scans : sequence of Scan
+        Faces with ``vertices``, ``faces`` and 68 ``landmarks``.
+    reference : (68, 3) array_like
+        The reference face (:func:`reference_landmarks`).
+
+    Returns
+    -------
+    dict
+        Node name -> z (mm), for the nodes of the right half and the midline.
+    """
+    reference = check_reference(reference)
+    names = list(_DERIVED_RIGHT) + list(_DERIVED_MID)
+    xy = np.array([(_DERIVED_RIGHT | _DERIVED_MID)[n] for n in names], np.float64)
+    both = np.vstack([xy, xy * [-1.0, 1.0]])
+    heights = np.stack([surface_heights(s.vertices, s.faces, s.landmarks, reference, both) for s in scans])
+    heights = np.concatenate([heights[:, :len(names)], heights[:, len(names):]])
+    missing = np.all(np.isnan(heights), axis=0)
+    if missing.any():
+        raise ValueError(f"the scans' surfaces do not reach the layout nodes {[names[i] for i in np.flatnonzero(missing)]}"
+                         f" (scans: {[s.name for s in scans][:5]}); give prepare scans that cover the face "
+                         f"from the forehead to the chin")
+    return dict(zip(names, np.nanmedian(heights, axis=0).tolist()))
 
 
 def thin_plate_weights(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -271,7 +333,7 @@ class Layout:
         return [("node", int(a))] + [("lmk", int(w)) for w in self.edge_waypoints[e]] + [("node", int(b))]
 
 
-def face_layout(reference) -> Layout:
+def face_layout(reference, heights: dict | None = None) -> Layout:
     """Build and validate the face layout (right half designed, mirrored) on a reference face.
 
     Parameters
@@ -280,6 +342,11 @@ def face_layout(reference) -> Layout:
         The reference face's landmarks, in the frame of :func:`reference_landmarks` (which computes
         it from the landmarks of the scans being registered). The derived nodes' thin-plate weights,
         the chart and the patches' orientation come from it.
+    heights : dict, optional
+        Height z of each derived node (right half and midline) on the reference face, from
+        :func:`derived_node_heights` (``PatchResampler.prepare`` measures them on its scans). None:
+        the height of the nearest reference landmark, enough for the chart (which does not depend on
+        the heights) but not for registering.
     """
     reference = check_reference(reference)
     quads_named = list(_QUADS_RIGHT) + [tuple(_mirror_node(n) for n in q) for q in _QUADS_RIGHT]
@@ -305,10 +372,16 @@ def face_layout(reference) -> Layout:
     index = {n: i for i, n in enumerate(names)}
     weights = np.zeros((len(names), 68))
     projected = np.ones(len(names), bool)
-    derived = dict(_DERIVED_MID)
-    for name, pos in _DERIVED_RIGHT.items():
-        derived[name] = pos
-        derived[name + "_L"] = (-pos[0], pos[1], pos[2])
+    if heights is None:
+        heights = {n: float(reference[np.argmin(np.linalg.norm(reference[:, :2] - xy, axis=1)), 2])
+                   for n, xy in (_DERIVED_RIGHT | _DERIVED_MID).items()}
+    missing = sorted((set(_DERIVED_RIGHT) | set(_DERIVED_MID)) - set(heights))
+    if missing or not all(np.isfinite(heights[n]) for n in (_DERIVED_RIGHT | _DERIVED_MID)):
+        raise ValueError(f"face_layout: heights must give a finite z for every derived node; missing {missing}")
+    derived = {name: (x, y, float(heights[name])) for name, (x, y) in _DERIVED_MID.items()}
+    for name, (x, y) in _DERIVED_RIGHT.items():
+        derived[name] = (x, y, float(heights[name]))
+        derived[name + "_L"] = (-x, y, float(heights[name]))
     for i, n in enumerate(names):
         if isinstance(n, int):
             weights[i, n] = 1.0

@@ -199,8 +199,8 @@ class PatchResampler:
         except ValueError as error:
             if self.reference is not None:
                 raise
-            # the mean of very few faces can bend a patch corner reflex (the mouth corners: 5 of 100
-            # random sets of 5-10 scans; none of 20 or more)
+            # the mean of very few faces can bend a patch corner reflex (a mouth corner: about 5 % of
+            # random sets of 5-10 scans; none of 60 sets of 20 or 40)
             raise ValueError(f"{error}: the reference face of these {len(scans)} scans' landmarks is not "
                              f"typical enough; give the landmarks of more scans with "
                              f"use_reference_landmarks() (build_model uses all scans')") from error

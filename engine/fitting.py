@@ -43,6 +43,14 @@ METHODS = ("ga", "sgd")
 GA_DEFAULTS = {"strategy": "paper+es", "c_max": "generation", "es_samples": 64, "es_sigma": 1.0,
                "es_scale": "curvature", "coarse_points": 500}
 
+#: GA settings for a photo-only fit (no landmarks): H4's sequential elite refinement measured
+#: better there (3D error, frontal dev photos, same model: 0.735 mm vs 0.780 mm with ``paper+es``).
+GA_DEFAULTS_PHOTO_ONLY = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10,
+                          "local_samples": 3, "coarse_points": None}
+
+#: Default GA generations (``FitOptions.generations=None``) per default strategy.
+GA_GENERATIONS = {"paper+es": 300, "paper+local": 150, "paper": 150}
+
 
 class FitError(ValueError):
     """The fit cannot run on this input (the message says what to fix)."""
@@ -56,8 +64,9 @@ class FitOptions:
     ----------
     population : int
         GA population size ``M`` (default 32).
-    generations : int
-        GA generations in total over all stages (default 300; each costs one batched call).
+    generations : int or None
+        GA generations in total over all stages (default None: 300 with landmarks, where the
+        default strategy ``paper+es`` makes one batched call per generation; 150 photo-only).
     iterations : int
         SGD iterations in total over all stages (default 1000).
     seed : int or None
@@ -109,7 +118,7 @@ class FitOptions:
     """
 
     population: int = 32
-    generations: int = 300
+    generations: int | None = None
     iterations: int = 1000
     seed: int | None = None
     time_limit: float | None = None
@@ -147,8 +156,10 @@ class FitOptions:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"option {name}: expected a positive integer, got {v!r}")
 
-        for name in ("population", "generations", "iterations", "n_points", "sgd_points", "threads"):
+        for name in ("population", "iterations", "n_points", "sgd_points", "threads"):
             positive_int(name)
+        if self.generations is not None:
+            positive_int("generations")
         if self.population < 4:
             raise ValueError(f"option population: at least 4 individuals needed, got {self.population}")
         for name in ("n_shape", "n_colour"):
@@ -547,7 +558,11 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
         x_free = lower + opt_rng.random(len(lower)) * (upper - lower)
     stopped = False
     n_stages = len(opts.blur)
-    total_units = opts.generations if method == "ga" else opts.iterations
+    ga_defaults = GA_DEFAULTS if lm is not None else GA_DEFAULTS_PHOTO_ONLY
+    generations = opts.generations
+    if generations is None:
+        generations = GA_GENERATIONS.get({**ga_defaults, **opts.ga}.get("strategy", "paper"), 150)
+    total_units = generations if method == "ga" else opts.iterations
     per_stage = [total_units // n_stages + (1 if i < total_units % n_stages else 0) for i in range(n_stages)]
     histories: list[dict] = []
     results: list[OptimizeResult] = []
@@ -575,7 +590,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
         if method == "ga":
             # the GA's coarse stages may use fewer sample points (cheaper rows, more generations per
             # second); the last stage, whose energy is the result, always uses n_points
-            coarse = {**GA_DEFAULTS, **opts.ga}.get("coarse_points")
+            coarse = {**ga_defaults, **opts.ga}.get("coarse_points")
             if coarse is not None:
                 if isinstance(coarse, bool) or not isinstance(coarse, (int, np.integer)) or coarse < 50:
                     raise ValueError(f"option ga.coarse_points: an integer >= 50 or None, got {coarse!r}")
@@ -611,7 +626,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
             else:
                 init = population
                 init[0] = x_free
-            ga_kwargs = {**GA_DEFAULTS, **opts.ga, **es_state}   # later stages continue the ES
+            ga_kwargs = {**ga_defaults, **opts.ga, **es_state}   # later stages continue the ES
             ga_kwargs.pop("coarse_points", None)
             if isinstance(ga_kwargs.get("es_scale"), str) and ga_kwargs["es_scale"] == "curvature" \
                     and "es_probe" not in ga_kwargs:
@@ -625,7 +640,7 @@ def _fit(image, model, *, method, landmarks, opts, rng, callback) -> FitResult:
             population = np.asarray(res.get("population"), np.float64) if "population" in res else None
             if "es_sigma" in res:   # "paper+es": the next stage continues the ES's step size and scale
                 es_state = {"es_sigma": res.es_sigma, "es_scale": res.es_scale}
-                if isinstance(opts.ga.get("es_scale", GA_DEFAULTS.get("es_scale")), str):
+                if isinstance(opts.ga.get("es_scale", ga_defaults.get("es_scale")), str):
                     es_state.pop("es_scale")   # re-measured on the next stage's photo
             energy_history.append(np.asarray(res.history.get("best", [res.fun])))
         else:

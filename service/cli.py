@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 _FLAG_TO_ENV = {"host": "FACEFIT_HOST", "port": "FACEFIT_PORT", "workers": "FACEFIT_WORKERS",
                 "redis_url": "FACEFIT_REDIS_URL", "model_dir": "FACEFIT_MODEL_DIR"}
@@ -23,24 +22,13 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for flag, env in _FLAG_TO_ENV.items():
-        value = getattr(args, flag, None)
-        if value is not None:
-            os.environ[env] = str(value)
+    from service.settings import settings_from_cli
+
+    settings = settings_from_cli(args, _FLAG_TO_ENV)
+    if settings is None:
+        return 2
     import uvicorn
 
-    from .settings import get_settings
-
-    get_settings.cache_clear()
-    try:
-        settings = get_settings()
-    except ValueError as exc:  # pydantic's ValidationError: name the variable and what is wrong
-        import sys
-
-        from service.settings import describe_settings_error
-
-        print(f"facefit: {describe_settings_error(exc)}", file=sys.stderr)
-        return 2
     uvicorn.run("service.app:app", host=settings.host, port=settings.port, workers=settings.workers,
                 log_level=args.log_level, proxy_headers=True, access_log=False)
     return 0

@@ -110,3 +110,22 @@ def describe_settings_error(exc: Exception) -> str:
 def get_settings() -> Settings:
     """The process's settings, read from the environment once."""
     return Settings()
+
+
+def settings_from_cli(args, flag_to_env: dict[str, str]) -> "Settings | None":
+    """Settings for a command (``facefit serve`` / ``facefit worker``): the flags that were given
+    override their ``FACEFIT_*`` variables. On an invalid value, print one line naming the variable
+    and return ``None`` (the command then exits with status 2)."""
+    import os
+    import sys
+
+    for flag, env in flag_to_env.items():
+        value = getattr(args, flag, None)
+        if value is not None and value != "":
+            os.environ[env] = str(value)
+    get_settings.cache_clear()
+    try:
+        return get_settings()
+    except ValueError as exc:  # pydantic's ValidationError
+        print(f"facefit: {describe_settings_error(exc)}", file=sys.stderr)
+        return None

@@ -25,21 +25,10 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for flag, env in _FLAG_TO_ENV.items():
-        value = getattr(args, flag, None)
-        if value:
-            os.environ[env] = str(value)
-    from service.settings import get_settings
+    from service.settings import settings_from_cli
 
-    get_settings.cache_clear()
-    try:
-        settings = get_settings()
-    except ValueError as exc:  # pydantic's ValidationError: name the variable and what is wrong
-        import sys
-
-        from service.settings import describe_settings_error
-
-        print(f"facefit: {describe_settings_error(exc)}", file=sys.stderr)
+    settings = settings_from_cli(args, _FLAG_TO_ENV)
+    if settings is None:
         return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     log = logging.getLogger("facefit.worker")

@@ -33,17 +33,17 @@ METHODS = ("ga", "sgd")
 
 #: GA settings used by the fit unless ``FitOptions.ga`` overrides them (see ``docs/optimise.md``):
 #: the paper's GA operators plus a batched evolution-strategy step on the elite whose 1 + 64 rows
-#: ride along in the children's evaluation call (one large call per generation instead of H4's
+#: ride along in the children's evaluation call (one large call per generation instead of the
 #: 1 + 10 small ones), with a per-gene metric from one batched curvature probe per stage, and the
 #: coarse (blurred) stage on 500 sample points. ``coarse_points`` is consumed by :func:`fit`; the
-#: rest goes to :class:`engine.optimise.GeneticOptimizer`. The previous default (H4's sequential
+#: rest goes to :class:`engine.optimise.GeneticOptimizer`. The previous default (sequential
 #: local refinement) is ``{"strategy": "paper+local", "local_steps": 10, "local_samples": 3,
 #: "coarse_points": None}`` with ``generations=150``; the paper's GA exactly is
 #: ``{"strategy": "paper", "c_max": "initial", "coarse_points": None}``.
 GA_DEFAULTS = {"strategy": "paper+es", "c_max": "generation", "es_samples": 64, "es_sigma": 1.0,
                "es_scale": "curvature", "coarse_points": 500}
 
-#: GA settings for a photo-only fit (no landmarks): H4's sequential elite refinement measured
+#: GA settings for a photo-only fit (no landmarks): sequential elite refinement measured
 #: better there (3D error, frontal dev photos, same model: 0.735 mm vs 0.780 mm with ``paper+es``).
 GA_DEFAULTS_PHOTO_ONLY = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10,
                           "local_samples": 3, "coarse_points": None}

@@ -28,18 +28,7 @@ from ._layout import Layout, check_reference, derived_node_heights, face_layout,
 from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
 
-try:  # H2's contract type; a local stand-in keeps this package importable on its own
-    from engine.model.build._registration import RegisteredFace
-except ImportError:  # pragma: no cover
-    from dataclasses import dataclass
-
-    @dataclass
-    class RegisteredFace:  # type: ignore[no-redef]
-        name: str
-        vertices: np.ndarray
-        colours: np.ndarray
-        landmark_error_mm: float
-        extra: dict | None = None
+from .._registration import RegisteredFace
 
 
 __all__ = ["PatchResampler", "face_layout", "Layout", "reference_landmarks"]

@@ -49,12 +49,12 @@ def register(subparsers) -> None:
     ict = sub.add_parser("import-ict", help="convert ICT-FaceKit (shape only) to a facefit model")
     ict.add_argument("folder", help="folder with ict_face_light.npz")
     ict.add_argument("--out", required=True, help="model file to write (.npz)")
-    ict.set_defaults(func=_cmd_import_ict)
+    ict.set_defaults(func=_cmd_import)
 
     sfm = sub.add_parser("import-sfm", help="convert the Surrey Face Model (shape only) to a facefit model")
     sfm.add_argument("folder", help="folder with sfm_shape_3448.bin and ibug_to_sfm.txt")
     sfm.add_argument("--out", required=True, help="model file to write (.npz)")
-    sfm.set_defaults(func=_cmd_import_sfm)
+    sfm.set_defaults(func=_cmd_import)
 
 
 def _fail(command: str, exc: BaseException) -> int:
@@ -139,29 +139,25 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_import_ict(args: argparse.Namespace) -> int:
-    from .importers import import_ict
+#: command → (importer function name, description printed after "wrote PATH:")
+_IMPORTERS = {
+    "import-ict": ("import_ict", "ICT-FaceKit"),
+    "import-sfm": ("import_sfm", "Surrey Face Model"),
+}
 
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from . import importers
+
+    function_name, label = _IMPORTERS[args.model_command]
     try:
-        model = import_ict(args.folder)
+        model = getattr(importers, function_name)(args.folder)
     except (ValueError, FileNotFoundError) as exc:
-        return _fail("import-ict", exc)
+        return _fail(args.model_command, exc)
     model.save(args.out)
-    print(f"wrote {args.out}: ICT-FaceKit, {model.n_vertices} vertices, {model.n_shape} shape components "
-          f"(shape only)")
-    return 0
-
-
-def _cmd_import_sfm(args: argparse.Namespace) -> int:
-    from .importers import import_sfm
-
-    try:
-        model = import_sfm(args.folder)
-    except (ValueError, FileNotFoundError) as exc:
-        return _fail("import-sfm", exc)
-    model.save(args.out)
-    print(f"wrote {args.out}: Surrey Face Model, {model.n_vertices} vertices, {model.n_shape} shape "
-          f"components (shape only, non-commercial)")
+    licence = model.provenance.get("licence", "see provenance")
+    print(f"wrote {args.out}: {label}, {model.n_vertices} vertices, {model.n_shape} shape components "
+          f"(shape only; licence: {licence})")
     return 0
 
 

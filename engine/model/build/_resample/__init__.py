@@ -203,13 +203,7 @@ class PatchResampler:
         edge_lengths = []
         for scan in scans:
             projector = SurfaceProjector(scan.vertices, scan.faces, None, k=self.neighbours)
-            x = self._initial_nodes(scan, projector, probe)
-            if self.geodesic_start:
-                shortest_path_segments(x, probe, projector.vertices, mesh_graph(scan.vertices, scan.faces),
-                                       projector.tree)
-            else:
-                straight_segments(x, probe)
-            trace_boundaries(x, probe, projector.project, iterations=3)
+            x = self._traced_boundaries(scan, projector, probe, iterations=3)
             for e in range(n_edges):
                 p = x[probe.edge_ids[e]]
                 step = np.linalg.norm(np.diff(p, axis=0), axis=1)
@@ -289,6 +283,18 @@ class PatchResampler:
             raise RuntimeError("PatchResampler: call prepare(scans) before register(scan)")
 
     # ------------------------------------------------------------------ one scan
+    def _traced_boundaries(self, scan, projector, topo, *, iterations: int) -> np.ndarray:
+        """Layout nodes placed on ``scan`` and the patch boundary curves between them traced on its
+        surface (started straight or along mesh shortest paths, then projected and respaced)."""
+        x = self._initial_nodes(scan, projector, topo)
+        if self.geodesic_start:
+            shortest_path_segments(x, topo, projector.vertices, mesh_graph(scan.vertices, scan.faces),
+                                   projector.tree)
+        else:
+            straight_segments(x, topo)
+        trace_boundaries(x, topo, projector.project, iterations=iterations)
+        return x
+
     def _initial_nodes(self, scan, projector: SurfaceProjector, topo: LevelTopology) -> np.ndarray:
         """Vertex array of ``topo`` with the nodes and landmark knots set (other rows zero)."""
         layout = self.layout
@@ -318,13 +324,8 @@ class PatchResampler:
         projector = SurfaceProjector(scan.vertices, scan.faces, scan.colours, k=self.neighbours)
         project = projector.project
         topo = self._levels[0]
-        x = self._initial_nodes(scan, projector, topo)
-        if self.geodesic_start:
-            shortest_path_segments(x, topo, projector.vertices, mesh_graph(scan.vertices, scan.faces),
-                                   projector.tree)
-        else:
-            straight_segments(x, topo)
-        trace_boundaries(x, topo, project, iterations=self._iterations(self.boundary_iterations, 0))
+        x = self._traced_boundaries(scan, projector, topo,
+                                    iterations=self._iterations(self.boundary_iterations, 0))
         coons_fill(x, topo)
         mask = self._surface_mask[0]
         x[mask] = project(x[mask])

@@ -26,11 +26,8 @@ def straight_segments(x: np.ndarray, topo: LevelTopology) -> None:
     x[ids] = (1 - t) * x[ids[starts[seg]]] + t * x[ids[ends[seg]]]
 
 
-def arclength_fractions(x: np.ndarray, lines) -> np.ndarray:
-    """Normalised arc length (0 at a line's start, 1 at its end) of every entry of ``lines``."""
-    ids, seg = lines.seg_ids, lines.seg_of
-    if len(ids) == 0:
-        return np.zeros(0)
+def _segment_arclength(x: np.ndarray, ids: np.ndarray, seg: np.ndarray):
+    """Points, segment starts/ends, arc length from each segment's start, and each segment's length."""
     p = x[ids]
     starts = np.r_[0, np.flatnonzero(np.diff(seg)) + 1]
     ends = np.r_[starts[1:] - 1, len(seg) - 1]
@@ -39,6 +36,15 @@ def arclength_fractions(x: np.ndarray, lines) -> np.ndarray:
     cumulative = np.cumsum(step)
     s = cumulative - cumulative[starts][seg]
     total = s[ends][seg]
+    return p, starts, ends, s, total
+
+
+def arclength_fractions(x: np.ndarray, lines) -> np.ndarray:
+    """Normalised arc length (0 at a line's start, 1 at its end) of every entry of ``lines``."""
+    ids, seg = lines.seg_ids, lines.seg_of
+    if len(ids) == 0:
+        return np.zeros(0)
+    p, starts, ends, s, total = _segment_arclength(x, ids, seg)
     local = np.arange(len(seg)) - starts[seg]
     uniform = local / np.maximum((ends - starts)[seg], 1)
     return np.where(total > 0, s / np.where(total > 0, total, 1), uniform)
@@ -53,14 +59,7 @@ def uniform_arclength(x: np.ndarray, topo, target: np.ndarray | None = None) -> 
     ids, seg = topo.seg_ids, topo.seg_of
     if len(ids) == 0:
         return
-    p = x[ids]
-    starts = np.r_[0, np.flatnonzero(np.diff(seg)) + 1]
-    ends = np.r_[starts[1:] - 1, len(seg) - 1]
-    step = np.r_[0.0, np.linalg.norm(np.diff(p, axis=0), axis=1)]
-    step[starts] = 0.0
-    cumulative = np.cumsum(step)
-    s = cumulative - cumulative[starts][seg]
-    total = s[ends][seg]
+    p, starts, ends, s, total = _segment_arclength(x, ids, seg)
     t = np.where(total > 0, s / np.where(total > 0, total, 1), 0.0)
     # global monotone key: segment number + position in [0, 1) along it
     key = seg + np.minimum(t, 1 - 1e-9)

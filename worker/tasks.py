@@ -174,20 +174,34 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         store.delete(job.id, jobs.INPUT_NAME)
         return summary
     except JobTimeoutException:
-        _fail(job, "job-timeout", "Fit timed out",
-              f"the fit ran longer than the job time limit ({job.timeout} s); ask for fewer generations or "
-              "iterations, or set time_limit")
+        _fail_timeout(job)
         raise
     except (ValueError, models.UnknownModelError) as exc:  # bad input the API could not see (no face found, …)
         if not job.meta.get("error"):
             _fail(job, "fit-input", "Cannot fit this photo", str(exc))
         raise
     except Exception as exc:
-        if not job.meta.get("error"):
+        if _caused_by(exc, JobTimeoutException):  # the timeout signal arrived inside a library call
+            _fail_timeout(job)
+        elif not job.meta.get("error"):
             log.exception("fit %s failed", job.id)
             _fail(job, "fit-failed", "Fit failed",
                   f"the fit failed inside the worker ({type(exc).__name__}); the error was logged on the worker")
         raise
+
+
+def _fail_timeout(job) -> None:
+    _fail(job, "job-timeout", "Fit timed out",
+          f"the fit ran longer than the job time limit ({job.timeout} s); ask for fewer generations or "
+          "iterations, or set time_limit")
+
+
+def _caused_by(exc: BaseException | None, kind: type) -> bool:
+    while exc is not None:
+        if isinstance(exc, kind):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _cancelled(job, store) -> dict[str, Any]:

@@ -240,8 +240,21 @@ if HAVE_NUMBA:
             out[p] = acc / scale2
 
 
+def _is_compiler_error(exc: BaseException) -> bool:
+    """True for errors of numba/llvmlite themselves. Anything else that surfaces during a kernel
+    call (a job timeout signal, KeyboardInterrupt-like exceptions) is not a broken kernel and must
+    propagate, not switch the process to the numpy path."""
+    while exc is not None:
+        if not type(exc).__module__.startswith(("numba", "llvmlite")):
+            return False
+        exc = exc.__cause__ or exc.__context__
+    return True
+
+
 def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
     import warnings
+    if not _is_compiler_error(exc):
+        raise exc
     _BROKEN.append(repr(exc))
     warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
 

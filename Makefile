@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml tools/gltf-validate/package-lock.json
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
-	# the Khronos glTF validator (npm) checks exported meshes in the tests; skipped where npm is absent
+	# the Khronos glTF validator (npm) checks exported meshes in the tests (they skip without it, fail in CI)
 	if command -v npm >/dev/null 2>&1; then npm ci --prefix tools/gltf-validate --silent --no-audit --no-fund; fi
 	touch $@
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import struct
 import subprocess
@@ -126,13 +127,39 @@ def test_bake_texture_is_gouraud_in_uv_space():
     np.testing.assert_allclose(tex[32, 32], [0.5, 0, 0.5], atol=0.05)  # centre of the diagonal (0)-(2)
 
 
-@pytest.mark.parametrize("texture", [False, True])
-def test_glb_passes_khronos_validator(model, fitted, tmp_path, texture):
+def _validator_node() -> str:
+    """The ``node`` that runs the validator; a missing one skips only outside CI (``CI`` or
+    ``FACEFIT_REQUIRE_VALIDATOR`` set: it fails there, so CI never passes without validating)."""
     node = shutil.which("node")
     if node is None:
-        pytest.skip("node is not installed: cannot run the Khronos glTF validator")
-    if not (VALIDATOR_DIR / "node_modules" / "gltf-validator").is_dir():
-        pytest.skip(f"gltf-validator not installed: run 'npm install' in {VALIDATOR_DIR}")
+        missing = "node is not installed: cannot run the Khronos glTF validator"
+    elif not (VALIDATOR_DIR / "node_modules" / "gltf-validator").is_dir():
+        missing = f"gltf-validator is not installed: run 'make setup' (npm ci --prefix {VALIDATOR_DIR})"
+    else:
+        return node
+    if os.environ.get("CI") or os.environ.get("FACEFIT_REQUIRE_VALIDATOR"):
+        pytest.fail(f"{missing} (required: CI or FACEFIT_REQUIRE_VALIDATOR is set)")
+    pytest.skip(missing)
+
+
+def test_missing_validator_fails_in_ci_and_skips_elsewhere(monkeypatch, tmp_path):
+    monkeypatch.setitem(globals(), "VALIDATOR_DIR", tmp_path)  # a folder without node_modules
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.setenv("FACEFIT_REQUIRE_VALIDATOR", "1")
+    with pytest.raises(pytest.fail.Exception, match="gltf-validator is not installed|node is not installed"):
+        _validator_node()
+    monkeypatch.delenv("FACEFIT_REQUIRE_VALIDATOR")
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception):
+        _validator_node()
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception):
+        _validator_node()
+
+
+@pytest.mark.parametrize("texture", [False, True])
+def test_glb_passes_khronos_validator(model, fitted, tmp_path, texture):
+    node = _validator_node()
     path = tmp_path / "mesh.glb"
     export_glb(fitted, model, path, texture=texture)
     proc = subprocess.run([node, str(VALIDATOR_DIR / "validate.js"), str(path)], capture_output=True,

@@ -28,7 +28,6 @@ TERMINAL = {"succeeded", "failed", "cancelled"}
 def env(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
     synthetic_model().save(folder / "default.npz")
-    synthetic_model().save(folder / "doomed.npz")
     server = RedisServer(persist=False).start()
     name = unique_name("wproc")
     env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(folder), "FACEFIT_QUEUE_NAME": name,
@@ -75,15 +74,18 @@ def wait_status(c, job_id, states, timeout):
     return wait_for(check, timeout, interval=0.1, what=f"{job_id} in {states}")
 
 
-def test_fit_failure_is_reported_and_not_retried(env, worker, photo):
-    _, folder, _ = env
-    with client_for(env) as c:
-        # the model exists when the API checks the request but is gone when the worker runs it
+def test_fit_failure_is_reported_and_not_retried(env, worker, photo, tmp_path):
+    _, worker_folder, _ = env
+    # the API's model folder has "doomed", the worker's never had it: the model the API accepted
+    # is missing when the worker runs the job, whatever the timing
+    api_folder = tmp_path / "api-models"
+    api_folder.mkdir()
+    synthetic_model().save(api_folder / "default.npz")
+    synthetic_model().save(api_folder / "doomed.npz")
+    assert not (worker_folder / "doomed.npz").exists()
+    with client_for(env, model_dir=str(api_folder)) as c:
         job_id = submit(c, photo, model="doomed", generations=2, population=8)
-        (folder / "doomed.npz").unlink()
         done = wait_status(c, job_id, TERMINAL, 60)
-        if done["status"] == "succeeded":
-            pytest.skip("the worker ran the job before the model file was removed")
         assert done["status"] == "failed" and done["attempts"] == 1, done
         assert done["error"]["type"] == "urn:facefit:problem:fit-input"
         assert "no model named 'doomed'" in done["error"]["detail"]

@@ -5,21 +5,21 @@ Data flow, one sub-package per step::
     io (photo) → landmarks → pose (initial camera) → render + objective → optimise (ga | sgd)
         → output (mesh.glb, report.json, overlay.png)
 
-and, offline, ``model.build`` turns prototype scans into the morphable model every fit uses;
-``metrics`` is the benchmark's scan-to-mesh error and ``bench`` the benchmarks.
+and, offline, ``registration`` brings prototype scans into one topology and ``model.build_model``
+turns them into the morphable model every fit uses; ``metrics`` is the benchmark's scan-to-mesh
+error and ``bench`` the benchmarks.
 
-The public names below are loaded lazily (PEP 562) so that ``import engine`` stays cheap for the
-web service, which needs only the image loader and the model type.
+The public names below are loaded lazily (PEP 562, :mod:`engine._lazy`) so that ``import engine``
+stays cheap for the web service, which needs only the image loader and the model type;
+``__init__.pyi`` lists them for type checkers.
 """
 
-from __future__ import annotations
+from engine._lazy import attach
 
-import importlib
-
-_PUBLIC = {
+__getattr__, __dir__, __all__ = attach(__name__, {
     # the morphable model
     "MorphableModel": "engine.model", "ModelFormatError": "engine.model", "load_model": "engine.model",
-    "synthetic_model": "engine.model",
+    "synthetic_model": "engine.model", "build_model": "engine.model",
     # input
     "load_image": "engine.io", "ImageError": "engine.io", "read_pts": "engine.io",
     "detect_landmarks": "engine.landmarks", "validate_landmarks": "engine.landmarks",
@@ -34,19 +34,4 @@ _PUBLIC = {
     # output and evaluation
     "export_glb": "engine.output", "make_report": "engine.output", "render_overlay": "engine.output",
     "write_outputs": "engine.output", "scan_to_mesh_error": "engine.metrics",
-}
-
-__all__ = sorted(_PUBLIC)
-
-
-def __getattr__(name: str):
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module 'engine' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+})

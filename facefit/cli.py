@@ -12,7 +12,7 @@ import sys
 
 #: (module, sub-commands it registers); the module has ``register(subparsers)``.
 COMMAND_MODULES = [
-    ("engine.model.cli", ["model"]),
+    ("engine.model._cli", ["model"]),
     ("engine.cli", ["fit", "bench"]),
     ("service.cli", ["serve"]),
     ("worker.cli", ["worker"]),

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from engine.model import MorphableModel
-from engine.model.build import REGISTRATIONS, RegistrationUnavailable, build_model
-from engine.model.build._pca import generalised_procrustes, pca
+from engine.model import MorphableModel, build_model, generalised_procrustes, pca
+from engine.registration import REGISTRATIONS, RegistrationUnavailable
 from facefit.cli import main as facefit_main
 
 
@@ -88,7 +85,7 @@ def test_similarity_procrustes_normalises_size(faces):
 
 
 def test_unavailable_registration_fails_clearly(monkeypatch):
-    monkeypatch.setitem(type(REGISTRATIONS)._where, "resample", ("engine.model.build._no_such_module", "X"))
+    monkeypatch.setitem(type(REGISTRATIONS)._where, "resample", ("engine.registration._no_such_module", "X"))
     with pytest.raises(RegistrationUnavailable, match="'resample' is not available"):
         REGISTRATIONS["resample"]
     with pytest.raises(ValueError, match="unknown registration method"):
@@ -124,8 +121,7 @@ def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
     assert "vertices:" in text and "variance explained" in text and "nricp" in text
 
 
-@pytest.mark.skipif(importlib.util.find_spec("engine.model.build._resample") is None,
-                    reason="H1's PatchResampler is not there yet")
+@pytest.mark.slow
 def test_cli_builds_a_small_resample_model(shared, tmp_path):
     out = tmp_path / "resample.npz"
     code = facefit_main(["model", "build", str(shared / "data" / "scans"), "--out", str(out),
@@ -136,7 +132,7 @@ def test_cli_builds_a_small_resample_model(shared, tmp_path):
 
 
 def test_cli_refuses_resample_when_missing(shared, tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(type(REGISTRATIONS)._where, "resample", ("engine.model.build._no_such_module", "X"))
+    monkeypatch.setitem(type(REGISTRATIONS)._where, "resample", ("engine.registration._no_such_module", "X"))
     code = facefit_main(["model", "build", str(shared / "data" / "scans"), "--out", str(tmp_path / "x.npz"),
                          "--limit", "2", "--quiet"])
     assert code == 2
@@ -152,7 +148,7 @@ def test_cli_info_flags_bad_files(tmp_path, capsys):
 
 
 def test_fill_hole_closes_a_loop_consistently(tiny_model):
-    from engine.model.build._nricp import boundary_loops, fill_hole
+    from engine.registration._nricp import boundary_loops, fill_hole
 
     vertices = tiny_model.shape_mean.astype(np.float64)
     keep = np.ones(len(vertices), bool)

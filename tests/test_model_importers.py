@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.model import MorphableModel
-from engine.model.importers import import_ict, import_sfm, read_eos_model
+from engine.model import MorphableModel, import_ict, import_sfm, read_eos_model
 from facefit.cli import main as facefit_main
 
 

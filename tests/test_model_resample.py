@@ -1,4 +1,4 @@
-"""Patch-resampling correspondence (engine.model.build._resample)."""
+"""Patch-resampling correspondence (engine.registration.resample)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 from scipy.spatial import Delaunay
 
 from engine.io import Scan, list_scans, read_landmarks3d
-from engine.model.build._resample import PatchResampler, face_layout, reference_landmarks
-from engine.model.build._resample._layout import MIRROR
-from engine.model.build._resample._surface import SurfaceProjector
+from engine.registration.resample import PatchResampler, face_layout, reference_landmarks
+from engine.registration.resample._layout import MIRROR
+from engine.registration.resample._surface import SurfaceProjector
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +132,7 @@ def test_layout_is_a_valid_disc_with_every_landmark(reference):
 def test_topology_is_mirror_symmetric(resampler, reference):
     from scipy.spatial import cKDTree
 
-    from engine.model.build._resample._grid import chart_coordinates
+    from engine.registration.resample._grid import chart_coordinates
 
     chart = chart_coordinates(resampler.layout, resampler._levels[-1], reference[:, :2])
     distance, mirror = cKDTree(chart).query(chart * [-1, 1])
@@ -279,7 +279,7 @@ def test_real_scan_registers(shared):
 
 
 def test_derived_node_heights_are_measured_on_the_scans(reference):
-    from engine.model.build._resample._layout import _DERIVED_MID, _DERIVED_RIGHT, derived_node_heights
+    from engine.registration.resample._layout import _DERIVED_MID, _DERIVED_RIGHT, derived_node_heights
 
     flat = synthetic_scan(reference, 13, n_points=4000)
     moved = synthetic_scan(reference, 14, n_points=4000, rigid=_rigid())

@@ -66,7 +66,7 @@ def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles:
     coefficients (:meth:`MorphableModel.project`, ``regularisation`` in mm² per σ²).
     """
     from engine.io import Scan
-    from engine.model.build._nricp import _ScanSurface
+    from engine.registration._nricp import _ScanSurface
 
     surface = _ScanSurface(Scan("gt", gt_vertices, gt_triangles, np.zeros_like(gt_vertices), gt_landmarks),
                            query=query)

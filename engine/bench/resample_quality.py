@@ -1,6 +1,6 @@
 """Benchmark of the patch-resampling correspondence (``python -m engine.bench.resample_quality``).
 
-Registers scans with :class:`engine.model.build._resample.PatchResampler`, reports seconds per scan, the
+Registers scans with :class:`engine.registration.resample.PatchResampler`, reports seconds per scan, the
 registered-landmark error against the annotated landmarks, the vertex / triangle counts, and renders the
 mean of the registered scans (after similarity Procrustes) frontally and in profile to ``out/``.
 """
@@ -143,7 +143,7 @@ def mean_face(faces, landmark_ids: np.ndarray, reference: np.ndarray, iterations
 
 def folded_triangles(resampler, scan, face) -> int:
     """Triangles of surface patches whose normal opposes the scan's at the closest point (grid folds)."""
-    from engine.model.build._resample._surface import SurfaceProjector
+    from engine.registration.resample._surface import SurfaceProjector
 
     tri, v = resampler.triangles, face.vertices
     normal = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
@@ -167,7 +167,7 @@ def _register_worker(args):
 def main(argv=None) -> dict:
     from engine._paths import shared_dir
     from engine.io import list_scans, load_scan
-    from engine.model.build._resample import PatchResampler
+    from engine.registration.resample import PatchResampler
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--scans", default=str(shared_dir() / "data" / "scans"))

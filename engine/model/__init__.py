@@ -1,7 +1,14 @@
-"""The morphable model: its type and file format (:mod:`._format`), and how it is built
-from prototype scans (:mod:`engine.model.build`)."""
+"""The morphable model: its type and file format (:mod:`._format`), and how it is built from
+prototype scans (:func:`build_model`: :mod:`engine.registration`, then :mod:`._procrustes` and
+:mod:`._pca`) or imported from published models (:mod:`._importers`)."""
 
+from ._build import LICENCE, BuildReport, build_model
 from ._format import SCHEMA, SCHEMA_VERSION, ModelFormatError, MorphableModel, load_model
+from ._importers import SKIN_GREY, import_ict, import_sfm, read_eos_model
+from ._pca import PcaResult, pca
+from ._procrustes import canonical_frame, generalised_procrustes
 from ._synthetic import synthetic_model
 
-__all__ = ["MorphableModel", "ModelFormatError", "load_model", "synthetic_model", "SCHEMA", "SCHEMA_VERSION"]
+__all__ = ["MorphableModel", "ModelFormatError", "load_model", "synthetic_model", "SCHEMA", "SCHEMA_VERSION",
+           "build_model", "BuildReport", "LICENCE", "generalised_procrustes", "canonical_frame", "pca",
+           "PcaResult", "import_ict", "import_sfm", "read_eos_model", "SKIN_GREY"]

@@ -1,12 +1,6 @@
-"""Dense correspondence of face scans by feature-based patch segmentation and uniform mesh resampling.
-
-The paper's section 3 (after Krishnamurthy & Levoy 1996): the face is cut into a fixed layout of
-four-sided patches whose corners and sides follow the facial features (:mod:`._layout`); on every scan
-the patch boundaries are traced on the surface with uniform arc-length samples (:mod:`._boundary`), each
-patch is filled with a regular grid that is relaxed by spring forces on the surface (:mod:`._relax`),
-and the grids are subdivided (2x per level) until the sampling density matches the scan's. Every scan
-then has the same vertices and triangles, the 68 landmarks are grid vertices, and the layout's 2D chart
-gives per-vertex texture coordinates.
+"""The patch-resampling registration (:class:`PatchResampler`): the reference face and layout,
+the sample counts per chord class, and per scan the traced boundaries, grids, relaxation and
+subdivision (the steps are described in :mod:`engine.registration.resample` and ``docs/resample.md``).
 
 Usage::
 
@@ -28,10 +22,10 @@ from ._layout import Layout, check_reference, derived_node_heights, face_layout,
 from ._relax import even_out_grid_lines, relax
 from ._surface import SurfaceProjector
 
-from .._registration import RegisteredFace
+from .._base import RegisteredFace
 
 
-__all__ = ["PatchResampler", "face_layout", "Layout", "reference_landmarks"]
+__all__ = ["PatchResampler"]
 
 
 def _median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -1,38 +1,20 @@
-"""Pose removal (generalised Procrustes) and PCA of registered faces.
+"""Pose removal of registered faces: generalised Procrustes, then the model's canonical frame.
 
-Procrustes: **rigid** by default. The scans are metric (mm) and a face's size is part of its
-identity; a similarity Procrustes would normalise every face to the mean size and the model
-could no longer say how big a face is (its 3D output would not be in true mm). Rigid alignment
-removes only what is truly nuisance, each scan's pose. (``"similarity"`` is available for
-comparison; the benchmark metric itself is scale-invariant.)
+**Rigid** by default. The scans are metric (mm) and a face's size is part of its identity; a
+similarity Procrustes would normalise every face to the mean size and the model could no longer
+say how big a face is (its 3D output would not be in true mm). Rigid alignment removes only what is
+truly nuisance, each scan's pose. (``"similarity"`` is available for comparison; the benchmark
+metric itself is scale-invariant.)
 
 Canonical frame: after alignment the mean is put in the project's model frame, independent of
 the scans' poses: origin at the centroid of the 51 inner landmarks, x from the right-eye to the
 left-eye centre (subject's left), y up (from the mouth towards the eyes, orthogonalised), z = x × y
 out of the face.
-
-PCA: SVD of the centred data matrix ``X − X̄`` (n × 3N), so the basis rows are unit-norm and
-mutually orthogonal and ``std = singular value / sqrt(n − 1)``; at most ``n − 1`` components are
-meaningful.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-
-from engine.metrics import umeyama
-
-
-@dataclass
-class PcaResult:
-    """Mean, unit-norm basis ``(K, N, 3)``, standard deviations ``(K,)`` and total variance."""
-
-    mean: np.ndarray
-    basis: np.ndarray
-    std: np.ndarray
-    total_variance: float
 
 
 def canonical_frame(mean_shape: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -48,6 +30,15 @@ def canonical_frame(mean_shape: np.ndarray, landmarks: np.ndarray) -> tuple[np.n
     y_axis /= np.linalg.norm(y_axis)
     z_axis = np.cross(x_axis, y_axis)
     return np.stack([x_axis, y_axis, z_axis]), lm[17:68].mean(0)
+
+
+def _align_each(shapes: np.ndarray, reference: np.ndarray, scaling: bool) -> None:
+    """Move every shape (in place) onto ``reference`` by its least-squares rigid or similarity map."""
+    from engine.metrics import umeyama  # scipy: imported when building, `import engine.model` stays light
+
+    for i in range(len(shapes)):
+        s, r, t = umeyama(shapes[i], reference, scaling=scaling)
+        shapes[i] = s * shapes[i] @ r.T + t
 
 
 def generalised_procrustes(shapes: np.ndarray, landmarks: np.ndarray, *, mode: str = "rigid",
@@ -75,9 +66,7 @@ def generalised_procrustes(shapes: np.ndarray, landmarks: np.ndarray, *, mode: s
     rms_change = np.inf
     done = 0
     for done in range(1, iterations + 1):
-        for i in range(len(aligned)):
-            s, r, t = umeyama(aligned[i], reference, scaling=mode == "similarity")
-            aligned[i] = s * aligned[i] @ r.T + t
+        _align_each(aligned, reference, mode == "similarity")
         mean = aligned.mean(0)
         if mode == "similarity":  # fix the gauge: the mean keeps the first shape's size
             mean *= np.sqrt(np.sum(reference ** 2) / np.sum(mean ** 2))
@@ -86,36 +75,10 @@ def generalised_procrustes(shapes: np.ndarray, landmarks: np.ndarray, *, mode: s
         if rms_change < tolerance:
             break
     # final pass against the converged mean, then the canonical frame
-    for i in range(len(aligned)):
-        s, r, t = umeyama(aligned[i], reference, scaling=mode == "similarity")
-        aligned[i] = s * aligned[i] @ r.T + t
+    _align_each(aligned, reference, mode == "similarity")
     rot, origin = canonical_frame(aligned.mean(0), landmarks)
     aligned = (aligned - origin) @ rot.T
     return aligned, {"mode": mode, "iterations": done, "final_rms_change_mm": rms_change}
 
 
-def pca(data: np.ndarray, n_components: int) -> PcaResult:
-    """PCA of ``data (n, N, 3)`` by SVD of the centred data matrix.
-
-    Keeps ``min(n_components, n − 1)`` components (and no more than the data's rank allows).
-    """
-    data = np.asarray(data, np.float64)
-    n = len(data)
-    if n < 2:
-        raise ValueError(f"PCA needs at least 2 faces, got {n}")
-    if n_components < 1:
-        raise ValueError(f"n_components must be at least 1, got {n_components}")
-    mean = data.mean(0)
-    centred = (data - mean).reshape(n, -1)
-    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
-    k = min(int(n_components), n - 1, len(sing))
-    variances = sing ** 2 / (n - 1)
-    total = float(np.sum(variances))
-    # a deterministic sign: the largest-magnitude entry of each component is positive
-    flip = np.sign(vt[np.arange(len(vt)), np.argmax(np.abs(vt), axis=1)])
-    vt = vt * np.where(flip == 0, 1.0, flip)[:, None]
-    return PcaResult(mean=mean, basis=vt[:k].reshape(k, *mean.shape), std=np.sqrt(variances[:k]),
-                     total_variance=total)
-
-
-__all__ = ["PcaResult", "generalised_procrustes", "canonical_frame", "pca"]
+__all__ = ["generalised_procrustes", "canonical_frame"]

@@ -2,13 +2,15 @@
 
 A registration brings every prototype scan into one common mesh topology: the same vertices
 (in the same order, each at "the same place" on every face), triangles and landmark vertex ids.
-:func:`engine.model.build.build_model` runs it over all scans in a process pool, then removes
-each scan's pose by Procrustes and does PCA.
+:func:`engine.model.build_model` runs it over all scans in a process pool
+(:func:`engine.registration.register_scans`), then removes each scan's pose by Procrustes and
+does PCA.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -74,4 +76,16 @@ class Registration(Protocol):
         """Bring one scan into the common topology."""
 
 
-__all__ = ["RegisteredFace", "Registration"]
+def write_registered(path: str | Path, face: RegisteredFace, triangles: np.ndarray) -> None:
+    """Write a registered face (common topology, scan coordinates, vertex colours) as binary PLY."""
+    import trimesh
+
+    rgba = np.concatenate([np.round(np.clip(face.colours, 0, 1) * 255),
+                           np.full((len(face.vertices), 1), 255)], 1).astype(np.uint8)
+    mesh = trimesh.Trimesh(face.vertices, triangles, vertex_colors=rgba, process=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(path, file_type="ply")
+
+
+__all__ = ["RegisteredFace", "Registration", "write_registered"]

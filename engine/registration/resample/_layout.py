@@ -51,10 +51,7 @@ _UP_FROM, _UP_TO = 8, (19, 24)
 def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """``source`` (n, 3) rotated and translated onto ``target`` in the least-squares sense (Kabsch, no
     reflection)."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    u, _, vt = np.linalg.svd((source - mu_s).T @ (target - mu_t))
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    rotation = u @ np.diag([1.0, 1.0, d]) @ vt  # source @ rotation ~ target
+    rotation, mu_s, mu_t = _rigid_transform(source, target)
     return (source - mu_s) @ rotation + mu_t
 
 
@@ -349,6 +346,44 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
         the heights) but not for registering.
     """
     reference = check_reference(reference)
+    quads_named, mirrored, waypoints = _mirrored_patches()
+    names = []
+    for q in quads_named:
+        for n in q:
+            if n not in names:
+                names.append(n)
+    index = {n: i for i, n in enumerate(names)}
+    weights, projected = _node_weights(names, reference, heights)
+    chart = (weights @ reference)[:, :2]
+
+    quads = np.array([[index[n] for n in q] for q in quads_named])
+    # counter-clockwise on the chart (x right, y up) = counter-clockwise seen from +z
+    p = chart[quads]
+    signed = 0.5 * np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, 1) - np.roll(p[:, :, 0], -1, 1) * p[:, :, 1], 1)
+    quads[signed < 0] = quads[signed < 0][:, ::-1]
+    interpolated = np.array([index["M"] in q for q in quads])
+
+    edges, edge_way, patch_edges, forward = _patch_sides(quads, names, waypoints)
+    _check_topology(names, quads, edges, edge_way)
+    _check_convex(names, quads, edge_way, patch_edges, forward, reference, chart)
+    edge_class = _chord_classes(patch_edges, len(edges))
+    on_surface = np.array([index["M"] not in e for e in edges])
+    # the lip red, from the outer to the inner lip contour, is only 2-9 mm high but carries the lips'
+    # shape: at least 2 coarse samples (8 at the default resolution) across it
+    outer_lip, inner_lip = set(range(48, 60)), set(range(60, 68))
+    min_samples = np.ones(len(edges), np.int64)
+    for e, (a, b) in enumerate(edges):
+        ends = {names[a], names[b]}
+        if ends & outer_lip and ends & inner_lip:
+            min_samples[e] = 2
+    return Layout(reference, names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
+                  patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples,
+                  np.array(mirrored))
+
+
+def _mirrored_patches():
+    """The designed right-half patches and their mirror images (named nodes), which of them are
+    mirrored, and the waypoints of every edge of both halves."""
     quads_named = list(_QUADS_RIGHT) + [tuple(_mirror_node(n) for n in q) for q in _QUADS_RIGHT]
     mirrored = [False] * len(_QUADS_RIGHT) + [True] * len(_QUADS_RIGHT)
     # drop mirror duplicates of patches lying on the midline (none at present, but keep it safe)
@@ -359,17 +394,14 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
             seen.add(key)
             unique.append(q)
             unique_mirrored.append(m)
-    quads_named = unique
     waypoints = dict(_WAYPOINTS_RIGHT)
     for (a, b), w in _WAYPOINTS_RIGHT.items():
         waypoints[(_mirror_node(a), _mirror_node(b))] = tuple(int(MIRROR[x]) for x in w)
+    return unique, unique_mirrored, waypoints
 
-    names = []
-    for q in quads_named:
-        for n in q:
-            if n not in names:
-                names.append(n)
-    index = {n: i for i, n in enumerate(names)}
+
+def _node_weights(names: list, reference: np.ndarray, heights: dict | None):
+    """Each node as an affine combination of the 68 landmarks, and whether it is projected."""
     weights = np.zeros((len(names), 68))
     projected = np.ones(len(names), bool)
     if heights is None:
@@ -391,15 +423,12 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
             projected[i] = False
         else:
             weights[i] = thin_plate_weights(np.array([derived[n]], float), reference)[0]
-    chart = (weights @ reference)[:, :2]
+    return weights, projected
 
-    quads = np.array([[index[n] for n in q] for q in quads_named])
-    # counter-clockwise on the chart (x right, y up) = counter-clockwise seen from +z
-    p = chart[quads]
-    signed = 0.5 * np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, 1) - np.roll(p[:, :, 0], -1, 1) * p[:, :, 1], 1)
-    quads[signed < 0] = quads[signed < 0][:, ::-1]
-    interpolated = np.array([index["M"] in q for q in quads])
 
+def _patch_sides(quads: np.ndarray, names: list, waypoints: dict):
+    """The edges (each once, in the direction of the first patch using it), their waypoints, and per
+    patch side its edge and whether it runs along the edge's direction."""
     edge_index, edges, edge_way, patch_edges, forward = {}, [], [], [], []
     for q in quads:
         row_e, row_f = [], []
@@ -425,9 +454,11 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
             row_f.append(True)
         patch_edges.append(row_e)
         forward.append(row_f)
-    edges = np.array(edges)
-    patch_edges = np.array(patch_edges)
-    forward = np.array(forward)
+    return np.array(edges), edge_way, np.array(patch_edges), np.array(forward)
+
+
+def _check_topology(names: list, quads: np.ndarray, edges: np.ndarray, edge_way: list) -> None:
+    """Every landmark exactly once (a corner or a waypoint), and the patches form a disc."""
     used = set(w for ws in edge_way for w in ws) | set(n for n in names if isinstance(n, int))
     missing = sorted(set(range(68)) - used)
     if missing:
@@ -439,9 +470,11 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
     if len(used_waypoints) != len(set(used_waypoints)):
         raise ValueError("layout: a waypoint landmark lies on two edges")
 
-    # every patch (nearly) convex on the chart, measured with the first segment of each side: a
-    # reflex corner makes the grid fold over; a corner on a straight line (e.g. 32 between the
-    # nostril corners) is harmless
+
+def _check_convex(names, quads, edge_way, patch_edges, forward, reference, chart) -> None:
+    """Every patch (nearly) convex on the chart, measured with the first segment of each side: a
+    reflex corner makes the grid fold over; a corner on a straight line (e.g. 32 between the
+    nostril corners) is harmless."""
     def leaving(a, b, e, fwd):
         way = edge_way[e] if fwd else edge_way[e][::-1]
         target = reference[way[0], :2] if way else chart[b]
@@ -458,7 +491,9 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
             if angle > 195:
                 raise ValueError(f"layout: patch {[names[i] for i in q]} has a reflex corner at {names[a]}")
 
-    # chord classes: opposite sides of every patch share their sample count
+
+def _chord_classes(patch_edges: np.ndarray, n_edges: int) -> np.ndarray:
+    """Chord classes: opposite sides of every patch share their sample count (union-find)."""
     parent = list(range(n_edges))
 
     def find(i):
@@ -474,15 +509,4 @@ def face_layout(reference, heights: dict | None = None) -> Layout:
                 parent[ra] = rb
     roots = np.array([find(i) for i in range(n_edges)])
     _, edge_class = np.unique(roots, return_inverse=True)
-    on_surface = np.array([index["M"] not in e for e in edges])
-    # the lip red, from the outer to the inner lip contour, is only 2-9 mm high but carries the lips'
-    # shape: at least 2 coarse samples (8 at the default resolution) across it
-    outer_lip, inner_lip = set(range(48, 60)), set(range(60, 68))
-    min_samples = np.ones(len(edges), np.int64)
-    for e, (a, b) in enumerate(edges):
-        ends = {names[a], names[b]}
-        if ends & outer_lip and ends & inner_lip:
-            min_samples[e] = 2
-    return Layout(reference, names, weights, projected, chart, quads, interpolated, edges, edge_way, on_surface,
-                  patch_edges, forward, edge_class, int(edge_class.max()) + 1, min_samples,
-                  np.array(unique_mirrored))
+    return edge_class

@@ -48,7 +48,7 @@ from engine._paths import shared_dir
 from engine.io import Scan
 from engine.metrics import SurfaceQuery, umeyama
 
-from ._registration import RegisteredFace
+from ._base import RegisteredFace
 
 #: (stiffness α, landmark weight β, max correspondence distance mm, iterations) per stage
 DEFAULT_SCHEDULE: tuple[tuple[float, float, float, int], ...] = (

@@ -63,7 +63,9 @@ def _fail(command: str, exc: BaseException) -> int:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from .build import RegistrationUnavailable, build_model
+    from engine.registration import RegistrationUnavailable
+
+    from ._build import build_model
 
     try:
         model = build_model(args.scans, method=args.method, n_components=args.components,
@@ -147,7 +149,7 @@ _IMPORTERS = {
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from . import importers
+    from . import _importers as importers
 
     function_name, label = _IMPORTERS[args.model_command]
     try:

@@ -1,0 +1,208 @@
+"""Building a morphable model from prototype scans: registration → Procrustes → PCA.
+
+>>> from engine.model import build_model
+>>> model = build_model("../shared/data/scans", method="nricp")   # doctest: +SKIP
+>>> model.save("models/nricp.npz")                                  # doctest: +SKIP
+
+Registration (:mod:`engine.registration`: ``"resample"``, the paper's patch resampling, or
+``"nricp"``, the baseline non-rigid ICP of a template) brings the scans into one topology in a
+process pool; then each registered face's pose is removed by generalised Procrustes
+(:mod:`._procrustes`) and shapes and colours go through PCA (:mod:`._pca`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import resource
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from engine.io import list_scans, load_scan
+from engine.registration import REGISTRATIONS, RegisteredFace, Registration, register_scans
+
+from ._format import MorphableModel
+from ._pca import PcaResult, pca
+from ._procrustes import generalised_procrustes
+
+LICENCE = "research use; derived from CC0-labelled 3DMM-Face-Sample scans"
+
+
+@dataclass
+class BuildReport:
+    """What :func:`build_model` measured and produced besides the model."""
+
+    names: list[str]
+    registered: list[RegisteredFace]
+    aligned_shapes: np.ndarray          # (n, N, 3) after Procrustes, model frame
+    seconds: float
+    peak_memory_mb: float
+    failures: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def landmark_errors(self) -> np.ndarray:
+        return np.array([r.landmark_error_mm for r in self.registered])
+
+
+def _facefit_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("facefit")
+    except Exception:
+        return "unknown"
+
+
+def _peak_memory_mb(processes: int = 1) -> dict[str, float]:
+    """Peak resident memory (MB): this process, its largest finished child, and an upper bound
+    for the whole build (parent + ``processes`` × largest child), from ``resource.getrusage``."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    bound = own + (processes * child if processes > 1 else 0.0)
+    return {"parent": round(own, 1), "largest_worker": round(child, 1), "total_upper_bound": round(bound, 1)}
+
+
+def build_model(scan_dir: str | Path, *, method: str = "resample", n_components: int = 99,
+                limit: int | None = None, registered_dir: str | Path | None = None,
+                processes: int = 2, progress: bool = True, procrustes: str = "rigid",
+                registration: Registration | None = None, return_report: bool = False,
+                max_failure_fraction: float = 0.1):
+    """Build a morphable model from the scans of a folder.
+
+    Parameters
+    ----------
+    scan_dir : path
+        Folder of ``scan_XXX.ply`` + ``scan_XXX.lmk.txt``.
+    method : {"resample", "nricp"}
+        Registration method (ignored when ``registration`` is given).
+    n_components : int
+        Shape and colour components to keep (at most ``n_scans − 1``).
+    limit : int, optional
+        Use only the first ``limit`` scans (sorted by name).
+    registered_dir : path, optional
+        Write every registered scan there as ``scan_XXX.ply`` (common topology, scan coordinates,
+        vertex colours).
+    processes : int
+        Worker processes for registration (1 = in this process).
+    progress : bool
+        Show a tqdm progress bar (on stderr).
+    procrustes : {"rigid", "similarity"}
+        Pose removal before PCA (see :mod:`._procrustes` for why rigid is the default).
+    registration : Registration, optional
+        A ready registration object (its ``prepare`` is still called).
+    return_report : bool
+        Also return a :class:`BuildReport` (registered faces, aligned shapes, timings).
+    max_failure_fraction : float
+        Scans whose registration raises are skipped (and listed in the provenance) unless more
+        than this fraction fail.
+
+    Returns
+    -------
+    MorphableModel, or (MorphableModel, BuildReport) when ``return_report``.
+
+    Raises
+    ------
+    RegistrationUnavailable
+        ``method`` names a registration whose implementation is missing.
+    FileNotFoundError
+        ``scan_dir`` does not exist or holds no scans.
+    """
+    start = time.perf_counter()
+    if n_components < 1:
+        raise ValueError(f"n_components must be at least 1, got {n_components}")
+    if processes < 1:
+        raise ValueError(f"processes must be at least 1, got {processes}")
+    if registration is None:
+        if method not in REGISTRATIONS:
+            raise ValueError(f"unknown registration method {method!r}; choose one of {sorted(REGISTRATIONS)}")
+        registration = REGISTRATIONS[method]()
+    paths = list_scans(scan_dir, limit=limit)
+    if len(paths) < 2:
+        raise ValueError(f"need at least 2 scans to build a model, {scan_dir} gives {len(paths)}")
+    _prepare(registration, paths, scan_dir)
+    results, failures = register_scans(registration, paths, processes=processes,
+                                       registered_dir=registered_dir, progress=progress)
+    _check_failures(registration.name, failures, len(paths), max_failure_fraction)
+    names = [p.stem for p in paths if p.stem in results]
+    faces = [results[n] for n in names]
+    if len(faces) < 2:
+        raise RuntimeError("fewer than 2 scans registered; cannot build a model")
+
+    landmarks = np.asarray(registration.landmarks)
+    aligned, procrustes_info = generalised_procrustes(np.stack([f.vertices for f in faces]), landmarks,
+                                                      mode=procrustes)
+    shape_pca = pca(aligned, n_components)
+    colour_pca = pca(np.stack([f.colours for f in faces]), n_components)
+    seconds = time.perf_counter() - start
+    memory = _peak_memory_mb(processes)
+    provenance = _provenance(registration, scan_dir, names, faces, failures, shape_pca, colour_pca,
+                             n_components=n_components, procrustes=procrustes_info, seconds=seconds,
+                             memory=memory, processes=processes)
+    model = MorphableModel(
+        shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
+        colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
+        colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
+        uv=getattr(registration, "uv", None), provenance=provenance, name=f"{registration.name}")
+    if return_report:
+        report = BuildReport(names=names, registered=faces, aligned_shapes=aligned, seconds=seconds,
+                             peak_memory_mb=memory["total_upper_bound"], failures=failures)
+        return model, report
+    return model
+
+
+def _prepare(registration: Registration, paths: list[Path], scan_dir) -> None:
+    """Let ``registration`` fix its topology on a few of ``paths`` spread over the set."""
+    n_prepare = getattr(registration, "prepare_scans", 10)
+    n_prepare = len(paths) if n_prepare is None else max(0, min(int(n_prepare), len(paths)))
+    pick = np.unique(np.linspace(0, len(paths) - 1, n_prepare).round().astype(int)) if n_prepare else []
+    if getattr(registration, "reference", False) is None:  # resample: reference face from all scans' landmarks
+        registration.use_reference_landmark_files([p.with_suffix(".lmk.txt") for p in list_scans(scan_dir)])
+    registration.prepare([load_scan(paths[i]) for i in pick])
+
+
+def _check_failures(method: str, failures: dict[str, str], n_scans: int, max_fraction: float) -> None:
+    """Stop the build if more than ``max_fraction`` of the scans failed to register, else warn."""
+    if not failures:
+        return
+    if len(failures) > max_fraction * n_scans:
+        first = next(iter(failures.items()))
+        raise RuntimeError(f"registration ({method}) failed for {len(failures)} of {n_scans} scans, "
+                           f"e.g. {first[0]}: {first[1]}")
+    warnings.warn(f"registration ({method}) failed for {sorted(failures)}; they are left out")
+
+
+def _provenance(registration: Registration, scan_dir, names: list[str], faces: list[RegisteredFace],
+                failures: dict[str, str], shape_pca: PcaResult, colour_pca: PcaResult, *, n_components: int,
+                procrustes: dict, seconds: float, memory: dict[str, float], processes: int) -> dict:
+    """The model file's ``provenance`` record of a build (``docs/model.md`` lists the keys)."""
+    lm_err = np.array([f.landmark_error_mm for f in faces])
+    params = registration.parameters() if hasattr(registration, "parameters") else {}
+    return {
+        "method": registration.name,
+        "parameters": params,
+        "n_components_requested": int(n_components),
+        "procrustes": procrustes,
+        "scan_count": len(faces),
+        "scans": names,
+        "source_folder": str(Path(scan_dir).resolve()),
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "facefit_version": _facefit_version(),
+        "licence": LICENCE,
+        "orthonormal": True,
+        "shape_total_variance": shape_pca.total_variance,
+        "colour_total_variance": colour_pca.total_variance,
+        "registered_landmark_error_mm": {"mean": float(lm_err.mean()), "median": float(np.median(lm_err)),
+                                         "max": float(lm_err.max())},
+        "build_seconds": round(seconds, 2),
+        "build_peak_memory_mb": memory["total_upper_bound"],
+        "build_memory_mb": memory,
+        "build_processes": int(processes),
+        "failures": failures,
+        "frame": "origin at the centroid of the 51 inner landmarks; x subject's left, y up, z out of the face; mm",
+    }
+
+
+__all__ = ["build_model", "BuildReport", "LICENCE"]

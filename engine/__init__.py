@@ -27,8 +27,9 @@ __getattr__, __dir__, __all__ = attach(__name__, {
     # fitting
     "fit": "engine.fitting", "FitOptions": "engine.fitting", "FitResult": "engine.fitting",
     "FitProgress": "engine.fitting", "FitError": "engine.fitting",
-    "Camera": "engine.render", "Light": "engine.render", "render": "engine.render",
-    "project": "engine.render", "estimate_pose": "engine.pose",
+    # (not ``render``: that name is the sub-package engine.render, which import sets on engine)
+    "Camera": "engine.render", "Light": "engine.render", "project": "engine.render",
+    "estimate_pose": "engine.pose",
     "GeneticOptimizer": "engine.optimise", "genetic_minimize": "engine.optimise",
     "StochasticGradientDescent": "engine.optimise", "sgd_minimize": "engine.optimise",
     # output and evaluation

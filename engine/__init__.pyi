@@ -29,7 +29,6 @@ from .pose import estimate_pose as estimate_pose
 from .render import Camera as Camera
 from .render import Light as Light
 from .render import project as project
-from .render import render as render
 
 __all__ = [
     "Camera",
@@ -56,7 +55,6 @@ __all__ = [
     "parse_landmarks",
     "project",
     "read_pts",
-    "render",
     "render_overlay",
     "scan_to_mesh_error",
     "sgd_minimize",

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import ast
 import importlib
+import importlib.util
+import os
 from pathlib import Path
 
 import pytest
@@ -36,6 +38,9 @@ def test_stub_lists_what_the_package_exports(package):
     imported, listed = stub_names(package)
     module = importlib.import_module(package)
     assert sorted(listed) == sorted(imported) == sorted(module.__all__) == sorted(dir(module))
+    # a name that is also a sub-module would be replaced by the module once that is imported
+    shadowing = [name for name in listed if importlib.util.find_spec(f"{package}.{name}") is not None]
+    assert not shadowing, shadowing
 
 
 @pytest.mark.parametrize("package", STUBBED)
@@ -57,10 +62,13 @@ def test_every_public_name_resolves(package):
 
 
 def test_no_source_folder_is_named_like_a_build_output():
-    # pytest, ruff, black and the usual .gitignore skip these names
+    # pytest, ruff, black and the usual .gitignore skip these names (installed npm packages aside)
+    bad = []
     for top in ("engine", "service", "worker", "facefit", "tests"):
-        bad = [p for p in (ROOT / top).rglob("*") if p.is_dir() and p.name in ("build", "dist")]
-        assert not bad, bad
+        for folder, subfolders, _ in os.walk(ROOT / top):
+            subfolders[:] = [d for d in subfolders if d not in ("node_modules", "vendor", "__pycache__")]
+            bad += [os.path.join(folder, d) for d in subfolders if d in ("build", "dist")]
+    assert not bad, bad
 
 
 @pytest.mark.parametrize("package", ["engine/model", "engine/registration"])

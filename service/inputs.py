@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import json
-
-import numpy as np
-
 from .errors import Problem
-
-N_LANDMARKS = 68
 
 
 def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]:
@@ -54,63 +48,16 @@ def _too_large(max_bytes: int) -> Problem:
 def parse_landmarks(raw: bytes | str, width: int, height: int) -> list[list[float]]:
     """Landmarks from an iBUG ``.pts`` file (1-based) or a JSON array of 68 ``[x, y]`` (0-based pixels).
 
-    Returns 0-based pixel coordinates, checked: exactly 68 points, all finite, inside the image.
+    Parsing and checks are :func:`engine.landmarks.parse_landmarks`' (exactly 68 points, finite,
+    inside the ``width`` x ``height`` image); its message becomes the 422's detail. Returns 0-based
+    pixel coordinates.
     """
-    text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else raw
-    stripped = text.strip()
-    if not stripped:
-        raise _bad_landmarks("the landmarks part is empty; send a .pts file or a JSON array of 68 [x, y], or "
-                             "leave the field out to detect landmarks automatically")
-    if stripped[0] in "[{":
-        try:
-            value = json.loads(stripped)
-        except json.JSONDecodeError as exc:
-            raise _bad_landmarks(f"the landmarks are not valid JSON ({exc.msg} at character {exc.pos})") from None
-        if isinstance(value, dict):
-            value = value.get("landmarks", value.get("points"))
-        if not isinstance(value, list) or not all(isinstance(p, list) and len(p) == 2 for p in value):
-            raise _bad_landmarks("JSON landmarks must be an array of 68 [x, y] pairs (0-based pixels)")
-        try:
-            points = np.array([[_number(x), _number(y)] for x, y in value], dtype=np.float64).reshape(-1, 2)
-        except (TypeError, ValueError):
-            raise _bad_landmarks("every landmark must be two numbers [x, y]") from None
-    else:
-        from engine.io import read_pts
+    from engine.landmarks import parse_landmarks as engine_parse
 
-        try:
-            points = read_pts(text.encode("utf-8"), n_points=None)
-        except ValueError as exc:
-            raise _bad_landmarks(f"unreadable .pts landmarks: {exc}") from None
-    return validate_points(points, width, height).tolist()
+    try:
+        return engine_parse(raw, (height, width)).tolist()
+    except ValueError as exc:
+        raise Problem(422, "invalid-landmarks", "Invalid landmarks", str(exc)) from None
 
 
-def _number(value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-        raise TypeError("not a number")
-    return float(value)  # json.loads turns NaN/Infinity into floats; they are caught below
-
-
-def validate_points(points: np.ndarray, width: int, height: int) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 2 or len(points) != N_LANDMARKS:
-        raise _bad_landmarks(f"expected {N_LANDMARKS} landmarks (the iBUG 68-point layout), got {len(points)}")
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
-        ids = ", ".join(str(i + 1) for i in np.flatnonzero(bad)[:5])
-        raise _bad_landmarks(f"landmarks must be finite numbers; point(s) {ids} (1-based) are NaN or infinite")
-    # pixel centres are integers, so the image covers [-0.5, W - 0.5] × [-0.5, H - 0.5]
-    outside = ((points[:, 0] < -0.5) | (points[:, 0] > width - 0.5) |
-               (points[:, 1] < -0.5) | (points[:, 1] > height - 0.5))
-    if outside.any():
-        i = int(np.flatnonzero(outside)[0])
-        raise _bad_landmarks(f"{int(outside.sum())} landmark(s) lie outside the {width}x{height} image, e.g. "
-                             f"point {i + 1} at ({points[i, 0]:.1f}, {points[i, 1]:.1f}) (0-based pixels); JSON "
-                             "landmarks are 0-based, .pts files 1-based")
-    return points
-
-
-def _bad_landmarks(detail: str) -> Problem:
-    return Problem(422, "invalid-landmarks", "Invalid landmarks", detail)
-
-
-__all__ = ["check_image", "parse_landmarks", "validate_points"]
+__all__ = ["check_image", "parse_landmarks"]

@@ -40,6 +40,8 @@ from .settings import Settings
 #: The RQ job function (imported by the worker only: the API never imports the engine's fit).
 JOB_FUNCTION = "worker.tasks.run_fit"
 INPUT_NAME = "input.image"
+#: Values of a job's cancel flag: stop the fit, or stop it and erase every trace of the job.
+CANCEL, ERASE = b"1", b"erase"
 
 _QUEUED = {JobStatus.QUEUED, JobStatus.DEFERRED, JobStatus.SCHEDULED, JobStatus.CREATED,
            JobStatus.RATE_LIMITED, JobStatus.READY_TO_ENQUEUE}
@@ -66,12 +68,17 @@ def attempts_key(settings: Settings, job_id: str) -> str:
     return settings.key(settings.queue_name, "attempts", job_id)
 
 
+def marker_ttl(settings: Settings) -> int:
+    """Seconds a job's side keys must live: as long as its record can exist."""
+    return settings.queued_ttl + settings.job_timeout + max(settings.result_ttl, settings.failure_ttl)
+
+
 def count_attempt(settings: Settings, connection: redis.Redis, job_id: str) -> int:
     """Record that a worker starts ``job_id``; return the attempt number (1, 2, …)."""
     key = attempts_key(settings, job_id)
     with connection.pipeline() as pipe:
         pipe.incr(key)
-        pipe.expire(key, settings.queued_ttl + settings.job_timeout + max(settings.result_ttl, settings.failure_ttl))
+        pipe.expire(key, marker_ttl(settings))
         n, _ = pipe.execute()
     return int(n)
 
@@ -85,7 +92,7 @@ def new_job_id() -> str:
 
 
 def enqueue_fit(settings: Settings, connection: redis.Redis, job_id: str, request: dict[str, Any],
-                pipeline=None) -> Job:
+                pipeline=None, extra_meta: dict[str, Any] | None = None) -> Job:
     """Queue a fit; the image must be in the store under ``(job_id, INPUT_NAME)`` before a worker looks.
 
     With ``pipeline``, the enqueue joins it (one round trip with the input upload); the caller
@@ -97,7 +104,8 @@ def enqueue_fit(settings: Settings, connection: redis.Redis, job_id: str, reques
         JOB_FUNCTION, kwargs={"request": request}, job_id=job_id,
         timeout=settings.job_timeout, result_ttl=settings.result_ttl, failure_ttl=settings.failure_ttl,
         ttl=settings.queued_ttl, retry=retry, description=f"fit {request.get('method')} {request.get('model')}",
-        meta={"request": request, "attempts": 0, "submitted_at": time.time()}, pipeline=pipeline,
+        meta={"request": request, "attempts": 0, "submitted_at": time.time(), **(extra_meta or {})},
+        pipeline=pipeline,
     )
 
 
@@ -117,13 +125,25 @@ def fetch(settings: Settings, connection: redis.Redis, job_id: str) -> Job | Non
 class JobView:
     """A job with the facefit extras read in the same round trip (see :func:`fetch_view`)."""
 
-    __slots__ = ("job", "attempts", "cancel_flag", "abandoned_pending")
+    __slots__ = ("job", "attempts", "flag", "abandoned_pending")
 
-    def __init__(self, job: Job, attempts: int, cancel_flag: bool, abandoned_pending: bool):
+    def __init__(self, job: Job, attempts: int, flag: bytes | None, abandoned_pending: bool):
         self.job = job
         self.attempts = attempts
-        self.cancel_flag = cancel_flag
+        self.flag = flag
         self.abandoned_pending = abandoned_pending
+
+    @property
+    def cancel_flag(self) -> bool:
+        return self.flag is not None
+
+    @property
+    def erased(self) -> bool:
+        return self.flag == ERASE
+
+    @property
+    def owner(self) -> str | None:
+        return self.job.meta.get("owner")
 
 
 def fetch_view(settings: Settings, connection: redis.Redis, job_id: str) -> JobView | None:
@@ -136,7 +156,7 @@ def fetch_view(settings: Settings, connection: redis.Redis, job_id: str) -> JobV
     with connection.pipeline(transaction=False) as pipe:
         pipe.hgetall(job.key)
         pipe.get(attempts_key(settings, job_id))
-        pipe.exists(cancel_key(settings, job_id))
+        pipe.get(cancel_key(settings, job_id))
         pipe.zrangebyscore(started_key, 0, time.time(), start=0, num=1)
         data, n_attempts, flag, expired = pipe.execute()
     if not data:
@@ -144,7 +164,7 @@ def fetch_view(settings: Settings, connection: redis.Redis, job_id: str) -> JobV
     job.restore(data)
     if job.origin != settings.queue_name or job.func_name != JOB_FUNCTION:
         return None
-    return JobView(job, int(n_attempts or 0), bool(flag), bool(expired))
+    return JobView(job, int(n_attempts or 0), flag, bool(expired))
 
 
 def reap_abandoned(settings: Settings, connection: redis.Redis) -> None:
@@ -203,9 +223,9 @@ def describe(job: Job, settings: Settings, base_url: str = "", n_attempts: int |
     meta = job.meta
     request = meta.get("request", {})
     self_url = f"{base_url}/v1/fits/{job.id}"
-    links = {"self": self_url}
+    links = {"self": self_url, "erase": self_url}
     if status in ("queued", "running"):
-        links["cancel"] = self_url
+        links["cancel"] = f"{self_url}/cancel"
     if status == "succeeded":
         for name in meta.get("results", ()):
             links[name.split(".")[0]] = f"{self_url}/{name}"
@@ -248,7 +268,7 @@ def request_cancel(settings: Settings, connection: redis.Redis, job: Job) -> str
             return "cancelled"
         status = state(job)  # it started meanwhile: fall through to flag it
     if status == "running":
-        connection.set(cancel_key(settings, job.id), b"1", ex=settings.job_timeout + 60)
+        connection.set(cancel_key(settings, job.id), CANCEL, ex=settings.job_timeout + 60, nx=True)
         return "running"
     return status
 
@@ -261,3 +281,161 @@ def stop_now(connection: redis.Redis, job: Job) -> None:
         send_stop_job_command(connection, job.id)
     except InvalidJobOperation:
         pass
+
+
+class QueueFull(Exception):
+    """``FACEFIT_MAX_QUEUED_JOBS`` fits are waiting."""
+
+
+class TooManyActive(Exception):
+    """The caller's key has ``FACEFIT_MAX_ACTIVE_FITS_PER_KEY`` fits queued or running."""
+
+
+# Reserve a slot in an owner's set of active fits, pruning ended ones only when the set is full (so a
+# POST under the limit costs O(log n)); an id without a record yet is counted for `grace` seconds
+# (it is reserved before it is enqueued). Atomic, so concurrent POSTs cannot overshoot the limit.
+_RESERVE = """
+local n = redis.call('ZCARD', KEYS[1])
+local limit, now, grace = tonumber(ARGV[1]), tonumber(ARGV[3]), tonumber(ARGV[4])
+if n >= limit then
+  local ids = redis.call('ZRANGE', KEYS[1], 0, -1, 'WITHSCORES')
+  for i = 1, #ids, 2 do
+    local status = redis.call('HGET', ARGV[6] .. ids[i], 'status')
+    local active
+    if status then
+      active = status ~= 'finished' and status ~= 'failed' and status ~= 'stopped' and status ~= 'canceled'
+    else
+      active = now - tonumber(ids[i + 1]) < grace
+    end
+    if not active then redis.call('ZREM', KEYS[1], ids[i]) end
+  end
+  n = redis.call('ZCARD', KEYS[1])
+  if n >= limit then return -1 end
+end
+redis.call('ZADD', KEYS[1], now, ARGV[2])
+redis.call('EXPIRE', KEYS[1], ARGV[5])
+return n + 1
+"""
+
+
+class JobQueue:
+    """The fit jobs of one queue as the API sees them: submit, look up, cancel, erase, results, readiness.
+
+    It owns the RQ queue, the result store and facefit's side keys (cancel/erase flag, attempt
+    counter, each API key's set of active fits), so a route handler never touches Redis or RQ.
+    """
+
+    def __init__(self, settings: Settings, connection: redis.Redis, store):
+        self.settings = settings
+        self.connection = connection
+        self.store = store
+        self.queue = queue(settings, connection)
+        self._reserve = connection.register_script(_RESERVE)
+
+    # ------------------------------------------------------------------ submit
+    def _active_key(self, owner: str) -> str:
+        return self.settings.key(self.settings.queue_name, "active", owner)
+
+    def submit(self, request: dict[str, Any], image: bytes, owner: str | None = None) -> str:
+        """Store the photo and queue its fit in one step; return the job id.
+
+        Raises :class:`QueueFull`, or :class:`TooManyActive` when ``owner`` (an API key's owner id)
+        already has ``max_active_fits_per_key`` fits queued or running.
+        """
+        s = self.settings
+        if self.queue.count >= s.max_queued_jobs:
+            raise QueueFull(s.max_queued_jobs)
+        job_id = new_job_id()
+        if owner is not None:
+            args = [s.max_active_fits_per_key, job_id, time.time(), 60, marker_ttl(s), Job.redis_job_namespace_prefix]
+            if self._reserve(keys=[self._active_key(owner)], args=args) == -1:
+                raise TooManyActive(s.max_active_fits_per_key)
+        meta = {"owner": owner} if owner is not None else {}
+        input_ttl = s.queued_ttl + s.job_timeout + 60
+        try:
+            self.store.put_with(job_id, INPUT_NAME, image, input_ttl,
+                                lambda pipe: enqueue_fit(s, self.connection, job_id, request, pipeline=pipe,
+                                                         extra_meta=meta))
+        except BaseException:
+            if owner is not None:
+                self.connection.zrem(self._active_key(owner), job_id)
+            raise
+        return job_id
+
+    # ------------------------------------------------------------------ look up
+    def view(self, job_id: str, owner: str | None = None) -> JobView | None:
+        """The job ``job_id`` as ``owner`` may see it: ``None`` when unknown, erased, or another key's."""
+        v = fetch_view(self.settings, self.connection, job_id)
+        if v is None:
+            return None
+        if v.erased:
+            if state(v.job) != "running":  # a record re-saved while it was being erased: finish the erasure
+                self._delete_record(v.job)
+            return None
+        if v.owner != owner:
+            return None
+        if v.abandoned_pending and state(v.job) == "running":
+            # some running job missed its heartbeat (its worker died): let RQ fail or re-queue it now
+            reap_abandoned(self.settings, self.connection)
+            v = fetch_view(self.settings, self.connection, job_id) or v
+        return v
+
+    def status(self, v: JobView) -> dict[str, Any]:
+        """The ``FitStatus`` document of a job."""
+        doc = describe(v.job, self.settings, n_attempts=v.attempts)
+        doc["cancel_requested"] = doc["status"] == "running" and v.cancel_flag
+        if doc["status"] == "failed":
+            # a job whose worker died never reached the worker's own clean-up: drop its photo now
+            self.store.delete(v.job.id, INPUT_NAME)
+        return doc
+
+    def result(self, v: JobView, name: str) -> bytes | None:
+        return self.store.get(v.job.id, name)
+
+    # ------------------------------------------------------------------ cancel and erase
+    def cancel(self, v: JobView, force: bool = False) -> str:
+        """Cancel a queued or running fit (see :func:`request_cancel`); return the new status."""
+        new_status = request_cancel(self.settings, self.connection, v.job)
+        if new_status == "running" and force:
+            stop_now(self.connection, v.job)
+        if new_status == "cancelled":
+            self.store.delete(v.job.id)
+        return new_status
+
+    def erase(self, v: JobView) -> None:
+        """Erase the photo, the results and the job record, cancelling the fit first if it is running.
+
+        The erase flag outlives every record of the job: a running fit sees it at its next callback
+        and its worker deletes the record when the fit returns (``result_ttl = 0``); until then, and if
+        a dead worker's record is re-saved, the id answers as unknown and is deleted on sight.
+        """
+        job = v.job
+        self.connection.set(cancel_key(self.settings, job.id), ERASE, ex=marker_ttl(self.settings))
+        if state(job) == "queued":
+            try:
+                job.cancel()
+            except InvalidJobOperation:
+                pass
+        self.store.delete(job.id)
+        self.connection.delete(attempts_key(self.settings, job.id))
+        if v.owner is not None:
+            self.connection.zrem(self._active_key(v.owner), job.id)
+        try:
+            job.refresh()
+        except NoSuchJobError:  # its worker finished meanwhile and already deleted it
+            return
+        if state(job) != "running":
+            self._delete_record(job)
+
+    def _delete_record(self, job: Job) -> None:
+        job.delete(remove_from_queue=True)
+        self.connection.delete(attempts_key(self.settings, job.id))
+        self.store.delete(job.id)
+
+    # ------------------------------------------------------------------ readiness
+    def readiness(self) -> tuple[int, int]:
+        """``(queued, workers)``; raises a Redis error when Redis is down."""
+        from rq import Worker
+
+        self.connection.ping()
+        return self.queue.count, Worker.count(connection=self.connection, queue=self.queue)

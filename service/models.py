@@ -1,77 +1,26 @@
 """The API's view of ``FACEFIT_MODEL_DIR``: which models exist and their sizes, without loading them.
 
 The API never needs a model's arrays (the workers do the fitting), only its name and sizes for
-``GET /v1/models`` and request validation. Those are read from the ``.npz`` member headers
-(``numpy.lib.format.read_array_header``) and the small ``schema``/``provenance`` arrays, so
-listing a folder of 100 MB models costs milliseconds. Entries are cached by file mtime and size.
+``GET /v1/models`` and request validation: :func:`engine.model.read_model_header` reads those from
+the ``.npz`` member headers with the schema's own checks, so listing a folder of 100 MB models
+costs milliseconds. Entries are cached by file mtime and size.
 """
 
 from __future__ import annotations
 
-import json
 import re
 import threading
 import time
-import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
+from engine.model import ModelFormatError, ModelHeader, read_model_header
 
 from .schemas import MODEL_NAME_PATTERN
 
 _NAME = re.compile(MODEL_NAME_PATTERN)
 
-
-@dataclass(frozen=True)
-class ModelEntry:
-    name: str
-    path: Path
-    vertices: int
-    triangles: int
-    shape_components: int
-    colour_components: int
-    licence: str
-    method: str
-
-
-def _header_shape(zf: zipfile.ZipFile, member: str) -> tuple[int, ...]:
-    with zf.open(member) as fh:
-        major, _minor = np.lib.format.read_magic(fh)
-        read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-        shape, _, _ = read_header(fh)  # header only, no data
-    return tuple(shape)
-
-
-def _small_array(zf: zipfile.ZipFile, member: str):
-    with zf.open(member) as fh:
-        return np.lib.format.read_array(fh, allow_pickle=False)
-
-
-def inspect_model(path: Path) -> ModelEntry:
-    """Read a model's sizes from its file headers; raise ValueError if it is not a facefit model."""
-    try:
-        with zipfile.ZipFile(path) as zf:
-            names = set(zf.namelist())
-            need = {"schema.npy", "shape_mean.npy", "shape_basis.npy", "triangles.npy"}
-            if not need <= names:
-                raise ValueError(f"{path.name} is not a facefit model (missing {sorted(need - names)})")
-            if str(_small_array(zf, "schema.npy")) != "facefit.morphable-model":
-                raise ValueError(f"{path.name} is a foreign .npz, not a facefit model")
-            n_vertices = _header_shape(zf, "shape_mean.npy")[0]
-            n_shape = _header_shape(zf, "shape_basis.npy")[0]
-            n_tri = _header_shape(zf, "triangles.npy")[0]
-            n_colour = _header_shape(zf, "colour_basis.npy")[0] if "colour_basis.npy" in names else 0
-            prov = {}
-            if "provenance.npy" in names:
-                try:
-                    prov = json.loads(str(_small_array(zf, "provenance.npy")))
-                except (ValueError, TypeError):
-                    prov = {}
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        raise ValueError(f"{path.name} cannot be read as a model: {exc}") from exc
-    return ModelEntry(path.stem, path, int(n_vertices), int(n_tri), int(n_shape), int(n_colour),
-                      str(prov.get("licence", "unknown")), str(prov.get("method", "unknown")))
+#: A catalogue entry is the engine's header summary (name, path, sizes, licence, method).
+ModelEntry = ModelHeader
 
 
 class ModelCatalogue:
@@ -102,8 +51,8 @@ class ModelCatalogue:
             cached = self._cache.get(path)
             if cached is None or cached[0] != key:
                 try:
-                    cached = (key, inspect_model(path), None)
-                except ValueError as exc:
+                    cached = (key, read_model_header(path), None)
+                except ModelFormatError as exc:
                     cached = (key, None, str(exc))
                 self._cache[path] = cached
             if cached[1] is not None:

@@ -141,3 +141,38 @@ class ProblemDetails(BaseModel):
     status: int
     detail: str
     instance: str
+
+
+class Limits(BaseModel):
+    max_upload_bytes: int = Field(description="largest image upload (FACEFIT_MAX_UPLOAD_BYTES)")
+    max_pixels: int = Field(description="largest image, width x height (FACEFIT_MAX_PIXELS)")
+    max_images_per_fit: int = Field(description="'image' parts one POST may carry")
+    max_population: int
+    max_generations: int
+    max_iterations: int
+    max_time_limit: float = Field(description="largest time_limit a fit may ask for (s)")
+    job_timeout: int = Field(description="seconds a fit may run before it is stopped")
+    max_queued_jobs: int = Field(description="POST answers 503 while this many fits wait")
+    max_active_fits_per_key: int | None = Field(None, description="queued + running fits per API key (429 beyond); "
+                                                                  "null without keys")
+
+
+class Retention(BaseModel):
+    upload: str = Field(description="when the uploaded photo is deleted")
+    result_seconds: int = Field(description="seconds results and finished job records are kept (FACEFIT_RESULT_TTL)")
+    failure_seconds: int = Field(description="seconds failed or cancelled job records are kept (FACEFIT_FAILURE_TTL)")
+    queued_seconds: int = Field(description="seconds a fit may wait for a worker (FACEFIT_QUEUED_TTL)")
+    erase: str = Field(description="how to delete a fit before then")
+
+
+class ServiceInfo(BaseModel):
+    """What this deployment is and what it accepts."""
+
+    service: Literal["facefit"] = "facefit"
+    version: str = Field(description="facefit package version")
+    api_version: str
+    auth: Literal["none", "api-key"] = Field(description="'api-key': send Authorization: Bearer KEY on /v1/")
+    methods: list[str]
+    default_model: str
+    limits: Limits
+    retention: Retention

@@ -11,7 +11,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MB = 1024 * 1024
@@ -70,6 +70,14 @@ class Settings(BaseSettings):
     progress_interval: float = Field(0.5, gt=0, description="seconds between progress writes from a running fit")
     preload_models: bool = Field(True, description="worker loads every model at start-up, before forking jobs")
 
+    # --- access (no keys: every client may use the API, as for local use)
+    api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; when set, every /v1/ request "
+                                                            "needs 'Authorization: Bearer KEY'")
+    api_keys_file: Path | None = Field(None, description="file of API keys, one per line ('#' starts a comment); "
+                                                         "added to FACEFIT_API_KEYS")
+    max_active_fits_per_key: int = Field(10, ge=1, description="queued + running fits one API key may have; "
+                                                               "more answer 429")
+
     # --- HTTP server
     host: str = Field("127.0.0.1", description="facefit serve: address to bind")
     port: int = Field(8000, ge=0, le=65535, description="facefit serve: port")
@@ -87,6 +95,14 @@ class Settings(BaseSettings):
     def defaults(cls) -> "Settings":
         """The documented defaults, ignoring the environment (used for the OpenAPI export)."""
         return cls.model_construct()
+
+    def api_key_list(self) -> list[str]:
+        """The configured API keys (``FACEFIT_API_KEYS`` and the lines of ``FACEFIT_API_KEYS_FILE``)."""
+        keys = [k.strip() for k in self.api_keys.get_secret_value().split(",")]
+        if self.api_keys_file is not None:
+            text = Path(self.api_keys_file).read_text(encoding="utf-8")
+            keys += [line.split("#", 1)[0].strip() for line in text.splitlines()]
+        return [k for k in keys if k]
 
     def key(self, *parts: str) -> str:
         """A facefit Redis key: ``<key_prefix>:<part>:<part>…``."""

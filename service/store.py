@@ -15,6 +15,7 @@ import shutil
 import time
 from abc import ABC, abstractmethod
 from pathlib import Path
+from typing import Any, Callable
 
 from .settings import Settings
 
@@ -43,6 +44,20 @@ class ResultStore(ABC):
     def delete(self, job_id: str, name: str | None = None) -> None:
         """Delete one entry, or every entry of the job when ``name`` is ``None``."""
 
+    def put_with(self, job_id: str, name: str, data: bytes, ttl: int, action: Callable[[Any], None]) -> None:
+        """Store ``data`` and run ``action`` so that nobody sees the action's effect without the data.
+
+        ``action(pipeline)`` gets a Redis pipeline to join when the store can make both one
+        transaction (:class:`RedisResultStore`), else ``None``: then the data is stored first and
+        removed again if the action fails.
+        """
+        self.put(job_id, name, data, ttl)
+        try:
+            action(None)
+        except BaseException:
+            self.delete(job_id)
+            raise
+
 
 class RedisResultStore(ResultStore):
     """One Redis hash per job (``<prefix>:result:<job id>``, field = name) with a TTL."""
@@ -67,6 +82,13 @@ class RedisResultStore(ResultStore):
     def get(self, job_id: str, name: str) -> bytes | None:
         _check(job_id, name)
         return self.connection.hget(self._key(job_id), name)
+
+    def put_with(self, job_id: str, name: str, data: bytes, ttl: int, action: Callable[[Any], None]) -> None:
+        # one MULTI/EXEC: the action (RQ's enqueue starts the MULTI) and the data land together or not at all
+        with self.connection.pipeline() as pipe:
+            action(pipe)
+            self.put(job_id, name, data, ttl, pipeline=pipe)
+            pipe.execute()
 
     def delete(self, job_id: str, name: str | None = None) -> None:
         _check(job_id, name or "all")

@@ -40,15 +40,15 @@ def test_validate_count_layout_nan_outside():
         validate_landmarks([["a", "b"]] * 68, SHAPE)
     pts = _points()
     pts[12, 1] = np.nan
-    with pytest.raises(ValueError, match="landmark 12 is not a finite number"):
+    with pytest.raises(ValueError, match=r"landmark 13 \(1-based\) is not a finite number"):
         validate_landmarks(pts, SHAPE)
     pts = _points()
     pts[5] = (300.0, 20.0)  # x = W is past the right edge (W - 0.5)
-    with pytest.raises(ValueError, match=r"landmark 5 at \(x=300, y=20\) is outside the 300x200 image"):
+    with pytest.raises(ValueError, match=r"landmark 6 \(1-based\) at \(x=300, y=20\) is outside the 300x200 image"):
         validate_landmarks(pts, SHAPE)
     pts = _points()
     pts[7, 1] = -1
-    with pytest.raises(ValueError, match="landmark 7"):
+    with pytest.raises(ValueError, match=r"landmark 8 \(1-based\)"):
         validate_landmarks(pts, SHAPE)
     validate_landmarks(pts, None)  # no image: only count and finiteness
 
@@ -79,7 +79,7 @@ def test_parse_pts_is_one_based_and_json_zero_based(tmp_path):
     (b"[1, 2, 3]", "array of 68"),
     (b"[[1, 2, 3]]", "pair of numbers"),
     (json.dumps([[1.0, 2.0]] * 67).encode(), "expected 68 landmarks, got 67"),
-    (b"[" + b",".join([b"[NaN, 1]"] + [b"[1, 1]"] * 67) + b"]", "landmark 0 is not a finite number"),
+    (b"[" + b",".join([b"[NaN, 1]"] + [b"[1, 1]"] * 67) + b"]", r"landmark 1 \(1-based\) is not a finite number"),
     (b"version: 1\nn_points: 67\n{\n" + b"1 1\n" * 67 + b"}\n", "expected 68 landmarks, got 67"),
     (b"version: 1\nn_points: 68\n{\n" + b"1 1\n" * 67 + b"}\n", "n_points says 68 but 67"),
 ])
@@ -91,7 +91,7 @@ def test_parse_refuses_bad_input(data, message):
 def test_parse_checks_image_bounds():
     pts = _points()
     pts[3] = (1000, 10)
-    with pytest.raises(ValueError, match="landmark 3 .* outside"):
+    with pytest.raises(ValueError, match=r"landmark 4 \(1-based\) .* outside"):
         parse_landmarks(json.dumps(pts.tolist()), SHAPE)
 
 

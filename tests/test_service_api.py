@@ -91,10 +91,12 @@ def test_submit_with_pts_file_then_status_then_cancel_queued(client, photo):
     assert doc["options"] == {"iterations": 50, "seed": 1} and doc["attempts"] == 0
     assert doc["timings"]["submitted_at"] and doc["timings"]["started_at"] is None
     assert_problem(client.get(f"/v1/fits/{job_id}/report.json"), 409, "not-finished", "queued")
-    r = client.delete(f"/v1/fits/{job_id}")
+    assert doc["links"] == {"self": f"/v1/fits/{job_id}", "erase": f"/v1/fits/{job_id}",
+                            "cancel": f"/v1/fits/{job_id}/cancel"}
+    r = client.post(f"/v1/fits/{job_id}/cancel")
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
     assert client.get(f"/v1/fits/{job_id}").json()["status"] == "cancelled"
-    assert_problem(client.delete(f"/v1/fits/{job_id}"), 409, "not-cancellable", "cancelled")
+    assert_problem(client.post(f"/v1/fits/{job_id}/cancel"), 409, "not-cancellable", "cancelled")
     assert_problem(client.get(f"/v1/fits/{job_id}/mesh.glb"), 409, "no-result")
 
 
@@ -209,7 +211,7 @@ def test_landmarks_outside_the_image(client, photo):
 
 
 def test_unreadable_landmarks(client, photo):
-    assert_problem(post(client, photo[0], "[[1, 2], oops"), 422, "invalid-landmarks", "not valid json")
+    assert_problem(post(client, photo[0], "[[1, 2], oops"), 422, "invalid-landmarks", "json", "do not parse")
     assert_problem(post(client, photo[0], b"68 points, trust me"), 422, "invalid-landmarks", ".pts")
 
 
@@ -237,6 +239,7 @@ def test_unknown_job_id(client):
     assert_problem(client.get("/v1/fits/0123456789abcdef0123456789abcdef"), 404, "unknown-job", "no fit job")
     assert_problem(client.get("/v1/fits/0123456789abcdef/mesh.glb"), 404, "unknown-job")
     assert_problem(client.delete("/v1/fits/nope"), 404, "unknown-job")
+    assert_problem(client.post("/v1/fits/nope/cancel"), 404, "unknown-job")
     assert_problem(client.get("/v1/fits/../../etc/passwd"), 404, "not-found")
 
 

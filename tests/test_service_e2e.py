@@ -69,9 +69,21 @@ def workers(settings_env, redis_server, tmp_path_factory):
             p.stop()
 
 
+_CURRENT: dict[str, Settings] = {}
+
+
+def client_settings() -> Settings:
+    return _CURRENT["settings"]
+
+
+def _conn() -> redis.Redis:
+    return redis.Redis.from_url(client_settings().redis_url)
+
+
 @pytest.fixture(scope="module")
 def client(settings_env, workers):
-    with TestClient(create_app(_settings(settings_env)), raise_server_exceptions=False) as c:
+    _CURRENT["settings"] = _settings(settings_env)
+    with TestClient(create_app(_CURRENT["settings"]), raise_server_exceptions=False) as c:
         yield c
 
 
@@ -128,6 +140,29 @@ def test_fit_end_to_end(client, photo, model_dir):
     assert done["result"]["energy"] == pytest.approx(doc["energy"])
     overlay = client.get(done["links"]["overlay"])
     assert overlay.status_code == 200 and overlay.content[:8] == b"\x89PNG\r\n\x1a\n"
+    # the upload left Redis when the job ended; the results stay until erased
+    assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png"}
+    assert_erased(client, job_id)
+
+
+def stored_names(job_id: str) -> set[str]:
+    """Names kept in the Redis result store for ``job_id`` (the upload is ``input.image``)."""
+    s = client_settings()
+    return {k.decode() for k in _conn().hkeys(f"{s.key_prefix}:result:{job_id}")}
+
+
+def assert_erased(client, job_id):
+    """DELETE answers 204 and afterwards every URL of the fit answers 404 and Redis holds nothing of it."""
+    r = client.delete(f"/v1/fits/{job_id}")
+    assert r.status_code == 204, r.text
+    for method, url in (("GET", ""), ("GET", "/mesh.glb"), ("GET", "/report.json"), ("GET", "/overlay.png"),
+                        ("POST", "/cancel"), ("DELETE", "")):
+        r = client.request(method, f"/v1/fits/{job_id}{url}")
+        assert r.status_code == 404 and r.json()["type"].endswith("unknown-job"), (method, url, r.text)
+    conn = _conn()
+    wait_for(lambda: not conn.exists(f"rq:job:{job_id}"), 20, what="the job record to be deleted")
+    assert stored_names(job_id) == set()
+    assert not conn.exists(f"{client_settings().key_prefix}:{client_settings().queue_name}:attempts:{job_id}")
 
 
 def test_cancel_running_job_and_results_while_running(client, photo):
@@ -141,20 +176,47 @@ def test_cancel_running_job_and_results_while_running(client, photo):
     assert r.json()["type"].endswith("not-finished") and "poll" in r.json()["detail"]
 
     t0 = time.monotonic()
-    r = client.delete(f"/v1/fits/{job_id}")
+    r = client.post(f"/v1/fits/{job_id}/cancel")
     assert r.status_code == 202 and r.json()["cancel_requested"] is True
     done = wait_status(client, job_id, TERMINAL, 20)
     assert done["status"] == "cancelled", done
     assert time.monotonic() - t0 < 15  # stopped at a callback, not at the 50 s time limit
     r = client.get(f"/v1/fits/{job_id}/mesh.glb")
     assert r.status_code == 409 and r.json()["type"].endswith("no-result")
-    assert client.delete(f"/v1/fits/{job_id}").status_code == 409
+    assert client.post(f"/v1/fits/{job_id}/cancel").status_code == 409
+    assert stored_names(job_id) == set()  # a cancelled fit keeps neither its upload nor results
+    assert_erased(client, job_id)
+
+
+def test_erase_a_running_fit(client, photo, workers):
+    job_id = submit(client, photo, generations=5000, population=16, time_limit=50)
+    wait_for(lambda: status(client, job_id)["progress"], 60, what="first progress report")
+    assert "input.image" in stored_names(job_id)
+    t0 = time.monotonic()
+    assert_erased(client, job_id)  # 404 at once; the worker deletes the record at the fit's next callback
+    assert time.monotonic() - t0 < 15
+    # the worker is free again: the next fit runs and succeeds
+    assert wait_status(client, submit(client, photo, generations=2, population=8), TERMINAL, 60)["status"] == \
+        "succeeded"
+
+
+def test_failed_fit_drops_its_upload_and_can_be_erased(client):
+    import cv2
+
+    grey = cv2.imencode(".png", np.full((96, 96, 3), 128, np.uint8))[1].tobytes()  # no face to detect
+    r = client.post("/v1/fits", files={"image": ("grey.png", grey, "image/png")}, data={"generations": "2"})
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    done = wait_status(client, job_id, TERMINAL, 60)
+    assert done["status"] == "failed" and done["error"]["type"].endswith("fit-input"), done
+    assert stored_names(job_id) == set()
+    assert_erased(client, job_id)
 
 
 def test_forced_cancel_kills_the_fit_process(client, photo):
     job_id = submit(client, photo, generations=5000, population=16, time_limit=50)
     wait_for(lambda: status(client, job_id)["progress"], 60, what="first progress report")
-    r = client.delete(f"/v1/fits/{job_id}", params={"force": "true"})
+    r = client.post(f"/v1/fits/{job_id}/cancel", params={"force": "true"})
     assert r.status_code in (200, 202), r.text
     done = wait_status(client, job_id, TERMINAL, 20)
     assert done["status"] == "cancelled" and done["attempts"] == 1, done  # stopped, never re-queued

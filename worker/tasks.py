@@ -161,6 +161,8 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
                    "overlay.png": overlay}
         for name, blob in outputs.items():
             store.put(job.id, name, blob, settings.result_ttl)
+        if reporter.check_cancel():  # cancelled or erased while the outputs were written: keep none
+            return _cancelled(job, store)
         timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items()
                    if _number(v) is not None}
         timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
@@ -208,6 +210,8 @@ def _cancelled(job, store) -> dict[str, Any]:
     job.meta["outcome"] = "cancelled"
     job.save_meta()
     store.delete(job.id)
+    if job.connection.get(jobs.cancel_key(get_settings(), job.id)) == jobs.ERASE:
+        job.result_ttl = 0  # erased while running: RQ deletes the job record as soon as this returns
     return {"outcome": "cancelled"}
 
 

@@ -29,7 +29,8 @@ def validate_landmarks(points, image_shape: Sequence[int] | None) -> np.ndarray:
     ------
     ValueError
         Wrong count or layout ("expected 68 landmarks, got 67"), NaN or infinite values, or a
-        point outside the image; the message names the first offending landmark (0-based index).
+        point outside the image; the message names the first offending landmark by its 1-based
+        number, as in ``.pts`` files (landmark 1 is the first of the 68).
     """
     try:
         arr = np.asarray(points, dtype=np.float64)
@@ -46,7 +47,7 @@ def validate_landmarks(points, image_shape: Sequence[int] | None) -> np.ndarray:
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"landmark {i} is not a finite number ({arr[i, 0]}, {arr[i, 1]}); "
+        raise ValueError(f"landmark {i + 1} (1-based) is not a finite number ({arr[i, 0]}, {arr[i, 1]}); "
                          f"{int(bad.sum())} landmark(s) are NaN or infinite")
     if image_shape is not None:
         height, width = int(image_shape[0]), int(image_shape[1])
@@ -54,9 +55,9 @@ def validate_landmarks(points, image_shape: Sequence[int] | None) -> np.ndarray:
                    | (arr[:, 1] < -0.5) | (arr[:, 1] > height - 0.5))
         if outside.any():
             i = int(np.flatnonzero(outside)[0])
-            raise ValueError(f"landmark {i} at (x={arr[i, 0]:g}, y={arr[i, 1]:g}) is outside the {width}x{height} "
-                             f"image ({int(outside.sum())} point(s) outside); coordinates are 0-based pixels, "
-                             "x from the left, y from the top")
+            raise ValueError(f"landmark {i + 1} (1-based) at (x={arr[i, 0]:g}, y={arr[i, 1]:g}) is outside the "
+                             f"{width}x{height} image ({int(outside.sum())} point(s) outside); x, y are 0-based "
+                             "pixels from the top left (JSON landmarks are 0-based, .pts files 1-based)")
     return np.ascontiguousarray(arr)
 
 

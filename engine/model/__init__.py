@@ -4,11 +4,13 @@ prototype scans (:func:`build_model`: :mod:`engine.registration`, then :mod:`._p
 
 from ._build import LICENCE, BuildReport, build_model
 from ._format import SCHEMA, SCHEMA_VERSION, ModelFormatError, MorphableModel, load_model
+from ._header import ModelHeader, read_model_header
 from ._importers import SKIN_GREY, import_ict, import_sfm, read_eos_model
 from ._pca import PcaResult, pca
 from ._procrustes import canonical_frame, generalised_procrustes
 from ._synthetic import synthetic_model
 
 __all__ = ["MorphableModel", "ModelFormatError", "load_model", "synthetic_model", "SCHEMA", "SCHEMA_VERSION",
+           "ModelHeader", "read_model_header",
            "build_model", "BuildReport", "LICENCE", "generalised_procrustes", "canonical_frame", "pca",
            "PcaResult", "import_ict", "import_sfm", "read_eos_model", "SKIN_GREY"]

@@ -42,6 +42,11 @@ N_LANDMARKS = 68
 
 PathOrFile = Union[str, os.PathLike, IO[bytes]]
 
+#: Arrays every model file has (``uv``, ``units`` and ``provenance`` are optional), and their kinds.
+REQUIRED_ARRAYS = ("shape_mean", "shape_basis", "shape_std", "colour_mean", "colour_basis", "colour_std",
+                   "triangles", "landmarks")
+INT_ARRAYS = ("triangles", "landmarks")
+
 
 class ModelFormatError(ValueError):
     """A file is not a valid facefit morphable model (malformed, foreign or inconsistent)."""
@@ -283,8 +288,7 @@ class MorphableModel:
             if version > SCHEMA_VERSION:
                 raise ModelFormatError(f"{label}: schema version {version} is newer than this "
                                        f"facefit reads ({SCHEMA_VERSION}); upgrade facefit")
-            required = ["shape_mean", "shape_basis", "shape_std", "colour_mean", "colour_basis",
-                        "colour_std", "triangles", "landmarks"]
+            required = list(REQUIRED_ARRAYS)
             missing = [k for k in required if k not in files]
             if missing:
                 raise ModelFormatError(f"{label}: missing arrays {missing}")
@@ -300,7 +304,7 @@ class MorphableModel:
             arr = uv if key == "uv" else arrays[key]
             if arr.dtype.kind != "f":
                 raise ModelFormatError(f"{label}: {key} has dtype {arr.dtype}, expected float")
-        for key in ("triangles", "landmarks"):
+        for key in INT_ARRAYS:
             if arrays[key].dtype.kind not in "iu":
                 raise ModelFormatError(f"{label}: {key} has dtype {arrays[key].dtype}, expected int")
         try:

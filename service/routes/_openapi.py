@@ -1,0 +1,40 @@
+"""OpenAPI fragments shared by the routes: problem+json responses and the multipart form of ``POST /v1/fits``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..errors import PROBLEM_JSON
+from ..schemas import ProblemDetails
+
+_DESCRIPTIONS = {400: "malformed request", 401: "API key missing or not valid (when the service has keys)",
+                 404: "unknown job id (or expired, erased, or another key's)", 409: "not finished / not cancellable",
+                 413: "upload larger than FACEFIT_MAX_UPLOAD_BYTES", 415: "not a JPEG, PNG or WebP image",
+                 422: "invalid image, landmarks or fields",
+                 429: "this API key has FACEFIT_MAX_ACTIVE_FITS_PER_KEY fits queued or running",
+                 503: "Redis unavailable or queue full"}
+
+
+def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {code: {"model": ProblemDetails, "content": {PROBLEM_JSON: {}}, "description": _DESCRIPTIONS.get(code, "error")}
+            for code in codes}
+
+
+def multipart_schema(params_model) -> dict[str, Any]:
+    schema = params_model.model_json_schema()
+    props = {
+        "image": {"type": "string", "format": "binary", "description": "the photo: JPEG, PNG or WebP (content "
+                  "is sniffed, the file name is ignored); EXIF orientation is honoured"},
+        "landmarks": {"type": "string", "format": "binary", "description": "optional: an iBUG .pts file (1-based "
+                      "pixels) or a JSON array of 68 [x, y] (0-based pixels), as a file or a text field; "
+                      "'detect' (the default when left out) finds them in the photo, 'none' fits the "
+                      "photo alone (no landmark term)"},
+    }
+    for name, prop in schema["properties"].items():
+        prop = {k: v for k, v in prop.items() if k != "title"}
+        if "anyOf" in prop:  # Optional[int] → int (a form field is simply left out when unset)
+            options = [o for o in prop.pop("anyOf") if o.get("type") != "null"]
+            prop.update(options[0])
+        props[name] = prop
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": ["image"], "properties": props}}}}}

@@ -1,0 +1,231 @@
+"""``/v1/fits``: submit a photo, poll the fit, cancel it, erase it, download its results."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from .. import jobs as jobs_module
+from ..auth import Principal
+from ..deps import get_catalogue, get_decode_slots, get_jobs, get_principal, get_settings
+from ..errors import Problem
+from ..inputs import check_image, parse_landmarks
+from ..jobs import JobQueue, JobView
+from ..limits import FORM_OVERHEAD_BYTES
+from ..models import ModelCatalogue
+from ..schemas import RESULT_NAMES, FitAccepted, FitParametersBase, FitStatus
+from ..settings import Settings
+from ._openapi import multipart_schema, problem_responses
+
+MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
+FILE_FIELDS = ("image", "landmarks")
+
+
+# ---------------------------------------------------------------------- submit
+async def _read_form(request: Request, settings: Settings) -> tuple[bytes, bytes | str | None, dict[str, Any]]:
+    """The image bytes, the raw landmarks and the other (text) fields of the multipart body."""
+    ctype = request.headers.get("content-type", "")
+    if not ctype.startswith("multipart/form-data"):
+        raise Problem(415, "not-multipart", "Send multipart/form-data",
+                      f"POST /v1/fits takes multipart/form-data with an 'image' file part, not "
+                      f"{ctype.split(';')[0] or 'no content type'}; e.g. curl -F image=@face.jpg")
+    form = await request.form(max_files=8, max_fields=32)
+    try:
+        for k in FILE_FIELDS:
+            if len(form.getlist(k)) > 1:
+                raise Problem(422, "invalid-request", "Invalid request",
+                              f"send one '{k}' part, not {len(form.getlist(k))}: this service fits one photo "
+                              "per request")
+        image_part = form.get("image")
+        if image_part is None:
+            raise Problem(422, "missing-image", "Missing image",
+                          "the form has no 'image' part; attach the photo as a file field named 'image'")
+        if not isinstance(image_part, UploadFile):
+            raise Problem(422, "missing-image", "Image must be a file",
+                          "'image' must be a file part (curl -F image=@face.jpg), not a text field")
+        data = await image_part.read(settings.max_upload_bytes + 1)
+        landmarks_part = form.get("landmarks")
+        if isinstance(landmarks_part, UploadFile):
+            landmarks_raw: bytes | str | None = await landmarks_part.read(FORM_OVERHEAD_BYTES)
+        else:
+            landmarks_raw = landmarks_part
+        fields = {k: v for k, v in form.multi_items() if k not in FILE_FIELDS}
+    finally:
+        await form.close()
+    for key, value in fields.items():
+        if isinstance(value, UploadFile):
+            raise Problem(422, "invalid-request", "Invalid request", f"'{key}' must be a text field, not a file")
+    return data, landmarks_raw, fields
+
+
+def _parameters(model: type[FitParametersBase], fields: dict[str, Any]) -> FitParametersBase:
+    try:
+        return model.model_validate(fields)
+    except ValidationError as exc:
+        raise Problem(422, "invalid-request", "Invalid request", _pydantic_detail(exc),
+                      errors=[{"loc": [str(p) for p in e["loc"]], "msg": e["msg"]} for e in exc.errors()]) from None
+
+
+def _landmarks(raw: bytes | str | None, width: int, height: int) -> list | str | None:
+    mode = raw.strip().lower() if isinstance(raw, str) else None
+    if raw is None or mode == "detect":
+        return "detect"
+    if mode == "none":
+        return None  # the paper's photo-only setting: no landmark term
+    return parse_landmarks(raw, width, height)
+
+
+def _accept(params: FitParametersBase, data: bytes, landmarks_raw, *, settings: Settings, jobs: JobQueue,
+            catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore, principal: Principal) -> JSONResponse:
+    if catalogue.get(params.model) is None:
+        known = sorted(catalogue.entries())
+        raise Problem(422, "unknown-model", "Unknown model",
+                      f"there is no model named {params.model!r}; available: "
+                      f"{', '.join(known) if known else 'none (the server has no models installed)'}",
+                      available=known)
+    # the schema's bounds are the engine's (FitOptions.validate); the API does not import the
+    # fitting code, so an option the engine still refuses fails the job with its message
+    options = params.engine_options()
+    with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
+        width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
+    request_doc = {"method": params.method, "model": params.model, "options": options,
+                   "landmarks": _landmarks(landmarks_raw, width, height), "image_size": [width, height]}
+    try:
+        job_id = jobs.submit(request_doc, data, owner=principal.owner)
+    except jobs_module.QueueFull:
+        raise Problem(503, "queue-full", "Queue full",
+                      f"{settings.max_queued_jobs} fits are already waiting; retry in a minute",
+                      headers={"Retry-After": "60"}) from None
+    except jobs_module.TooManyActive:
+        raise Problem(429, "too-many-fits", "Too many fits in progress",
+                      f"this API key already has {settings.max_active_fits_per_key} fits queued or running "
+                      "(FACEFIT_MAX_ACTIVE_FITS_PER_KEY); wait for one to finish, or cancel one",
+                      headers={"Retry-After": "10"}, limit=settings.max_active_fits_per_key) from None
+    url = f"/v1/fits/{job_id}"
+    body = {"id": job_id, "status": "queued", "status_url": url,
+            "links": {"self": url, "cancel": f"{url}/cancel", "erase": url}}
+    return JSONResponse(body, status_code=202, headers={"Location": url})
+
+
+async def submit_fit(request: Request, settings: Settings = Depends(get_settings), jobs: JobQueue = Depends(get_jobs),
+                     catalogue: ModelCatalogue = Depends(get_catalogue),
+                     decode_slots: threading.BoundedSemaphore = Depends(get_decode_slots),
+                     principal: Principal = Depends(get_principal)):
+    data, landmarks_raw, fields = await _read_form(request, settings)
+    params = _parameters(request.app.state.fit_parameters, fields)
+    return await run_in_threadpool(_accept, params, data, landmarks_raw, settings=settings, jobs=jobs,
+                                   catalogue=catalogue, decode_slots=decode_slots, principal=principal)
+
+
+# ---------------------------------------------------------------------- status, cancel, erase
+def _unknown(job_id: str, settings: Settings) -> Problem:
+    return Problem(404, "unknown-job", "Unknown job",
+                   f"there is no fit job {job_id!r}: the id is wrong, it was erased, or the job finished more "
+                   f"than {settings.result_ttl} s ago and was removed")
+
+
+def _view(job_id: str, jobs: JobQueue, principal: Principal) -> JobView:
+    view = jobs.view(job_id, owner=principal.owner)
+    if view is None:
+        raise _unknown(job_id, jobs.settings)
+    return view
+
+
+def _status_response(doc: dict[str, Any], status_code: int = 200) -> JSONResponse:
+    return JSONResponse(FitStatus.model_validate(doc).model_dump(mode="json"), status_code=status_code)
+
+
+def get_fit(job_id: str, jobs: JobQueue = Depends(get_jobs), principal: Principal = Depends(get_principal)):
+    return _status_response(jobs.status(_view(job_id, jobs, principal)))
+
+
+def cancel_fit(job_id: str, force: bool = Query(False, description="also kill the worker's fit process at once "
+                                                                   "instead of waiting for the fit to notice"),
+               jobs: JobQueue = Depends(get_jobs), principal: Principal = Depends(get_principal)):
+    view = _view(job_id, jobs, principal)
+    status = jobs_module.state(view.job)
+    if status not in ("queued", "running"):
+        raise Problem(409, "not-cancellable", "Fit already finished",
+                      f"fit {job_id} is already {status}; there is nothing to cancel (DELETE erases it)")
+    jobs.cancel(view, force=force)
+    doc = jobs.status(_view(job_id, jobs, principal))
+    return _status_response(doc, 202 if doc["status"] == "running" else 200)
+
+
+def erase_fit(job_id: str, jobs: JobQueue = Depends(get_jobs), principal: Principal = Depends(get_principal)):
+    jobs.erase(_view(job_id, jobs, principal))
+    return Response(status_code=204)
+
+
+# ---------------------------------------------------------------------- results
+def _result(job_id: str, name: str, jobs: JobQueue, principal: Principal) -> Response:
+    view = _view(job_id, jobs, principal)
+    status = jobs_module.state(view.job)
+    if status != "succeeded":
+        if status in ("queued", "running"):
+            raise Problem(409, "not-finished", "Fit not finished",
+                          f"fit {job_id} is {status}; poll /v1/fits/{job_id} until it is 'succeeded'",
+                          headers={"Retry-After": "2"}, fit_status=status)
+        raise Problem(409, "no-result", "Fit has no result",
+                      f"fit {job_id} is {status}, so it has no {name}; see /v1/fits/{job_id} for why",
+                      fit_status=status)
+    data = jobs.result(view, name)
+    if data is None:
+        raise Problem(404, "result-missing", "Result not found",
+                      f"fit {job_id} has no {name} (it expired or was not produced); submit the photo again")
+    headers = {"Content-Disposition": f'attachment; filename="{job_id}-{name}"'}
+    return Response(data, media_type=MEDIA_TYPES[name], headers=headers)
+
+
+def _download(name: str):
+    def download(job_id: str, jobs: JobQueue = Depends(get_jobs), principal: Principal = Depends(get_principal)):
+        return _result(job_id, name, jobs, principal)
+
+    return download
+
+
+# ---------------------------------------------------------------------- the router
+def router(fit_parameters: type[FitParametersBase]) -> APIRouter:
+    """The ``/v1/fits`` routes; ``fit_parameters`` (bounds from the settings) documents the form."""
+    r = APIRouter(prefix="/v1/fits")
+    r.add_api_route("", submit_fit, methods=["POST"], status_code=202, response_model=FitAccepted, tags=["fits"],
+                    summary="Submit a photo for fitting", openapi_extra=multipart_schema(fit_parameters),
+                    responses={**problem_responses(400, 401, 413, 415, 422, 429, 503),
+                               202: {"description": "queued; poll the status URL (also in Location)",
+                                     "headers": {"Location": {"schema": {"type": "string"}}}}})
+    r.add_api_route("/{job_id}", get_fit, methods=["GET"], response_model=FitStatus, tags=["fits"],
+                    summary="Status of a fit", responses=problem_responses(401, 404, 503))
+    r.add_api_route("/{job_id}", erase_fit, methods=["DELETE"], status_code=204, response_class=Response,
+                    tags=["fits"], summary="Erase a fit: cancel it if needed, delete photo, results and record",
+                    responses={204: {"description": "erased; every URL of the fit now answers 404"},
+                               **problem_responses(401, 404, 503)})
+    r.add_api_route("/{job_id}/cancel", cancel_fit, methods=["POST"], response_model=FitStatus, tags=["fits"],
+                    summary="Cancel a fit (keeps its record)",
+                    responses={**problem_responses(401, 404, 409, 503),
+                               202: {"description": "running: the fit stops at its next progress callback"}})
+    for name in RESULT_NAMES:
+        r.add_api_route(f"/{{job_id}}/{name}", _download(name), methods=["GET"], tags=["results"],
+                        summary=f"Download {name}", response_class=Response,
+                        operation_id=f"get_{name.replace('.', '_')}",
+                        responses={200: {"content": {MEDIA_TYPES[name]: {}}, "description": name},
+                                   **problem_responses(401, 404, 409, 503)})
+    return r
+
+
+def _pydantic_detail(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "form"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field; allowed: method, model, population, generations, iterations, seed, time_limit"
+        elif err["type"] == "literal_error" and where == "method":
+            msg = f"must be 'ga' or 'sgd', not {err.get('input')!r}"
+        parts.append(f"{where}: {msg}")
+    return "; ".join(parts)

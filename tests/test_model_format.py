@@ -38,33 +38,28 @@ def test_not_an_archive_is_refused(tmp_path):
         MorphableModel.load(path)
 
 
-def test_inconsistent_arrays_are_refused(tmp_path, tiny_model):
+def _truncate_std(arrays):
+    arrays["shape_std"] = arrays["shape_std"][:-1]
+
+
+def _nan_colour(arrays):
+    arrays["colour_mean"][0, 0] = np.nan
+
+
+def _newer_schema(arrays):
+    arrays["schema_version"] = np.array(9)
+
+
+@pytest.mark.parametrize("corrupt, message", [(_truncate_std, "shape_std must be"),
+                                              (_nan_colour, "colour_mean contains NaN"),
+                                              (_newer_schema, "newer")])
+def test_bad_files_are_refused(tmp_path, tiny_model, corrupt, message):
     path = tmp_path / "bad.npz"
     tiny_model.save(path)
     arrays = dict(np.load(path))
-    arrays["shape_std"] = arrays["shape_std"][:-1]
+    corrupt(arrays)
     np.savez(path, **arrays)
-    with pytest.raises(ModelFormatError, match="shape_std must be"):
-        MorphableModel.load(path)
-
-
-def test_nan_is_refused(tmp_path, tiny_model):
-    path = tmp_path / "nan.npz"
-    tiny_model.save(path)
-    arrays = dict(np.load(path))
-    arrays["colour_mean"][0, 0] = np.nan
-    np.savez(path, **arrays)
-    with pytest.raises(ModelFormatError, match="colour_mean contains NaN"):
-        MorphableModel.load(path)
-
-
-def test_newer_schema_version_is_refused(tmp_path, tiny_model):
-    path = tmp_path / "v9.npz"
-    tiny_model.save(path)
-    arrays = dict(np.load(path))
-    arrays["schema_version"] = np.array(9)
-    np.savez(path, **arrays)
-    with pytest.raises(ModelFormatError, match="newer"):
+    with pytest.raises(ModelFormatError, match=message):
         MorphableModel.load(path)
 
 

@@ -19,6 +19,13 @@ import numpy as np
 VARIANCE_KS = (1, 10, 50, 99)
 
 
+#: command → (importer function name, what it converts, the folder argument's help)
+_IMPORTERS = {
+    "import-ict": ("import_ict", "ICT-FaceKit", "folder with ict_face_light.npz"),
+    "import-sfm": ("import_sfm", "the Surrey Face Model", "folder with sfm_shape_3448.bin and ibug_to_sfm.txt"),
+}
+
+
 def register(subparsers) -> None:
     """Add the ``model`` command and its sub-commands to the ``facefit`` parser."""
     model = subparsers.add_parser("model", help="build, inspect and import morphable models",
@@ -46,15 +53,11 @@ def register(subparsers) -> None:
     info.add_argument("--json", action="store_true", help="print JSON instead of text")
     info.set_defaults(func=_cmd_info)
 
-    ict = sub.add_parser("import-ict", help="convert ICT-FaceKit (shape only) to a facefit model")
-    ict.add_argument("folder", help="folder with ict_face_light.npz")
-    ict.add_argument("--out", required=True, help="model file to write (.npz)")
-    ict.set_defaults(func=_cmd_import)
-
-    sfm = sub.add_parser("import-sfm", help="convert the Surrey Face Model (shape only) to a facefit model")
-    sfm.add_argument("folder", help="folder with sfm_shape_3448.bin and ibug_to_sfm.txt")
-    sfm.add_argument("--out", required=True, help="model file to write (.npz)")
-    sfm.set_defaults(func=_cmd_import)
+    for command, (_, label, folder_help) in _IMPORTERS.items():
+        importer = sub.add_parser(command, help=f"convert {label} (shape only) to a facefit model")
+        importer.add_argument("folder", help=folder_help)
+        importer.add_argument("--out", required=True, help="model file to write (.npz)")
+        importer.set_defaults(func=_cmd_import)
 
 
 def _fail(command: str, exc: BaseException) -> int:
@@ -141,17 +144,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-#: command → (importer function name, description printed after "wrote PATH:")
-_IMPORTERS = {
-    "import-ict": ("import_ict", "ICT-FaceKit"),
-    "import-sfm": ("import_sfm", "Surrey Face Model"),
-}
-
-
 def _cmd_import(args: argparse.Namespace) -> int:
     from . import _importers as importers
 
-    function_name, label = _IMPORTERS[args.model_command]
+    function_name, label, _ = _IMPORTERS[args.model_command]
     try:
         model = getattr(importers, function_name)(args.folder)
     except (ValueError, FileNotFoundError) as exc:

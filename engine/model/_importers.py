@@ -27,8 +27,14 @@ SKIN_GREY = (0.72, 0.62, 0.57)
 ICT_AREAS = {"face": ("face_area_count", 18460), "narrow": ("narrow_face_count", 13120)}
 
 
-def _constant_colour(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return np.tile(np.array(SKIN_GREY, np.float32), (n, 1)), np.zeros((0, n, 3), np.float32), np.zeros(0, np.float32)
+def _shape_only_model(mean, basis, std, triangles, landmarks, uv, provenance: dict, name: str) -> MorphableModel:
+    """A model with a constant skin-grey colour and no colour components; ``provenance`` says so."""
+    n = len(mean)
+    provenance = {**provenance, "shape_only": True,
+                  "colour": f"constant {list(SKIN_GREY)}, no colour components"}
+    return MorphableModel(mean, basis, std, np.tile(np.array(SKIN_GREY, np.float32), (n, 1)),
+                          np.zeros((0, n, 3), np.float32), np.zeros(0, np.float32), triangles, landmarks,
+                          uv=uv, provenance=provenance, name=name)
 
 
 def import_ict(folder: str | Path, *, area: str = "face") -> MorphableModel:
@@ -64,15 +70,12 @@ def import_ict(folder: str | Path, *, area: str = "face") -> MorphableModel:
     basis = modes / norms[:, None, None]
     if uv is not None and not (np.all(uv >= 0) and np.all(uv <= 1)):
         uv = None  # a few seam vertices sit in the head tile (u > 1): no valid per-vertex UV
-    colour_mean, colour_basis, colour_std = _constant_colour(n)
     provenance = {
         "method": "import-ict",
         "source": str(folder.resolve()),
         "source_detail": "ICT-FaceKit ICT Face Model Light, commit da5f95a6 (see the folder's README.md)",
         "licence": "MIT (ICT-FaceKit, Copyright (c) 2020 USC Institute for Creative Technologies)",
         "area": area,
-        "shape_only": True,
-        "colour": f"constant {list(SKIN_GREY)}, no colour components",
         "orthonormal": False,
         "basis": "identity mode i (the +1σ displacement) / its norm; std = its norm (mm)",
         # the published model's variance over its 100 components, on this subset (approximate:
@@ -81,8 +84,7 @@ def import_ict(folder: str | Path, *, area: str = "face") -> MorphableModel:
         "units": "mm (converted from cm)",
         "expressions": "not imported (53 ARKit blendshapes in the source)",
     }
-    return MorphableModel(neutral, basis, norms, colour_mean, colour_basis, colour_std, triangles,
-                          landmarks, uv=uv, provenance=provenance, name="ict")
+    return _shape_only_model(neutral, basis, norms, triangles, landmarks, uv, provenance, "ict")
 
 
 class _Reader:
@@ -216,15 +218,12 @@ def import_sfm(folder: str | Path) -> MorphableModel:
     eigenvalues = np.clip(eos["eigenvalues"].astype(np.float64), 0, None)
     landmarks, notes = _sfm_landmarks(folder, mean)
     uv = eos["uv"] if len(eos["uv"]) == n and np.all((eos["uv"] >= 0) & (eos["uv"] <= 1)) else None
-    colour_mean, colour_basis, colour_std = _constant_colour(n)
     provenance = {
         "method": "import-sfm",
         "source": str(folder.resolve()),
         "source_detail": "Surrey Face Model sfm_shape_3448.bin from patrikhuber/eos share/ (see the folder's README.md)",
         "licence": "non-commercial use only (Surrey Face Model; commercial licences from the University of "
                    "Surrey, CVSSP, http://www.cvssp.org/facemodel)",
-        "shape_only": True,
-        "colour": f"constant {list(SKIN_GREY)}, no colour components",
         "orthonormal": True,
         "basis": "eos orthonormal PCA basis; std = sqrt(eigenvalue) (mm)",
         "shape_total_variance": float(np.sum(eigenvalues)),  # over the 63 published components
@@ -233,8 +232,7 @@ def import_sfm(folder: str | Path) -> MorphableModel:
         "units": "mm",
         "expressions": "not imported (6 blendshapes in expression_blendshapes_3448.bin)",
     }
-    return MorphableModel(mean, basis, np.sqrt(eigenvalues), colour_mean, colour_basis, colour_std,
-                          eos["triangles"], landmarks, uv=uv, provenance=provenance, name="sfm")
+    return _shape_only_model(mean, basis, np.sqrt(eigenvalues), eos["triangles"], landmarks, uv, provenance, "sfm")
 
 
 __all__ = ["import_ict", "import_sfm", "read_eos_model", "SKIN_GREY"]

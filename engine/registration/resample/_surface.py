@@ -12,45 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-def _barycentric_of_closest(d1, d2, ab_ab, ab_ac, ac_ac):
-    """Barycentric ``(v, w)`` of the closest point (weights of ``b`` and ``c``), from ``d1 = ab.ap``,
-    ``d2 = ac.ap`` and the triangle's edge products (Ericson's region tests, vectorised)."""
-    d3, d4 = d1 - ab_ab, d2 - ab_ac          # ab.bp, ac.bp
-    d5, d6 = d1 - ab_ac, d2 - ac_ac          # ab.cp, ac.cp
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v = vb / denom
-        w = vc / denom
-        # the regions, from the last tested to the first so that the first ones win
-        m = (va <= 0) & (d4 >= d3) & (d5 >= d6)                 # edge bc
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        v[m], w[m] = 1 - t[m], t[m]
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)                   # edge ac
-        v[m], w[m] = 0.0, (d2 / (d2 - d6))[m]
-        m = (d6 >= 0) & (d5 <= d6)                              # vertex c
-        v[m], w[m] = 0.0, 1.0
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)                   # edge ab
-        v[m], w[m] = (d1 / (d1 - d3))[m], 0.0
-        m = (d3 >= 0) & (d4 <= d3)                              # vertex b
-        v[m], w[m] = 1.0, 0.0
-        m = (d1 <= 0) & (d2 <= 0)                               # vertex a
-        v[m], w[m] = 0.0, 0.0
-    bad = ~(np.isfinite(v) & np.isfinite(w))                    # degenerate triangles
-    v[bad], w[bad] = 0.0, 0.0
-    return v, w
-
-
-def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
-    """Closest point to ``p`` on triangle ``abc`` (all ``(..., 3)``); returns barycentric ``(..., 3)``."""
-    ab, ac, ap = b - a, c - a, p - a
-    v, w = _barycentric_of_closest(np.einsum("...i,...i", ab, ap), np.einsum("...i,...i", ac, ap),
-                                   np.einsum("...i,...i", ab, ab), np.einsum("...i,...i", ab, ac),
-                                   np.einsum("...i,...i", ac, ac))
-    return np.stack([1 - v - w, v, w], -1)
+from engine.metrics import _triangle_regions  # Ericson's region tests, one copy for both closest-point queries
 
 
 class SurfaceProjector:
@@ -123,7 +85,7 @@ class SurfaceProjector:
             d1 = ab[..., 0] * ap[..., 0] + ab[..., 1] * ap[..., 1] + ab[..., 2] * ap[..., 2]
             d2 = ac[..., 0] * ap[..., 0] + ac[..., 1] * ap[..., 1] + ac[..., 2] * ap[..., 2]
             products = self._products[candidates]
-            v, w = _barycentric_of_closest(d1, d2, products[..., 0], products[..., 1], products[..., 2])
+            v, w = _triangle_regions(d1, d2, products[..., 0], products[..., 2], products[..., 1])
             offset = v[..., None] * ab + w[..., None] * ac - ap    # foot - q
             best = np.argmin(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2, 1)
             rows = np.arange(len(q))

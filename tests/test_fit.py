@@ -122,3 +122,77 @@ def test_fit_result_has_the_interface_fields():
                 "energy_history", "history", "evaluations", "seconds", "timings", "landmarks2d_input",
                 "landmarks2d_fitted", "landmark_residuals_px", "options", "stopped", "optimizer_result"}
     assert required <= names
+
+
+def test_bad_ga_options_fail_before_the_landmarks_are_detected(tiny_model, photo, monkeypatch):
+    import engine.landmarks
+
+    img, *_ = photo
+
+    def detector_must_not_run(image):
+        raise AssertionError("detection ran before the options were checked")
+
+    monkeypatch.setattr(engine.landmarks, "detect_landmarks", detector_must_not_run)
+    with pytest.raises(ValueError, match="coarse_points"):
+        fit(img, tiny_model, landmarks="detect", options=dict(FAST, ga={"coarse_points": 10}))
+    with pytest.raises(ValueError, match="option ga: unknown or reserved key.*'generations'"):
+        fit(img, tiny_model, landmarks="detect", options=dict(FAST, ga={"generations": 5}))
+    with pytest.raises(ValueError, match="option sgd: unknown or reserved key.*'step'"):
+        FitOptions(sgd={"step": 0.1})
+    with pytest.raises(FitError, match="method"):
+        fit(img, tiny_model, method="annealing", landmarks="detect")
+
+
+def test_landmarks_source_is_recorded(tiny_model, photo, monkeypatch):
+    import engine.landmarks
+
+    img, lm, *_ = photo
+    opts = dict(FAST, generations=4, population=8, blur=[0.0])
+    assert fit(img, tiny_model, landmarks=lm, options=opts, rng=0).landmarks_source == "given"
+    assert fit(img, tiny_model, landmarks=None, options=opts, rng=0).landmarks_source is None
+    monkeypatch.setattr(engine.landmarks, "detect_landmarks", lambda image: lm + 0.25)
+    detected = fit(img, tiny_model, landmarks="detect", options=opts, rng=0)
+    assert detected.landmarks_source == "detected"
+    np.testing.assert_allclose(detected.landmarks2d_input, lm + 0.25)
+
+
+@pytest.mark.parametrize("landmarks", ["given", None])
+def test_step_timings_do_not_overlap(tiny_model, photo, landmarks):
+    img, lm, *_ = photo
+    res = fit(img, tiny_model, landmarks=lm if landmarks else None,
+              options=dict(FAST, generations=4, population=8), rng=0)
+    steps = ("landmarks", "pose", "objective", "light", "optimise")
+    assert set(steps) <= set(res.timings)
+    # photo only, the pose search used to be counted in "pose" and again in "light"
+    assert sum(res.timings[k] for k in steps) <= res.timings["total"]
+    assert res.timings["light"] < res.timings["pose"] or landmarks
+
+
+def test_stopped_is_the_callback_stop_not_the_time_limit(tiny_model, photo):
+    from engine.optimise import STATUS_CALLBACK, STATUS_TIME_LIMIT
+
+    img, lm, *_ = photo
+    timed = fit(img, tiny_model, landmarks=lm, options=dict(FAST, generations=10 ** 5, time_limit=0.3), rng=0)
+    assert timed.optimizer_result.status == STATUS_TIME_LIMIT and not timed.stopped
+    assert timed.history["stage"][-1] == len(FitOptions().blur) - 1     # every stage ran, ending on the sharp photo
+    stopped = fit(img, tiny_model, landmarks=lm, options=FAST, rng=0, callback=lambda p: p.iteration >= 3)
+    assert stopped.optimizer_result.status == STATUS_CALLBACK and stopped.stopped
+
+
+def test_ga_stages_share_one_solver(tiny_model, photo, monkeypatch):
+    import engine.fitting._stages as stages
+
+    made = []
+    original = stages.GeneticOptimizer
+
+    class Counting(original):
+        def __init__(self, *args, **kwargs):
+            made.append(self)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(stages, "GeneticOptimizer", Counting)
+    img, lm, *_ = photo
+    res = fit(img, tiny_model, landmarks=lm, options=dict(FAST, generations=20, blur=[3.0, 1.0, 0.0]), rng=0)
+    assert len(made) == 1
+    assert np.array_equal(np.unique(res.history["stage"]), [0, 1, 2])
+    assert len(res.energy_history) == 20

@@ -442,3 +442,69 @@ def test_nan_energies_count_as_worst():
 
     result = genetic_minimize(sometimes_nan, BOX, rng=0, generations=30, population_size=30)
     assert np.isfinite(result.fun) and np.isfinite(result.history["best"]).all()
+
+
+# -- one generation at a time; one solver through several stages -----------------------------------
+
+def test_next_evaluates_one_generation_and_stops_after_the_last():
+    solver = GeneticOptimizer(shifted_sphere, BOX, population_size=12, generations=5, rng=3)
+    x, fun = next(solver)
+    assert solver.nfev == 12 and fun == solver.best_energy and np.array_equal(x, solver.best_x)
+    steps = [fun for _, fun in solver]
+    assert len(steps) == 4 and solver.nfev == 5 * 12
+    assert all(b <= a for a, b in zip([fun] + steps, steps))          # elitist: the best never gets worse
+    with pytest.raises(StopIteration):
+        next(solver)
+    # iterating by hand is the same run as solve()
+    whole = genetic_minimize(shifted_sphere, BOX, population_size=12, generations=5, rng=3)
+    assert whole.fun == steps[-1]
+    np.testing.assert_array_equal(whole.x, solver.best_x)
+
+
+@pytest.mark.parametrize("strategy, es_scale", [("paper", None), ("paper+local", None), ("paper+es", "curvature"),
+                                                ("paper+es", None), ("paper+es", "population")])
+def test_restart_continues_like_a_fresh_solver_from_the_carried_state(strategy, es_scale):
+    """What the fit did by hand between coarse-to-fine stages, one solver does with restart()."""
+    target = {"now": SHIFT_ES}
+    func = lambda X: 0.5 * np.sum(CURVATURE_ES * (X - target["now"]) ** 2, axis=1)   # noqa: E731
+    kw = dict(strategy=strategy, c_max="generation")
+    if strategy == "paper+es":
+        kw.update(es_scale=es_scale, es_samples=16)
+    init = near_start(12, 1)
+
+    one = GeneticOptimizer(func, BOX_ES, generations=15, init=init, rng=np.random.default_rng(4), **kw)
+    a1 = one.solve()
+    target["now"] = SHIFT_ES + 0.2                  # the objective changes between the stages
+    one.restart(10)
+    a2 = one.solve()
+
+    target["now"] = SHIFT_ES
+    rng = np.random.default_rng(4)
+    b1 = GeneticOptimizer(func, BOX_ES, generations=15, init=init, rng=rng, **kw).solve()
+    target["now"] = SHIFT_ES + 0.2
+    population = b1.population.copy()
+    population[0] = b1.x
+    carried = dict(kw)
+    if strategy == "paper+es":
+        carried["es_sigma"] = b1.es_sigma
+        if es_scale is None:
+            carried["es_scale"] = b1.es_scale
+    b2 = GeneticOptimizer(func, BOX_ES, generations=10, init=population, rng=rng, **carried).solve()
+
+    assert a1.fun == b1.fun
+    assert a2.fun == b2.fun and np.array_equal(a2.x, b2.x) and a2.nit == 10
+    for key in b2.history:
+        np.testing.assert_array_equal(a2.history[key], b2.history[key])
+    assert a2.nfev == b1.nfev + b2.nfev                 # one solver counts every evaluation
+
+
+def test_restart_needs_a_run_and_solve_continues_after_a_callback_stop():
+    solver = GeneticOptimizer(shifted_sphere, BOX, population_size=10, generations=20, rng=0,
+                              callback=lambda r: r.nit == 5)
+    with pytest.raises(RuntimeError, match="restart"):
+        solver.restart(5)
+    first = solver.solve()
+    assert first.status == STATUS_CALLBACK and first.nit == 5
+    solver.callback = None
+    rest = solver.solve()
+    assert rest.nit == 20 and rest.fun <= first.fun and rest.nfev == 20 * 10

@@ -4,7 +4,9 @@ The solver knows nothing about faces: it minimises ``func(X) -> E`` over a box, 
 whole population ``(P, D)`` and ``E`` its ``(P,)`` energies -- one call per generation. It follows
 :class:`scipy.optimize.differential_evolution`'s conventions: a solver object, explicit ``rng``,
 :class:`scipy.optimize.Bounds`, a ``callback(intermediate_result)`` that stops the run by returning
-True, and an :class:`scipy.optimize.OptimizeResult`.
+True, and an :class:`scipy.optimize.OptimizeResult`. Like ``DifferentialEvolutionSolver`` it is
+an iterator (``next(solver)`` evaluates one generation; :meth:`~GeneticOptimizer.solve` runs them
+all), and :meth:`~GeneticOptimizer.restart` continues one solver through coarse-to-fine stages.
 
 One generation (paper, section 4, steps 2-5)::
 
@@ -65,6 +67,9 @@ STRATEGIES = ("paper", "paper+local", "paper+es")
 
 #: How the fitness vectors of successive generations are paired for the correlation ``R``.
 ALIGNMENTS = ("parent", "sorted", "index")
+
+#: ``restart()``'s "leave this setting as it is".
+_KEEP = object()
 
 _HISTORY_KEYS = ("best", "mean", "generation_best", "pc", "pm", "correlation", "c_max")
 
@@ -157,6 +162,22 @@ class GeneticOptimizer:
         Seconds of wall time after which the run stops (checked after each generation).
     args : tuple
         Extra arguments to ``func``.
+
+    Examples
+    --------
+    One generation at a time, then a second stage on a changed objective with the same solver:
+
+    >>> import numpy as np
+    >>> target = np.array([1.0, -1.0])
+    >>> sphere = lambda X: np.sum((X - target) ** 2, axis=1)
+    >>> solver = GeneticOptimizer(sphere, [(-5, 5), (-5, 5)], population_size=20, generations=30, rng=0)
+    >>> x, fun = next(solver)                  # generation 0: the initial population
+    >>> first = solver.solve()                 # the other 29
+    >>> target = np.array([1.5, -1.0])         # the objective changes between stages
+    >>> solver.restart(generations=30)
+    >>> second = solver.solve()
+    >>> bool(second.fun < 0.1), second.nit, second.nfev == 2 * 30 * 20
+    (True, 30, True)
     """
 
     def __init__(self, func: Callable[..., np.ndarray], bounds: Bounds | Any, *, population_size: int = 100,
@@ -262,6 +283,9 @@ class GeneticOptimizer:
         self.callback = callback
         self.time_limit = check_time_limit(time_limit)
         self._es = None
+        self.nfev = 0
+        self._t = 0                      # generations evaluated in the current stage
+        self.population = self.energy = None
 
     # -- helpers ---------------------------------------------------------------------------------
     def _check_inside(self, name: str, points: np.ndarray) -> None:
@@ -371,28 +395,49 @@ class GeneticOptimizer:
         elif self.best_energy < es_energy[best_es]:
             self._es.recentre(self.best_x, self.best_energy)
 
-    # -- the run ---------------------------------------------------------------------------------
-    def solve(self) -> OptimizeResult:
-        """Run the GA; returns the best individual ever seen.
+    # -- the run, one generation at a time -------------------------------------------------------
+    def __iter__(self) -> "GeneticOptimizer":
+        return self
+
+    def __next__(self) -> tuple[np.ndarray, float]:
+        """Evaluate the next generation (the initial population first); as scipy's DE solver does.
 
         Returns
         -------
-        scipy.optimize.OptimizeResult
-            ``x``, ``fun`` (best E ever), ``nit`` (generations evaluated), ``nfev`` (individuals
-            evaluated), ``status`` (0 done, 1 stopped by callback, 2 time limit), ``message``,
-            ``success``, ``seconds``, ``history`` (per generation: ``best`` E so far, ``mean`` and
-            ``generation_best`` E of that generation, the ``pc`` and ``pm`` used to breed the next one,
-            ``correlation`` R with the previous generation (NaN for generation 0), ``c_max``), and the
-            final ``population`` with its ``population_energies``.
+        x : (D,) ndarray
+            The best individual ever seen (of this stage: see :meth:`restart`).
+        fun : float
+            Its energy.
+
+        Raises
+        ------
+        StopIteration
+            Once the stage's ``generations`` have been evaluated.
         """
-        clock = Clock(self.time_limit)
-        rng, rule, T = self.rng, self.rule, self.generations
-        self.nfev = 0
+        if self._t >= self.generations:
+            raise StopIteration
+        if self._t == 0:
+            self._start()
+        else:
+            self._breed(self._t - 1)
+            if self.strategy == "paper+local":
+                for _ in range(self.local_steps):
+                    self._local_refinement(self.population, self.energy)
+        finite = np.isfinite(self.energy)
+        self.history.append(best=self.best_energy,
+                            mean=float(np.mean(self.energy[finite])) if finite.any() else np.inf,
+                            generation_best=float(self.energy.min()), pc=self._pc, pm=self._pm,
+                            correlation=self._correlation, c_max=self._c_max)
+        self._t += 1
+        return self.best_x.copy(), self.best_energy
+
+    def _start(self) -> None:
+        """Generation 0 of a stage: evaluate the initial population, derive ``C_max``, set up the ES."""
         self._local_scale = 1.0
         self.history = History(_HISTORY_KEYS, self.generations)
         population = self._initial_population()
         energy = self._evaluate(population)
-        c_max = self._c_max_for(energy) if isinstance(self.c_max_mode, str) else self.c_max_mode
+        self._c_max = self._c_max_for(energy) if isinstance(self.c_max_mode, str) else self.c_max_mode
         best = int(np.argmin(energy))
         self.best_x, self.best_energy = population[best].copy(), float(energy[best])
         self.population, self.energy = population, energy
@@ -406,66 +451,115 @@ class GeneticOptimizer:
                 scale = self._curvature_scale(scale if self.es_probe is None else self.es_probe)
             self._es = DiagonalES(self.best_x, scale, self.es_sigma, self.es_samples, self.es_adapt_scale,
                                   self.es_step_rule)
-        pc, pm = rule.pc0, rule.pm0
-        correlation_before = correlation = np.nan
+        self._pc, self._pm = self.rule.pc0, self.rule.pm0
+        self._correlation_before = self._correlation = np.nan
+
+    def _breed(self, t: int) -> None:
+        """Generation ``t + 1`` from generation ``t``: selection, crossover, mutation, one ``func`` call,
+        elitism, the correlation ``R`` and the Pc/Pm adaptation (paper, section 4, steps 2-5)."""
+        rng, T = self.rng, self.generations
+        population, energy = self.population, self.energy
+        if self.c_max_mode == "generation" and t > 0:
+            self._c_max = self._c_max_for(energy)
+        c_max = self._c_max
+        fitness = fitness_from_energy(energy, c_max)
+        selected = roulette_select(fitness, self.population_size, rng)
+        children, order = arithmetic_crossover(population[selected], self._pc, rng)
+        children, _ = nonuniform_mutation(children, self.lower, self.upper, t, T, self._pm, self.nonuniformity,
+                                          rng, self.mutation)
+        if self._es is None:
+            child_energy = self._evaluate(children)
+        else:   # the ES rows ride along in the same func call as the children
+            if self.es_scale_mode == "population":   # the GA's spread as the ES metric
+                self._es.scale = np.maximum(population.std(axis=0), 1e-9 * (self.upper - self.lower))
+            es_rows = self._es.ask(rng, self.lower, self.upper)
+            both = self._evaluate(np.vstack([children, es_rows]))
+            child_energy, es_energy = both[:self.population_size], both[self.population_size:]
+        child_fitness = fitness_from_energy(child_energy, c_max)
+        correlation = self._correlation
+        if self.correlation_alignment == "parent":
+            correlation = fitness_correlation(child_fitness, fitness[selected[order]])
+        elif self.correlation_alignment == "sorted":
+            correlation = fitness_correlation(np.sort(child_fitness), np.sort(fitness))
+        # elitism: the best ever replaces the worst child
+        child_best = int(np.argmin(child_energy))
+        if child_energy[child_best] < self.best_energy:
+            self.best_x, self.best_energy = children[child_best].copy(), float(child_energy[child_best])
+        else:
+            worst = int(np.argmax(child_energy))
+            children[worst], child_energy[worst] = self.best_x, self.best_energy
+            child_fitness[worst] = fitness_from_energy(np.array([self.best_energy]), c_max)[0]
+        if self._es is not None:
+            self._es_step(es_rows, es_energy, children, child_energy, c_max)
+            child_fitness = fitness_from_energy(child_energy, c_max)
+        if self.correlation_alignment == "index":
+            correlation = fitness_correlation(child_fitness, fitness)
+        if self.adaptive:
+            self._pc, self._pm = adapt_probabilities(t + 1, T, self._correlation_before, correlation,
+                                                     self._pc, self._pm, self.rule)
+        self._correlation_before = self._correlation = correlation
+        self.population, self.energy = children, child_energy
+
+    def restart(self, generations: int | None = None, *, callback: Any = _KEEP, time_limit: Any = _KEEP) -> None:
+        """Begin a new stage from where the run is: the same population, ES step size and ``rng``.
+
+        For coarse-to-fine schedules whose objective changes between stages (a sharper photo, new
+        sample points): the next generation re-evaluates the current population, with the best
+        individual as row 0, on ``func`` as it is then, and re-derives ``C_max`` and the best from
+        those energies (the old ones are not comparable). The mutation schedule ``t/T`` and the
+        Pc/Pm adaptation start again; the ES keeps its ``σ`` and, unless ``es_scale`` is
+        ``"curvature"`` (re-measured) or ``"population"``, its adapted per-gene scale.
+
+        Parameters
+        ----------
+        generations : int, optional
+            ``T`` of the new stage (default: the previous stage's).
+        callback, time_limit : optional
+            Replace the callback / the time limit (seconds, measured per :meth:`solve` call).
+        """
+        if self.population is None:
+            raise RuntimeError("restart() needs a run to continue: call solve() or next() first")
+        population = self.population.copy()
+        population[0] = self.best_x
+        self._init_population, self.x0 = population, None
+        if self._es is not None:
+            self.es_sigma = float(self._es.sigma)
+            if self.es_scale_mode == "adapt":
+                self.es_scale = self._es.scale.copy()
+        if generations is not None:
+            self.generations = check_positive_int("generations", generations)
+        if callback is not _KEEP:
+            self.callback = callback
+        if time_limit is not _KEEP:
+            self.time_limit = check_time_limit(time_limit)
+        self._t = 0
+
+    def solve(self) -> OptimizeResult:
+        """Run the (remaining) generations of the stage; returns the best individual ever seen.
+
+        Stops early when the callback returns True or the time limit (from this call on) is reached;
+        calling it again then continues the run.
+
+        Returns
+        -------
+        scipy.optimize.OptimizeResult
+            ``x``, ``fun`` (best E ever), ``nit`` (generations evaluated in this stage), ``nfev``
+            (individuals evaluated since the solver was made), ``status`` (0 done, 1 stopped by
+            callback, 2 time limit), ``message``, ``success``, ``seconds``, ``history`` (per
+            generation of this stage: ``best`` E so far, ``mean`` and ``generation_best`` E of that
+            generation, the ``pc`` and ``pm`` used to breed the next one, ``correlation`` R with the
+            previous generation (NaN for generation 0), ``c_max``), and the final ``population``
+            with its ``population_energies``.
+        """
+        clock = Clock(self.time_limit)
         status = STATUS_COMPLETED
-        for t in range(T):
-            if self.strategy == "paper+local" and t > 0:
-                for _ in range(self.local_steps):
-                    self._local_refinement(population, energy)
-            finite = np.isfinite(energy)
-            self.history.append(best=self.best_energy,
-                                mean=float(np.mean(energy[finite])) if finite.any() else np.inf,
-                                generation_best=float(energy.min()), pc=pc, pm=pm, correlation=correlation,
-                                c_max=c_max)
-            if call_callback(self.callback, lambda: self._result(STATUS_CALLBACK, t + 1, clock)):
+        for _ in self:
+            if call_callback(self.callback, lambda: self._result(STATUS_CALLBACK, self._t, clock)):
                 status = STATUS_CALLBACK
                 break
             if clock.expired():
                 status = STATUS_TIME_LIMIT
                 break
-            if t == T - 1:
-                break
-            # -- breed generation t + 1 from generation t ------------------------------------------
-            if self.c_max_mode == "generation" and t > 0:
-                c_max = self._c_max_for(energy)
-            fitness = fitness_from_energy(energy, c_max)
-            selected = roulette_select(fitness, self.population_size, rng)
-            children, order = arithmetic_crossover(population[selected], pc, rng)
-            children, _ = nonuniform_mutation(children, self.lower, self.upper, t, T, pm, self.nonuniformity, rng,
-                                              self.mutation)
-            if self._es is None:
-                child_energy = self._evaluate(children)
-            else:   # the ES rows ride along in the same func call as the children
-                if self.es_scale_mode == "population":   # the GA's spread as the ES metric
-                    self._es.scale = np.maximum(population.std(axis=0), 1e-9 * (self.upper - self.lower))
-                es_rows = self._es.ask(rng, self.lower, self.upper)
-                both = self._evaluate(np.vstack([children, es_rows]))
-                child_energy, es_energy = both[:self.population_size], both[self.population_size:]
-            child_fitness = fitness_from_energy(child_energy, c_max)
-            # -- the correlation R of successive generations' fitness ------------------------------
-            if self.correlation_alignment == "parent":
-                correlation = fitness_correlation(child_fitness, fitness[selected[order]])
-            elif self.correlation_alignment == "sorted":
-                correlation = fitness_correlation(np.sort(child_fitness), np.sort(fitness))
-            # -- elitism: the best ever replaces the worst child ----------------------------------
-            child_best = int(np.argmin(child_energy))
-            if child_energy[child_best] < self.best_energy:
-                self.best_x, self.best_energy = children[child_best].copy(), float(child_energy[child_best])
-            else:
-                worst = int(np.argmax(child_energy))
-                children[worst], child_energy[worst] = self.best_x, self.best_energy
-                child_fitness[worst] = fitness_from_energy(np.array([self.best_energy]), c_max)[0]
-            if self._es is not None:
-                self._es_step(es_rows, es_energy, children, child_energy, c_max)
-                child_fitness = fitness_from_energy(child_energy, c_max)
-            if self.correlation_alignment == "index":
-                correlation = fitness_correlation(child_fitness, fitness)
-            if self.adaptive:
-                pc, pm = adapt_probabilities(t + 1, T, correlation_before, correlation, pc, pm, rule)
-            correlation_before = correlation
-            population, energy = children, child_energy
-            self.population, self.energy = population, energy
         return self._result(status, self.history.length, clock, final=True)
 
 

@@ -1,0 +1,220 @@
+"""The options of :func:`engine.fit`: :class:`FitOptions`, the GA defaults and :class:`FitError`."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FitOptions", "FitError", "METHODS", "GA_DEFAULTS", "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS"]
+
+#: The optimisers :func:`engine.fit` can run (its stage runners, ``engine.fitting._stages``).
+METHODS = ("ga", "sgd")
+
+#: GA settings of a fit with landmarks unless ``FitOptions.ga`` overrides them: the paper's operators
+#: plus a batched ES step on the elite, coarse stage on 500 points; why and the measurements:
+#: docs/fitting.md (``python -m engine.bench.fit --methods ga ga-paper``). ``coarse_points`` is the
+#: fit's (sample points of every stage but the last); the rest goes to ``GeneticOptimizer``.
+GA_DEFAULTS = {"strategy": "paper+es", "c_max": "generation", "es_samples": 64, "es_sigma": 1.0,
+               "es_scale": "curvature", "coarse_points": 500}
+
+#: GA settings of a photo-only fit: sequential elite refinement measured better there
+#: (docs/fitting.md, ``python -m engine.bench.fit --methods ga --landmarks without``).
+GA_DEFAULTS_PHOTO_ONLY = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10,
+                          "local_samples": 3, "coarse_points": None}
+
+#: Default GA generations (``FitOptions.generations=None``) per strategy.
+GA_GENERATIONS = {"paper+es": 300, "paper+local": 150, "paper": 150}
+
+#: Keys of ``FitOptions.ga`` / ``.sgd`` that the fit sets itself (so they cannot be passed).
+_SET_BY_FIT = {"func", "func_grad", "bounds", "x0", "init", "population_size", "generations", "iterations",
+               "rng", "callback", "time_limit", "args", "full_func", "groups"}
+
+
+class FitError(ValueError):
+    """The fit cannot run on this input (the message says what to fix)."""
+
+
+@dataclass
+class FitOptions:
+    """Options of :func:`fit` (every field has a documented default).
+
+    Attributes
+    ----------
+    population : int
+        GA population size ``M`` (default 32).
+    generations : int or None
+        GA generations in total over all stages (default None: 300 with landmarks, where the
+        default strategy ``paper+es`` makes one batched call per generation; 150 photo-only).
+    iterations : int
+        SGD iterations in total over all stages (default 1000).
+    seed : int or None
+        Seed used when :func:`fit` gets no ``rng``.
+    time_limit : float or None
+        Wall-clock limit (s) for the optimiser; the best so far is returned.
+    n_points : int
+        ``K``, sampled surface points of the batched energy (default 2000).
+    sgd_points : int
+        Points per SGD iteration (Blanz & Vetter's random subset; default 100).
+    n_shape, n_colour : int or None
+        Model components fitted (None: all).
+    landmark_weight : float
+        ``w_lm`` of the landmark term (default 50; see :class:`engine.objective.Objective`).
+    jaw_weight : float
+        Relative weight of the 17 jaw-contour landmarks (default 1).
+    shape_prior, colour_prior : float
+        ``w_α``, ``w_β`` of the Gaussian priors (default 5e-5 each).
+    landmark_sigma_px : float
+        Landmark noise (px) assumed by the linear landmark shape fit (default 2).
+    shape_from_landmarks : bool
+        Start α from the linear landmark-only shape fit (default True; needs landmarks).
+    init : {"estimate", "random"}
+        Initialisation policy shared by GA and SGD (see the module docstring).
+    init_spread : float
+        ``"estimate"``: the GA's initial population is the estimate plus Gaussian noise of this
+        fraction of each parameter's bound range (default 0.01).
+    blur : tuple of float
+        Gaussian σ (px) of the photo per stage (default (2.0, 0.0)).
+    free_focal, free_specular, free_colour_transform : bool
+        Whether the focal length (default True), the specular term (default True) and the
+        colour gain/offset/contrast (default False) are optimised.
+    penalty : float
+        Colour cost of a sampled point that is not visible (default 0.3).
+    rotation_bound, translation_bound, depth_bound : float
+        Half-widths of the pose bounds around the initial pose: rad, mm, mm (defaults 0.15,
+        10, 40 with landmarks; photo-only uses 0.4, 40, 200).
+    threads : int
+        BLAS and numba threads used by the fit (default 1: on a shared or multi-worker machine
+        oversubscribed BLAS threads slow the small GEMMs down many times).
+    ga : dict
+        Keyword arguments for :class:`engine.optimise.GeneticOptimizer`, on top of
+        :data:`GA_DEFAULTS` (the paper's GA plus a batched ES step on the elite), and
+        ``coarse_points`` (sample points of every stage but the last; None: ``n_points``). Pass
+        ``{"strategy": "paper", "c_max": "initial", "coarse_points": None}`` for the paper's GA
+        exactly.
+    sgd : dict
+        Extra keyword arguments for :class:`engine.optimise.StochasticGradientDescent`.
+    """
+
+    population: int = 32
+    generations: int | None = None
+    iterations: int = 1000
+    seed: int | None = None
+    time_limit: float | None = None
+    n_points: int = 2000
+    sgd_points: int = 100
+    n_shape: int | None = None
+    n_colour: int | None = None
+    landmark_weight: float = 50.0
+    jaw_weight: float = 1.0
+    shape_prior: float = 5e-5
+    colour_prior: float = 5e-5
+    landmark_sigma_px: float = 2.0
+    shape_from_landmarks: bool = True
+    init: str = "estimate"
+    init_spread: float = 0.01
+    blur: tuple = (2.0, 0.0)
+    free_focal: bool = True
+    free_specular: bool = True
+    free_colour_transform: bool = False
+    penalty: float = 0.3
+    rotation_bound: float | None = None
+    translation_bound: float | None = None
+    depth_bound: float | None = None
+    threads: int = 1
+    ga: dict = field(default_factory=dict)
+    sgd: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.blur = tuple(float(b) for b in np.atleast_1d(self.blur))
+        self.validate()
+
+    def validate(self) -> None:
+        def positive_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"option {name}: expected a positive integer, got {v!r}")
+
+        for name in ("population", "iterations", "n_points", "sgd_points", "threads"):
+            positive_int(name)
+        if self.generations is not None:
+            positive_int("generations")
+        if self.population < 4:
+            raise ValueError(f"option population: at least 4 individuals needed, got {self.population}")
+        for name in ("n_shape", "n_colour"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
+                raise ValueError(f"option {name}: expected None or an integer >= 0, got {v!r}")
+        for name in ("landmark_weight", "jaw_weight", "shape_prior", "colour_prior", "penalty",
+                     "init_spread"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
+        if not self.landmark_sigma_px > 0:
+            raise ValueError(f"option landmark_sigma_px: must be > 0, got {self.landmark_sigma_px!r}")
+        if self.init not in ("estimate", "random"):
+            raise ValueError(f"option init: expected 'estimate' or 'random', got {self.init!r}")
+        if not self.blur or any(b < 0 or not np.isfinite(b) for b in self.blur):
+            raise ValueError(f"option blur: expected one or more sigmas >= 0, got {self.blur!r}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"option time_limit: must be > 0 seconds or None, got {self.time_limit!r}")
+        for name in ("rotation_bound", "translation_bound", "depth_bound"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"option {name}: must be > 0 or None, got {v!r}")
+        if not isinstance(self.ga, dict) or not isinstance(self.sgd, dict):
+            raise ValueError("options ga and sgd must be dicts of optimiser keyword arguments")
+        self._validate_optimiser_options()
+
+    def _validate_optimiser_options(self) -> None:
+        """``ga``/``sgd`` keys the optimisers accept, and ``ga.coarse_points`` (before any work is done)."""
+        from ..optimise import GeneticOptimizer, StochasticGradientDescent
+
+        for name, solver, extra in (("ga", GeneticOptimizer, {"coarse_points"}),
+                                    ("sgd", StochasticGradientDescent, set())):
+            known = (set(inspect.signature(solver).parameters) | extra) - _SET_BY_FIT
+            bad = sorted(set(getattr(self, name)) - known)
+            if bad:
+                raise ValueError(f"option {name}: unknown or reserved key(s) {bad}; accepted: {sorted(known)}")
+        coarse = self.ga.get("coarse_points")
+        if coarse is not None and (isinstance(coarse, bool) or not isinstance(coarse, (int, np.integer))
+                                   or coarse < 50):
+            raise ValueError(f"option ga.coarse_points: an integer >= 50 or None, got {coarse!r}")
+
+    def ga_settings(self, with_landmarks: bool) -> dict[str, Any]:
+        """The GA settings of a fit: the defaults for the setting, updated by :attr:`ga`."""
+        return {**(GA_DEFAULTS if with_landmarks else GA_DEFAULTS_PHOTO_ONLY), **self.ga}
+
+    def total_units(self, method: str, with_landmarks: bool) -> int:
+        """Generations (GA) or iterations (SGD) over all stages."""
+        if method != "ga":
+            return self.iterations
+        if self.generations is not None:
+            return self.generations
+        return GA_GENERATIONS.get(self.ga_settings(with_landmarks).get("strategy", "paper"), 150)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "FitOptions":
+        """Options from a dict; raises ValueError naming an unknown or out-of-range option."""
+        if d is None:
+            return cls()
+        if isinstance(d, FitOptions):
+            return d
+        if not isinstance(d, dict):
+            raise ValueError(f"options must be a dict or FitOptions, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown}; known options: {sorted(names)}")
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ValueError(f"bad option value: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["blur"] = list(self.blur)
+        return out

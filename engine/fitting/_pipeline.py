@@ -1,0 +1,342 @@
+"""The fitting pipeline behind :func:`engine.fit`, one named step per stage of the data flow::
+
+    photo ─► find_landmarks ─► initial_pose (pose + linear landmark shape, or photo-only search)
+          ─► build_objective ─► initial_light ─► run_stages (GA | SGD, coarse to fine)
+          ─► make_result (coefficients, camera, light, mesh, energy history, timings)
+
+Both engines share the initialisation policy (:attr:`FitOptions.init`): ``"estimate"`` starts from
+the landmark/pose/light estimate (the GA's population is drawn around it, SGD starts at it);
+``"random"`` is the paper's setting (the GA's population uniform in the bounds, SGD from one
+uniform random point). The stages are planned and run by ``engine.fitting._stages``.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import OptimizeResult
+
+from ..objective import RHO, Objective, ParameterLayout, light_direction
+from ..render import Camera, Light
+from ._options import METHODS, FitError, FitOptions
+from ._result import FitProgress, FitResult
+from ._stages import StagesOutcome, plan_stages, run_stages
+
+__all__ = ["fit"]
+
+
+# --------------------------------------------------------------------------- the public entry point
+def fit(image: np.ndarray, model, *, method: str = "ga", landmarks="detect",
+        options: FitOptions | dict | None = None, rng=None,
+        callback: Callable[[FitProgress], bool | None] | None = None) -> FitResult:
+    """Fit the morphable model to one photo.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+        RGB photo.
+    model : MorphableModel
+    method : {"ga", "sgd"}
+        The paper's improved GA or Blanz & Vetter's stochastic gradient descent.
+    landmarks : (68, 2) array, "detect" or None
+        Given 0-based iBUG landmarks; ``"detect"`` runs :func:`engine.landmarks.detect_landmarks`;
+        None is the paper's photo-only setting (no landmark term, default frontal start).
+    options : FitOptions, dict or None
+    rng : None, int or numpy.random.Generator
+        Randomness (defaults to ``options.seed``); the fit is deterministic given it.
+    callback : callable, optional
+        ``callback(FitProgress)``; returning True stops the fit (``FitResult.stopped``).
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    FitError
+        Input the fit cannot use (image, landmarks, method); checked before any work is done.
+    ValueError
+        Bad options (:meth:`FitOptions.from_dict`).
+    """
+    opts = FitOptions.from_dict(options) if not isinstance(options, FitOptions) else options
+    opts.validate()
+    if method not in METHODS:
+        raise FitError(f"method must be one of {METHODS}, got {method!r}")
+    photo = _check_image(image)
+    with _thread_limits(opts.threads):
+        return _run(photo, model, method, landmarks, opts, rng, callback)
+
+
+def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
+    """The steps in order, each timed (the timings do not overlap)."""
+    timer = _StepTimer()
+    streams = _RandomStreams(opts.seed if rng is None else rng)
+    with timer("landmarks"):
+        marks = find_landmarks(landmarks, photo, opts)
+    with timer("pose"):
+        start = initial_pose(photo, model, marks, opts, streams)
+    with timer("objective"):
+        objective = build_objective(model, photo, marks, start, opts, streams.points())
+    with timer("light"):
+        layout = objective.layout
+        layout.x_init = layout.clip(initial_light(objective, layout.x_init))
+    with timer("optimise"):
+        ga_settings = opts.ga_settings(marks.points is not None)
+        stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
+        outcome = run_stages(method, objective, stages, opts, ga_settings, streams.optimiser,
+                             callback=callback, fit_start=timer.start)
+    return make_result(method, model, objective, marks, outcome, opts, timer)
+
+
+# --------------------------------------------------------------------------- step 1: landmarks
+@dataclass
+class Landmarks2D:
+    """The landmark step's output: the 2D landmarks and how much the landmark term trusts each.
+
+    Attributes
+    ----------
+    points : (68, 2) ndarray or None
+        0-based pixel positions; None for a photo-only fit.
+    source : {"given", "detected"} or None
+    weights : (68,) ndarray or None
+        Relative weight of each landmark in the pose, the linear shape fit and the landmark term
+        (``FitOptions.jaw_weight`` on the 17 jaw-contour points, 1 elsewhere).
+    """
+
+    points: np.ndarray | None
+    source: str | None
+    weights: np.ndarray | None
+
+
+def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions) -> Landmarks2D:
+    """Given landmarks validated, ``"detect"`` detected, None (photo only) passed on."""
+    if landmarks is None:
+        return Landmarks2D(None, None, None)
+    if isinstance(landmarks, str):
+        if landmarks != "detect":
+            raise FitError(f"landmarks must be a (68, 2) array, 'detect' or None, got {landmarks!r}")
+        try:
+            from ..landmarks import detect_landmarks
+            points, source = np.asarray(detect_landmarks(photo), np.float64), "detected"
+        except ImportError as exc:  # pragma: no cover - depends on the installation
+            raise FitError(f"automatic landmark detection is not available ({exc}); pass landmarks "
+                           "explicitly (e.g. from a .pts file) or landmarks=None") from None
+    else:
+        from ..landmarks import validate_landmarks
+        points, source = np.asarray(validate_landmarks(landmarks, photo.shape), np.float64), "given"
+    weights = np.ones(len(points))
+    weights[:17] = opts.jaw_weight
+    return Landmarks2D(points, source, weights)
+
+
+# --------------------------------------------------------------------------- step 2: initial pose
+@dataclass
+class InitialPose:
+    """Where the optimiser starts: the camera, the shape, and the pose box around them.
+
+    Attributes
+    ----------
+    camera : Camera
+        The start pose (the objective's ρ pose entries are offsets from it).
+    alpha : (n_shape,) ndarray
+        Start shape coefficients (σ units).
+    rotation_bound, translation_bound, depth_bound : float
+        Half-widths of the pose box around ``camera``: rad, mm (x, y), mm (z).
+    """
+
+    camera: Camera
+    alpha: np.ndarray
+    rotation_bound: float
+    translation_bound: float
+    depth_bound: float
+
+
+def _n_components(model, opts: FitOptions) -> tuple[int, int]:
+    ns = model.n_shape if opts.n_shape is None else min(opts.n_shape, model.n_shape)
+    nc = model.n_colour if opts.n_colour is None else min(opts.n_colour, model.n_colour)
+    return ns, nc
+
+
+def initial_pose(photo: np.ndarray, model, marks: Landmarks2D, opts: FitOptions, streams) -> InitialPose:
+    """The start pose and shape: from the landmarks (solvePnP + linear shape fit in a focal search),
+    or, photo only, a batched grid search from a frontal default camera (:mod:`engine.pose`)."""
+    from ..pose import default_camera, estimate_pose, estimate_pose_and_shape
+    from ..pose._search import search_pose
+
+    h, w = photo.shape[:2]
+    ns, _ = _n_components(model, opts)
+    if marks.points is not None:
+        if opts.shape_from_landmarks and ns > 0:
+            camera, alpha = estimate_pose_and_shape(marks.points, model, (h, w), n_shape=ns,
+                                                    sigma_px=opts.landmark_sigma_px, weights=marks.weights)
+        else:
+            camera, alpha = estimate_pose(marks.points, model, (h, w), weights=marks.weights), np.zeros(ns)
+        return InitialPose(camera, alpha, opts.rotation_bound or 0.15, opts.translation_bound or 10.0,
+                           opts.depth_bound or 40.0)
+    wide = InitialPose(default_camera(model, (h, w)), np.zeros(ns), opts.rotation_bound or 0.4,
+                       opts.translation_bound or 40.0, opts.depth_bound or 200.0)
+    search = build_objective(model, photo, marks, wide, opts, streams.points())
+    found = search_pose(search, max(opts.blur[0], 4.0))
+    # the fit's pose box is centred on the face the search found
+    return InitialPose(search.camera_for(found), wide.alpha, 0.25, 20.0, 80.0)
+
+
+# --------------------------------------------------------------------------- step 3: the objective
+def parameter_layout(ns: int, nc: int, start: InitialPose, opts: FitOptions) -> ParameterLayout:
+    """Names, start values, bounds and the free mask of the parameter vector ``[α, β, ρ]``."""
+    layout = ParameterLayout(ns, nc)
+    layout.x_init[:ns] = start.alpha[:ns]
+    for name in ("rot_x", "rot_y", "rot_z"):
+        layout.set(name, 0.0, lower=-start.rotation_bound, upper=start.rotation_bound)
+    for name in ("trans_x", "trans_y"):
+        layout.set(name, 0.0, lower=-start.translation_bound, upper=start.translation_bound)
+    layout.set("trans_z", 0.0, lower=-start.depth_bound, upper=start.depth_bound)
+    if not opts.free_focal:
+        layout.fix(["log_focal"])
+    if not opts.free_specular:
+        layout.fix(["specular"])
+    if opts.free_colour_transform:
+        for name in ("gain_r", "gain_g", "gain_b", "offset_r", "offset_g", "offset_b", "contrast"):
+            layout.free[layout.index(name)] = True
+    return layout
+
+
+def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: InitialPose, opts: FitOptions,
+                    rng: np.random.Generator) -> Objective:
+    """The batched energy at ``start`` (sample points drawn on the surface visible there, photo
+    blurred as the first stage wants); the one place an :class:`Objective` is made."""
+    layout = parameter_layout(*_n_components(model, opts), start, opts)
+    return Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
+                     shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
+                     landmark_weight=opts.landmark_weight if marks.points is not None else 0.0,
+                     landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng)
+
+
+def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
+    """Step 4: least-squares light at the start pose (:func:`engine.pose._light.initial_light`)."""
+    from ..pose._light import initial_light as least_squares_light
+
+    return least_squares_light(objective, x_full)
+
+
+# --------------------------------------------------------------------------- step 6: the result
+def light_from(x: np.ndarray, r0: int) -> Light:
+    """The :class:`Light` of full parameter vector ``x`` (ρ starts at ``r0``)."""
+    rho = x[r0:]
+    g = lambda name, n=1: rho[RHO[name]:RHO[name] + n]  # noqa: E731
+    return Light(direction=light_direction(rho[RHO["light_azimuth"]], rho[RHO["light_elevation"]]),
+                 ambient=g("ambient_r", 3), diffuse=g("diffuse_r", 3), specular=float(rho[RHO["specular"]]),
+                 shininess=float(rho[RHO["shininess"]]), gain=g("gain_r", 3), offset=g("offset_r", 3),
+                 contrast=float(rho[RHO["contrast"]]))
+
+
+def make_result(method: str, model, objective: Objective, marks: Landmarks2D, outcome: StagesOutcome,
+                opts: FitOptions, timer: "_StepTimer") -> FitResult:
+    """The :class:`FitResult`; its energy is on the finest stage's photo, whichever stage a time
+    limit ended in."""
+    layout, lm = objective.layout, marks.points
+    ns, nc, r0 = layout.n_shape, layout.n_colour, layout.rho0
+    x = layout.to_full(outcome.x_free)
+    if objective.blur_sigma != opts.blur[-1]:
+        objective.set_blur(opts.blur[-1])
+        objective.resample(x)
+    final_e = float(objective.energy_full(x[None])[0])
+    alpha, beta = x[:ns].copy(), x[ns:ns + nc].copy()
+    cam = objective.camera_for(x)
+    vertices = model.shape(alpha).astype(np.float64)
+    colours = np.clip(model.colour(beta), 0, 1).astype(np.float64)
+    fitted = cam.project(vertices[model.landmarks])
+    residuals = np.linalg.norm(fitted - lm, axis=1) if lm is not None else np.full(len(fitted), np.nan)
+    last = outcome.results[-1] if outcome.results else OptimizeResult(
+        x=outcome.x_free, fun=final_e, nit=0, nfev=0, status=0, message="no optimisation", success=True)
+    timings = timer.finish()
+    return FitResult(
+        method=method, alpha=alpha, beta=beta, camera=cam, light=light_from(x, r0),
+        vertices=vertices, colours=colours, energy=final_e, energy_history=outcome.energy_history(),
+        history=outcome.history(), evaluations=int(objective.nfev), seconds=timings["total"], timings=timings,
+        landmarks2d_input=lm, landmarks2d_fitted=fitted, landmark_residuals_px=residuals,
+        options=opts.to_dict(), stopped=outcome.stopped, optimizer_result=last,
+        parameters={name: float(x[r0 + i]) for name, i in RHO.items()}, landmarks_source=marks.source)
+
+
+# --------------------------------------------------------------------------- plumbing
+class _RandomStreams:
+    """Independent streams spawned from the fit's rng: the optimiser's, and one per Objective built
+    (point sampling) -- the pose search's first when there is one (the order keeps seeded fits
+    reproducible across versions)."""
+
+    def __init__(self, rng) -> None:
+        first_points, self.optimiser, second_points = np.random.default_rng(rng).spawn(3)
+        self._points = [first_points, second_points]
+
+    def points(self) -> np.random.Generator:
+        if not self._points:
+            raise RuntimeError("a fit builds at most two objectives (pose search, fit)")
+        return self._points.pop(0)
+
+
+class _StepTimer:
+    """Wall time per pipeline step (``with timer("pose"): ...``), plus the totals."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self._cpu_start = time.process_time()
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, step: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[step] = self.timings.get(step, 0.0) + time.perf_counter() - t
+
+    def finish(self) -> dict[str, float]:
+        out = dict(self.timings)
+        out["total"] = time.perf_counter() - self.start
+        out["cpu_total"] = time.process_time() - self._cpu_start   # ≈ wall time on an idle core (1 thread)
+        return out
+
+
+def _check_image(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] not in (3, 4) or img.shape[0] < 16 or img.shape[1] < 16:
+        raise FitError(f"image must be an (H, W, 3) RGB array of at least 16x16 pixels, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise FitError(f"image must be uint8 RGB (use engine.io.load_image), got dtype {img.dtype}")
+    return img[..., :3]
+
+
+class _thread_limits:
+    """Limit BLAS (threadpoolctl) and numba threads for the duration of a fit."""
+
+    def __init__(self, n: int) -> None:
+        self.n = int(n)
+
+    def __enter__(self):
+        self._blas = None
+        self._numba = None
+        try:
+            from threadpoolctl import threadpool_limits
+            self._blas = threadpool_limits(limits=self.n)
+        except Exception:  # pragma: no cover - threadpoolctl missing
+            pass
+        try:
+            import numba
+            self._numba = numba.get_num_threads()
+            numba.set_num_threads(max(1, min(self.n, numba.config.NUMBA_NUM_THREADS)))
+        except Exception:  # pragma: no cover - numba missing
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+        if self._numba is not None:
+            import numba
+            numba.set_num_threads(self._numba)
+        return False

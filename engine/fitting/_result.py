@@ -1,0 +1,71 @@
+"""What :func:`engine.fit` returns (:class:`FitResult`) and reports on the way (:class:`FitProgress`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import OptimizeResult
+
+from ..render import Camera, Light
+
+__all__ = ["FitResult", "FitProgress", "LANDMARK_SOURCES"]
+
+#: Values of :attr:`FitResult.landmarks_source` for a fit with landmarks (None: photo only).
+LANDMARK_SOURCES = ("given", "detected")
+
+
+@dataclass
+class FitProgress:
+    """What the progress callback receives (about once per generation / every 10 SGD iterations)."""
+
+    method: str
+    fraction: float
+    iteration: int
+    best_energy: float
+    evaluations: int
+    seconds: float
+
+
+@dataclass
+class FitResult:
+    """The outcome of :func:`engine.fit` (see ``docs/INTERFACES.md`` §5).
+
+    ``landmarks2d_input`` are the landmarks the fit used and ``landmarks_source`` where they came
+    from: ``"given"`` by the caller, ``"detected"`` by :func:`engine.landmarks.detect_landmarks`, or
+    None for a photo-only fit. ``timings`` holds the wall seconds of each pipeline step
+    (``landmarks``, ``pose``, ``objective``, ``light``, ``optimise``; they do not overlap) and
+    ``total`` / ``cpu_total`` for the whole fit.
+    """
+
+    method: str
+    alpha: np.ndarray
+    beta: np.ndarray
+    camera: Camera
+    light: Light
+    vertices: np.ndarray
+    colours: np.ndarray
+    energy: float
+    energy_history: np.ndarray
+    history: dict
+    evaluations: int
+    seconds: float
+    timings: dict
+    landmarks2d_input: np.ndarray | None
+    landmarks2d_fitted: np.ndarray
+    landmark_residuals_px: np.ndarray
+    options: dict
+    stopped: bool
+    optimizer_result: OptimizeResult
+    parameters: dict = field(default_factory=dict)   # every ρ entry by name, for reports
+    landmarks_source: str | None = None              # "given", "detected", or None (photo only)
+
+    def to_trimesh(self, model=None):
+        """The fitted face as a :class:`trimesh.Trimesh` with vertex colours (model coordinates, mm)."""
+        import trimesh
+
+        if model is None:
+            raise ValueError("to_trimesh needs the model (for its triangles)")
+        rgba = np.concatenate([np.round(np.clip(self.colours, 0, 1) * 255),
+                               np.full((len(self.vertices), 1), 255)], 1).astype(np.uint8)
+        return trimesh.Trimesh(self.vertices, model.triangles, vertex_colors=rgba, process=False)

@@ -152,8 +152,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
-    source = "given" if args.landmarks is not None else "none" if args.no_landmarks else "detected"
-    paths = write_outputs(result, model, image, args.out, landmarks_source=source)
+    paths = write_outputs(result, model, image, args.out)
     energy = getattr(result, "energy", float("nan"))
     print(f"fitted {args.photo} with {args.method} in {getattr(result, 'seconds', float('nan')):.2f} s "
           f"(E = {energy:.6g}, {getattr(result, 'evaluations', '?')} evaluations)")

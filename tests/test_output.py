@@ -235,3 +235,26 @@ def test_write_outputs(model, fitted, photo, tmp_path):
         assert path.exists() and path.stat().st_size > 0
     _load_trimesh(paths["mesh.glb"].read_bytes())
     assert json.loads(paths["report.json"].read_text())["method"] == "ga"
+
+
+def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
+    from engine.output import EXPORTERS, MEDIA_TYPES, OUTPUT_NAMES, export_artefacts
+
+    assert OUTPUT_NAMES == ("mesh.glb", "report.json", "overlay.png") and set(MEDIA_TYPES) == set(EXPORTERS)
+    blobs = export_artefacts(fitted, model, photo)
+    assert list(blobs) == list(OUTPUT_NAMES) and all(isinstance(b, bytes) for b in blobs.values())
+    paths = write_outputs(fitted, model, photo, tmp_path / "out")
+    assert {name: path.read_bytes() for name, path in paths.items()} == blobs   # written = exported
+    assert list(export_artefacts(fitted, model, None, names=["report.json"])) == ["report.json"]
+    with pytest.raises(ValueError, match="unknown artefact"):
+        export_artefacts(fitted, model, photo, names=["mesh.obj"])
+    with pytest.raises(ValueError, match="photo"):
+        export_artefacts(fitted, model, None, names=["overlay.png"])
+
+
+@pytest.mark.parametrize("source, expected", [("given", "given"), ("detected", "detected"), (None, None)])
+def test_report_says_where_the_landmarks_came_from(model, fitted, source, expected):
+    from dataclasses import replace
+
+    report = make_report(replace(fitted, landmarks_source=source), model)
+    assert report["landmarks2d"]["source"] == expected     # None: a result that does not say (photo-only is "none")

@@ -88,3 +88,51 @@ def test_status_document_accepts_partial_progress():
     doc = FitStatus.model_validate({"id": "x", "status": "succeeded", "progress": {"fraction": 1.0},
                                     "timings": {}, "links": {"self": "/v1/fits/x"}})
     assert doc.progress.fraction == 1.0 and doc.progress.iteration == 0
+
+
+def test_worker_and_cli_store_the_same_artefacts(job_and_conn, tmp_path, capsys):
+    """A service fit's report.json is the one `facefit fit` writes (it used to say landmarks2d.source: null)."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from engine.io import read_pts, write_pts
+    from engine.render import Camera, Light, render
+    from facefit.cli import main as facefit_main
+    from service import jobs
+    from service.settings import Settings
+    from service.store import FilesystemResultStore
+    from worker.tasks import _run
+
+    job, conn, name = job_and_conn
+    model = synthetic_model()
+    model.save(tmp_path / "synthetic.npz")
+    camera = Camera(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 600.0], 500.0, 127.5, 127.5, 256, 256)
+    vertices = model.shape(np.random.default_rng(2).normal(0, 0.5, model.n_shape))
+    photo = render(vertices, np.clip(model.colour(), 0, 1), model.triangles, camera, Light(),
+                   background=(0.35, 0.4, 0.45)).to_uint8()
+    cv2.imwrite(str(tmp_path / "face.png"), photo[..., ::-1])
+    landmarks = camera.project(vertices[model.landmarks])
+    write_pts(tmp_path / "face.pts", landmarks)
+    options = {"population": 8, "generations": 4, "seed": 5}
+
+    settings = Settings(model_dir=tmp_path, result_store="filesystem", result_dir=tmp_path / "results")
+    store = FilesystemResultStore(settings.result_dir)
+    store.put(job.id, jobs.INPUT_NAME, (tmp_path / "face.png").read_bytes(), 60)
+    request = {"model": "synthetic", "method": "ga", "landmarks": read_pts(tmp_path / "face.pts").tolist(),
+               "options": options}
+    _run(job, request, settings, store, ProgressReporter(job, conn, f"{name}:cancel", interval=10.0))
+
+    code = facefit_main(["fit", str(tmp_path / "face.png"), "--landmarks", str(tmp_path / "face.pts"),
+                         "--model", str(tmp_path / "synthetic.npz"), "--population", "8", "--generations", "4",
+                         "--seed", "5", "--quiet", "--out", str(tmp_path / "cli")])
+    assert code == 0, capsys.readouterr().err
+    worker_report = json.loads(store.get(job.id, "report.json"))
+    cli_report = json.loads((tmp_path / "cli" / "report.json").read_text())
+    assert worker_report["landmarks2d"]["source"] == cli_report["landmarks2d"]["source"] == "given"
+    for report in (worker_report, cli_report):   # wall times differ between two runs of one fit
+        report.pop("seconds")
+        report.pop("timings")
+    assert worker_report == cli_report
+    assert store.get(job.id, "mesh.glb") == (tmp_path / "cli" / "mesh.glb").read_bytes()

@@ -7,7 +7,8 @@
 * writes progress (fraction, generation/iteration, best E) into ``job.meta`` every
   ``FACEFIT_PROGRESS_INTERVAL`` seconds from the fit callback, and stops the fit at the next
   callback once the API has set the job's cancel flag,
-* stores ``mesh.glb``, ``report.json`` and ``overlay.png`` (``engine.output``) for ``FACEFIT_RESULT_TTL``,
+* stores ``mesh.glb``, ``report.json`` and ``overlay.png`` (``engine.output.export_artefacts``, the
+  bytes ``facefit fit`` writes) for ``FACEFIT_RESULT_TTL``,
 * on failure, puts a client-facing reason into ``job.meta["error"]`` and re-raises, so RQ marks
   the job failed. Such failures are final (never retried): the re-queue (``Retry``) is meant
   only for a worker that died, which RQ detects from the missing heartbeat.
@@ -16,7 +17,6 @@
 from __future__ import annotations
 
 import importlib
-import json
 import logging
 import os
 import time
@@ -37,7 +37,7 @@ log = logging.getLogger("facefit.worker")
 def _engine():
     fit_module = importlib.import_module("engine.fitting")
     output = importlib.import_module("engine.output")
-    return fit_module.fit, output
+    return fit_module.fit, output.export_artefacts
 
 
 class ProgressReporter:
@@ -146,7 +146,7 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         landmarks = request.get("landmarks", "detect")  # 68 [x, y] | "detect" | None (photo only)
         if isinstance(landmarks, list):
             landmarks = np.asarray(landmarks, dtype=np.float64)
-        fit, output = _engine()
+        fit, export_artefacts = _engine()
         t0 = time.perf_counter()
         result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
                      options=dict(request.get("options") or {}), callback=reporter)
@@ -154,11 +154,7 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)
         t0 = time.perf_counter()
-        glb = output.export_glb(result, model)
-        report = output.make_report(result, model)
-        overlay = output.render_overlay(image, result, model)
-        outputs = {"mesh.glb": glb, "report.json": json.dumps(report, default=_json_default).encode(),
-                   "overlay.png": overlay}
+        outputs = export_artefacts(result, model, image)   # the same bytes `facefit fit` writes
         for name, blob in outputs.items():
             store.put(job.id, name, blob, settings.result_ttl)
         if reporter.check_cancel():  # cancelled or erased while the outputs were written: keep none
@@ -213,14 +209,6 @@ def _cancelled(job, store) -> dict[str, Any]:
     if job.connection.get(jobs.cancel_key(get_settings(), job.id)) == jobs.ERASE:
         job.result_ttl = 0  # erased while running: RQ deletes the job record as soon as this returns
     return {"outcome": "cancelled"}
-
-
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 __all__ = ["run_fit", "ProgressReporter"]

@@ -21,7 +21,7 @@ REPORT_KEYS = {
                "correlation; SGD energy, step scale)",
     "evaluations": "objective evaluations (population members or SGD batches) used",
     "seconds": "wall time of the fit (s)",
-    "timings": "wall time per stage (dict, s: landmarks, pose, optimise, ...)",
+    "timings": "wall time per pipeline step (dict, s: landmarks, pose, objective, light, optimise, total, ...)",
     "stopped": "true when the callback stopped the run early",
     "options": "the fit options used (dict)",
     "alpha": "shape coefficients, in standard deviations of the model's components (list of K)",
@@ -32,7 +32,8 @@ REPORT_KEYS = {
              "offset (RGB), contrast",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "
-                   "of landmarks3d, 'source': 'given' | 'detected' | 'none' | null when unknown}",
+                   "of landmarks3d, 'source': 'given' | 'detected' (FitResult.landmarks_source) | 'none' "
+                   "(photo only)}",
     "landmark_residuals_px": "{'per_point': 68 distances fitted-input (px) or null, 'mean', 'median', 'max'}",
     "mesh": "{'vertices', 'triangles', 'units': 'mm', 'glb_units': 'metres'}",
     "model": "provenance of the morphable model: name, method, licence, vertices, shape/colour components",
@@ -86,15 +87,13 @@ def _camera_dict(camera) -> dict:
     return {k: to_jsonable(getattr(camera, k, None)) for k in keys}
 
 
-def make_report(result, model, *, landmarks_source: str | None = None) -> dict:
+def make_report(result, model) -> dict:
     """A JSON-serialisable summary of a fit; keys are listed in :data:`REPORT_KEYS`.
 
     Parameters
     ----------
     result : FitResult
     model : MorphableModel
-    landmarks_source : {"given", "detected", "none"}, optional
-        Where the input landmarks came from (the caller knows; FitResult does not say).
 
     Returns
     -------
@@ -112,9 +111,9 @@ def make_report(result, model, *, landmarks_source: str | None = None) -> dict:
     if residuals is None and input2d is not None and fitted2d is not None:
         residuals = np.linalg.norm(np.asarray(fitted2d) - np.asarray(input2d), axis=1)
     options = getattr(result, "options", None) or {}
-    source = landmarks_source or getattr(result, "landmarks_source", None)
+    source = getattr(result, "landmarks_source", None)
     if source is None:
-        source = "none" if input2d is None else None  # FitResult does not say whether they were detected
+        source = "none" if input2d is None else None   # landmarks of unknown origin
     energy_history = getattr(result, "energy_history", None)
     report = {
         "report_version": REPORT_VERSION,

@@ -1,0 +1,87 @@
+"""The artefacts of a fit, by file name: ``FitResult`` → bytes through one exporter table.
+
+The command line writes them into a folder (:func:`write_outputs`), the worker stores them
+(``worker.tasks``); both go through :func:`export_artefacts`, so the bytes are the same.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Callable, Iterable
+
+from ._glb import export_glb
+from ._overlay import render_overlay
+from ._report import make_report
+
+__all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "report_json", "write_outputs"]
+
+
+def report_json(result, model, image=None) -> bytes:
+    """``report.json``: :func:`make_report` as indented UTF-8 JSON (NaN/inf already ``null``)."""
+    return (json.dumps(make_report(result, model), indent=1, allow_nan=False) + "\n").encode("utf-8")
+
+
+def _mesh_glb(result, model, image=None) -> bytes:
+    return export_glb(result, model)
+
+
+def _overlay_png(result, model, image) -> bytes:
+    if image is None:
+        raise ValueError("overlay.png needs the photo the fit was made on")
+    return render_overlay(image, result, model)
+
+
+#: File name → ``exporter(result, model, image) -> bytes`` (as trimesh's exporters are keyed by format).
+EXPORTERS: dict[str, Callable[..., bytes]] = {"mesh.glb": _mesh_glb, "report.json": report_json,
+                                              "overlay.png": _overlay_png}
+
+#: Media type of each artefact, for whoever serves them.
+MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
+
+#: The artefacts of a fit, in the order they are made.
+OUTPUT_NAMES = tuple(EXPORTERS)
+
+
+def export_artefacts(result, model, image, names: Iterable[str] | None = None) -> dict[str, bytes]:
+    """The artefacts' bytes, ``{name: bytes}``.
+
+    Parameters
+    ----------
+    result : FitResult
+    model : MorphableModel
+        The model the fit used (triangles, UVs, landmark vertices, provenance).
+    image : (H, W, 3) uint8 or None
+        The photo (for ``overlay.png``).
+    names : iterable of str, optional
+        Which artefacts (keys of :data:`EXPORTERS`; default all).
+
+    Returns
+    -------
+    dict
+        ``{"mesh.glb": bytes, "report.json": bytes, "overlay.png": bytes}`` (or the ``names`` asked for).
+    """
+    names = OUTPUT_NAMES if names is None else tuple(names)
+    unknown = [n for n in names if n not in EXPORTERS]
+    if unknown:
+        raise ValueError(f"unknown artefact(s) {unknown}; known: {list(EXPORTERS)}")
+    return {name: EXPORTERS[name](result, model, image) for name in names}
+
+
+def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
+                  names: Iterable[str] | None = None) -> dict[str, Path]:
+    """Write the artefacts (:func:`export_artefacts`) into ``out_dir`` (created if needed).
+
+    Returns
+    -------
+    dict
+        ``{"mesh.glb": path, "report.json": path, "overlay.png": path}``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, data in export_artefacts(result, model, image, names).items():
+        paths[name] = out / name
+        paths[name].write_bytes(data)
+    return paths

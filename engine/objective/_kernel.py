@@ -2,27 +2,15 @@
 
 After the two GEMMs that synthesise shape and colour at the sample points, everything else —
 rigid transform, projection, normal rotation, Phong shading, colour transform, bilinear sampling
-of the photo, visibility test and the squared residual — is a few dozen flops per point. In numpy
-that is ~100 passes over ``(P, K)`` temporaries (memory bound, ~5x slower than the GEMMs); fused
-here it is one pass. :func:`colour_energy` falls back to ``None`` when numba is missing, and the
-caller then uses its numpy path (same formulas, tested to agree). :func:`landmark_energy` does the
-same for the 68 landmarks (float64, like the numpy path and the gradient).
+of the photo, visibility test and the squared residual — is a few dozen flops per point: in numpy
+~100 memory-bound passes over ``(P, K)`` temporaries, fused here one pass. :func:`colour_energy`
+falls back to ``None`` when numba is missing, and the caller then uses its numpy path (same
+formulas, tested to agree). :func:`landmark_energy` does the same for the 68 landmarks (float64,
+like the numpy path and the gradient).
 
-What made the kernel fast (P = 100, K = 2000, 1 thread, CPU time of the kernel call; it was
-3.0 ms, 15 ns per point-member, before these changes):
-
-* the Phong power ``r·v ** ν`` was half of the time (``powf`` is a scalar libm call, so LLVM could
-  not vectorise around it). ``ν`` is fixed at 20 by default, so when every member's ``ν`` is an
-  integer in [0, 64) a second compiled version of the loop takes the power by squaring with
-  branch-free selects (5 squarings, 6 selects; within a few float32 ulps of ``powf``); any
-  non-integer ``ν`` uses the ``powf`` version (2.2 ms). → 2.15 ms.
-* float32 accumulator, the means folded into the GEMMs by the caller (a column of ones, so the
-  kernel reads 6 streams instead of 12), unsigned 31-bit pixel indices into a flat image (no
-  negative-index wrap-around, base + index gathers): → 1.8 ms.
-* 16 float32 lanes x 2 interleaved forced on the inner loop (LLVM's cost model chose 4 lanes):
-  → 1.0 ms (5 ns per point-member). See ``_wide_vectors``.
-* ``parallel=True`` stays even for one thread: the same loop compiled without ``prange`` was 2x
-  slower.
+Integer-power specular, means folded into the GEMMs, unsigned flat-image indices, forced 16 × 2
+vector lanes and ``parallel=True`` are each there because they measured faster with
+``python -m engine.bench.fit --experiments none --speed`` (figures: ``docs/fitting.md``, "Batched objective speed").
 """
 
 from __future__ import annotations

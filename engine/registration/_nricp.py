@@ -26,12 +26,9 @@ Registration of one scan
        membrane term instead of per-vertex affine transforms).
     3. colours by closest-point barycentric sampling of the scan's vertex colours.
 
-Why not ``trimesh.registration.nricp_amberg``: measured on this machine it needs about 9 s per
-scan on the 6706-vertex narrow ICT face (its per-vertex affine formulation solves a 4N × 4N
-system by SuperLU every iteration, 0.5 s each, plus trimesh's closest-point query, 0.2 s), i.e.
-about 14 minutes for the 180 scans on 2 processes, against the 5-minute target. The
-displacement formulation has an N × N system (about 16 × fewer unknowns, 20–40 ms to factor)
-and uses the fast closest-point query of :mod:`engine.metrics`.
+Per-vertex displacements, not ``trimesh.registration.nricp_amberg``'s per-vertex affine transforms:
+a 16× smaller system keeps the build within its time target (``docs/model.md``; build figures from
+``python -m engine.bench.model_quality``).
 """
 
 from __future__ import annotations

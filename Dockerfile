@@ -1,6 +1,12 @@
 # facefit: one image for the API (`facefit serve`) and the workers (`facefit worker`).
 #   docker build -t facefit .
 # Models are not baked in: mount a folder of .npz models at FACEFIT_MODEL_DIR (/models).
+# the page's JavaScript (three.js, Swagger UI) from npm, copied into the package: nothing from a CDN at run time
+FROM node:20-slim AS web
+WORKDIR /web
+COPY service/web/package.json service/web/package-lock.json service/web/copy-vendor.sh ./
+RUN npm ci --ignore-scripts --no-audit --no-fund && sh copy-vendor.sh node_modules /vendor
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -19,6 +25,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY engine ./engine
 COPY service ./service
+COPY --from=web /vendor ./service/static/vendor
 COPY worker ./worker
 COPY facefit ./facefit
 RUN pip install .

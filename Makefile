@@ -4,12 +4,21 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 SHARED ?= ../shared
 MODELS ?= models
+WEB     = service/web
+VENDOR  = service/static/vendor
 export FACEFIT_SHARED ?= $(abspath $(SHARED))
 export FACEFIT_MODEL_DIR ?= $(abspath $(MODELS))
 
 .PHONY: setup model demo test bench openapi serve worker clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed $(VENDOR)/.copied
+
+## the page's and /docs' JavaScript (three.js, Swagger UI) from npm, copied into the package so that
+## nothing is loaded from a CDN at run time (service/routes/page.py)
+$(VENDOR)/.copied: $(WEB)/package-lock.json
+	@command -v npm >/dev/null 2>&1 || { echo "make setup: npm is needed for the web page's assets (apt-get install -y npm)"; exit 1; }
+	npm ci --prefix $(WEB) --ignore-scripts --silent --no-audit --no-fund
+	sh $(WEB)/copy-vendor.sh $(WEB)/node_modules $(VENDOR)
 
 $(VENV)/.installed: pyproject.toml tools/gltf-validate/package-lock.json
 	$(PYTHON) -m venv $(VENV)

@@ -1,6 +1,6 @@
 # facefit: Redis, the API and (scalable) workers.
 #   make model                                   # builds ./models/default.npz on the host
-#   docker compose up --build --scale worker=4   # API on http://localhost:8000, 4 workers
+#   docker compose up --build --scale worker=4   # page and API on http://localhost:8000, 4 workers
 # Workers on other machines join by running the same image with FACEFIT_REDIS_URL pointing here
 # and the same models mounted at /models.
 
@@ -36,6 +36,9 @@ services:
       FACEFIT_HOST: 0.0.0.0
       FACEFIT_PORT: "8000"
       FACEFIT_WORKERS: "2"                # uvicorn processes
+      # API keys (optional; without them anybody who reaches the port may use the API):
+      # FACEFIT_API_KEYS_FILE: /run/secrets/facefit-api-keys   # one key per line
+      # FACEFIT_MAX_ACTIVE_FITS_PER_KEY: "10"
     ports:
       - "8000:8000"
     volumes:

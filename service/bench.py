@@ -33,7 +33,7 @@ from pathlib import Path
 
 import redis
 
-from .testing import RedisServer, WorkerProcess, free_port, unique_name, wait_for
+from .testing import RedisServer, WorkerProcess, free_port, start_api, unique_name, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 LUA = ROOT / "bench" / "load" / "post.lua"
@@ -64,8 +64,11 @@ def _ms(text: str) -> float:
     return float(m.group(1)) * _UNIT[m.group(2)]
 
 
-def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, env: dict | None = None) -> dict:
+def run_wrk(url: str, clients: int, seconds: int, script: Path | None = None, env: dict | None = None,
+            headers: dict[str, str] | None = None) -> dict:
     cmd = ["wrk", "-t", str(min(2, clients)), "-c", str(clients), "-d", f"{seconds}s", "--latency", "--timeout", "10s"]
+    for name, value in (headers or {}).items():
+        cmd += ["-H", f"{name}: {value}"]
     if script:
         cmd += ["-s", str(script)]
     out = subprocess.run(cmd + [url], capture_output=True, text=True, env={**os.environ, **(env or {})}).stdout
@@ -153,26 +156,13 @@ async def _paced(host: str, port: int, request: bytes, clients: int, rate: float
             "errors": errors, "error_kinds": kinds}
 
 
-def _http_request(method: str, path: str, port: int, body: bytes = b"", content_type: str | None = None) -> bytes:
+def _http_request(method: str, path: str, port: int, body: bytes = b"", content_type: str | None = None,
+                  headers: dict[str, str] | None = None) -> bytes:
     head = [f"{method} {path} HTTP/1.1", f"Host: 127.0.0.1:{port}", "Connection: keep-alive"]
+    head += [f"{k}: {v}" for k, v in (headers or {}).items()]
     if body:
         head += [f"Content-Type: {content_type}", f"Content-Length: {len(body)}"]
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
-
-
-def start_api(env: dict[str, str], port: int, log: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "facefit.cli", "serve", "--port", str(port), "--log-level",
-                             "warning"], env={**os.environ, **env}, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-    import urllib.request
-
-    def up():
-        try:
-            return urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=1).status == 200
-        except OSError:
-            return False
-
-    wait_for(up, 60, 0.2, "the API to answer /readyz")
-    return proc
 
 
 def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, float]:
@@ -185,117 +175,10 @@ def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, f
     return len(jobs) / span * 60.0, span
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
-    ap.add_argument("--uvicorn-workers", type=int, default=1)
-    ap.add_argument("--rates", type=lambda t: [float(x) for x in t.split(",") if x], default=[50.0, 100.0],
-                    help="total request rates of the paced runs, comma-separated (empty: none)")
-    ap.add_argument("--skip-latency", action="store_true", help="only the worker-scaling runs")
-    ap.add_argument("--jobs", type=int, default=8, help="fits per worker-scaling run (0: skip)")
-    ap.add_argument("--fit", default="method=ga,population=32,generations=20,seed=0",
-                    help="fit fields for the scaling runs")
-    ap.add_argument("--model-dir", help="models for the API/workers (default: a synthetic test model)")
-    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.json"))
-    args = ap.parse_args(argv)
-    if shutil.which("wrk") is None:
-        print("wrk is not installed (apt-get install -y wrk)", file=sys.stderr)
-        return 2
-
-    work = Path(tempfile.mkdtemp(prefix="facefit-bench-"))
-    model_dir = args.model_dir
-    if model_dir is None:
-        model_dir = work / "models"
-        subprocess.run([sys.executable, "-c", "import sys; from engine.model import synthetic_model; "
-                        "synthetic_model().save(sys.argv[1])", str(Path(model_dir) / "default.npz")], check=True)
-    server = RedisServer(persist=False).start()
-    name = unique_name("bench")
-    env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
-           "FACEFIT_KEY_PREFIX": name, "FACEFIT_WORKERS": str(args.uvicorn_workers),
-           "FACEFIT_MAX_QUEUED_JOBS": str(10**8), "FACEFIT_RESULT_TTL": "600", "FACEFIT_QUEUED_TTL": "600"}
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    dev = _shared() / "data" / "benchmark" / "dev"
-    image, pts = (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
-    body, boundary = multipart_body(image, pts, {"method": "ga", "generations": "5"})
-    body_file = work / "body.bin"
-    body_file.write_bytes(body)
-    api = start_api(env, port, work / "api.log")
-    results: dict = {"uvicorn_workers": args.uvicorn_workers, "clients": args.clients,
-                     "cpus": os.cpu_count(), "load_before": os.getloadavg()}
-    conn = redis.Redis.from_url(server.url)
-    procs: list[WorkerProcess] = []
-    try:
-        import urllib.request
-
-        req = urllib.request.Request(f"{base}/v1/fits", data=body, method="POST",
-                                     headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
-        post_env = {"FACEFIT_BENCH_BODY": str(body_file), "FACEFIT_BENCH_BOUNDARY": boundary}
-
-        def fresh_status_url() -> str:
-            conn.flushdb()  # the private server: drop the previous run's thousands of submissions
-            return f"{base}/v1/fits/{json.load(urllib.request.urlopen(req))['id']}"
-
-        if not args.skip_latency:
-            for rate in args.rates:
-                status_url = fresh_status_url()
-                get = _http_request("GET", status_url.removeprefix(base), port)
-                post = _http_request("POST", "/v1/fits", port, body, f"multipart/form-data; boundary={boundary}")
-                results[f"get_paced_{rate:g}"] = {"label": f"GET status, open loop {rate:g} req/s",
-                                                  **asyncio.run(_paced("127.0.0.1", port, get, args.clients, rate,
-                                                                       args.seconds))}
-                results[f"post_paced_{rate:g}"] = {"label": f"POST fit, open loop {rate:g} req/s",
-                                                   **asyncio.run(_paced("127.0.0.1", port, post, args.clients,
-                                                                        rate, args.seconds))}
-            status_url = fresh_status_url()
-            results["get_closed"] = {"label": "GET status, closed loop (wrk)",
-                                     **run_wrk(status_url, args.clients, args.seconds)}
-            results["post_closed"] = {"label": "POST fit, closed loop (wrk)",
-                                      **run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA, post_env)}
-        from rq import Queue
-
-        Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions
-        if args.jobs > 0:
-            fields = dict(kv.split("=", 1) for kv in args.fit.split(","))
-            fit_body, fit_boundary = multipart_body(image, pts, fields)
-            wenv = {**env, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                    "NUMBA_NUM_THREADS": "1"}
-            results["scaling"] = {"fit": fields, "jobs": args.jobs}
-            for n_workers in (1, 2):
-                while len(procs) < n_workers:
-                    procs.append(WorkerProcess(wenv, unique_name(f"bw{len(procs)}"), work / f"w{len(procs)}.log")
-                                 .start())
-                for p in procs:
-                    p.wait_registered(conn, name, 120)
-                ids = []
-                for _ in range(args.jobs):
-                    req = urllib.request.Request(f"{base}/v1/fits", data=fit_body, method="POST", headers={
-                        "Content-Type": f"multipart/form-data; boundary={fit_boundary}"})
-                    ids.append(json.load(urllib.request.urlopen(req))["id"])
-
-                def all_done():
-                    docs = [json.load(urllib.request.urlopen(f"{base}/v1/fits/{i}")) for i in ids]
-                    return all(d["status"] in ("succeeded", "failed", "cancelled") for d in docs) and docs
-
-                docs = wait_for(all_done, 1800, 0.5, "the scaling jobs")
-                failed = [d for d in docs if d["status"] != "succeeded"]
-                jpm, span = jobs_per_minute(conn, name, ids)
-                results["scaling"][f"{n_workers}_workers"] = {"jobs_per_minute": jpm, "span_seconds": span,
-                                                              "failed": len(failed),
-                                                              "mean_run_seconds": statistics.mean(
-                                                                  d["timings"]["run_seconds"] for d in docs)}
-        results["load_after"] = os.getloadavg()
-    finally:
-        for p in procs:
-            p.stop()
-        api.terminate()
-        api.wait(10)
-        server.close()
-        shutil.rmtree(work, ignore_errors=True)
-
+def _print_report(args, results: dict) -> None:
     if not args.skip_latency:
-        print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers} "
+        print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers}, "
+              f"API keys {'on' if args.api_keys else 'off'} "
               f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
         print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
         print("|---|---|---|---|---|---|---|")
@@ -315,6 +198,128 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['failed']} |")
         if s.get("1_workers") and s.get("2_workers"):
             print(f"\nspeed-up 2 vs 1 workers: {s['2_workers']['jobs_per_minute'] / s['1_workers']['jobs_per_minute']:.2f}x")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--clients", type=int, default=50)
+    ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
+    ap.add_argument("--uvicorn-workers", type=int, default=1)
+    ap.add_argument("--rates", type=lambda t: [float(x) for x in t.split(",") if x], default=[50.0, 100.0],
+                    help="total request rates of the paced runs, comma-separated (empty: none)")
+    ap.add_argument("--skip-latency", action="store_true", help="only the worker-scaling runs")
+    ap.add_argument("--jobs", type=int, default=8, help="fits per worker-scaling run (0: skip)")
+    ap.add_argument("--fit", default="method=ga,population=32,generations=20,seed=0",
+                    help="fit fields for the scaling runs")
+    ap.add_argument("--model-dir", help="models for the API/workers (default: a synthetic test model)")
+    ap.add_argument("--api-keys", action="store_true", help="keys on: 20 configured keys, every request sends one "
+                                                            "(per-key limit raised so no request is refused)")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.json"))
+    args = ap.parse_args(argv)
+    if shutil.which("wrk") is None:
+        print("wrk is not installed (apt-get install -y wrk)", file=sys.stderr)
+        return 2
+
+    work = Path(tempfile.mkdtemp(prefix="facefit-bench-"))
+    model_dir = args.model_dir
+    if model_dir is None:
+        model_dir = work / "models"
+        subprocess.run([sys.executable, "-c", "import sys; from engine.model import synthetic_model; "
+                        "synthetic_model().save(sys.argv[1])", str(Path(model_dir) / "default.npz")], check=True)
+    server = RedisServer(persist=False).start()
+    name = unique_name("bench")
+    env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
+           "FACEFIT_KEY_PREFIX": name, "FACEFIT_WORKERS": str(args.uvicorn_workers),
+           "FACEFIT_MAX_QUEUED_JOBS": str(10**8), "FACEFIT_RESULT_TTL": "600", "FACEFIT_QUEUED_TTL": "600"}
+    auth: dict[str, str] = {}
+    if args.api_keys:
+        keys = [uuid.uuid4().hex for _ in range(20)]
+        env.update(FACEFIT_API_KEYS=",".join(keys), FACEFIT_MAX_ACTIVE_FITS_PER_KEY=str(10**8))
+        auth = {"Authorization": f"Bearer {keys[-1]}"}  # the last: every configured digest is compared anyway
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    dev = _shared() / "data" / "benchmark" / "dev"
+    image, pts = (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
+    body, boundary = multipart_body(image, pts, {"method": "ga", "generations": "5"})
+    body_file = work / "body.bin"
+    body_file.write_bytes(body)
+    api = start_api(env, port, work / "api.log")
+    results: dict = {"uvicorn_workers": args.uvicorn_workers, "clients": args.clients, "api_keys": args.api_keys,
+                     "cpus": os.cpu_count(), "load_before": os.getloadavg()}
+    conn = redis.Redis.from_url(server.url)
+    procs: list[WorkerProcess] = []
+    try:
+        import urllib.request
+
+        req = urllib.request.Request(f"{base}/v1/fits", data=body, method="POST",
+                                     headers={"Content-Type": f"multipart/form-data; boundary={boundary}", **auth})
+        post_env = {"FACEFIT_BENCH_BODY": str(body_file), "FACEFIT_BENCH_BOUNDARY": boundary}
+
+        def fresh_status_url() -> str:
+            conn.flushdb()  # the private server: drop the previous run's thousands of submissions
+            return f"{base}/v1/fits/{json.load(urllib.request.urlopen(req))['id']}"
+
+        if not args.skip_latency:
+            for rate in args.rates:
+                status_url = fresh_status_url()
+                get = _http_request("GET", status_url.removeprefix(base), port, headers=auth)
+                post = _http_request("POST", "/v1/fits", port, body, f"multipart/form-data; boundary={boundary}",
+                                     headers=auth)
+                results[f"get_paced_{rate:g}"] = {"label": f"GET status, open loop {rate:g} req/s",
+                                                  **asyncio.run(_paced("127.0.0.1", port, get, args.clients, rate,
+                                                                       args.seconds))}
+                results[f"post_paced_{rate:g}"] = {"label": f"POST fit, open loop {rate:g} req/s",
+                                                   **asyncio.run(_paced("127.0.0.1", port, post, args.clients,
+                                                                        rate, args.seconds))}
+            status_url = fresh_status_url()
+            results["get_closed"] = {"label": "GET status, closed loop (wrk)",
+                                     **run_wrk(status_url, args.clients, args.seconds, headers=auth)}
+            results["post_closed"] = {"label": "POST fit, closed loop (wrk)",
+                                      **run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA, post_env,
+                                                headers=auth)}
+        from rq import Queue
+
+        Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions
+        if args.jobs > 0:
+            fields = dict(kv.split("=", 1) for kv in args.fit.split(","))
+            fit_body, fit_boundary = multipart_body(image, pts, fields)
+            wenv = {**env, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                    "NUMBA_NUM_THREADS": "1"}
+            results["scaling"] = {"fit": fields, "jobs": args.jobs}
+            for n_workers in (1, 2):
+                while len(procs) < n_workers:
+                    procs.append(WorkerProcess(wenv, unique_name(f"bw{len(procs)}"), work / f"w{len(procs)}.log")
+                                 .start())
+                for p in procs:
+                    p.wait_registered(conn, name, 120)
+                ids = []
+                for _ in range(args.jobs):
+                    req = urllib.request.Request(f"{base}/v1/fits", data=fit_body, method="POST", headers={
+                        "Content-Type": f"multipart/form-data; boundary={fit_boundary}", **auth})
+                    ids.append(json.load(urllib.request.urlopen(req))["id"])
+
+                def all_done():
+                    docs = [json.load(urllib.request.urlopen(urllib.request.Request(f"{base}/v1/fits/{i}",
+                                                                                    headers=auth))) for i in ids]
+                    return all(d["status"] in ("succeeded", "failed", "cancelled") for d in docs) and docs
+
+                docs = wait_for(all_done, 1800, 0.5, "the scaling jobs")
+                failed = [d for d in docs if d["status"] != "succeeded"]
+                jpm, span = jobs_per_minute(conn, name, ids)
+                results["scaling"][f"{n_workers}_workers"] = {"jobs_per_minute": jpm, "span_seconds": span,
+                                                              "failed": len(failed),
+                                                              "mean_run_seconds": statistics.mean(
+                                                                  d["timings"]["run_seconds"] for d in docs)}
+        results["load_after"] = os.getloadavg()
+    finally:
+        for p in procs:
+            p.stop()
+        api.terminate()
+        api.wait(10)
+        server.close()
+        shutil.rmtree(work, ignore_errors=True)
+
+    _print_report(args, results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     for r in results.values():

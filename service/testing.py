@@ -185,3 +185,103 @@ def cleanup_queue(connection: redis.Redis, queue_name: str, key_prefix: str | No
         n += delete_keys(connection, f"{key_prefix}:*")
     connection.srem("rq:queues", f"rq:queue:{queue_name}")
     return n
+
+
+def start_api(env: dict[str, str], port: int, log: Path) -> subprocess.Popen:
+    """``facefit serve`` on ``port`` with ``env``; returns once it answers ``/readyz``."""
+    import urllib.request
+
+    proc = subprocess.Popen([sys.executable, "-m", "facefit.cli", "serve", "--port", str(port), "--log-level",
+                             "warning"], env={**os.environ, **env}, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+
+    def up():
+        if proc.poll() is not None:
+            raise RuntimeError(f"facefit serve exited with {proc.returncode}: {log.read_text(errors='replace')[-2000:]}")
+        try:
+            return urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=1).status == 200
+        except OSError:
+            return False
+
+    wait_for(up, 60, 0.2, "the API to answer /readyz")
+    return proc
+
+
+class ServiceStack:
+    """A whole deployment on this machine: a private ``redis-server``, ``facefit serve`` on a free port and
+    ``workers`` ``facefit worker`` processes, all with the settings in ``env`` (for browser tests and the
+    page screenshot). Use as a context manager; ``url`` is the API's base URL."""
+
+    def __init__(self, model_dir: Path, workers: int = 1, env: dict[str, str] | None = None):
+        self.model_dir = Path(model_dir)
+        self.n_workers = workers
+        self.extra_env = dict(env or {})
+        self.work = Path(tempfile.mkdtemp(prefix="facefit-stack-"))
+        self.redis = RedisServer(persist=False)
+        self.workers: list[WorkerProcess] = []
+        self.api: subprocess.Popen | None = None
+        self.port = free_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> "ServiceStack":
+        try:
+            self.redis.start()
+            name = unique_name("stack")
+            self.env = {"FACEFIT_REDIS_URL": self.redis.url, "FACEFIT_MODEL_DIR": str(self.model_dir),
+                        "FACEFIT_QUEUE_NAME": name, "FACEFIT_KEY_PREFIX": name, "FACEFIT_PROGRESS_INTERVAL": "0.2",
+                        "FACEFIT_WORKERS": "1", **self.extra_env}
+            conn = redis.Redis.from_url(self.redis.url)
+            for i in range(self.n_workers):
+                w = WorkerProcess(self.env, unique_name(f"sw{i}"), self.work / f"worker{i}.log").start()
+                self.workers.append(w)
+            self.api = start_api(self.env, self.port, self.work / "api.log")
+            for w in self.workers:
+                w.wait_registered(conn, name, 120)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def logs(self) -> str:
+        parts = [f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(self.work.glob("*.log"))]
+        return "\n".join(parts)
+
+    def close(self) -> None:
+        for w in self.workers:
+            w.stop()
+        if self.api is not None and self.api.poll() is None:
+            self.api.terminate()
+            self.api.wait(10)
+        self.redis.close()
+        shutil.rmtree(self.work, ignore_errors=True)
+
+
+def chromium_driver(width: int = 1280, height: int = 900, offline: bool = False):
+    """A headless Debian ``chromium`` driven through ``chromedriver`` (Selenium), with the browser
+    console captured (``driver.get_log("browser")``) and WebGL on SwiftShader (no GPU needed).
+    ``offline``: the browser resolves no host but 127.0.0.1, as on a machine without internet.
+
+    Raises ``RuntimeError`` saying what to install when either program is missing."""
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver_exe = shutil.which("chromedriver")
+    if browser is None or driver_exe is None:
+        raise RuntimeError("the browser tests need Debian's chromium and chromium-driver "
+                           "(apt-get install -y chromium chromium-driver; .ci/run installs them)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = browser
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={width},{height}",
+                "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars",
+                "--force-device-scale-factor=1"):
+        options.add_argument(arg)
+    if offline:
+        options.add_argument("--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    return webdriver.Chrome(service=Service(driver_exe), options=options)

@@ -1,0 +1,1 @@
+"""The API's routes: ``fits`` (submit, status, cancel, erase, results), ``meta`` (models, info, health), ``page`` (``/``, ``/docs``)."""

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import HTMLResponse
+
+from ..auth import KeyRing
+from ..deps import get_keyring
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 VENDOR_DIR = STATIC_DIR / "vendor"
@@ -35,11 +38,14 @@ def _assets_missing_page(missing: list[str]) -> HTMLResponse:
 
 
 @router.get("/")
-def page():
+def page(keys: KeyRing = Depends(get_keyring)):
     missing = missing_assets(PAGE_ASSETS)
     if missing:
         return _assets_missing_page(missing)
-    return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+    html = (STATIC_DIR / "index.html").read_text(encoding="utf-8")
+    # the page asks for a key up front when the service has keys, instead of after a 401
+    auth = "api-key" if keys.enabled else "none"
+    return HTMLResponse(html.replace("<body>", f'<body data-auth="{auth}">', 1))
 
 
 @router.get("/docs")
@@ -50,4 +56,5 @@ def docs(request: Request):
     return get_swagger_ui_html(openapi_url=request.app.openapi_url, title="facefit API",
                                swagger_js_url="/static/vendor/swagger-ui/swagger-ui-bundle.js",
                                swagger_css_url="/static/vendor/swagger-ui/swagger-ui.css",
-                               swagger_favicon_url="/static/favicon.svg")
+                               swagger_favicon_url="/static/favicon.svg",
+                               swagger_ui_parameters={"validatorUrl": None})  # no call to the online validator

@@ -1,0 +1,168 @@
+"""The web page and /docs in a real browser: Debian's headless chromium through chromedriver (Selenium).
+
+One deployment for the module (private Redis, ``facefit serve``, one ``facefit worker``, API keys on,
+the synthetic test model); the browser may resolve no host but 127.0.0.1, so anything the pages
+tried to load from the internet would fail and show in the console. Without chromium the tests
+skip on a developer machine and fail in CI (``CI`` or ``FACEFIT_REQUIRE_BROWSER``, set by .ci/run).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from engine.model import synthetic_model
+from service.routes.page import DOCS_ASSETS, PAGE_ASSETS, missing_assets
+from service.testing import ServiceStack, chromium_driver, wait_for
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+KEY = "page-test-key-5f2c9a"
+BACKGROUND = np.array([0x1D, 0x21, 0x27])  # the viewer's clear colour (page.js)
+
+
+@pytest.fixture(scope="module")
+def driver():
+    try:
+        d = chromium_driver(offline=True)
+    except RuntimeError as exc:
+        if os.environ.get("CI") or os.environ.get("FACEFIT_REQUIRE_BROWSER"):
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))
+    yield d
+    d.quit()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    missing = missing_assets(PAGE_ASSETS + DOCS_ASSETS)
+    assert not missing, f"the page's npm assets are missing ({missing}): run `make setup`"
+    folder = tmp_path_factory.mktemp("models")
+    synthetic_model().save(folder / "default.npz")
+    with ServiceStack(folder, workers=1, env={"FACEFIT_API_KEYS": KEY}) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def dev(shared):
+    return shared / "data" / "benchmark" / "dev"
+
+
+def viewer_pixels(driver) -> np.ndarray:
+    """The #viewer element's pixels, cut from a screenshot of the page."""
+    from PIL import Image
+
+    el = driver.find_element("id", "viewer")
+    shot = np.asarray(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"))
+    r = el.rect
+    x, y, w, h = (int(round(r[k])) for k in ("x", "y", "width", "height"))
+    return shot[y + 2:y + h - 2, x + 2:x + w - 2].astype(int)
+
+
+def drawn_fraction(pixels: np.ndarray) -> float:
+    """Share of pixels that differ clearly from the viewer's background."""
+    return float((np.abs(pixels - BACKGROUND).max(axis=2) > 40).mean())
+
+
+def status_text(driver) -> str:
+    return driver.find_element("id", "status").text.strip()
+
+
+def wait_over(driver, timeout: float) -> str:
+    return wait_for(lambda: (lambda t: t if t.endswith(("succeeded", "failed")) else None)(status_text(driver)),
+                    timeout, 0.25, "the page's #status to end in succeeded or failed")
+
+
+def severe(logs) -> list[dict]:
+    return [e for e in logs if e.get("level") == "SEVERE"]
+
+
+def test_fit_through_the_page(driver, stack, dev):
+    driver.get(stack.url + "/")
+    wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
+    assert driver.find_element("id", "key-box").is_displayed()  # the service has keys: the page asks first
+    assert driver.find_element("id", "photo").get_attribute("multiple") is not None
+    assert drawn_fraction(viewer_pixels(driver)) < 0.01  # the empty view reads as blank: the check can fail
+
+    driver.find_element("id", "apikey").send_keys(KEY)
+    driver.find_element("id", "photo").send_keys(str(dev / "face_00_frontal.jpg"))
+    driver.find_element("id", "landmarks").send_keys(str(dev / "face_00_frontal.pts"))
+    driver.execute_script("document.querySelector('details').open = true")
+    driver.find_element("id", "population").send_keys("16")
+    driver.find_element("id", "generations").send_keys("10")
+    driver.find_element("id", "submit").click()
+    seen = set()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and not status_text(driver).endswith(("succeeded", "failed")):
+        seen.add(status_text(driver).split(" ")[0])
+        time.sleep(0.1)
+    final = wait_over(driver, 5)
+    problem = driver.find_element("id", "problem").text
+    assert final == "succeeded", f"{final}: {problem}\n{stack.logs()}"
+    assert seen & {"queued", "running", "uploading"}, seen  # the page showed the fit's progress
+    assert float(driver.find_element("id", "progress").get_attribute("value")) == 1.0
+
+    time.sleep(0.5)  # a few animation frames
+    pixels = viewer_pixels(driver)
+    drawn = drawn_fraction(pixels)
+    face = pixels[np.abs(pixels - BACKGROUND).max(axis=2) > 40]
+    assert drawn > 0.05, f"the 3D view looks blank: {drawn:.1%} of its pixels differ from the background"
+    assert face.std(axis=0).max() > 8, "the face is drawn in one flat colour: no shading or texture"
+
+    assert driver.execute_script("return document.getElementById('overlay').naturalWidth") > 0
+    links = driver.find_elements("css selector", "#downloads a")
+    assert [a.get_attribute("download").split("-", 1)[1] for a in links] == ["mesh.glb", "report.json", "overlay.png"]
+    errors = severe(driver.get_log("browser"))
+    assert not errors, errors
+
+    # erase: the page empties, and the service forgets the fit
+    job_id = links[0].get_attribute("download").split("-", 1)[0]
+    driver.find_element("id", "erase").click()
+    wait_for(lambda: status_text(driver) == "erased from the server", 20, what="the erase to finish")
+    r = httpx.get(f"{stack.url}/v1/fits/{job_id}", headers={"Authorization": f"Bearer {KEY}"})
+    assert r.status_code == 404, r.text
+    assert not driver.find_element("id", "result").is_displayed()
+
+
+def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
+    driver.get(stack.url + "/")
+    wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
+    # two photos: this API version fits one per request, and the page shows its answer
+    key = driver.find_element("id", "apikey")
+    assert key.get_attribute("value") == KEY  # remembered for this tab
+    key.clear()
+    key.send_keys(KEY)
+    photos = "\n".join(str(dev / n) for n in ("face_00_frontal.jpg", "face_00_turned.jpg"))
+    driver.find_element("id", "photo").send_keys(photos)
+    assert len(driver.find_elements("css selector", "#chosen li")) == 2
+    driver.find_element("id", "submit").click()
+    assert wait_over(driver, 30).endswith("failed")
+    assert "one 'image' part, not 2" in driver.find_element("id", "problem-detail").text
+    # a wrong key: the service's 401 problem, and the key field stays offered
+    driver.find_element("id", "photo").send_keys(str(dev / "face_00_frontal.jpg"))
+    key.clear()
+    key.send_keys("not-the-key")
+    driver.find_element("id", "submit").click()
+    wait_for(lambda: "401" in status_text(driver), 30, what="the 401 to show")
+    assert "API key" in driver.find_element("id", "problem").text
+    assert driver.find_element("id", "key-box").is_displayed()
+
+
+def test_docs_render_offline(driver, stack):
+    html = httpx.get(f"{stack.url}/docs").text
+    assert "/static/vendor/swagger-ui/swagger-ui-bundle.js" in html and "cdn" not in html.lower()
+    driver.get_log("browser")  # drop earlier pages' messages
+    driver.get(stack.url + "/docs")
+    ops = wait_for(lambda: driver.find_elements("css selector", ".swagger-ui .opblock"), 30,
+                   what="Swagger UI to render the operations")
+    assert len(ops) >= 8
+    text = driver.find_element("css selector", ".swagger-ui").text
+    assert "/v1/fits" in text and "facefit" in text
+    assert driver.find_elements("css selector", ".swagger-ui .btn.authorize")  # the bearer scheme is offered
+    errors = severe(driver.get_log("browser"))
+    assert not errors, errors

@@ -270,13 +270,12 @@ class _RandomStreams:
     reproducible across versions)."""
 
     def __init__(self, rng) -> None:
-        first_points, self.optimiser, second_points = np.random.default_rng(rng).spawn(3)
+        self._root = np.random.default_rng(rng)
+        first_points, self.optimiser, second_points = self._root.spawn(3)
         self._points = [first_points, second_points]
 
     def points(self) -> np.random.Generator:
-        if not self._points:
-            raise RuntimeError("a fit builds at most two objectives (pose search, fit)")
-        return self._points.pop(0)
+        return self._points.pop(0) if self._points else self._root.spawn(1)[0]
 
 
 class _StepTimer:

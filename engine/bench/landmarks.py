@@ -205,6 +205,80 @@ def fit_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def noise_samples(shared: Path) -> dict[str, list[dict]]:
+    """Detector errors per source, normalised by the annotation's outer-eye-corner distance.
+
+    Sources: the annotated real photos (2D convention: every group), ``xpop`` frontal and
+    expressive renders (every group) and turned renders (jaw left out: its ``.pts`` follow the 3D
+    convention, far-side jaw points on the cheek, which is the contour's business, not noise).
+    """
+    from engine.bench.accuracy import detected_landmarks
+    from engine.bench._sets import load_set
+
+    out: dict[str, list[dict]] = {"photos": [], "xpop": []}
+    for image_path, pts_path in collect_sets(shared).get("photos (real)", []):
+        image = load_image(image_path)
+        try:
+            found = detect_landmarks(image)
+        except NoFaceError:
+            continue
+        out["photos"].append({"name": image_path.name, "found": found, "truth": read_pts(pts_path), "jaw": True})
+    for ph in load_set("xpop", shared):
+        found = detected_landmarks(ph, load_image(ph.image))
+        if found is not None:
+            out["xpop"].append({"name": ph.name, "found": found, "truth": read_pts(ph.pts),
+                                "jaw": ph.condition != "turned"})
+    return out
+
+
+def noise_model(samples: dict[str, list[dict]]) -> dict:
+    """Maximum-likelihood Student-t ``(s, ν)`` per landmark group and source (and pooled)."""
+    from engine.landmarks._noise import GROUPS, face_size, fit_student_t
+
+    table: dict = {}
+    pooled: dict[str, list[np.ndarray]] = {g: [] for g in GROUPS}
+    for source, rows in samples.items():
+        per = {g: [] for g in GROUPS}
+        for r in rows:
+            e = (np.asarray(r["found"]) - np.asarray(r["truth"])) / face_size(r["truth"])
+            for g, idx in GROUPS.items():
+                if g == "jaw" and not r["jaw"]:
+                    continue
+                per[g].append(e[list(idx)])
+        table[source] = {}
+        for g, chunks in per.items():
+            if chunks:
+                e = np.concatenate(chunks)
+                s, nu = fit_student_t(e)
+                table[source][g] = {"n": len(e), "scale": s, "nu": nu,
+                                    "median": float(np.median(np.linalg.norm(e, axis=1)))}
+                pooled[g].append(e)
+    table["pooled"] = {}
+    all_e = []
+    for g, chunks in pooled.items():
+        e = np.concatenate(chunks)
+        all_e.append(e)
+        s, nu = fit_student_t(e)
+        table["pooled"][g] = {"n": len(e), "scale": s, "nu": nu, "median": float(np.median(np.linalg.norm(e, axis=1)))}
+    # one ν for all groups: the pooled errors, each divided by its group's scale
+    z = np.concatenate([e / table["pooled"][g]["scale"] for g, e in zip(pooled, all_e)])
+    table["nu_common"] = fit_student_t(z)[1]
+    return table
+
+
+def noise_markdown(table: dict) -> str:
+    lines = ["Detector error model: isotropic 2D Student-t, scale s (fraction of the outer-eye-corner "
+             "distance) and ν per group, maximum likelihood", "",
+             "| source | group | points | s | ν | median |error| |", "|---|---|---|---|---|---|"]
+    for source, groups in table.items():
+        if source == "nu_common":
+            continue
+        for g, r in groups.items():
+            lines.append(f"| {source} | {g} | {r['n']} | {r['scale']:.4f} | {r['nu']:.2f} | {r['median']:.4f} |")
+    lines.append(f"\nν with every group's errors divided by its pooled scale: {table['nu_common']:.2f}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m engine.bench.landmarks", description=__doc__.split("\n")[0])
     parser.add_argument("--shared", type=Path, default=None, help="shared data folder (default: $FACEFIT_SHARED "
@@ -218,10 +292,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", choices=("ga", "sgd"), default="ga")
     parser.add_argument("--modes", default="given,detected", help="landmarks for --fit: given,detected")
     parser.add_argument("--time-limit", type=float, default=None, help="time limit per fit (s)")
+    parser.add_argument("--noise", action="store_true", help="fit the detector's error model (Student-t per group)")
     parser.add_argument("--overlays", type=Path, default=PROJECT_DIR / "out" / "bench" / "photos")
     args = parser.parse_args(argv)
     shared = args.shared or shared_dir()
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.noise:
+        table = noise_model(noise_samples(shared))
+        print(noise_markdown(table))
+        args.out.with_name("landmark_noise.json").write_text(json.dumps(table, indent=1))
+        return 0
     if not args.only_fit:
         results = run(shared, cnn_fallback=not args.no_cnn, repeat=max(1, args.repeat))
         print(markdown(results))

@@ -1,0 +1,168 @@
+"""Accuracy benchmark (``python -m engine.bench.accuracy``): fits against the model's mean face.
+
+On every photo of the chosen sets (``xpop``, ``james``, ``dev`` of ``../shared/data``) and for every
+landmark source (``detected`` by the dlib detector, ``given`` = the set's ``.pts``) and method, the
+fit's 3D error (the shared metric, ``engine.metrics.scan_to_mesh_error``) is printed beside the
+error of the model's unfitted mean face on the same photo, as a ratio. Per set × condition: the mean
+errors, the ratio of the means, and the worst photo's ratio (the robustness rule: no photo more than
+5 % worse than its mean face). All figures also go to ``bench/results/accuracy.json``.
+
+Detected landmarks are cached in ``bench/results/detected/`` (they do not depend on the fit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from ._sets import SETS, GroundTruth, load_set
+
+RESULTS = Path("bench/results")
+
+_MODEL = {}
+
+
+def _model(path: str):
+    if path not in _MODEL:
+        from engine.model import load_model
+
+        _MODEL[path] = load_model(path)
+    return _MODEL[path]
+
+
+def detected_landmarks(photo, image) -> np.ndarray | None:
+    """The detector's 68 landmarks for a photo (cached on disk), or None when no face is found."""
+    from engine.landmarks import NoFaceError, detect_landmarks
+
+    cache = RESULTS / "detected" / f"{photo.set}_{photo.name}.json"
+    if cache.exists():
+        data = json.loads(cache.read_text())
+        return None if data is None else np.asarray(data, np.float64)
+    try:
+        lm = np.asarray(detect_landmarks(image), np.float64)
+    except NoFaceError:
+        lm = None
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(None if lm is None else lm.tolist()))
+    return lm
+
+
+def _job(args):
+    """One fit (runs in a worker process): returns the per-photo record."""
+    photo, source, method, model_path, options, seed = args
+    from engine.fitting import fit
+    from engine.io import load_image, read_pts
+
+    model = _model(model_path)
+    image = load_image(photo.image)
+    if source == "given":
+        lm, extra = read_pts(photo.pts), {"landmark_convention": "3d"}
+    else:
+        lm, extra = detected_landmarks(photo, image), {}
+    rec = {"set": photo.set, "photo": photo.name, "condition": photo.condition, "source": source,
+           "method": method}
+    if lm is None:
+        rec["error"] = "no face detected"
+        return rec
+    opts = dict(options or {})
+    for k, v in extra.items():
+        if k in _known_options():
+            opts.setdefault(k, v)
+    if method == "ga-paper":
+        opts["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **opts.get("ga", {})}
+        method = "ga"
+    t = time.perf_counter()
+    res = fit(image, model, method=method, landmarks=lm, options=opts, rng=seed)
+    rec["seconds"] = time.perf_counter() - t
+    gt = GroundTruth()
+    rec["fit_mm"] = gt.error(model, res.vertices, photo).mean
+    rec["mean_face_mm"] = gt.error(model, model.shape(np.zeros(model.n_shape)).astype(np.float64), photo).mean
+    rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
+    rec["focal_px"] = float(res.camera.focal)
+    rec["lm_residual_px"] = float(np.nanmedian(res.landmark_residuals_px))
+    return rec
+
+
+def _known_options():
+    import dataclasses
+
+    from engine.fitting import FitOptions
+
+    return {f.name for f in dataclasses.fields(FitOptions)}
+
+
+def summarise(records: list[dict]) -> list[dict]:
+    """Per set × condition × source × method: mean errors, ratio of means, worst photo."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        if "fit_mm" in r:
+            groups.setdefault((r["set"], r["condition"], r["source"], r["method"]), []).append(r)
+    rows = []
+    for (s, c, src, m), rs in sorted(groups.items()):
+        fit_mm = float(np.mean([r["fit_mm"] for r in rs]))
+        mean_mm = float(np.mean([r["mean_face_mm"] for r in rs]))
+        worst = max(rs, key=lambda r: r["ratio"])
+        rows.append({"set": s, "condition": c, "landmarks": src, "method": m, "n": len(rs),
+                     "mean_face_mm": mean_mm, "fit_mm": fit_mm, "ratio": fit_mm / mean_mm,
+                     "worst_ratio": worst["ratio"], "worst_photo": worst["photo"],
+                     "seconds": float(np.median([r["seconds"] for r in rs]))})
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ("| set | condition | landmarks | method | n | mean face (mm) | fit (mm) | ratio | worst photo "
+            "(ratio) | s / fit |\n|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['n']} | "
+                     f"{r['mean_face_mm']:.3f} | {r['fit_mm']:.3f} | {r['ratio']:.3f} | "
+                     f"{r['worst_photo']} ({r['worst_ratio']:.3f}) | {r['seconds']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from engine._paths import default_model_path
+
+    p = argparse.ArgumentParser(prog="python -m engine.bench.accuracy", description=__doc__.split("\n")[0])
+    p.add_argument("--sets", nargs="+", default=["xpop", "james"], choices=SETS)
+    p.add_argument("--conditions", nargs="+", default=None)
+    p.add_argument("--landmarks", nargs="+", default=["detected", "given"], choices=["detected", "given"])
+    p.add_argument("--methods", nargs="+", default=["ga"], choices=["ga", "sgd", "ga-paper"])
+    p.add_argument("--limit", type=int, default=None, help="first N faces of each set")
+    p.add_argument("--model", default=None)
+    p.add_argument("--options", type=json.loads, default=None, help="FitOptions as JSON")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--processes", type=int, default=2)
+    p.add_argument("--out", default=str(RESULTS / "accuracy.json"))
+    p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
+    args = p.parse_args(argv)
+    model_path = args.model or str(default_model_path())
+    jobs = [(ph, src, m, model_path, args.options, args.seed)
+            for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)
+            for src in args.landmarks for m in args.methods]
+    t0 = time.perf_counter()
+    if args.processes > 1:
+        with ProcessPoolExecutor(args.processes) as pool:
+            records = list(pool.map(_job, jobs))
+    else:
+        records = [_job(j) for j in jobs]
+    if args.verbose:
+        for r in records:
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
+    rows = summarise(records)
+    print(markdown(rows))
+    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; options {args.options}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"options": args.options, "model": model_path, "seed": args.seed,
+                               "rows": rows, "records": records}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

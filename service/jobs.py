@@ -1,7 +1,9 @@
-"""The job layer shared by the API and the workers: Redis connection, enqueueing, status, cancel.
+"""The job layer shared by the API and the workers: Redis connection, enqueueing, status, cancel, erase.
 
-RQ keeps the job record (``rq:job:<id>``: status, timestamps, ``meta``); facefit adds, under
-``<key_prefix>:``, the job's input and results (:mod:`service.store`) and a cancel flag. The
+The API uses one object, :class:`JobQueue`; the functions below are the pieces it and the worker
+share. RQ keeps the job record (``rq:job:<id>``: status, timestamps, ``meta``); facefit adds, under
+``<key_prefix>:``, the job's input and results (:mod:`service.store`), a cancel/erase flag, an
+attempt counter and, with API keys, each key's set of active fits. The
 worker writes progress, the outcome and a client-facing error into ``job.meta``; this module
 turns an RQ job into the API's status vocabulary:
 

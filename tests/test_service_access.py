@@ -267,3 +267,15 @@ def test_no_function_in_service_is_over_150_lines():
                 if n > 150:
                     long.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, long
+
+
+def test_routes_reach_redis_and_rq_only_through_the_job_queue():
+    """The handlers used to call RQ, the store and Redis directly (and branch on the store's class)."""
+    root = Path(__file__).resolve().parent.parent / "service" / "routes"
+    for path in root.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
+                     and n.level == 0}
+        assert not imported & {"redis", "rq"}, (path.name, imported & {"redis", "rq"})
+        assert "RedisResultStore" not in path.read_text() and "FilesystemResultStore" not in path.read_text()

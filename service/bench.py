@@ -7,7 +7,9 @@
    soon as the answer arrives), so it measures the saturated server. The open-loop runs
    (``--rates``) use a small raw-socket asyncio client: 50 keep-alive connections sending on
    independent random schedules at ``rate`` requests per second in total, latency counted from
-   each request's scheduled time.
+   each request's scheduled time. Each run also reports the API process's own CPU time per
+   request (from ``/proc``), which hardly depends on what else loads the machine. ``--api-keys``
+   runs the same with API keys on (every request authenticated, per-key limit raised).
 2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
    reports jobs per minute from the jobs' own start/end times.
 
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import redis
 
-from .testing import RedisServer, WorkerProcess, free_port, start_api, unique_name, wait_for
+from .testing import RedisServer, WorkerProcess, child_pids, free_port, start_api, unique_name, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 LUA = ROOT / "bench" / "load" / "post.lua"
@@ -165,6 +167,25 @@ def _http_request(method: str, path: str, port: int, body: bytes = b"", content_
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
 
 
+def _cpu_seconds(pid: int) -> float:
+    """CPU time (user + system) of ``pid`` and its children (uvicorn's worker processes), from /proc."""
+    total = 0
+    for p in (pid, *child_pids(pid)):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def _measured(pid: int, label: str, run) -> dict:
+    # the API's own CPU per request hardly depends on other load, unlike the latencies
+    c0 = _cpu_seconds(pid)
+    r = run()
+    return {"label": label, **r, "api_cpu_ms": (_cpu_seconds(pid) - c0) * 1e3 / max(r["requests"], 1)}
+
+
 def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, float]:
     from rq.job import Job
 
@@ -180,12 +201,12 @@ def _print_report(args, results: dict) -> None:
         print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers}, "
               f"API keys {'on' if args.api_keys else 'off'} "
               f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
-        print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors |")
-        print("|---|---|---|---|---|---|---|")
+        print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors | API CPU ms / request |")
+        print("|---|---|---|---|---|---|---|---|")
     for key, r in results.items():
         if isinstance(r, dict) and "label" in r and r.get("p99_ms") is not None:
             print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
-                  f"{r['p99_ms']:.1f} | {r['errors']} |")
+                  f"{r['p99_ms']:.1f} | {r['errors']} | {r.get('api_cpu_ms', float('nan')):.2f} |")
     if "scaling" in results:
         s = results["scaling"]
         print(f"\n## Worker scaling: {s['jobs']} fits ({s['fit']})\n")
@@ -265,18 +286,15 @@ def main(argv: list[str] | None = None) -> int:
                 get = _http_request("GET", status_url.removeprefix(base), port, headers=auth)
                 post = _http_request("POST", "/v1/fits", port, body, f"multipart/form-data; boundary={boundary}",
                                      headers=auth)
-                results[f"get_paced_{rate:g}"] = {"label": f"GET status, open loop {rate:g} req/s",
-                                                  **asyncio.run(_paced("127.0.0.1", port, get, args.clients, rate,
-                                                                       args.seconds))}
-                results[f"post_paced_{rate:g}"] = {"label": f"POST fit, open loop {rate:g} req/s",
-                                                   **asyncio.run(_paced("127.0.0.1", port, post, args.clients,
-                                                                        rate, args.seconds))}
+                for kind, request in (("get", get), ("post", post)):
+                    label = f"{'GET status' if kind == 'get' else 'POST fit'}, open loop {rate:g} req/s"
+                    results[f"{kind}_paced_{rate:g}"] = _measured(api.pid, label, lambda: asyncio.run(
+                        _paced("127.0.0.1", port, request, args.clients, rate, args.seconds)))
             status_url = fresh_status_url()
-            results["get_closed"] = {"label": "GET status, closed loop (wrk)",
-                                     **run_wrk(status_url, args.clients, args.seconds, headers=auth)}
-            results["post_closed"] = {"label": "POST fit, closed loop (wrk)",
-                                      **run_wrk(f"{base}/v1/fits", args.clients, args.seconds, LUA, post_env,
-                                                headers=auth)}
+            results["get_closed"] = _measured(api.pid, "GET status, closed loop (wrk)", lambda: run_wrk(
+                status_url, args.clients, args.seconds, headers=auth))
+            results["post_closed"] = _measured(api.pid, "POST fit, closed loop (wrk)", lambda: run_wrk(
+                f"{base}/v1/fits", args.clients, args.seconds, LUA, post_env, headers=auth))
         from rq import Queue
 
         Queue(name, connection=conn).empty()  # drop the thousands of benchmark submissions

@@ -1,6 +1,7 @@
 # facefit: one image for the API (`facefit serve`) and the workers (`facefit worker`).
 #   docker build -t facefit .
 # Models are not baked in: mount a folder of .npz models at FACEFIT_MODEL_DIR (/models).
+
 # the page's JavaScript (three.js, Swagger UI) from npm, copied into the package: nothing from a CDN at run time
 FROM node:20-slim AS web
 WORKDIR /web

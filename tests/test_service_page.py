@@ -153,6 +153,24 @@ def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
     assert driver.find_element("id", "key-box").is_displayed()
 
 
+def test_a_failed_fit_shows_its_reason(driver, stack, tmp_path):
+    import cv2
+
+    grey = tmp_path / "grey.png"
+    cv2.imwrite(str(grey), np.full((128, 128, 3), 128, np.uint8))  # no face to detect
+    driver.get(stack.url + "/")
+    wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
+    key = driver.find_element("id", "apikey")
+    key.clear()
+    key.send_keys(KEY)
+    driver.find_element("id", "photo").send_keys(str(grey))
+    driver.find_element("id", "submit").click()
+    assert wait_over(driver, 90) == "failed"
+    assert driver.find_element("id", "problem-title").text == "Cannot fit this photo"
+    assert "face" in driver.find_element("id", "problem-detail").text.lower()
+    assert not driver.find_element("id", "result").is_displayed()
+
+
 def test_docs_render_offline(driver, stack):
     html = httpx.get(f"{stack.url}/docs").text
     assert "/static/vendor/swagger-ui/swagger-ui-bundle.js" in html and "cdn" not in html.lower()

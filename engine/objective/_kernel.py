@@ -11,11 +11,20 @@ like the numpy path and the gradient).
 Integer-power specular, means folded into the GEMMs, unsigned flat-image indices, forced 16 × 2
 vector lanes and ``parallel=True`` are each there because they measured faster with
 ``python -m engine.bench.fit --experiments none --speed`` (figures: ``docs/fitting.md``, "Batched objective speed").
+
+Reproducibility: with ``parallel=True`` numba compiles the loop body twice — once as the parfor's
+own library, which the compiling process runs, and once inlined into the cached object, which
+every later process runs. Under ``fastmath`` the two copies round differently (seen: a seeded fit
+E 0.005631 in the compiling process, 0.005380 after). So when the kernel can be cached and is not
+yet, :func:`_load_kernel` builds it in a child process and this process loads it from the cache:
+every process runs the same machine code (``tests/test_kernel_determinism.py``).
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import threading
 from contextlib import contextmanager
 
@@ -263,25 +272,86 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     f32 = np.float32
     integer = bool(np.all((nu == np.floor(nu)) & (nu >= 0) & (nu < _MAX_INT_EXPONENT)))
     kernel = _colour_kernel_int if integer else _colour_kernel_powf
-    args = (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1), int(width),
-            f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty), lum, out_e, out_vis)
+    # the one compiled signature (see _SIGNATURE): C-contiguous, writable float32 inputs
+    arrays = [_c32(a) for a in (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1))]
+    args = (*arrays, int(width), f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty),
+            _c32(lum), out_e, out_vis)
     try:
-        if kernel in _CALLED:   # (a set lookup: `kernel.signatures` costs ~60 µs)
-            kernel(*args)
-        else:
-            # first call: compiles (or loads from the cache) with wide vectors; the lock keeps two
-            # threads from interleaving the process-wide LLVM options and the fd-2 redirection
-            with _FIRST_CALL_LOCK:
-                if kernel in _CALLED:
-                    kernel(*args)
-                else:
-                    with _wide_vectors():
-                        kernel(*args)
-                    _CALLED.add(kernel)
+        if kernel not in _CALLED:   # (a set lookup: `kernel.signatures` costs ~60 µs)
+            _load_kernel(integer)
+        kernel(*args)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None
     return out_e, out_vis
+
+
+def _c32(a):
+    """``a`` as a C-contiguous, writable float32 array (a copy only when it is not one already)."""
+    a = np.ascontiguousarray(a, np.float32)
+    return a if a.flags.writeable else a.copy()
+
+
+def _signature():
+    """The colour kernel's argument types, the only ones it is compiled for (one cache entry)."""
+    from numba import types
+    a1, a2, a3 = (types.Array(types.float32, n, "C") for n in (1, 2, 3))
+    d1 = types.Array(types.float64, 1, "C")
+    #      S   C   Q   T   f   d   amb dif ks  nu  gain off con normals img
+    return (a2, a2, a3, a2, a1, a2, a2, a2, a1, a1, a2, a2, a1, a2, a1, types.int64,
+            # umax, vmax, cx, cy, penalty, lum, out_e, out_vis
+            *(types.float32,) * 5, a1, d1, d1)
+
+
+def _in_cache(kernel, sig) -> bool:
+    """True when numba's on-disk cache holds ``kernel`` for ``sig`` (its index; nothing is loaded)."""
+    try:
+        cache = kernel._cache
+        key = cache._index_key(sig, kernel.targetctx.codegen())
+        return key in cache._cache_file._load_index()
+    except Exception:  # pragma: no cover - other numba internals: compile here, as before
+        return True
+
+
+def _build_in_child(integer: bool) -> None:
+    """Compile one colour kernel into the cache in a fresh interpreter (``python -c``), so that
+    this process loads the cached copy instead of running the in-process parfor copy."""
+    package_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    code = f"from engine.objective._kernel import _compile_here; _compile_here({bool(integer)})"
+    # subprocess.run kills the child if this process is interrupted (e.g. by a job timeout)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if done.returncode != 0:  # pragma: no cover - then this process compiles it itself
+        import warnings
+        tail = (done.stderr or "").strip().splitlines()[-1:] or ["no message"]
+        warnings.warn(f"could not build the numba kernel in a child process ({tail[0]}); compiling it "
+                      "here, so this process's energies may differ in the last bits from later runs",
+                      RuntimeWarning)
+
+
+def _compile_here(integer: bool):
+    """Compile (or load from the cache) one colour kernel in this process, with wide vectors."""
+    kernel = _colour_kernel_int if integer else _colour_kernel_powf
+    with _wide_vectors():
+        kernel.compile(_signature())
+    return kernel
+
+
+def _load_kernel(integer: bool) -> None:
+    """Make one colour kernel callable in this process: loaded from the cache, built there first
+    by a child process when it is missing (see the module docstring), compiled here only when it
+    cannot be cached. The lock keeps two threads from interleaving the process-wide LLVM options
+    and the fd-2 redirection."""
+    kernel = _colour_kernel_int if integer else _colour_kernel_powf
+    with _FIRST_CALL_LOCK:
+        if kernel in _CALLED:
+            return
+        if _CACHE and not _in_cache(kernel, _signature()):
+            _build_in_child(integer)
+        _compile_here(integer)
+        kernel.disable_compile()    # any other argument types would compile a second, in-process copy
+        _CALLED.add(kernel)
 
 
 def landmark_energy(L, Q, T, f, cx, cy, target, weight, scale2):

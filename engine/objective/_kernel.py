@@ -219,7 +219,7 @@ if HAVE_NUMBA:
     _colour_kernel_int = _make_colour_kernel(True)
 
     @njit(cache=_CACHE)
-    def _landmark_kernel(L, Q, T, f, cx, cy, target, weight, scale2, out):  # pragma: no cover - compiled
+    def _landmark_kernel(L, Q, T, f, cx, cy, target, inv_s2, nu, out):  # pragma: no cover - compiled
         # L: (P, 3·68) planar landmark positions (pivot-centred, object space), float64
         P = L.shape[0]
         n = target.shape[0]
@@ -233,8 +233,12 @@ if HAVE_NUMBA:
                 z = max(Z, 1e-3)
                 du = f[p] * X / z + cx - target[j, 0]
                 dv = f[p] * Y / z + cy - target[j, 1]
-                acc += (du * du + dv * dv) * weight[j]
-            out[p] = acc / scale2
+                q = (du * du + dv * dv) * inv_s2[j]
+                if nu > 0.0:
+                    acc += 0.5 * (nu + 2.0) * np.log1p(q / nu)
+                else:
+                    acc += 0.5 * q
+            out[p] = acc
 
 
 def _is_compiler_error(exc: BaseException) -> bool:
@@ -354,17 +358,19 @@ def _load_kernel(integer: bool) -> None:
         _CALLED.add(kernel)
 
 
-def landmark_energy(L, Q, T, f, cx, cy, target, weight, scale2):
-    """``Σ_j w_j ‖π(Q L_j + T) − target_j‖² / scale2`` per member (float64), or ``None`` without numba.
+def landmark_energy(L, Q, T, f, cx, cy, target, inv_s2, nu):
+    """``Σ_j ρ(‖π(Q L_j + T) − target_j‖² / σ_j²)`` per member (float64), or ``None`` without numba.
 
+    ``ρ(q) = q/2`` when ``nu`` is 0 (Gaussian), else the Student-t ``(ν+2)/2 · log(1 + q/ν)``.
     ``L`` ``(P, 3·68)`` planar landmark positions, ``Q`` ``(P, 3, 3)``, ``T`` ``(P, 3)``, ``f``
-    ``(P,)``, ``target`` ``(68, 2)`` px, ``weight`` ``(68,)``.
+    ``(P,)``, ``target`` ``(68, 2)`` px, ``inv_s2`` ``(68,)`` = ``1/σ_j²``.
     """
     if not HAVE_NUMBA or _BROKEN:
         return None
     out = np.empty(L.shape[0], np.float64)
     try:
-        _landmark_kernel(L, Q, T, f, float(cx), float(cy), target, weight, float(scale2), out)
+        _landmark_kernel(L, Q, T, f, float(cx), float(cy), target, np.ascontiguousarray(inv_s2, np.float64),
+                         float(nu), out)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None

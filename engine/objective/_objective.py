@@ -76,12 +76,22 @@ class Objective:
         Given 2D landmarks (0-based px), or None for no landmark term.
     n_points : int
         ``K``, sampled surface points.
-    shape_prior, colour_prior : float
-        ``w_α``, ``w_β``.
+    shape_prior, colour_prior : float or array
+        ``w_α``, ``w_β``: the prior's weight, one for all components or one per component (an
+        identity + expression basis gives each block its own).
     landmark_weight : float
         ``w_lm``.
     landmark_weights : (68,) array, optional
-        Relative weight of each landmark (e.g. lower for the jaw contour).
+        Relative weight of each landmark (e.g. lower for the jaw contour); the legacy Gaussian
+        term ``Σ w_j d_j² / face_size²`` (used when ``landmark_sigma`` is None).
+    landmark_sigma : (68,) array, optional
+        Noise scale of each landmark (px). The term is then the negative log-likelihood
+        ``Σ_j ρ(d_j² / σ_j²)`` times ``w_lm``, with ``ρ(q) = q / 2`` (Gaussian, ``landmark_nu``
+        None) or the Student-t ``ρ(q) = (ν + 2)/2 · log(1 + q/ν)``.
+    landmark_nu : float, optional
+        Student-t degrees of freedom of the landmark noise (None: Gaussian).
+    focal_prior : (mean, sigma, weight), optional
+        Gaussian prior on ``log f`` (f in px): ``weight · ((log f − mean)/sigma)² / 2``.
     penalty : float
         Cost of a point that is not visible (summed-channel squared error units).
     blur_sigma : float
@@ -94,7 +104,9 @@ class Objective:
                  landmarks2d: np.ndarray | None = None, *, n_points: int = 2000,
                  shape_prior: float = 1e-4, colour_prior: float = 1e-4, landmark_weight: float = 1.0,
                  landmark_weights: np.ndarray | None = None, penalty: float = 0.3,
-                 blur_sigma: float = 0.0, rng=None) -> None:
+                 blur_sigma: float = 0.0, rng=None, landmark_sigma: np.ndarray | None = None,
+                 landmark_nu: float | None = None,
+                 focal_prior: tuple[float, float, float] | None = None) -> None:
         self.model = model
         self.layout = layout
         self.ns, self.nc = layout.n_shape, layout.n_colour
@@ -109,7 +121,9 @@ class Objective:
         self.height, self.width = self.photo.shape[:2]
         self.camera0 = camera0
         self.n_points = int(n_points)
-        self.shape_prior, self.colour_prior = float(shape_prior), float(colour_prior)
+        self.shape_prior = np.broadcast_to(np.asarray(shape_prior, np.float64), (self.ns,)).copy()
+        self.colour_prior = np.broadcast_to(np.asarray(colour_prior, np.float64), (self.nc,)).copy()
+        self.focal_prior = None if focal_prior is None else tuple(float(v) for v in focal_prior)
         self.landmark_weight = float(landmark_weight)
         self.penalty = float(penalty)
         self.rng = np.random.default_rng(rng)
@@ -127,22 +141,38 @@ class Objective:
         # landmarks: planar rows (k, 3, 68)
         self.landmarks2d = None if landmarks2d is None else np.asarray(landmarks2d, np.float64)
         lm = model.landmarks
-        self.lm_mean = (model.shape_mean[lm] - self.pivot).T.astype(np.float64)          # (3, 68)
-        self.lm_basis = self._shape_basis[:, lm, :].transpose(0, 2, 1).astype(np.float64)  # (k, 3, 68)
-        self._lm_basis_flat = np.ascontiguousarray(self.lm_basis.reshape(self.ns, 3 * len(lm)))  # (k, 3·68)
-        self._lm_mean_flat = np.ascontiguousarray(self.lm_mean.reshape(-1))
+        self.set_landmark_vertices(lm)
+        self.lm_nu = 0.0                                     # 0: Gaussian
         if self.landmarks2d is not None:
             if self.landmarks2d.shape != (len(lm), 2):
                 raise ValueError(f"landmarks2d must be ({len(lm)}, 2), got {self.landmarks2d.shape}")
-            span = self.landmarks2d.max(0) - self.landmarks2d.min(0)
-            self.lm_scale2 = float(max(span[0] * span[1], 1.0))       # face size², px²
-            w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
-            self.lm_w = w / w.sum()
+            if landmark_sigma is None:
+                # legacy: Σ w_j d_j² / face_size², the same as a Gaussian with σ_j² = size² / (2 w_j)
+                span = self.landmarks2d.max(0) - self.landmarks2d.min(0)
+                scale2 = float(max(span[0] * span[1], 1.0))       # face size², px²
+                w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
+                self.lm_inv_s2 = 2.0 * (w / w.sum()) / scale2
+            else:
+                sig = np.broadcast_to(np.asarray(landmark_sigma, np.float64), (len(lm),))
+                if not np.all(sig > 0):
+                    raise ValueError("landmark_sigma must be > 0 px for every landmark")
+                w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
+                self.lm_inv_s2 = w / sig ** 2                  # weight 0 leaves a landmark out
+                self.lm_nu = 0.0 if landmark_nu is None or not np.isfinite(landmark_nu) else float(landmark_nu)
         self._blurred: dict[float, np.ndarray] = {}
         self.set_blur(blur_sigma)
         self.resample(layout.x_init)
 
     # ------------------------------------------------------------ set-up
+    def set_landmark_vertices(self, vertex_ids: np.ndarray) -> None:
+        """Tie the 68 landmarks to these model vertices (the jaw's contour vertices move with the pose)."""
+        ids = np.asarray(vertex_ids, np.int64)
+        self.lm_ids = ids
+        self.lm_mean = (self.model.shape_mean[ids] - self.pivot).T.astype(np.float64)          # (3, 68)
+        self.lm_basis = self._shape_basis[:, ids, :].transpose(0, 2, 1).astype(np.float64)  # (k, 3, 68)
+        self._lm_basis_flat = np.ascontiguousarray(self.lm_basis.reshape(self.ns, 3 * len(ids)))  # (k, 3·68)
+        self._lm_mean_flat = np.ascontiguousarray(self.lm_mean.reshape(-1))
+
     def set_blur(self, sigma: float) -> None:
         """Sample the colour term from the photo blurred by a Gaussian of ``sigma`` px (coarse-to-fine)."""
         sigma = float(sigma)
@@ -278,15 +308,17 @@ class Objective:
         else:
             e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Q, T,
                                                    f[:, None], d, amb, dif, ks, nu, gain, off, con)
-        e_prior = (self.shape_prior * np.sum(X[:, :ns] ** 2, 1)
-                   + self.colour_prior * np.sum(X[:, ns:ns + nc] ** 2, 1))
+        e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
+        if self.focal_prior is not None:
+            mu, sd, wf = self.focal_prior
+            e_prior = e_prior + 0.5 * wf * ((np.log(f64) - mu) / sd) ** 2
         e_lm = np.zeros(P)
         if self.landmarks2d is not None and self.landmark_weight > 0:
             e_lm = None
             if self.use_kernel:
                 L = X[:, :ns] @ self._lm_basis_flat + self._lm_mean_flat       # (P, 3·68) float64
                 e_lm = landmark_energy(L, Q64, T64, f64, self.camera0.cx, self.camera0.cy,
-                                       self.landmarks2d, self.lm_w, self.lm_scale2)
+                                       self.landmarks2d, self.lm_inv_s2, self.lm_nu)
             if e_lm is None:
                 e_lm = self._landmark_energy(X, Q64, T64, f64[:, None])
             e_lm = self.landmark_weight * e_lm
@@ -369,7 +401,20 @@ class Objective:
         v = ff * Xc[:, 1] / z + self.camera0.cy
         du = u - self.landmarks2d[:, 0]
         dv = v - self.landmarks2d[:, 1]
-        return ((du * du + dv * dv) * self.lm_w).sum(1) / self.lm_scale2
+        return self._landmark_cost(du * du + dv * dv).sum(1)
+
+    def _landmark_cost(self, d2: np.ndarray) -> np.ndarray:
+        """``ρ(d² / σ²)`` per landmark: Gaussian ``q / 2`` or Student-t ``(ν+2)/2 log(1 + q/ν)``."""
+        q = d2 * self.lm_inv_s2
+        if self.lm_nu > 0:
+            return 0.5 * (self.lm_nu + 2.0) * np.log1p(q / self.lm_nu)
+        return 0.5 * q
+
+    def _landmark_cost_slope(self, d2: np.ndarray) -> np.ndarray:
+        """``d ρ / d(d²)`` per landmark (the IRLS weight)."""
+        if self.lm_nu > 0:
+            return 0.5 * (self.lm_nu + 2.0) * self.lm_inv_s2 / (self.lm_nu + d2 * self.lm_inv_s2)
+        return 0.5 * self.lm_inv_s2 + 0.0 * d2
 
     def landmarks_projected(self, x_full: np.ndarray) -> np.ndarray:
         """Pixel positions ``(68, 2)`` of the model's landmark vertices for ``x_full``."""
@@ -498,7 +543,12 @@ class Objective:
         # priors
         grad[:ns] += 2 * self.shape_prior * x[:ns]
         grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]
-        e = e_col + self.shape_prior * np.sum(x[:ns] ** 2) + self.colour_prior * np.sum(x[ns:ns + nc] ** 2)
+        e = e_col + float(x[:ns] ** 2 @ self.shape_prior) + float(x[ns:ns + nc] ** 2 @ self.colour_prior)
+        if self.focal_prior is not None:
+            mu, sd, wf = self.focal_prior
+            zf = (np.log(f) - mu) / sd
+            e += 0.5 * wf * zf * zf
+            grad[r0 + _R["log_focal"]] += wf * zf / sd
         # landmarks
         if self.landmarks2d is not None and self.landmark_weight > 0:
             Lm = self.lm_mean + np.tensordot(x[:ns], self.lm_basis, 1)      # (3, 68)
@@ -508,10 +558,12 @@ class Objective:
             vl = f * Xl[1] / zl + cy
             du = ul - self.landmarks2d[:, 0]
             dv = vl - self.landmarks2d[:, 1]
-            c = self.landmark_weight / self.lm_scale2
-            e += c * float(np.sum((du * du + dv * dv) * self.lm_w))
-            gu_l = 2 * c * self.lm_w * du
-            gv_l = 2 * c * self.lm_w * dv
+            d2 = du * du + dv * dv
+            c = self.landmark_weight
+            e += c * float(np.sum(self._landmark_cost(d2)))
+            slope = c * self._landmark_cost_slope(d2)
+            gu_l = 2 * slope * du
+            gv_l = 2 * slope * dv
             gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
             grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
             grad[r0 + 3:r0 + 6] += gXl.sum(1)

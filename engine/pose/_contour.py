@@ -82,7 +82,10 @@ class ContourRows:
             The current shape (all model vertices, model coordinates).
         camera : engine.render.Camera
         """
-        cand = np.asarray(vertices, np.float64)[self.vertices]
+        return self.select_from(np.asarray(vertices, np.float64)[self.vertices], camera)
+
+    def select_from(self, cand: np.ndarray, camera) -> np.ndarray:
+        """:meth:`select` given only the candidates' positions (``(len(vertices), 3)``, in order)."""
         uv = camera.project(cand)
         counts = np.diff(self.offsets)
         row_of = np.repeat(np.arange(len(counts)), counts)

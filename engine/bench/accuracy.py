@@ -61,18 +61,15 @@ def _job(args):
     model = _model(model_path)
     image = load_image(photo.image)
     if source == "given":
-        lm, extra = read_pts(photo.pts), {"landmark_convention": "3d"}
+        lm = read_pts(photo.pts)         # the sets' .pts are vertex projections: the 3D convention
     else:
-        lm, extra = detected_landmarks(photo, image), {}
+        lm = "detect" if detected_landmarks(photo, image) is not None else None
     rec = {"set": photo.set, "photo": photo.name, "condition": photo.condition, "source": source,
            "method": method}
     if lm is None:
         rec["error"] = "no face detected"
         return rec
     opts = dict(options or {})
-    for k, v in extra.items():
-        if k in _known_options():
-            opts.setdefault(k, v)
     if method == "ga-paper":
         opts["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **opts.get("ga", {})}
         method = "ga"
@@ -85,15 +82,8 @@ def _job(args):
     rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
     rec["focal_px"] = float(res.camera.focal)
     rec["lm_residual_px"] = float(np.nanmedian(res.landmark_residuals_px))
+    rec["focal_source"] = getattr(res, "focal_source", None)
     return rec
-
-
-def _known_options():
-    import dataclasses
-
-    from engine.fitting import FitOptions
-
-    return {f.name for f in dataclasses.fields(FitOptions)}
 
 
 def summarise(records: list[dict]) -> list[dict]:

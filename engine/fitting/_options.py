@@ -61,6 +61,29 @@ class FitOptions:
         Points per SGD iteration (Blanz & Vetter's random subset; default 100).
     n_shape, n_colour : int or None
         Model components fitted (None: all).
+    landmark_noise : {"measured", "legacy"}
+        ``"measured"`` (default): the landmark term is the negative log-likelihood of the
+        measured landmark noise model (:mod:`engine.landmarks._noise`: a Student-t per landmark
+        group, scaled by the face size; detected and given landmarks have their own scales), in
+        the same units as the priors, so its weight follows from the noise (MAP): no hand-set
+        weight. ``"legacy"``: the earlier ``landmark_weight``/``landmark_sigma_px`` Gaussian form.
+    given_landmark_scale : float
+        Noise scale of *given* landmarks, as a fraction of the outer-eye-corner distance
+        (default :data:`engine.landmarks._noise.GIVEN_SCALE`).
+    landmark_convention : {"2d", "3d"} or None
+        ``"2d"``: jaw points 1–17 lie on the face's outline in the photo (a detector, a person
+        annotating it) and are matched to the model's occluding contour at the current pose;
+        ``"3d"``: they are projections of fixed 3D jaw points (the benchmarks' ``.pts``). None
+        (default): detected landmarks are 2d, given ones 3d.
+    focal : float or None
+        Known focal length (px), e.g. from EXIF (:func:`engine.io.read_exif_focal`); it is then
+        fixed. None: estimated under the focal prior.
+    focal_source : str or None
+        Where ``focal`` came from, for the report (e.g. ``"exif:FocalLengthIn35mmFilm"``;
+        default ``"given"`` when ``focal`` is set).
+    focal_prior_mm, focal_prior_sd : float
+        Log-normal prior over the full-frame-equivalent focal length when it is unknown: median
+        (mm, default 50) and s.d. of its log (default 0.5: ±2 s.d. is 18–136 mm).
     landmark_weight : float
         ``w_lm`` of the landmark term (default 50; see :class:`engine.objective.Objective`).
     jaw_weight : float
@@ -108,6 +131,13 @@ class FitOptions:
     sgd_points: int = 100
     n_shape: int | None = None
     n_colour: int | None = None
+    landmark_noise: str = "measured"
+    given_landmark_scale: float = 0.01
+    landmark_convention: str | None = None
+    focal: float | None = None
+    focal_source: str | None = None
+    focal_prior_mm: float = 50.0
+    focal_prior_sd: float = 0.5
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
     shape_prior: float = 5e-5
@@ -153,6 +183,17 @@ class FitOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
+        if self.landmark_noise not in ("measured", "legacy"):
+            raise ValueError(f"option landmark_noise: expected 'measured' or 'legacy', got {self.landmark_noise!r}")
+        if self.landmark_convention not in (None, "2d", "3d"):
+            raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")
+        for name in ("given_landmark_scale", "focal_prior_mm", "focal_prior_sd"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"option {name}: expected a finite number > 0, got {v!r}")
+        if self.focal is not None and (isinstance(self.focal, bool) or not isinstance(self.focal, (int, float))
+                                       or not np.isfinite(self.focal) or self.focal <= 0):
+            raise ValueError(f"option focal: expected a focal length in pixels > 0 or None, got {self.focal!r}")
         if not self.landmark_sigma_px > 0:
             raise ValueError(f"option landmark_sigma_px: must be > 0, got {self.landmark_sigma_px!r}")
         if self.init not in ("estimate", "random"):

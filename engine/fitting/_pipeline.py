@@ -88,8 +88,8 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         ga_settings = opts.ga_settings(marks.points is not None)
         stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
         outcome = run_stages(method, objective, stages, opts, ga_settings, streams.optimiser,
-                             callback=callback, fit_start=timer.start)
-    return make_result(method, model, objective, marks, outcome, opts, timer)
+                             callback=callback, fit_start=timer.start, refresh=stage_refresh(model, marks))
+    return make_result(method, model, objective, marks, outcome, opts, timer, start)
 
 
 # --------------------------------------------------------------------------- step 1: landmarks
@@ -105,11 +105,20 @@ class Landmarks2D:
     weights : (68,) ndarray or None
         Relative weight of each landmark in the pose, the linear shape fit and the landmark term
         (``FitOptions.jaw_weight`` on the 17 jaw-contour points, 1 elsewhere).
+    sigma : (68,) ndarray or None
+        Noise scale of each landmark (px) from the noise model (``landmark_noise="measured"``).
+    nu : float or None
+        Student-t degrees of freedom of that noise.
+    convention : {"2d", "3d"} or None
+        Whether the jaw points follow the outline in the photo (2d) or fixed 3D points (3d).
     """
 
     points: np.ndarray | None
     source: str | None
     weights: np.ndarray | None
+    sigma: np.ndarray | None = None
+    nu: float | None = None
+    convention: str | None = None
 
 
 def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions) -> Landmarks2D:
@@ -130,7 +139,11 @@ def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions) -> Landmarks2
         points, source = np.asarray(validate_landmarks(landmarks, photo.shape), np.float64), "given"
     weights = np.ones(len(points))
     weights[:17] = opts.jaw_weight
-    return Landmarks2D(points, source, weights)
+    from ..landmarks._noise import LandmarkNoise
+
+    noise = LandmarkNoise.detected() if source == "detected" else LandmarkNoise.given(opts.given_landmark_scale)
+    convention = opts.landmark_convention or ("2d" if source == "detected" else "3d")
+    return Landmarks2D(points, source, weights, noise.sigma_px(points), noise.nu, convention)
 
 
 # --------------------------------------------------------------------------- step 2: initial pose
@@ -146,6 +159,12 @@ class InitialPose:
         Start shape coefficients (σ units).
     rotation_bound, translation_bound, depth_bound : float
         Half-widths of the pose box around ``camera``: rad, mm (x, y), mm (z).
+    vertex_ids : (68,) int ndarray or None
+        The model vertex of each landmark (the jaw's on the contour for 2D landmarks; None: the
+        model's own landmark vertices).
+    focal_source : str
+        ``"given"``/``"exif:…"`` (known), ``"prior"`` (estimated under the focal prior) or
+        ``"search"`` (the legacy free search), ``"default"`` (photo only).
     """
 
     camera: Camera
@@ -153,6 +172,8 @@ class InitialPose:
     rotation_bound: float
     translation_bound: float
     depth_bound: float
+    vertex_ids: np.ndarray | None = None
+    focal_source: str = "search"
 
 
 def _n_components(model, opts: FitOptions) -> tuple[int, int]:
@@ -169,6 +190,8 @@ def initial_pose(photo: np.ndarray, model, marks: Landmarks2D, opts: FitOptions,
 
     h, w = photo.shape[:2]
     ns, _ = _n_components(model, opts)
+    if marks.points is not None and opts.landmark_noise == "measured":
+        return _map_landmark_pose(model, marks, (h, w), ns, opts)
     if marks.points is not None:
         if opts.shape_from_landmarks and ns > 0:
             camera, alpha = estimate_pose_and_shape(marks.points, model, (h, w), n_shape=ns,
@@ -182,7 +205,29 @@ def initial_pose(photo: np.ndarray, model, marks: Landmarks2D, opts: FitOptions,
     search = build_objective(model, photo, marks, wide, opts, streams.points())
     found = search_pose(search, max(opts.blur[0], 4.0))
     # the fit's pose box is centred on the face the search found
-    return InitialPose(search.camera_for(found), wide.alpha, 0.25, 20.0, 80.0)
+    return InitialPose(search.camera_for(found), wide.alpha, 0.25, 20.0, 80.0, focal_source="default")
+
+
+def _map_landmark_pose(model, marks: Landmarks2D, size, ns: int, opts: FitOptions) -> InitialPose:
+    """The MAP estimate of pose, focal and shape from the landmarks and their noise model."""
+    from ..pose._contour import ContourRows
+    from ..pose._landmark_fit import fit_landmarks, focal_prior
+
+    sigma = np.where(marks.weights > 0, marks.sigma / np.sqrt(np.maximum(marks.weights, 1e-12)), np.inf)
+    contour = ContourRows.from_model(model) if marks.convention == "2d" else None
+    est = fit_landmarks(marks.points, model, size, sigma_px=sigma, nu=marks.nu, contour=contour,
+                        focal=opts.focal, prior=_focal_prior(opts, size), n_shape=ns,
+                        shape=opts.shape_from_landmarks and ns > 0)
+    source = (opts.focal_source or "given") if opts.focal is not None else "prior"
+    return InitialPose(est.camera, est.alpha, opts.rotation_bound or 0.15, opts.translation_bound or 10.0,
+                       opts.depth_bound or 40.0, vertex_ids=est.vertex_ids, focal_source=source)
+
+
+def _focal_prior(opts: FitOptions, size):
+    """``(μ, s)`` of the log-focal prior, or None when the focal is known."""
+    from ..pose._landmark_fit import focal_prior
+
+    return None if opts.focal is not None else focal_prior(size, opts.focal_prior_mm, opts.focal_prior_sd)
 
 
 # --------------------------------------------------------------------------- step 3: the objective
@@ -195,7 +240,7 @@ def parameter_layout(ns: int, nc: int, start: InitialPose, opts: FitOptions) -> 
     for name in ("trans_x", "trans_y"):
         layout.set(name, 0.0, lower=-start.translation_bound, upper=start.translation_bound)
     layout.set("trans_z", 0.0, lower=-start.depth_bound, upper=start.depth_bound)
-    if not opts.free_focal:
+    if not opts.free_focal or opts.focal is not None:
         layout.fix(["log_focal"])
     if not opts.free_specular:
         layout.fix(["specular"])
@@ -210,10 +255,22 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     """The batched energy at ``start`` (sample points drawn on the surface visible there, photo
     blurred as the first stage wants); the one place an :class:`Objective` is made."""
     layout = parameter_layout(*_n_components(model, opts), start, opts)
-    return Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
-                     shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
-                     landmark_weight=opts.landmark_weight if marks.points is not None else 0.0,
-                     landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng)
+    if marks.points is None or opts.landmark_noise == "legacy":
+        return Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
+                         shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
+                         landmark_weight=opts.landmark_weight if marks.points is not None else 0.0,
+                         landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng)
+    # MAP: the priors are w·|α|² with w = λ/2, so λ = 2w is the unit of every negative log-likelihood
+    unit = 2.0 * opts.shape_prior
+    prior = _focal_prior(opts, photo.shape[:2])
+    objective = Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
+                          shape_prior=opts.shape_prior, colour_prior=opts.colour_prior, landmark_weight=unit,
+                          landmark_weights=marks.weights, landmark_sigma=marks.sigma, landmark_nu=marks.nu,
+                          focal_prior=None if prior is None else (*prior, unit), penalty=opts.penalty,
+                          blur_sigma=opts.blur[0], rng=rng)
+    if start.vertex_ids is not None:
+        objective.set_landmark_vertices(start.vertex_ids)
+    return objective
 
 
 def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
@@ -221,6 +278,29 @@ def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
     from ..pose._light import initial_light as least_squares_light
 
     return least_squares_light(objective, x_full)
+
+
+# --------------------------------------------------------------------------- step 5: the stages
+def stage_refresh(model, marks: Landmarks2D):
+    """The hook run before every stage: blur and sample points (:func:`refresh_stage`), and for
+    2D-convention landmarks the jaw's contour vertices re-found at the current best pose."""
+    from ._stages import refresh_stage
+
+    if marks.points is None or marks.convention != "2d" or marks.sigma is None:
+        return refresh_stage
+    from ..pose._contour import ContourRows
+
+    rows = ContourRows.from_model(model)
+
+    def refresh(objective: Objective, stage, x_full: np.ndarray) -> None:
+        refresh_stage(objective, stage, x_full)
+        ns = objective.ns
+        cand = model.shape_mean[rows.vertices].astype(np.float64) + np.tensordot(
+            x_full[:ns], objective._shape_basis[:, rows.vertices], 1)
+        ids = objective.lm_ids.copy()
+        ids[:17] = rows.select_from(cand, objective.camera_for(x_full))
+        objective.set_landmark_vertices(ids)
+    return refresh
 
 
 # --------------------------------------------------------------------------- step 6: the result
@@ -235,7 +315,7 @@ def light_from(x: np.ndarray, r0: int) -> Light:
 
 
 def make_result(method: str, model, objective: Objective, marks: Landmarks2D, outcome: StagesOutcome,
-                opts: FitOptions, timer: "_StepTimer") -> FitResult:
+                opts: FitOptions, timer: "_StepTimer", start: InitialPose | None = None) -> FitResult:
     """The :class:`FitResult`; its energy is on the finest stage's photo, whichever stage a time
     limit ended in."""
     layout, lm = objective.layout, marks.points
@@ -249,7 +329,7 @@ def make_result(method: str, model, objective: Objective, marks: Landmarks2D, ou
     cam = objective.camera_for(x)
     vertices = model.shape(alpha).astype(np.float64)
     colours = np.clip(model.colour(beta), 0, 1).astype(np.float64)
-    fitted = cam.project(vertices[model.landmarks])
+    fitted = cam.project(vertices[objective.lm_ids])
     residuals = np.linalg.norm(fitted - lm, axis=1) if lm is not None else np.full(len(fitted), np.nan)
     last = outcome.results[-1] if outcome.results else OptimizeResult(
         x=outcome.x_free, fun=final_e, nit=0, nfev=0, status=0, message="no optimisation", success=True)
@@ -260,7 +340,9 @@ def make_result(method: str, model, objective: Objective, marks: Landmarks2D, ou
         history=outcome.history(), evaluations=int(objective.nfev), seconds=timings["total"], timings=timings,
         landmarks2d_input=lm, landmarks2d_fitted=fitted, landmark_residuals_px=residuals,
         options=opts.to_dict(), stopped=outcome.stopped, optimizer_result=last,
-        parameters={name: float(x[r0 + i]) for name, i in RHO.items()}, landmarks_source=marks.source)
+        parameters={name: float(x[r0 + i]) for name, i in RHO.items()}, landmarks_source=marks.source,
+        landmark_convention=marks.convention, landmark_vertices=objective.lm_ids.copy(),
+        focal_source=start.focal_source if start is not None else None)
 
 
 # --------------------------------------------------------------------------- plumbing

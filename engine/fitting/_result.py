@@ -59,6 +59,9 @@ class FitResult:
     optimizer_result: OptimizeResult
     parameters: dict = field(default_factory=dict)   # every ρ entry by name, for reports
     landmarks_source: str | None = None              # "given", "detected", or None (photo only)
+    landmark_convention: str | None = None           # "2d" (jaw on the contour), "3d", or None
+    landmark_vertices: np.ndarray | None = None      # the model vertex each landmark was tied to
+    focal_source: str | None = None                  # "given", "exif:…", "prior", "search", "default"
 
     def to_trimesh(self, model=None):
         """The fitted face as a :class:`trimesh.Trimesh` with vertex colours (model coordinates, mm)."""

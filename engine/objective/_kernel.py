@@ -118,7 +118,7 @@ def _make_colour_kernel(integer_exponent: bool):
                umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
-        K = normals.shape[1]
+        K = S.shape[1] // 3
         W32 = np.int32(width)
         W3 = np.uint32(3 * width)
         MASK = np.uint32(0x7FFFFFFF)
@@ -152,7 +152,10 @@ def _make_colour_kernel(integer_exponent: bool):
                 iz = _ONE / max(Z, _ZMIN)
                 u = fp * X * iz + cx
                 v = fp * Y * iz + cy
-                n0x, n0y, n0z = normals[0, k], normals[1, k], normals[2, k]
+                # the member's own (unnormalised) object-space normal: shading follows the shape
+                m0x, m0y, m0z = normals[p, k], normals[p, K + k], normals[p, 2 * K + k]
+                im = _ONE / np.sqrt(max(m0x * m0x + m0y * m0y + m0z * m0z, _ZMIN))
+                n0x, n0y, n0z = m0x * im, m0y * im, m0z * im
                 nx = q00 * n0x + q01 * n0y + q02 * n0z
                 ny = q10 * n0x + q11 * n0y + q12 * n0z
                 nz = q20 * n0x + q21 * n0y + q22 * n0z
@@ -266,7 +269,8 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
 
     ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) shape (pivot-
     centred) and albedo *including* their means; ``img`` is the ``(H·W, 3)`` float32 photo; the rest
-    are per-member parameters (float32) and the ``(3, K)`` object-space normals.
+    are per-member parameters (float32) and ``normals`` the ``(P, 3K)`` planar object-space normals
+    of every member (unnormalised; the kernel normalises them).
     """
     if not HAVE_NUMBA or _BROKEN:
         return None

@@ -13,8 +13,11 @@ The sample points are drawn (by :meth:`Objective.resample`) from the pixels cove
 render of a reference estimate, so they are visible and area-weighted in the image. A point is a
 barycentric combination of its triangle's 3 vertices, so its rows of the shape and colour bases
 are precombined once: synthesising ``P`` faces at ``K`` points is two ``(P, k) @ (k, 3K)`` GEMMs.
-Normals are those of the reference shape at the sample points, rotated by each member's pose
-(they are refreshed with the sample); the gradient treats them the same way, so it is the exact
+Normals follow each member's shape: the area-weighted vertex normal is bilinear in the vertex
+positions, so about the reference shape of the sample it is linearised in ``α`` and synthesised
+by a third GEMM like the shape (then normalised per point, rotated by the member's pose). Without
+that, shading — the photo's main cue to the shape between landmarks — would not depend on ``α``
+within a stage. The gradient differentiates the same linearised normals, so it is the exact
 gradient of the energy that is evaluated.
 """
 
@@ -222,10 +225,11 @@ class Objective:
         tri_ids = ras.triangle_ids.ravel()[pick]
         bary = ras.barycentric.reshape(-1, 3)[pick].astype(np.float64)
         corners = self.model.triangles[tri_ids]                       # (K, 3)
-        self._set_points(corners, bary, shape)
+        self._set_points(corners, bary, shape, alpha)
         return k
 
-    def _set_points(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray) -> None:
+    def _set_points(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray,
+                    alpha_ref: np.ndarray | None = None) -> None:
         m = self.model
         k = len(corners)
         self.K = k
@@ -239,6 +243,7 @@ class Objective:
             return mu, b
 
         smu, sb = rows(m.shape_mean, self._shape_basis)
+        self.alpha_ref = np.zeros(self.ns) if alpha_ref is None else np.asarray(alpha_ref, np.float64)[:self.ns]
         cmu, cb = rows(m.colour_mean, self._colour_basis)
         self.s_mean = smu - self.pivot[:, None]           # centred at the pivot, (3, K)
         self.s_basis = sb                                 # (ns, 3, K) float64 (gradient path)
@@ -255,11 +260,36 @@ class Objective:
         self._c_aug32[self.nc] = cmu.reshape(-1)
         self.s_basis32, self.s_mean32 = self._s_aug32[:self.ns], self._s_aug32[self.ns]
         self.c_basis32, self.c_mean32 = self._c_aug32[:self.nc], self._c_aug32[self.nc]
-        vn = vertex_normals(ref_shape, m.triangles)
-        n = np.einsum("kj,kjc->kc", bary, vn[corners])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        self.normals = n.T.copy()                         # (3, K) object space
-        self._normals32 = np.ascontiguousarray(self.normals, dtype=np.float32)
+        n_ref, n_basis = self._normal_rows(corners, bary, ref_shape)
+        self.normals = n_ref                                # (3, K) unit, at the reference shape
+        self.n_ref, self.n_basis = n_ref, n_basis          # (3, K) and (ns, 3, K)
+        # [x, 1] @ _n_aug32 = n_ref + (α − α_ref)·n_basis, the linearised normal of every member
+        self._n_aug32 = np.empty((self.ns + 1, 3 * k), np.float32)
+        self._n_aug32[:self.ns] = n_basis.reshape(self.ns, 3 * k)
+        self._n_aug32[self.ns] = (n_ref - np.tensordot(self.alpha_ref, n_basis, 1)).reshape(-1)
+
+    def _normal_rows(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray):
+        """The unit normals at the points and their first-order change with ``α``.
+
+        At the reference shape the normal is the interpolated area-weighted vertex normal; its
+        change is that of the point's face normal ``(B − A) × (C − A)``, bilinear in the corners,
+        so ``d n̂ / dα_i = (I − n̂ n̂ᵀ) (ΔB_i − ΔA_i) × (C − A) + (B − A) × (ΔC_i − ΔA_i)) / |n|``
+        costs K cross products per component instead of one per face.
+        """
+        vn = vertex_normals(ref_shape, self.model.triangles)
+        n_ref = np.einsum("kj,kjc->ck", bary, vn[corners])
+        n_ref /= np.maximum(np.linalg.norm(n_ref, axis=0, keepdims=True), 1e-12)       # (3, K)
+        a, b, c = (ref_shape[corners[:, i]] for i in range(3))
+        e1, e2 = b - a, c - a
+        fn = np.cross(e1, e2)                                               # (K, 3)
+        length = np.maximum(np.linalg.norm(fn, axis=1), 1e-12)
+        unit = fn / length[:, None]
+        basis = self._shape_basis                                           # (ns, N, 3)
+        d1 = basis[:, corners[:, 1]] - basis[:, corners[:, 0]]
+        d2 = basis[:, corners[:, 2]] - basis[:, corners[:, 0]]
+        dfn = (np.cross(d1, e2[None]) + np.cross(e1[None], d2)) / length[None, :, None]   # (ns, K, 3)
+        dfn -= unit[None] * np.sum(dfn * unit[None], axis=2, keepdims=True)
+        return n_ref, dfn.transpose(0, 2, 1).copy()                         # (3, K), (ns, 3, K)
 
     # ----------------------------------------------------------- batched E
     def __call__(self, X: np.ndarray) -> np.ndarray:
@@ -285,6 +315,7 @@ class Objective:
         A[:, ns + 1 + nc] = 1.0
         S = A[:, :ns + 1] @ self._s_aug32
         C = A[:, ns + 1:] @ self._c_aug32
+        Nrm = A[:, :ns + 1] @ self._n_aug32
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
@@ -300,14 +331,14 @@ class Objective:
         con = np.ascontiguousarray(r32[:, _R["contrast"]])
         fused = None
         if self.use_kernel:
-            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, self._normals32,
+            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, Nrm,
                                   self._img_flat, self.width, self.height, self.camera0.cx,
                                   self.camera0.cy, self.penalty, self._lum32)
         if fused is not None:
             e_col, vis = fused
         else:
-            e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Q, T,
-                                                   f[:, None], d, amb, dif, ks, nu, gain, off, con)
+            e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Nrm.reshape(P, 3, K),
+                                                   Q, T, f[:, None], d, amb, dif, ks, nu, gain, off, con)
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
             mu, sd, wf = self.focal_prior
@@ -329,7 +360,7 @@ class Objective:
                            "visible_fraction": vis}
         return total
 
-    def _colour_energy_numpy(self, S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con):
+    def _colour_energy_numpy(self, S, C, M, Q, T, f, d, amb, dif, ks, nu, gain, off, con):
         """The numpy version of the fused kernel (reference and fallback)."""
         f32 = np.float32
         # camera coordinates: 3x3 per member, broadcast over points
@@ -340,8 +371,9 @@ class Objective:
         iz = 1.0 / np.maximum(Xz, f32(1e-3))
         u = f * Xx * iz + f32(self.camera0.cx)
         v = f * Xy * iz + f32(self.camera0.cy)
-        # normals (reference normals rotated by the member's rotation)
-        n0 = self.normals.astype(f32)
+        # normals: the member's own, normalised, rotated by its rotation
+        n0 = M / np.sqrt(np.maximum(np.sum(M * M, 1, keepdims=True), f32(1e-3)))
+        n0 = [n0[:, 0], n0[:, 1], n0[:, 2]]
         Nx = q[:, 0, 0] * n0[0] + q[:, 0, 1] * n0[1] + q[:, 0, 2] * n0[2]
         Ny = q[:, 1, 0] * n0[0] + q[:, 1, 1] * n0[1] + q[:, 1, 2] * n0[2]
         Nz = q[:, 2, 0] * n0[0] + q[:, 2, 1] * n0[1] + q[:, 2, 2] * n0[2]
@@ -447,7 +479,10 @@ class Objective:
         z = Xc[2]
         u = f * Xc[0] / z + cx
         v = f * Xc[1] / z + cy
-        n0 = self.normals[:, idx]
+        nb = self.n_basis[:, :, idx]                      # (ns, 3, K)
+        m_raw = self.n_ref[:, idx] + np.tensordot(x[:ns] - self.alpha_ref, nb, 1)
+        m_len = np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3))
+        n0 = m_raw / m_len                                # the member's own unit normal (object space)
         N = Q @ n0
         az, el = rho[_R["light_azimuth"]], rho[_R["light_elevation"]]
         d = light_direction(az, el)
@@ -537,6 +572,10 @@ class Objective:
         QtgX = Q.T @ gX
         if ns:
             grad[:ns] = np.einsum("ck,nck->n", QtgX, sb)
+            # through the shape's normals: N = Q m/|m|, m linear in α
+            qn = Q.T @ gN
+            g_m = (qn - n0 * np.sum(qn * n0, 0)) / m_len
+            grad[:ns] += np.einsum("ck,nck->n", g_m, nb)
         for j in range(3):
             A = dRd[j] @ self.R0
             grad[r0 + j] = np.sum(gX * (A @ S)) + np.sum(gN * (A @ n0))

@@ -59,4 +59,4 @@ worker: setup model
 	$(VENV)/bin/facefit worker
 
 clean:
-	rm -rf $(VENV) out build *.egg-info
+	rm -rf $(VENV) out build *.egg-info $(VENDOR) $(WEB)/node_modules

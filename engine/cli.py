@@ -51,6 +51,8 @@ def register(subparsers) -> None:
     fit.add_argument("--iterations", type=int, default=None, help="SGD iterations")
     fit.add_argument("--time-limit", type=float, default=None, metavar="S", help="stop the optimiser after S seconds")
     fit.add_argument("--max-pixels", type=int, default=None, help="refuse photos with more pixels than this")
+    fit.add_argument("--texture", choices=("photo", "model"), default="photo",
+                     help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
     fit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created if needed)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
     fit.set_defaults(func=run_fit)
@@ -152,7 +154,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
-    paths = write_outputs(result, model, image, args.out)
+    paths = write_outputs(result, model, image, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
     print(f"fitted {args.photo} with {args.method} in {getattr(result, 'seconds', float('nan')):.2f} s "
           f"(E = {energy:.6g}, {getattr(result, 'evaluations', '?')} evaluations)")

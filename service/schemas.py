@@ -52,6 +52,10 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
         seed=(int | None, Field(None, ge=0, le=2**32 - 1, description="random seed, for reproducible fits")),
         time_limit=(float | None, Field(None, gt=0, le=settings.max_time_limit,
                                         description="stop the optimiser after this many seconds")),
+        # issue 9 item 3 (engine.output): which texture mesh.glb gets
+        texture=(Literal["photo", "model"], Field("photo", description="mesh.glb's texture: the photo's own "
+                                                  "(shading undone, the model colour where the face is hidden) "
+                                                  "or the colour model's")),
     )
 
 

@@ -157,11 +157,19 @@ def test_missing_validator_fails_in_ci_and_skips_elsewhere(monkeypatch, tmp_path
         _validator_node()
 
 
-@pytest.mark.parametrize("texture", [False, True])
-def test_glb_passes_khronos_validator(model, fitted, tmp_path, texture):
+@pytest.mark.parametrize("texture", [False, True, "photo", "photo-no-uv"])
+def test_glb_passes_khronos_validator(model, fitted, photo, tmp_path, texture):
+    from engine.output import PhotoView
+
     node = _validator_node()
     path = tmp_path / "mesh.glb"
-    export_glb(fitted, model, path, texture=texture)
+    if texture in ("photo", "photo-no-uv"):
+        # the photo's own texture; without model UVs through disc_uv (TEXCOORD_0 added)
+        target = model if texture == "photo" else _without_uv(model)
+        export_glb(fitted, target, path, photos=[PhotoView(photo, fitted.camera, fitted.light)])
+        assert _glb_json(path.read_bytes())["asset"]["extras"]["texture"] == "photo"
+    else:
+        export_glb(fitted, model, path, texture=texture)
     proc = subprocess.run([node, str(VALIDATOR_DIR / "validate.js"), str(path)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode in (0, 1), proc.stderr
@@ -169,6 +177,14 @@ def test_glb_passes_khronos_validator(model, fitted, tmp_path, texture):
     issues = report["issues"]
     assert issues["numErrors"] == 0, issues["messages"]
     assert issues["numWarnings"] == 0, issues["messages"]
+
+
+def _without_uv(model):
+    import copy
+
+    bare = copy.copy(model)
+    bare.uv = None
+    return bare
 
 
 def test_glb_refuses_bad_meshes(model, fitted):

@@ -154,7 +154,8 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)
         t0 = time.perf_counter()
-        outputs = export_artefacts(result, model, image)   # the same bytes `facefit fit` writes
+        # the same bytes `facefit fit` writes; jobs queued before the texture field have none: photo
+        outputs = export_artefacts(result, model, image, texture=request.get("texture") or "photo")
         for name, blob in outputs.items():
             store.put(job.id, name, blob, settings.result_ttl)
         if reporter.check_cancel():  # cancelled or erased while the outputs were written: keep none

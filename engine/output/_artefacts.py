@@ -14,26 +14,34 @@ from typing import Callable, Iterable
 from ._glb import export_glb
 from ._overlay import render_overlay
 from ._report import make_report
+from ._texture import TEXTURES, PhotoView
 
 __all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "report_json", "write_outputs"]
 
 
-def report_json(result, model, image=None) -> bytes:
+def report_json(result, model, image=None, **options) -> bytes:
     """``report.json``: :func:`make_report` as indented UTF-8 JSON (NaN/inf already ``null``)."""
     return (json.dumps(make_report(result, model), indent=1, allow_nan=False) + "\n").encode("utf-8")
 
 
-def _mesh_glb(result, model, image=None) -> bytes:
-    return export_glb(result, model)
+def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
+    if texture == "model":
+        return export_glb(result, model)
+    if image is None:
+        raise ValueError("mesh.glb with texture='photo' needs the photo the fit was made on; "
+                         "pass the image, or texture='model'")
+    # one photo today; a multi-photo fit (issue 8) passes one view per photo
+    return export_glb(result, model, photos=[PhotoView(image, result.camera, result.light)])
 
 
-def _overlay_png(result, model, image) -> bytes:
+def _overlay_png(result, model, image, **options) -> bytes:
     if image is None:
         raise ValueError("overlay.png needs the photo the fit was made on")
     return render_overlay(image, result, model)
 
 
-#: File name → ``exporter(result, model, image) -> bytes`` (as trimesh's exporters are keyed by format).
+#: File name → ``exporter(result, model, image, **options) -> bytes`` (as trimesh's exporters are keyed
+#: by format); each takes the options it knows (``texture``) and ignores the others.
 EXPORTERS: dict[str, Callable[..., bytes]] = {"mesh.glb": _mesh_glb, "report.json": report_json,
                                               "overlay.png": _overlay_png}
 
@@ -44,7 +52,8 @@ MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json
 OUTPUT_NAMES = tuple(EXPORTERS)
 
 
-def export_artefacts(result, model, image, names: Iterable[str] | None = None) -> dict[str, bytes]:
+def export_artefacts(result, model, image, names: Iterable[str] | None = None, *,
+                     texture: str = "photo") -> dict[str, bytes]:
     """The artefacts' bytes, ``{name: bytes}``.
 
     Parameters
@@ -56,6 +65,10 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None) -
         The photo (for ``overlay.png``).
     names : iterable of str, optional
         Which artefacts (keys of :data:`EXPORTERS`; default all).
+    texture : "photo" | "model"
+        ``mesh.glb``'s texture: the photo baked in as albedo where the fitted face is visible
+        (the model colour elsewhere; ``engine.output.bake_photo_texture``), or the colour
+        model's vertex colours only.
 
     Returns
     -------
@@ -66,12 +79,15 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None) -
     unknown = [n for n in names if n not in EXPORTERS]
     if unknown:
         raise ValueError(f"unknown artefact(s) {unknown}; known: {list(EXPORTERS)}")
-    return {name: EXPORTERS[name](result, model, image) for name in names}
+    if texture not in TEXTURES:
+        raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
+    return {name: EXPORTERS[name](result, model, image, texture=texture) for name in names}
 
 
 def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
-                  names: Iterable[str] | None = None) -> dict[str, Path]:
-    """Write the artefacts (:func:`export_artefacts`) into ``out_dir`` (created if needed).
+                  names: Iterable[str] | None = None, texture: str = "photo") -> dict[str, Path]:
+    """Write the artefacts (:func:`export_artefacts`, same ``names`` and ``texture``) into ``out_dir``
+    (created if needed).
 
     Returns
     -------
@@ -81,7 +97,7 @@ def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name, data in export_artefacts(result, model, image, names).items():
+    for name, data in export_artefacts(result, model, image, names, texture=texture).items():
         paths[name] = out / name
         paths[name].write_bytes(data)
     return paths

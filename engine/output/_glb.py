@@ -63,34 +63,13 @@ def bake_texture(uv: np.ndarray, colours: np.ndarray, triangles: np.ndarray, siz
 
     ``uv`` follows the OpenGL/OBJ convention (v up, origin bottom-left); texture row 0 is v = 1.
     """
-    import cv2
+    from ._texture import _grow_charts, texel_surface
 
-    from engine.render import rasterise
-
-    uv = np.asarray(uv, dtype=np.float64)
-    pix = np.column_stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5])
-    ras = rasterise(pix, np.ones(len(uv)), np.asarray(triangles), size, size, cull_back=False)
+    chart, tri_ids, bary = texel_surface(uv, triangles, size)
     texture = np.zeros((size, size, 3), np.float32)
-    mask = ras.mask
-    if mask.any():
-        corners = np.asarray(triangles)[ras.triangle_ids[mask]]
-        texture[mask] = np.einsum("mk,mkc->mc", ras.barycentric[mask], np.asarray(colours, np.float64)[corners])
-    filled = mask.astype(np.float32)
-    kernel = np.ones((3, 3), np.float32)
-    for _ in range(dilate):
-        # Each empty texel next to filled ones takes their average (one ring per pass).
-        total = cv2.filter2D(texture * filled[..., None], -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        weight = cv2.filter2D(filled, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        grow = (filled == 0) & (weight > 0)
-        if not grow.any():
-            break
-        texture[grow] = total[grow] / weight[grow][:, None]
-        filled[grow] = 1.0
-    if not filled.all():
-        # The remaining background gets the mean colour (it is never sampled inside a chart).
-        mean = texture[filled > 0].mean(axis=0) if (filled > 0).any() else np.full(3, 0.5)
-        texture[filled == 0] = mean
-    return np.round(np.clip(texture, 0.0, 1.0) * 255).astype(np.uint8)
+    corners = np.asarray(triangles)[tri_ids]
+    texture[chart] = np.einsum("mk,mkc->mc", bary, np.asarray(colours, np.float64)[corners])
+    return _grow_charts(texture, chart, dilate)
 
 
 class _BinaryBuffer:
@@ -132,7 +111,8 @@ class _BinaryBuffer:
 
 def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarray, *,
               uv: np.ndarray | None = None, texture: bool | None = None, texture_size: int = 512,
-              texture_format: str = "jpeg", name: str = "face", extras: dict | None = None) -> bytes:
+              texture_format: str = "jpeg", name: str = "face", extras: dict | None = None,
+              texture_image: np.ndarray | None = None) -> bytes:
     """Encode a coloured triangle mesh as binary glTF 2.0.
 
     Parameters
@@ -154,6 +134,9 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
         Mesh and node name.
     extras : dict, optional
         JSON-serialisable application data stored in the asset's ``extras``.
+    texture_image : (S, S, 3) uint8, optional
+        A texture baked already (e.g. :func:`bake_photo_texture`) to store instead of baking
+        ``colours``; needs ``uv``.
     """
     import cv2
 
@@ -168,6 +151,11 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
         raise ValueError("triangles must be a non-empty (F, 3) array of vertex ids")
     if texture is None:
         texture = uv is not None
+    if texture_image is not None:
+        texture_image = np.asarray(texture_image)
+        if texture_image.ndim != 3 or texture_image.shape[2] != 3 or texture_image.dtype != np.uint8:
+            raise ValueError(f"texture_image must be (S, S, 3) uint8, got {texture_image.shape} {texture_image.dtype}")
+        texture = True
     if texture and uv is None:
         raise ValueError("a texture needs UV coordinates (the model has none); use texture=False")
     if texture_format not in ("jpeg", "png"):
@@ -189,7 +177,7 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
             raise ValueError(f"uv must be a finite ({len(vertices)}, 2) array, got {uv.shape}")
         texcoord = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype(np.float32)  # glTF: v down
         attributes["TEXCOORD_0"] = buf.accessor(texcoord, _FLOAT, "VEC2", _ARRAY_BUFFER)
-        image = bake_texture(uv, col, tri, texture_size)
+        image = bake_texture(uv, col, tri, texture_size) if texture_image is None else texture_image
         ext, mime, params = ((".jpg", "image/jpeg", [cv2.IMWRITE_JPEG_QUALITY, 92]) if texture_format == "jpeg"
                              else (".png", "image/png", []))
         ok, encoded = cv2.imencode(ext, np.ascontiguousarray(image[..., ::-1]), params)
@@ -236,7 +224,8 @@ def _generator() -> str:
 
 
 def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = None, *,
-               texture: bool | None = None, texture_size: int = 512, texture_format: str = "jpeg") -> bytes:
+               texture: bool | None = None, texture_size: int = 512, texture_format: str = "jpeg",
+               photos=None) -> bytes:
     """The fitted face of ``result`` as binary glTF 2.0; also written to ``file_obj`` if given.
 
     Parameters
@@ -250,18 +239,35 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
         Default: a baked UV texture when ``model.uv`` is not None, else vertex colours ``COLOR_0``.
     texture_size, texture_format
         Texture resolution (texels per side) and encoding ("jpeg" or "png").
+    photos : sequence of PhotoView or (image, camera, light), optional
+        Bake these photos into the texture (:func:`bake_photo_texture`: albedo where they see the
+        face, the model colour elsewhere) instead of the vertex colours. A model without UVs gets
+        :func:`disc_uv` of its mean shape.
 
     Returns
     -------
     bytes
         The ``.glb`` file. Positions are in metres (glTF's unit): 1 mm of the model = 0.001.
     """
+    from ._texture import bake_photo_texture, disc_uv
+
     uv = getattr(model, "uv", None)
-    data = write_glb(result.vertices, model.triangles, result.colours, uv=uv,
-                     texture=texture if uv is not None else False if texture is None else texture,
-                     texture_size=texture_size, texture_format=texture_format,
-                     name="face", extras={"model": getattr(model, "name", "model"), "units": "metres",
-                                          "method": getattr(result, "method", None)})
+    extras = {"model": getattr(model, "name", "model"), "units": "metres", "method": getattr(result, "method", None)}
+    texture_image = None
+    if photos is not None:
+        if texture is False:
+            raise ValueError("photos are baked into a texture; texture=False writes vertex colours only")
+        if uv is None:
+            uv = disc_uv(model.shape_mean, model.triangles)
+        baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=texture_size)
+        texture_image, texture = baked.image, True
+        extras.update(texture="photo", photos=len(photos), photo_fraction=round(baked.photo_fraction, 4))
+    else:
+        texture = texture if uv is not None else False if texture is None else texture
+        extras["texture"] = "model"
+    data = write_glb(result.vertices, model.triangles, result.colours, uv=uv, texture=texture,
+                     texture_size=texture_size, texture_format=texture_format, name="face", extras=extras,
+                     texture_image=texture_image)
     if file_obj is not None:
         if isinstance(file_obj, (str, os.PathLike)):
             with open(file_obj, "wb") as fh:

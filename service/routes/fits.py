@@ -95,7 +95,8 @@ def _accept(params: FitParametersBase, data: bytes, landmarks_raw, *, settings: 
     with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
         width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
     request_doc = {"method": params.method, "model": params.model, "options": options,
-                   "landmarks": _landmarks(landmarks_raw, width, height), "image_size": [width, height]}
+                   "landmarks": _landmarks(landmarks_raw, width, height), "image_size": [width, height],
+                   "texture": params.texture}   # read by worker.tasks (engine.output.export_artefacts)
     try:
         job_id = jobs.submit(request_doc, data, owner=principal.owner)
     except jobs_module.QueueFull:
@@ -224,7 +225,8 @@ def _pydantic_detail(exc: ValidationError) -> str:
         where = ".".join(str(p) for p in err["loc"]) or "form"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
-            msg = "unknown field; allowed: method, model, population, generations, iterations, seed, time_limit"
+            msg = ("unknown field; allowed: method, model, population, generations, iterations, seed, time_limit, "
+                   "texture")
         elif err["type"] == "literal_error" and where == "method":
             msg = f"must be 'ga' or 'sgd', not {err.get('input')!r}"
         parts.append(f"{where}: {msg}")

@@ -211,6 +211,7 @@ async function submit(event) {
   const landmarks = $('landmarks').files[0];
   if (landmarks) form.append('landmarks', landmarks, landmarks.name);
   form.append('method', $('method').value);
+  form.append('texture', $('texture').value);
   const ga = $('method').value === 'ga';
   for (const name of ga ? ['population', 'generations', 'seed'] : ['iterations', 'seed']) {
     if ($(name).value !== '') form.append(name, $(name).value);

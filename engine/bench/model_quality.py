@@ -56,14 +56,16 @@ def load_gt_faces(bench_dir: Path) -> list[dict]:
 
 def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles: np.ndarray,
                    gt_landmarks: np.ndarray, *, iterations: int = 6, regularisation: float = 1.0,
-                   max_distance: float = 10.0, query: SurfaceQuery | None = None) -> np.ndarray:
+                   max_distance: float = 10.0, query: SurfaceQuery | None = None,
+                   expressions: bool = False) -> np.ndarray:
     """Fit ``model`` to a surface; returns the fitted face in model coordinates ``(N, 3)``.
 
     Alternates (1) the similarity model → ground truth (from the 68 landmarks first, then from the
     accepted closest-point pairs), (2) for every model vertex the closest point on the ground-truth
     surface (rejected if farther than ``max_distance`` mm or on the ground truth's boundary; a
     rejected vertex keeps its current position as its target), and (3) regularised least-squares
-    coefficients (:meth:`MorphableModel.project`, ``regularisation`` in mm² per σ²).
+    coefficients (:meth:`MorphableModel.project`, ``regularisation`` in mm² per σ²; with
+    ``expressions``, identity and expression jointly by :meth:`MorphableModel.project_shape_expression`).
     """
     from engine.io import Scan
     from engine.registration._nricp import _ScanSurface
@@ -78,8 +80,12 @@ def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles:
         closest, dist, _, on_boundary, _, _ = surface.closest(y)
         valid = (dist < max_distance) & ~on_boundary
         target = np.where(valid[:, None], ((closest - t) @ r) / s, x)
-        alpha, _ = model.project(target, regularisation=regularisation)
-        x = model.shape(alpha).astype(np.float64)
+        if expressions:
+            alpha, expression = model.project_shape_expression(target, regularisation=regularisation)
+            x = model.shape(alpha, expression).astype(np.float64)
+        else:
+            alpha, _ = model.project(target, regularisation=regularisation)
+            x = model.shape(alpha).astype(np.float64)
         if valid.sum() > 100:
             s, r, t = umeyama(x[valid], closest[valid])
     return x

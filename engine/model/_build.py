@@ -69,7 +69,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
                 limit: int | None = None, registered_dir: str | Path | None = None,
                 processes: int = 2, progress: bool = True, procrustes: str = "rigid",
                 registration: Registration | None = None, return_report: bool = False,
-                max_failure_fraction: float = 0.1):
+                max_failure_fraction: float = 0.1, expressions: str = "auto",
+                n_expression: int | None = None, ict_dir: str | Path | None = None):
     """Build a morphable model from the scans of a folder.
 
     Parameters
@@ -98,6 +99,13 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     max_failure_fraction : float
         Scans whose registration raises are skipped (and listed in the provenance) unless more
         than this fraction fail.
+    expressions : {"auto", "ict", "none"}
+        Add the ICT-FaceKit expression space (:func:`engine.model.add_ict_expressions`): ``"ict"``
+        (fails without the ICT folder), ``"none"``, or ``"auto"`` = ``"ict"`` when the folder exists.
+    n_expression : int, optional
+        Expression components (default :data:`engine.model._expressions.DEFAULT_COMPONENTS`).
+    ict_dir : path, optional
+        ICT-FaceKit folder (default ``<shared>/models/ict-facekit``).
 
     Returns
     -------
@@ -111,6 +119,10 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         ``scan_dir`` does not exist or holds no scans.
     """
     start = time.perf_counter()
+    if expressions not in ("auto", "ict", "none"):
+        raise ValueError(f"expressions must be 'auto', 'ict' or 'none', got {expressions!r}")
+    if expressions == "ict" and not _ict_available(ict_dir):
+        raise FileNotFoundError(f"--expressions ict: no ICT-FaceKit arrays at {_ict_folder(ict_dir)}")
     if n_components < 1:
         raise ValueError(f"n_components must be at least 1, got {n_components}")
     if processes < 1:
@@ -146,11 +158,30 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
         colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
         uv=getattr(registration, "uv", None), provenance=provenance, name=f"{registration.name}")
+    if expressions == "ict" or (expressions == "auto" and _ict_available(ict_dir)):
+        from ._expressions import DEFAULT_COMPONENTS, add_ict_expressions
+
+        # the NICP registration knows its crop's vertex map; the resampler's vertices need the surface transfer
+        model = add_ict_expressions(model, ict_dir, template_ids=getattr(registration, "template_ids", None),
+                                    n_components=DEFAULT_COMPONENTS if n_expression is None else n_expression)
+        model.provenance["build_seconds"] = round(time.perf_counter() - start, 2)
+    else:
+        model.provenance["expressions"] = {"source": "none"}
     if return_report:
         report = BuildReport(names=names, registered=faces, aligned_shapes=aligned, seconds=seconds,
                              peak_memory_mb=memory["total_upper_bound"], failures=failures)
         return model, report
     return model
+
+
+def _ict_folder(ict_dir) -> Path:
+    from engine._paths import shared_dir
+
+    return Path(ict_dir) if ict_dir is not None else shared_dir() / "models" / "ict-facekit"
+
+
+def _ict_available(ict_dir) -> bool:
+    return (_ict_folder(ict_dir) / "ict_face_light.npz").is_file()
 
 
 def _prepare(registration: Registration, paths: list[Path], scan_dir) -> None:

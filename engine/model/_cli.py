@@ -2,6 +2,9 @@
 
     facefit model build SCANS --out PATH [--registered-dir DIR] [--components 99]
                         [--method resample|nricp] [--limit N] [--processes 2]
+                        [--expressions ict|none] [--expression-components 20] [--ict DIR]
+    facefit model add-expressions IN OUT [--expression-components 20] [--ict DIR]
+                        [--transfer correspondence|surface]
     facefit model info PATH [--json]
     facefit model import-ict DIR --out PATH
     facefit model import-sfm DIR --out PATH
@@ -46,7 +49,21 @@ def register(subparsers) -> None:
     build.add_argument("--procrustes", choices=["rigid", "similarity"], default="rigid",
                        help="pose removal before PCA (default rigid: keeps face size)")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.add_argument("--expressions", choices=["ict", "none"], default=None,
+                       help="add the ICT-FaceKit expression space (default: ict when its folder is present)")
+    _expression_options(build)
     build.set_defaults(func=_cmd_build)
+
+    add = sub.add_parser("add-expressions", help="add the ICT-FaceKit expression space to a model file",
+                         description="Transfer the 53 ICT-FaceKit expression shapes to the model's vertices "
+                                     "and keep the PCA of them under a blendshape-weight prior (docs/model.md, "
+                                     "'Expressions'). The identity and colour arrays are copied unchanged.")
+    add.add_argument("input", help="model file (.npz, version 1 or 2)")
+    add.add_argument("output", help="model file to write (.npz, version 2; may be the input)")
+    add.add_argument("--transfer", choices=["correspondence", "surface"], default=None,
+                     help="how shapes reach the vertices (default: correspondence for NICP models, else surface)")
+    _expression_options(add)
+    add.set_defaults(func=_cmd_add_expressions)
 
     info = sub.add_parser("info", help="print a model's sizes, variance explained and provenance")
     info.add_argument("path", help="model file (.npz)")
@@ -58,6 +75,14 @@ def register(subparsers) -> None:
         importer.add_argument("folder", help=folder_help)
         importer.add_argument("--out", required=True, help="model file to write (.npz)")
         importer.set_defaults(func=_cmd_import)
+
+
+def _expression_options(parser) -> None:
+    from ._expressions import DEFAULT_COMPONENTS
+
+    parser.add_argument("--expression-components", type=int, default=DEFAULT_COMPONENTS,
+                        help=f"expression components to keep (default {DEFAULT_COMPONENTS})")
+    parser.add_argument("--ict", help="ICT-FaceKit folder (default <shared>/models/ict-facekit)")
 
 
 def _fail(command: str, exc: BaseException) -> int:
@@ -74,7 +99,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
         model = build_model(args.scans, method=args.method, n_components=args.components,
                             limit=args.limit, registered_dir=args.registered_dir,
                             processes=args.processes, progress=not args.quiet,
-                            procrustes=args.procrustes)
+                            procrustes=args.procrustes, expressions=args.expressions or "auto",
+                            n_expression=args.expression_components, ict_dir=args.ict)
     except (RegistrationUnavailable, ValueError, FileNotFoundError, RuntimeError) as exc:
         return _fail("build", exc)
     model.save(args.out)
@@ -83,6 +109,32 @@ def _cmd_build(args: argparse.Namespace) -> int:
           f"components from {prov['scan_count']} scans ({prov['method']}) in {prov['build_seconds']:.1f} s, "
           f"peak memory {prov['build_peak_memory_mb']:.0f} MB, registered landmark error "
           f"{prov['registered_landmark_error_mm']['mean']:.2f} mm")
+    print(f"  {_expression_summary(model)}")
+    return 0
+
+
+def _expression_summary(model) -> str:
+    if not model.has_expressions:
+        return "expressions: none"
+    ex = model.provenance.get("expressions", {})
+    explained = ex.get("variance_explained") or [None]
+    share = f", {100 * explained[-1]:.1f}% of the prior's variance" if explained[-1] is not None else ""
+    return (f"expressions: {model.n_expression} components ({ex.get('transfer', {}).get('method', '?')} transfer "
+            f"of ICT-FaceKit{share}, {ex.get('seconds', '?')} s)")
+
+
+def _cmd_add_expressions(args: argparse.Namespace) -> int:
+    from ._expressions import add_ict_expressions
+    from ._format import ModelFormatError, MorphableModel
+
+    try:
+        model = MorphableModel.load(args.input)
+        model = add_ict_expressions(model, args.ict, n_components=args.expression_components,
+                                    method=args.transfer)
+    except (ModelFormatError, ValueError, FileNotFoundError) as exc:
+        return _fail("add-expressions", exc)
+    model.save(args.output)  # save() writes a temporary file and renames it: OUT may be IN
+    print(f"wrote {args.output}: {_expression_summary(model)}")
     return 0
 
 
@@ -121,7 +173,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"  method:      {info['method']}" + ("   [SHAPE ONLY: no colour model]" if info["shape_only"] else ""))
     print(f"  licence:     {info['licence']}")
     print(f"  vertices:    {info['vertices']}   triangles: {info['triangles']}   units: {info['units']}")
-    print(f"  components:  shape {info['shape_components']}, colour {info['colour_components']}")
+    print(f"  components:  shape {info['shape_components']}, colour {info['colour_components']}, "
+          f"expression {info['expression_components']}")
+    if model.has_expressions:
+        print(f"  {_expression_summary(model)}")
+        print(f"  expression components: {', '.join(model.expression_names)}")
     for key in ("shape", "colour"):
         ve = info[f"{key}_variance_explained_by"]
         if all(v is None for v in ve.values()):
@@ -137,6 +193,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         value = prov[key]
         if key == "scans" and isinstance(value, list) and len(value) > 6:
             value = f"{len(value)} scans: {', '.join(value[:3])} ... {value[-1]}"
+        if key == "expressions" and isinstance(value, dict):  # the weight table is long: its gist
+            value = {k: v for k, v in value.items() if k in ("source", "transfer", "components", "seconds")}
         text = json.dumps(value, default=str) if not isinstance(value, str) else value
         if len(text) > 200:
             text = text[:197] + "..."

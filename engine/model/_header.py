@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from ._format import INT_ARRAYS, N_LANDMARKS, REQUIRED_ARRAYS, SCHEMA, SCHEMA_VERSION, ModelFormatError
+from ._format import (EXPRESSION_ARRAYS, EXPRESSION_VERSION, INT_ARRAYS, N_LANDMARKS, REQUIRED_ARRAYS, SCHEMA,
+                      SCHEMA_VERSION, ModelFormatError, _check_expression_keys)
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,7 @@ class ModelHeader:
     colour_components: int
     schema_version: int
     provenance: dict[str, Any] = field(default_factory=dict, compare=False)
+    expression_components: int = 0
 
     @property
     def licence(self) -> str:
@@ -78,10 +80,12 @@ def read_model_header(path: str | os.PathLike) -> ModelHeader:
             if not 1 <= version <= SCHEMA_VERSION:
                 raise ModelFormatError(f"{label}: schema version {version} is not one this facefit reads "
                                        f"(1..{SCHEMA_VERSION})")
-            missing = [k for k in REQUIRED_ARRAYS if k not in members]
+            _check_expression_keys(label, version, members)
+            required = REQUIRED_ARRAYS + (EXPRESSION_ARRAYS if version >= EXPRESSION_VERSION else ())
+            missing = [k for k in required if k not in members]
             if missing:
                 raise ModelFormatError(f"{label}: missing arrays {missing}")
-            heads = {k: _header(zf, f"{k}.npy") for k in REQUIRED_ARRAYS}
+            heads = {k: _header(zf, f"{k}.npy") for k in required}
             provenance = json.loads(str(_small(zf, "provenance.npy"))) if "provenance" in members else {}
     except ModelFormatError:
         raise
@@ -89,16 +93,18 @@ def read_model_header(path: str | os.PathLike) -> ModelHeader:
         raise ModelFormatError(f"{label}: cannot be read as a model ({exc})") from None
     _check_shapes(label, heads)
     (n, _), (k, _, _), (f, _) = heads["shape_mean"][0], heads["shape_basis"][0], heads["triangles"][0]
+    n_expression = heads["expression_basis"][0][0] if "expression_basis" in heads else 0
     return ModelHeader(path.stem, path, n, f, k, heads["colour_basis"][0][0], version,
-                       provenance if isinstance(provenance, dict) else {})
+                       provenance if isinstance(provenance, dict) else {}, n_expression)
 
 
 def _check_shapes(label: str, heads: dict[str, tuple[tuple[int, ...], np.dtype]]) -> None:
     shape = {k: v[0] for k, v in heads.items()}
     for key, (_, dtype) in heads.items():
-        want = "iu" if key in INT_ARRAYS else "f"
+        want = "iu" if key in INT_ARRAYS else "U" if key == "expression_names" else "f"
         if dtype.kind not in want:
-            raise ModelFormatError(f"{label}: {key} has dtype {dtype}, expected {'int' if want == 'iu' else 'float'}")
+            raise ModelFormatError(f"{label}: {key} has dtype {dtype}, expected "
+                                   f"{ {'iu': 'int', 'U': 'str', 'f': 'float'}[want] }")
     mean = shape["shape_mean"]
     n = mean[0] if len(mean) == 2 and mean[1] == 3 else -1
     checks = [
@@ -114,6 +120,13 @@ def _check_shapes(label: str, heads: dict[str, tuple[tuple[int, ...], np.dtype]]
          f"triangles must be (F, 3), got {shape['triangles']}"),
         (shape["landmarks"] == (N_LANDMARKS,), f"landmarks must be ({N_LANDMARKS},), got {shape['landmarks']}"),
     ]
+    if "expression_basis" in shape:
+        e = shape["expression_basis"]
+        checks += [
+            (len(e) == 3 and e[1:] == (n, 3), f"expression_basis must be (E, {n}, 3), got {e}"),
+            (shape["expression_std"] == e[:1], f"expression_std must be (E,), got {shape['expression_std']}"),
+            (shape["expression_names"] == e[:1], f"expression_names must be (E,), got {shape['expression_names']}"),
+        ]
     for ok, message in checks:
         if not ok:
             raise ModelFormatError(f"{label}: {message}")

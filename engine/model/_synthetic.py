@@ -42,8 +42,13 @@ def ibug_layout_2d() -> np.ndarray:
 
 
 def synthetic_model(n_shape: int = 20, n_colour: int = 20, resolution: int = 48,
-                    seed: int = 0) -> MorphableModel:
-    """A deterministic face-like model with ``resolution²`` vertices and smooth random bases."""
+                    seed: int = 0, n_expression: int = 0) -> MorphableModel:
+    """A deterministic face-like model with ``resolution²`` vertices and smooth random bases.
+
+    ``n_expression > 0`` adds an expression space: the first component opens the jaw (everything
+    below the mouth moves down and back, more towards the chin), the others are smooth random
+    fields orthogonalised against it. The identity and colour arrays do not depend on it.
+    """
     rng = np.random.default_rng(seed)
     u = np.linspace(-1.0, 1.0, resolution)
     gx, gy = np.meshgrid(u * 80.0, u * 100.0)  # face about 160 × 200 mm
@@ -85,12 +90,24 @@ def synthetic_model(n_shape: int = 20, n_colour: int = 20, resolution: int = 48,
     colour_basis = smooth_basis(n_colour)
     colour_std = (np.sqrt(n) * 0.05 / np.arange(1, n_colour + 1) ** 0.8) if n_colour else np.zeros(0)
 
+    expression = {}
+    if n_expression:
+        # a jaw opening: below the lip line (y < -40 mm) the surface moves down and a little back
+        below = np.clip((-40.0 - gy.ravel()) / 60.0, 0.0, 1.0) * (np.abs(gx.ravel()) < 70)
+        jaw = np.stack([np.zeros(n), -below, -0.3 * below], 1).reshape(-1)
+        fields = np.concatenate([jaw[None], smooth_basis(n_expression - 1).reshape(n_expression - 1, -1)])
+        q, _ = np.linalg.qr(fields.T)
+        q = q.T * np.sign(np.sum(q.T * fields, 1))[:, None]  # jaw component keeps its direction
+        names = ["jaw_open"] + [f"synthetic_{k:02d}" for k in range(1, n_expression)]
+        expression = dict(expression_basis=q.reshape(n_expression, n, 3),
+                          expression_std=np.sqrt(n) * 3.0 / np.arange(1, n_expression + 1),
+                          expression_names=names)
     layout = ibug_layout_2d()
     d2 = ((mean[None, :, :2] - layout[:, None, :]) ** 2).sum(-1)
     landmarks = np.argmin(d2, axis=1)
     uv = np.stack([(gx.ravel() / 160.0) + 0.5, (gy.ravel() / 200.0) + 0.5], -1)
     return MorphableModel(mean, shape_basis, shape_std, colour_mean, colour_basis, colour_std,
-                          triangles, landmarks, uv=uv,
+                          triangles, landmarks, uv=uv, **expression,
                           provenance={"method": "synthetic", "seed": seed, "licence": "MIT",
                                       "note": "procedural test model, not built from data"},
                           name="synthetic")

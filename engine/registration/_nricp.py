@@ -290,6 +290,9 @@ class NricpRegistration:
         self.landmarks: np.ndarray | None = None
         self.uv = None
         self._laplacian = None
+        #: for every template vertex, its index in :func:`ict_template`'s vertices (the crop's map;
+        #: ids >= the ICT face-area count are eye-fill vertices): the expression transfer uses it
+        self.template_ids: np.ndarray | None = None
 
     def parameters(self) -> dict:
         return {"template": "ICT-FaceKit neutral face area (MIT), eye openings filled, cropped to "
@@ -319,6 +322,7 @@ class NricpRegistration:
         annotated landmark. The second pass (:meth:`register`) uses all 68 re-defined ones.
         """
         self._set_template(*ict_template(self.template_dir, self.area))
+        self.template_ids = np.arange(len(self.template))
         if not scans:
             return
         hits = np.zeros(len(self.template))
@@ -369,6 +373,7 @@ class NricpRegistration:
         remap[used] = np.arange(len(used))
         self.landmark_shift_mm = np.linalg.norm(self.template[new_landmarks] - self.template[self.landmarks], axis=1)
         self._set_template(self.template[used], remap[tri], remap[new_landmarks])
+        self.template_ids = self.template_ids[used]
 
     # ------------------------------------------------------------- registration
     def _register_vertices(self, scan: Scan, surface: _ScanSurface, landmark_subset=None):

@@ -1,0 +1,115 @@
+"""The representation limit of a model: each ground truth projected onto it in 3D, with and without
+its expression space.
+
+    python -m engine.bench.model_limit --models models/default.npz models/resample.npz \\
+        [--sets xpop james dev] [--limit N] [--out bench/results/model_limit.json]
+
+For every ground truth (``xpop``: one per photo, the expression changes the surface; ``james``: the
+scan cropped to 95 mm around the nose tip; ``dev``: one per face), the model is fitted to the
+surface (cropped like the ground truth) by :func:`engine.bench.model_quality.fit_to_surface`
+(landmark similarity, then 20 rounds of closest points + regularised least squares, 1 mm² per σ²;
+6 rounds, the model_quality default, stop about 0.1 mm short on james) with identity alone and with identity +
+expression, and scored with the shared metric (:func:`engine.metrics.scan_to_mesh_error`). Also
+the mean face (no fit). Prints one markdown table per model (mean error per set/condition, mm) and
+writes the per-ground-truth figures as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from engine._paths import PROJECT_DIR
+from engine.bench._sets import GroundTruth, load_set
+from engine.bench.model_quality import fit_to_surface
+from engine.model import load_model
+
+
+def ground_truths(sets, limit=None):
+    """One entry per distinct ground truth: (set, condition, photo) with the photo naming it."""
+    seen, out = set(), []
+    for name in sets:
+        for photo in load_set(name, limit=limit):
+            key = (str(photo.gt_mesh), photo.crop)
+            if key in seen:
+                continue
+            seen.add(key)
+            condition = photo.condition if name == "xpop" else "all"
+            out.append((name, condition, photo))
+    return out
+
+
+def evaluate(model, entries, gt: GroundTruth, iterations: int = 20) -> list[dict]:
+    from engine.bench._sets import CROP_RADIUS_MM, NOSE_TIP
+    from engine.io import load_scan
+
+    rows = []
+    for set_name, condition, photo in entries:
+        scan = load_scan(photo.gt_mesh)
+        verts, lm = gt.get(photo)
+        tri = np.asarray(scan.faces, np.int64)
+        if photo.crop:  # fit the surface the metric scores: the scan reaches past the face
+            keep = np.linalg.norm(scan.vertices - lm[NOSE_TIP], axis=1) <= CROP_RADIUS_MM
+            tri = tri[np.all(keep[tri], axis=1)]
+        row = {"set": set_name, "condition": condition, "gt": photo.gt_mesh.name}
+        mean = model.shape().astype(np.float64)
+        row["mean_face"] = gt.error(model, mean, photo).mean
+        for label, expr in (("identity", False), ("identity+expression", True)):
+            if expr and not model.has_expressions:
+                continue
+            t = time.perf_counter()
+            x = fit_to_surface(model, np.asarray(scan.vertices, np.float64), tri, lm, expressions=expr,
+                               iterations=iterations)
+            row[f"{label}_seconds"] = round(time.perf_counter() - t, 2)
+            row[label] = gt.error(model, x, photo).mean
+        rows.append(row)
+        print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    return rows
+
+
+def markdown(name: str, rows: list[dict]) -> str:
+    groups = []
+    for r in rows:
+        g = (r["set"], r["condition"])
+        if g not in groups:
+            groups.append(g)
+    cols = [c for c in ("mean_face", "identity", "identity+expression") if any(c in r for r in rows)]
+    lines = [f"| {name} | " + " | ".join(f"{s} {c}" if c != "all" else s for s, c in groups) + " |",
+             "|---|" + "---|" * len(groups)]
+    for c in cols:
+        cells = []
+        for g in groups:
+            vals = [r[c] for r in rows if (r["set"], r["condition"]) == g and c in r]
+            cells.append(f"{np.mean(vals):.3f}" if vals else "—")
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m engine.bench.model_limit", description=__doc__.split("\n")[0])
+    p.add_argument("--models", nargs="+", default=["models/default.npz"])
+    p.add_argument("--sets", nargs="+", default=["xpop", "james", "dev"])
+    p.add_argument("--limit", type=int, default=None, help="first N faces of each set")
+    p.add_argument("--iterations", type=int, default=20, help="closest-point rounds per fit (default 20)")
+    p.add_argument("--out", default=str(PROJECT_DIR / "bench" / "results" / "model_limit.json"))
+    args = p.parse_args(argv)
+    entries = ground_truths(args.sets, args.limit)
+    gt = GroundTruth()
+    results = {}
+    for path in args.models:
+        model = load_model(path)
+        results[model.name] = evaluate(model, entries, gt, args.iterations)
+        print(markdown(model.name, results[model.name]), flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=1))
+    for name, rows in results.items():
+        print(markdown(name, rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -27,7 +27,7 @@ _FP_UNIT = 0xA210
 _PIXEL_X = 0xA002
 _PIXEL_Y = 0xA003
 _UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 1e-3}     # inch, cm, mm, µm
-_TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8}
+_TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8, 11: 4, 12: 8}
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,8 @@ def _ifd(tiff: bytes, offset: int, endian: str) -> dict[int, object]:
         elif typ in (5, 10):
             a, b = struct.unpack(endian + ("II" if typ == 5 else "ii"), raw)
             out[tag] = a / b if b else 0.0
+        elif typ in (11, 12):      # FLOAT / DOUBLE (some writers use them for the rationals)
+            out[tag] = struct.unpack(endian + ("f" if typ == 11 else "d"), raw)[0]
     return out
 
 

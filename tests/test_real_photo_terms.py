@@ -1,0 +1,211 @@
+"""The terms that make a fit of a real photo sound: landmark noise model, contour, focal, normals."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from engine.landmarks._noise import GROUPS, LandmarkNoise, face_size, fit_student_t
+from engine.objective import RHO, Objective, ParameterLayout, direction_angles
+from engine.pose._contour import ContourRows
+from engine.pose._landmark_fit import fit_landmarks, focal_prior
+from engine.render import Camera, Light, render
+
+
+def _yaw_camera(yaw_deg: float, dist: float = 700.0, focal: float = 1400.0, size: int = 256) -> Camera:
+    a = np.deg2rad(yaw_deg)
+    ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return Camera(np.diag([1.0, -1, -1]) @ ry, [0, 0, dist], focal, size / 2, size / 2, size, size)
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_model):
+    """A photo of a known face, the true parameters, and its exact 2D landmarks."""
+    m = tiny_model
+    rng = np.random.default_rng(7)
+    a, b = m.sample(rng)
+    a, b = 0.5 * a, 0.5 * b
+    cam = _yaw_camera(15.0, dist=900.0, focal=1200.0)
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
+                  specular=0.1, shininess=18)
+    img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
+                 background=np.array([0.2, 0.3, 0.4])).to_uint8()
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    x = lay.x_init.copy()
+    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = a, b
+    r0 = lay.rho0
+    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
+    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
+    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
+    x[r0 + RHO["specular"]], x[r0 + RHO["shininess"]] = 0.1, 18
+    lay.x_init = x
+    return m, img, lay, cam, x, cam.project(m.landmark_positions(a)), a
+
+
+def test_student_t_landmark_term_and_focal_prior_gradient(scene):
+    """The robust landmark likelihood and the focal prior: analytic gradient = finite differences."""
+    m, img, lay, cam, x, lm, _ = scene
+    noisy = lm + np.random.default_rng(2).normal(0, 3.0, lm.shape)
+    noisy[5] += [40.0, -25.0]                                     # an outlier
+    sigma = LandmarkNoise.detected().sigma_px(noisy)
+    obj = Objective(m, img, lay, cam, noisy, n_points=300, rng=0, landmark_weight=1e-3,
+                    landmark_sigma=sigma, landmark_nu=2.0, focal_prior=(np.log(1000.0), 0.5, 1e-3))
+    rng = np.random.default_rng(3)
+    xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
+    e, g = obj.energy_and_gradient(xp)
+    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
+    h = 1e-6
+    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0]) / (2 * h)
+                   for ei in np.eye(len(xp))])
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
+    # the kernel's landmark term is the same Student-t as the numpy path
+    use = obj.use_kernel
+    try:
+        X = np.stack([xp, x])
+        obj.use_kernel = True
+        e1 = obj.energy_full(X, parts=True)[1]["landmarks"]
+        obj.use_kernel = False
+        e2 = obj.energy_full(X, parts=True)[1]["landmarks"]
+    finally:
+        obj.use_kernel = use
+    np.testing.assert_allclose(e1, e2, rtol=1e-9)
+
+
+def test_student_t_bounds_an_outlier(scene):
+    """One landmark 50 σ off costs a Gaussian 2500× what it costs the Student-t's logarithm."""
+    m, img, lay, cam, x, lm, _ = scene
+    sigma = np.full(68, 2.0)
+    off = lm.copy()
+    off[30] += [100.0, 0.0]
+    t = Objective(m, img, lay, cam, off, n_points=50, rng=0, landmark_sigma=sigma, landmark_nu=2.0)
+    g = Objective(m, img, lay, cam, off, n_points=50, rng=0, landmark_sigma=sigma, landmark_nu=None)
+    et = t.energy_full(x[None], parts=True)[1]["landmarks"][0]
+    eg = g.energy_full(x[None], parts=True)[1]["landmarks"][0]
+    assert eg == pytest.approx(0.5 * 50 ** 2, rel=1e-3)
+    assert et == pytest.approx(2.0 * np.log1p(50 ** 2 / 2.0), rel=1e-3)
+
+
+def test_normals_follow_the_shape(scene):
+    """The linearised sample normals match the true normals of a nearby shape (shading depends on α)."""
+    from engine.render import vertex_normals
+
+    m, img, lay, cam, x, lm, a = scene
+    obj = Objective(m, img, lay, cam, None, n_points=500, rng=1)
+    da = np.random.default_rng(4).normal(0, 0.05, m.n_shape)
+    nb = obj.n_ref + np.tensordot(da, obj.n_basis, 1)
+    nb /= np.linalg.norm(nb, axis=0)
+    vn = vertex_normals(m.shape(a + da).astype(np.float64), m.triangles)
+    true = np.einsum("kj,kjc->ck", obj.bary, vn[obj.corners])
+    true /= np.linalg.norm(true, axis=0)
+    frozen = np.degrees(np.arccos(np.clip(np.sum(obj.n_ref * true, 0), -1, 1)))
+    linear = np.degrees(np.arccos(np.clip(np.sum(nb * true, 0), -1, 1)))
+    assert np.median(frozen) > 0.3                      # the shape change does turn the normals
+    assert np.median(linear) < 0.5 * np.median(frozen)
+
+
+def test_contour_rows_pick_the_silhouette(tiny_model):
+    """At a known yaw the far side's jaw points move to the silhouette: the outermost projection."""
+    m = tiny_model
+    rows = ContourRows.from_model(m)
+    shape = m.shape_mean.astype(np.float64)
+    frontal = rows.select(shape, _yaw_camera(0.0))
+    turned = _yaw_camera(35.0)                          # the subject's left (x > 0) turns away
+    ids = rows.select(shape, turned)
+    from engine.render import vertex_normals
+    normals = vertex_normals(shape, m.triangles)
+    lm_x = shape[m.landmarks[:17], 0]
+    far = np.argsort(-lm_x)[:3]                           # the three cheek points furthest on the x > 0 side
+    for j in far:
+        row = rows.rows[j]
+        assert ids[j] in row
+        # a silhouette point: the view ray grazes the surface there (normal ⟂ ray)
+        n = turned.R @ normals[ids[j]]
+        ray = turned.to_camera(shape[ids[j]][None])[0]
+        assert abs(n @ ray) / np.linalg.norm(ray) < 0.35
+        # and it lies in front of the frontal choice: the silhouette moved towards the camera
+        assert shape[ids[j], 2] > shape[frontal[j], 2]
+    # the near side barely moves: its outline is the face's edge either way
+    near = np.argsort(lm_x)[:3]
+    assert np.all(np.abs(shape[ids[near], 2] - shape[frontal[near], 2]) <= np.abs(shape[ids[far], 2] - shape[frontal[far], 2]))
+
+
+def test_map_landmark_fit_recovers_the_camera(scene):
+    """From exact landmarks the MAP fit finds the pose and a focal near the truth under the prior."""
+    m, img, lay, cam, x, lm, a = scene
+    sigma = LandmarkNoise.given(0.005).sigma_px(lm)
+    est = fit_landmarks(lm, m, img.shape[:2], sigma_px=sigma, nu=2.0, prior=focal_prior(img.shape[:2]),
+                        n_shape=m.n_shape)
+    resid = np.linalg.norm(est.camera.project(m.landmark_positions(est.alpha)) - lm, axis=1)
+    assert np.median(resid) < 1.0
+    assert abs(np.log(est.camera.focal / cam.focal)) < np.log(1.6)
+    # with the focal known, the rotation is recovered closely
+    known = fit_landmarks(lm, m, img.shape[:2], sigma_px=sigma, nu=2.0, focal=cam.focal, n_shape=m.n_shape)
+    angle = np.degrees(np.arccos(np.clip((np.trace(known.camera.R.T @ cam.R) - 1) / 2, -1, 1)))
+    assert angle < 2.0
+
+
+def test_student_t_fit_recovers_scale_and_tail():
+    rng = np.random.default_rng(0)
+    n, nu, s = 20000, 3.0, 0.02
+    g = rng.normal(0, s, (n, 2))
+    w = rng.chisquare(nu, n) / nu
+    errors = g / np.sqrt(w)[:, None]                   # a 2D Student-t sample
+    s_hat, nu_hat = fit_student_t(errors)
+    assert s_hat == pytest.approx(s, rel=0.05)
+    assert nu_hat == pytest.approx(nu, rel=0.2)
+
+
+def test_noise_model_scales_with_the_face():
+    lm = np.zeros((68, 2))
+    lm[36], lm[45] = [100, 200], [190, 200]
+    small = LandmarkNoise.detected().sigma_px(lm)
+    lm2 = lm * 2
+    assert face_size(lm2) == pytest.approx(180.0)
+    np.testing.assert_allclose(LandmarkNoise.detected().sigma_px(lm2), 2 * small)
+    assert set(GROUPS) == {"jaw", "brows", "nose", "eyes", "mouth"}
+    assert (LandmarkNoise.given().scale < LandmarkNoise.detected().scale).all()
+
+
+def _jpeg_with_exif(tags: dict, size=(120, 80)) -> bytes:
+    from PIL import Image
+
+    img = Image.new("RGB", size, (120, 90, 60))
+    exif = Image.Exif()
+    ifd = exif.get_ifd(0x8769)
+    ifd.update(tags)
+    buf = io.BytesIO()
+    img.save(buf, "JPEG", exif=exif)
+    return buf.getvalue()
+
+
+def test_exif_focal_from_35mm_equivalent():
+    from engine.io._exif import FULL_FRAME_DIAGONAL_MM, read_exif_focal
+
+    data = _jpeg_with_exif({0xA405: 28})
+    got = read_exif_focal(data, (80, 120))
+    assert got is not None and got.source == "exif:FocalLengthIn35mmFilm"
+    assert got.focal_px == pytest.approx(28 * np.hypot(120, 80) / FULL_FRAME_DIAGONAL_MM)
+
+
+def test_exif_focal_from_focal_plane_resolution():
+    from engine.io._exif import read_exif_focal
+
+    # 4.25 mm lens, 1000 px per cm on the sensor, sensor 4000 px wide; the file is 120 px wide
+    data = _jpeg_with_exif({0x920A: 4.25, 0xA20E: 1000.0, 0xA210: 3, 0xA002: 4000, 0xA003: 3000})
+    got = read_exif_focal(data, (80, 120))
+    assert got is not None and got.source == "exif:FocalLength"
+    assert got.focal_px == pytest.approx(4.25 * 100.0 * 120 / 4000)
+
+
+def test_exif_absent_or_not_a_jpeg():
+    from engine.io._exif import read_exif_focal
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (32, 32)).save(buf, "JPEG")
+    assert read_exif_focal(buf.getvalue(), (32, 32)) is None
+    assert read_exif_focal(b"\x89PNG\r\n\x1a\n" + b"\0" * 40, (32, 32)) is None
+    assert read_exif_focal(b"\xff\xd8\xff\xe1\x00\x10Exif\x00\x00MM\x00*", (32, 32)) is None

@@ -11,6 +11,8 @@ writing the few structures ourselves keeps every unit and colour-space decision 
   PNG, sRGB as glTF specifies) and no ``COLOR_0``, because glTF multiplies ``COLOR_0`` into the
   base colour and the face would be coloured twice;
 * without UVs (or ``texture=False``): ``COLOR_0`` = per-vertex colours converted sRGB → linear.
+* ``photos`` given: the texture is the photo's own (``_texture.bake_photo_texture``), and a model
+  without UVs gets ``_texture.disc_uv`` of its mean shape, so ``TEXCOORD_0`` is always written then.
 
 Triangles are counter-clockwise seen from outside, glTF's front face; the material is
 ``doubleSided`` so the open back of the face mask shows too.

@@ -51,6 +51,13 @@ def register(subparsers) -> None:
     fit.add_argument("--iterations", type=int, default=None, help="SGD iterations")
     fit.add_argument("--time-limit", type=float, default=None, metavar="S", help="stop the optimiser after S seconds")
     fit.add_argument("--max-pixels", type=int, default=None, help="refuse photos with more pixels than this")
+    fit.add_argument("--focal", type=float, default=None, metavar="PX",
+                     help="the camera's focal length in pixels (default: from the photo's EXIF, else "
+                          "estimated under a prior over real cameras)")
+    fit.add_argument("--landmark-convention", choices=("2d", "3d"), default=None,
+                     help="2d: jaw points on the face's outline (a detector, a person annotating the photo); "
+                          "3d: projections of fixed 3D points (the benchmarks' .pts). Default: detected 2d, "
+                          "given 3d")
     fit.add_argument("--texture", choices=("photo", "model"), default="photo",
                      help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
     fit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created if needed)")
@@ -133,7 +140,13 @@ def _run_fit(args: argparse.Namespace) -> int:
         landmarks = "detect"
     options = {key: value for key, value in (("population", args.population), ("generations", args.generations),
                                             ("iterations", args.iterations), ("time_limit", args.time_limit),
-                                            ("seed", args.seed)) if value is not None}
+                                            ("seed", args.seed), ("landmark_convention", args.landmark_convention))
+               if value is not None}
+    if args.focal is not None:
+        options.update(focal=args.focal, focal_source="given")
+    else:
+        from engine.io import exif_focal_options
+        options.update(exif_focal_options(args.photo.read_bytes(), image.shape))
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
     from engine.fitting import FitError, FitOptions, fit

@@ -148,8 +148,11 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             landmarks = np.asarray(landmarks, dtype=np.float64)
         fit, export_artefacts = _engine()
         t0 = time.perf_counter()
+        from engine.io import exif_focal_options
+
+        options = {**exif_focal_options(data, image.shape), **dict(request.get("options") or {})}
         result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
-                     options=dict(request.get("options") or {}), callback=reporter)
+                     options=options, callback=reporter)
         fit_seconds = time.perf_counter() - t0
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)

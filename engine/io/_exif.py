@@ -124,4 +124,10 @@ def read_exif_focal(data: bytes, image_size: tuple[int, int]) -> ExifFocal | Non
     return None
 
 
-__all__ = ["read_exif_focal", "ExifFocal", "FULL_FRAME_DIAGONAL_MM"]
+def exif_focal_options(data: bytes, image_shape) -> dict:
+    """Fit options ``{"focal", "focal_source"}`` from the photo's EXIF, or ``{}`` without it."""
+    got = read_exif_focal(data, (int(image_shape[0]), int(image_shape[1])))
+    return {} if got is None else {"focal": float(got.focal_px), "focal_source": got.source}
+
+
+__all__ = ["read_exif_focal", "exif_focal_options", "ExifFocal", "FULL_FRAME_DIAGONAL_MM"]

@@ -26,14 +26,16 @@ REPORT_KEYS = {
     "options": "the fit options used (dict)",
     "alpha": "shape coefficients, in standard deviations of the model's components (list of K)",
     "beta": "colour coefficients, in standard deviations (list of L)",
-    "camera": "R (3x3, object to camera), t (mm), focal (px), cx, cy (px), width, height; OpenCV axes",
+    "camera": "R (3x3, object to camera), t (mm), focal (px), cx, cy (px), width, height; OpenCV axes; "
+              "focal_source: 'given' | 'exif:<tag>' | 'prior' (estimated under the focal prior) | 'search' | 'default'",
     "parameters": "every fitted pose/light parameter by name (dict, from FitResult.parameters; {} if absent)",
     "light": "direction (camera space, towards the light), ambient, diffuse (RGB), specular, shininess, gain, "
              "offset (RGB), contrast",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "
                    "of landmarks3d, 'source': 'given' | 'detected' (FitResult.landmarks_source) | 'none' "
-                   "(photo only)}",
+                   "(photo only), 'convention': '2d' (jaw on the contour) | '3d' | null, 'vertices': the 68 "
+                   "model vertex ids the landmarks were tied to}",
     "landmark_residuals_px": "{'per_point': 68 distances fitted-input (px) or null, 'mean', 'median', 'max'}",
     "mesh": "{'vertices', 'triangles', 'units': 'mm', 'glb_units': 'metres'}",
     "model": "provenance of the morphable model: name, method, licence, vertices, shape/colour components",
@@ -102,7 +104,9 @@ def make_report(result, model) -> dict:
         values become ``None``.
     """
     vertices = np.asarray(result.vertices, dtype=np.float64)
-    landmarks3d = vertices[np.asarray(model.landmarks)]
+    lm_vertices = getattr(result, "landmark_vertices", None)
+    lm_vertices = np.asarray(model.landmarks if lm_vertices is None else lm_vertices)
+    landmarks3d = vertices[lm_vertices]
     fitted2d = getattr(result, "landmarks2d_fitted", None)
     if fitted2d is None and getattr(result, "camera", None) is not None:
         fitted2d = result.camera.project(landmarks3d) if hasattr(result.camera, "project") else None
@@ -129,11 +133,12 @@ def make_report(result, model) -> dict:
         "options": options,
         "alpha": getattr(result, "alpha", None),
         "beta": getattr(result, "beta", None),
-        "camera": _camera_dict(result.camera),
+        "camera": {**_camera_dict(result.camera), "focal_source": getattr(result, "focal_source", None)},
         "parameters": getattr(result, "parameters", None) or {},
         "light": to_jsonable(getattr(result, "light", None)),
         "landmarks3d": landmarks3d,
-        "landmarks2d": {"input": input2d, "fitted": fitted2d, "source": source},
+        "landmarks2d": {"input": input2d, "fitted": fitted2d, "source": source,
+                        "convention": getattr(result, "landmark_convention", None), "vertices": lm_vertices},
         "landmark_residuals_px": {
             "per_point": residuals,
             "mean": float(np.mean(residuals)) if residuals is not None else None,

@@ -53,8 +53,17 @@ def detected_landmarks(photo, image) -> np.ndarray | None:
 
 
 def _job(args):
-    """One fit (runs in a worker process): returns the per-photo record."""
-    photo, source, method, model_path, options, seed = args
+    """One fit (runs in a worker process): returns the per-photo record (with ``error`` if it failed)."""
+    try:
+        return _fit_and_score(*args)
+    except Exception as exc:  # a failed fit is a result of the benchmark, reported, not a crash
+        photo, source, method = args[:3]
+        return {"set": photo.set, "photo": photo.name, "condition": photo.condition, "source": source,
+                "method": method, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def _fit_and_score(photo, source, method, model_path, options, seed):
+    """Fit one photo and score it and the mean face with the shared metric."""
     from engine.fitting import fit
     from engine.io import load_image, read_pts
 
@@ -146,6 +155,9 @@ def main(argv=None) -> int:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     rows = summarise(records)
     print(markdown(rows))
+    failed = [r for r in records if "error" in r]
+    for r in failed:
+        print(f"FAILED {r['set']} {r['photo']} {r['source']} {r['method']}: {r['error']}")
     print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; options {args.options}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

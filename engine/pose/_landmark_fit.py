@@ -82,31 +82,53 @@ def _skew(v):
                      np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
 
 
+def _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu):
+    Xc = pts @ R.T + t
+    z = Xc[:, 2]
+    if not np.all(np.isfinite(Xc)) or np.any(z <= 1e-3):
+        return np.inf, None, None, None
+    r = np.stack([f * Xc[:, 0] / z + cam.cx, f * Xc[:, 1] / z + cam.cy], 1) - lm
+    q = np.sum(r * r, 1) * inv_s2
+    return float(np.sum(_rho(q, nu))), r, q, Xc
+
+
 def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarray, nu: float,
-                 iterations: int = 6) -> Camera:
-    """Robust Gauss–Newton on rotation (left-multiplied increments) and translation, fixed focal."""
+                 iterations: int = 8) -> Camera:
+    """Robust Levenberg–Marquardt on rotation (left-multiplied increments) and translation, fixed
+    focal; a step is taken only when it lowers the robust cost."""
     import cv2
 
     R, t, f = cam.R.copy(), cam.t.copy(), cam.focal
+    cost, r, q, Xc = _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu)
+    damping = 1e-6
     for _ in range(iterations):
-        RX = pts @ R.T
-        Xc = RX + t
-        z = np.maximum(Xc[:, 2], 1e-3)
-        r = np.stack([f * Xc[:, 0] / z + cam.cx, f * Xc[:, 1] / z + cam.cy], 1) - lm
-        q = np.sum(r * r, 1) * inv_s2
+        if r is None:
+            break
+        z = Xc[:, 2]
         w = 2.0 * _rho_slope(q, nu) * inv_s2                      # IRLS weight per landmark
         Jp = np.zeros((len(pts), 2, 3))
         Jp[:, 0, 0] = f / z
         Jp[:, 0, 2] = -f * Xc[:, 0] / z ** 2
         Jp[:, 1, 1] = f / z
         Jp[:, 1, 2] = -f * Xc[:, 1] / z ** 2
-        J = np.concatenate([-Jp @ _skew(RX), Jp], 2)             # (n, 2, 6): d r / d(ω, δt)
+        J = np.concatenate([-Jp @ _skew(pts @ R.T), Jp], 2)      # (n, 2, 6): d r / d(ω, δt)
         H = np.einsum("n,nai,naj->ij", w, J, J)
         g = np.einsum("n,nai,na->i", w, J, r)
-        step = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), g)
-        dR, _ = cv2.Rodrigues(step[:3])
-        R = dR @ R
-        t = t + step[3:]
+        for _ in range(8):
+            step = -np.linalg.solve(H + damping * (np.trace(H) / 6 + 1e-12) * np.eye(6), g)
+            if not np.all(np.isfinite(step)):
+                damping *= 10
+                continue
+            dR, _ = cv2.Rodrigues(step[:3])
+            R_new, t_new = dR @ R, t + step[3:]
+            new = _robust_cost(R_new, t_new, f, cam, pts, lm, inv_s2, nu)
+            if new[0] <= cost:
+                R, t, (cost, r, q, Xc) = R_new, t_new, new
+                damping = max(damping / 10, 1e-9)
+                break
+            damping *= 10
+        else:
+            break
         if np.linalg.norm(step) < 1e-7:
             break
     return Camera(R, t, f, cam.cx, cam.cy, cam.width, cam.height)

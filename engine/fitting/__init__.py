@@ -11,8 +11,9 @@ Data flow, one private module per part::
 """
 
 from ._options import GA_DEFAULTS, GA_DEFAULTS_PHOTO_ONLY, GA_GENERATIONS, METHODS, FitError, FitOptions
+from ._multi import fit_multi
 from ._pipeline import fit
-from ._result import LANDMARK_SOURCES, FitProgress, FitResult
+from ._result import LANDMARK_SOURCES, FitProgress, FitResult, PhotoFit
 
-__all__ = ["fit", "FitOptions", "FitProgress", "FitResult", "FitError", "METHODS", "GA_DEFAULTS",
+__all__ = ["fit", "fit_multi", "PhotoFit", "FitOptions", "FitProgress", "FitResult", "FitError", "METHODS", "GA_DEFAULTS",
            "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS", "LANDMARK_SOURCES"]

@@ -37,8 +37,9 @@ def fit(image: np.ndarray, model, *, method: str = "ga", landmarks="detect",
 
     Parameters
     ----------
-    image : (H, W, 3) uint8
-        RGB photo.
+    image : (H, W, 3) uint8, or a list of them
+        RGB photo; a list is several photos of one person, one fit (:func:`engine.fitting.fit_multi`;
+        ``landmarks`` then takes one entry per photo or a single ``"detect"``/None).
     model : MorphableModel
     method : {"ga", "sgd"}
         The paper's improved GA or Blanz & Vetter's stochastic gradient descent.
@@ -62,6 +63,10 @@ def fit(image: np.ndarray, model, *, method: str = "ga", landmarks="detect",
     ValueError
         Bad options (:meth:`FitOptions.from_dict`).
     """
+    if isinstance(image, (list, tuple)):   # several photos of one person (issue 8): engine.fitting._multi
+        from ._multi import fit_multi
+        return fit_multi(image, model, method=method, landmarks=landmarks, options=options, rng=rng,
+                         callback=callback)
     opts = FitOptions.from_dict(options) if not isinstance(options, FitOptions) else options
     opts.validate()
     if method not in METHODS:

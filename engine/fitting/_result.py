@@ -9,7 +9,7 @@ from scipy.optimize import OptimizeResult
 
 from ..render import Camera, Light
 
-__all__ = ["FitResult", "FitProgress", "LANDMARK_SOURCES"]
+__all__ = ["FitResult", "FitProgress", "PhotoFit", "LANDMARK_SOURCES"]
 
 #: Values of :attr:`FitResult.landmarks_source` for a fit with landmarks (None: photo only).
 LANDMARK_SOURCES = ("given", "detected")
@@ -62,6 +62,12 @@ class FitResult:
     landmark_convention: str | None = None           # "2d" (jaw on the contour), "3d", or None
     landmark_vertices: np.ndarray | None = None      # the model vertex each landmark was tied to
     focal_source: str | None = None                  # "given", "exif:…", "prior", "search", "default"
+    photos: list = field(default_factory=list)       # several photos (issue 8): one PhotoFit each, in order
+    warnings: list = field(default_factory=list)     # e.g. a photo that looks like somebody else
+
+    @property
+    def n_photos(self) -> int:
+        return max(1, len(self.photos))
 
     def to_trimesh(self, model=None):
         """The fitted face as a :class:`trimesh.Trimesh` with vertex colours (model coordinates, mm)."""
@@ -72,3 +78,23 @@ class FitResult:
         rgba = np.concatenate([np.round(np.clip(self.colours, 0, 1) * 255),
                                np.full((len(self.vertices), 1), 255)], 1).astype(np.uint8)
         return trimesh.Trimesh(self.vertices, model.triangles, vertex_colors=rgba, process=False)
+
+
+@dataclass
+class PhotoFit:
+    """One photo of a multi-photo fit (``FitResult.photos``; see ``engine.fitting._multi``).
+
+    ``result`` is that photo's view as a single-photo :class:`FitResult` (shared identity and
+    colour, its own camera, light, expression and landmarks; its ``energy`` is the photo's data
+    energy), so the overlay and texture code take it as they take a one-photo fit.
+    ``energy_parts`` holds its ``colour`` and ``landmarks`` terms; ``score`` the normalised
+    energy the outlier rule compares (``engine.fitting._multi.flag_outliers``).
+    """
+
+    index: int
+    name: str
+    result: FitResult
+    expression: np.ndarray | None
+    energy_parts: dict
+    score: float = float("nan")
+    outlier: bool = False

@@ -209,7 +209,8 @@ def sgd_groups(layout: ParameterLayout) -> np.ndarray:
 def run_stages(method: str, objective: Objective, stages: list[Stage], opts: FitOptions, ga_settings: dict,
                rng: np.random.Generator, *, callback: Callable[[FitProgress], bool | None] | None = None,
                fit_start: float | None = None,
-               refresh: Callable[[Objective, Stage, np.ndarray], None] = refresh_stage) -> StagesOutcome:
+               refresh: Callable[[Objective, Stage, np.ndarray], None] = refresh_stage,
+               runners: dict | None = None) -> StagesOutcome:
     """Run the optimiser through ``stages``, from ``objective.layout.x_init``.
 
     Parameters
@@ -231,6 +232,8 @@ def run_stages(method: str, objective: Objective, stages: list[Stage], opts: Fit
         ``time.perf_counter()`` at the start of the fit (for ``FitProgress.seconds``).
     refresh : callable
         ``refresh(objective, stage, x_full)`` before each stage (default :func:`refresh_stage`).
+    runners : dict, optional
+        Runner per method (default :data:`STAGE_RUNNERS`; the multi-photo fit passes its own SGD runner).
 
     Returns
     -------
@@ -243,7 +246,7 @@ def run_stages(method: str, objective: Objective, stages: list[Stage], opts: Fit
     x_free = layout.to_free(layout.x_init)
     if opts.init == "random":
         x_free = lower + rng.random(len(lower)) * (upper - lower)
-    runner = STAGE_RUNNERS[method](objective, opts, ga_settings, rng)
+    runner = (STAGE_RUNNERS if runners is None else runners)[method](objective, opts, ga_settings, rng)
     outcome = StagesOutcome(x_free)
     total = sum(s.units for s in stages)
     done = 0

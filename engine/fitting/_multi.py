@@ -1,0 +1,414 @@
+"""Several photos of one person, one fit (issue 8): :func:`fit_multi`, behind ``engine.fit([...])``.
+
+::
+
+    photos ─► find_landmarks (each: detected, given or none) ─► initial_pose (each, its own landmarks)
+           ─► joint_landmark_shape (one linear MAP shape from all photos' landmarks; poses refined)
+           ─► build_objective + initial_light (each) ─► MultiPhotoObjective (shared α, β; ρ, e per photo)
+           ─► run_stages (the same GA / SGD runners on the combined vector)
+           ─► one FitResult: the shared coefficients, FitResult.photos (camera, light, expression,
+              landmarks, residuals per photo), FitResult.warnings (a photo of somebody else)
+
+The GA's genome is the combined free vector (shared block, then one block per photo) with the
+paper's operators unchanged; SGD draws ``sgd_points`` sample points in every photo per iteration.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from ..objective._multi import MultiLayout, MultiPhotoObjective
+from ._options import METHODS, FitError, FitOptions
+from ._result import FitProgress, FitResult, PhotoFit
+from ._stages import STAGE_RUNNERS, StagesOutcome, _SGDRunner, plan_stages, run_stages
+
+__all__ = ["fit_multi", "joint_landmark_shape", "flag_outliers", "check_landmark_order", "OUTLIER_Z"]
+
+#: Modified z-score above which a photo's residual is an outlier (Iglewicz & Hoaglin 1993: 3.5,
+#: with MAD/0.6745 as σ; a Gaussian sample exceeds it with probability ≈ 2·10⁻⁴).
+OUTLIER_Z = 3.5
+#: Smallest MAD of the photos' log residuals: the photo-to-photo spread of one person's photos
+#: (xpop, 3 photos per face, docs/fitting.md "Several photos") — below it "far above the others"
+#: would flag ordinary differences of light and pose when the other photos happen to agree closely.
+MIN_LOG_MAD = 0.15
+
+
+def _photo_name(names, p: int) -> str:
+    return names[p] if names is not None else f"photo {p + 1}"
+
+
+# --------------------------------------------------------------------------- input checks
+def check_landmark_order(points: np.ndarray, name: str) -> None:
+    """Refuse landmarks that are not in iBUG order: the subject's right eye (37–42) must be on the
+    image's left of the left eye (43–48) as seen from the brows above the mouth — a mirrored or
+    other-convention file, or the landmarks of another photo, fails this or the pose."""
+    lm = np.asarray(points, np.float64)
+    right = lm[45] - lm[36]                                  # outer eye corners, across the face
+    up = lm[17:27].mean(0) - lm[48:68].mean(0)               # mouth → brows
+    cross = right[0] * up[1] - right[1] * up[0]
+    if not (cross < 0):
+        raise FitError(f"{name}: the landmarks are not in iBUG 68 order (left and right are swapped, or the "
+                       "face is upside down): landmark 37 must be the outer corner of the eye on the image's left")
+
+
+def _landmark_list(landmarks, n: int) -> list:
+    if landmarks is None or isinstance(landmarks, str):
+        return [landmarks] * n
+    if isinstance(landmarks, np.ndarray) and landmarks.ndim == 3:
+        landmarks = list(landmarks)
+    if not isinstance(landmarks, (list, tuple)):
+        raise FitError("with several photos, landmarks must be 'detect', None, or a list with one entry per "
+                       "photo (a (68, 2) array, 'detect' or None)")
+    if len(landmarks) != n:
+        raise FitError(f"{len(landmarks)} landmark entries for {n} photos: give one per photo, in the photos' "
+                       "order (None for a photo without landmarks, 'detect' to detect them)")
+    return list(landmarks)
+
+
+# --------------------------------------------------------------------------- the entry point
+def fit_multi(images, model, *, method: str = "ga", landmarks="detect", options: FitOptions | dict | None = None,
+              rng=None, callback: Callable[[FitProgress], bool | None] | None = None,
+              names: list[str] | None = None) -> FitResult:
+    """Fit one identity and colour to several photos of one person (``engine.fit`` with a list).
+
+    Parameters
+    ----------
+    images : list of (H, W, 3) uint8
+        The photos; one photo gives the same fit as ``engine.fit(image)`` up to randomness.
+    landmarks : "detect", None, or a list with one entry per photo ((68, 2) array, "detect", None)
+    names : list of str, optional
+        How warnings and errors name the photos (default "photo 1", "photo 2", …).
+
+    Other parameters as :func:`engine.fit`.
+
+    Returns
+    -------
+    FitResult
+        The shared ``alpha``/``beta``; every single-photo field (camera, light, landmarks, …) is the
+        first photo's; ``photos`` one :class:`PhotoFit` per photo; ``warnings`` names a photo whose
+        residuals stay far above the others' (:func:`flag_outliers`).
+    """
+    from ._pipeline import _check_image, _StepTimer, _thread_limits
+
+    opts = FitOptions.from_dict(options) if not isinstance(options, FitOptions) else options
+    opts.validate()
+    if method not in METHODS:
+        raise FitError(f"method must be one of {METHODS}, got {method!r}")
+    images = list(images)
+    if not images:
+        raise FitError("no photo to fit")
+    if names is not None and len(names) != len(images):
+        raise FitError(f"{len(names)} names for {len(images)} photos")
+    photos = []
+    for p, img in enumerate(images):
+        try:
+            photos.append(_check_image(img))
+        except FitError as exc:
+            raise FitError(f"{_photo_name(names, p)}: {exc}") from None
+    marks_in = _landmark_list(landmarks, len(photos))
+    with _thread_limits(opts.threads):
+        return _run(photos, model, method, marks_in, opts, rng, callback, names, _StepTimer())
+
+
+def _run(photos, model, method, marks_in, opts, rng, callback, names, timer) -> FitResult:
+    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose
+
+    n = len(photos)
+    root = np.random.default_rng(opts.seed if rng is None else rng)
+    optimiser_rng, *photo_rngs = root.spawn(1 + n)
+    marks, starts = [], []
+    with timer("landmarks"):
+        for p, (photo, given) in enumerate(zip(photos, marks_in)):
+            marks.append(_find(find_landmarks, given, photo, opts, _photo_name(names, p)))
+    with timer("pose"):
+        for p, photo in enumerate(photos):
+            streams = _PhotoStreams(photo_rngs[p])
+            try:
+                starts.append(initial_pose(photo, model, marks[p], opts, streams))
+            except ValueError as exc:
+                raise FitError(f"{_photo_name(names, p)}: {exc}") from None
+        ns = starts[0].alpha.shape[0]
+        n_identity = _identity_count(model, opts)
+        ne = ns - n_identity
+        if opts.shape_from_landmarks and any(m.points is not None for m in marks) and n_identity > 0:
+            starts = joint_landmark_shape(model, marks, starts, n_identity, ne)
+    with timer("objective"):
+        objectives = []
+        for p, photo in enumerate(photos):
+            obj = build_objective(model, photo, marks[p], starts[p], opts, photo_rngs[p].spawn(1)[0])
+            objectives.append(obj)
+    with timer("light"):
+        for obj in objectives:
+            obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
+        layout = MultiLayout.from_layouts([o.layout for o in objectives], n_identity)
+        multi = MultiPhotoObjective(objectives, layout)
+    with timer("optimise"):
+        with_marks = any(m.points is not None for m in marks)
+        ga_settings = opts.ga_settings(with_marks)
+        stages = plan_stages(method, opts, opts.total_units(method, with_marks), ga_settings)
+        outcome = run_stages(method, multi, stages, opts, ga_settings, optimiser_rng, callback=callback,
+                             fit_start=timer.start, refresh=_multi_refresh(model, marks),
+                             runners={**STAGE_RUNNERS, "sgd": _MultiSGDRunner})
+    return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names)
+
+
+def _find(find_landmarks, given, photo, opts, name):
+    from ..landmarks import NoFaceError
+
+    if given is not None and not isinstance(given, str):
+        from ..landmarks import validate_landmarks
+
+        try:
+            points = validate_landmarks(given, photo.shape)
+        except ValueError as exc:
+            raise FitError(f"{name}: {exc}") from None
+        check_landmark_order(points, name)
+    try:
+        marks = find_landmarks(given, photo, opts)
+    except NoFaceError as exc:
+        raise NoFaceError(f"{name}: {exc}") from None
+    except FitError as exc:
+        raise FitError(f"{name}: {exc}") from None
+    if marks.source == "detected":
+        check_landmark_order(marks.points, name)
+    return marks
+
+
+def _identity_count(model, opts) -> int:
+    return model.n_shape if opts.n_shape is None else min(opts.n_shape, model.n_shape)
+
+
+class _PhotoStreams:
+    """The single-photo pipeline's stream interface (``points()``) over one photo's generator."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+
+    def points(self) -> np.random.Generator:
+        return self._rng.spawn(1)[0]
+
+
+# --------------------------------------------------------------------------- the shared shape
+def _expression_rows(model, ids, ne: int):
+    if ne == 0:
+        return None
+    return (model.expression_basis[:ne, ids, :] * model.expression_std[:ne, None, None]).astype(np.float64)
+
+
+def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_expression: int = 0,
+                         rounds: int = 3) -> list:
+    """One linear MAP identity from every photo's landmarks (and each photo's expression), the
+    photos' poses refined for it; returns the starts with the shared shape block ``[α, e_p]``.
+
+    For each photo's fixed camera the perspective constraints ``f·X_c − (u − c_x)·Z_c = 0`` are
+    linear in the coefficients (:func:`engine.pose.fit_shape_to_landmarks`); the photos' rows are
+    stacked over the unknowns ``[α, e₁, …, e_n]``, each row weighted by its landmark's IRLS weight
+    under that photo's noise model (Student-t: a misplaced point weighs little), with the N(0, 1)
+    prior of every coefficient. Then each photo's pose is refined for the new shape (robust
+    Gauss–Newton, its own focal kept) and the jaw contour re-found; ``rounds`` times.
+    """
+    from ..pose._contour import ContourRows
+    from ..pose._landmark_fit import _refine_pose, _rho_slope
+
+    k, ne, n = n_identity, n_expression, len(starts)
+    with_marks = [p for p, m in enumerate(marks) if m.points is not None]
+    if not with_marks:
+        return starts
+    id_basis = (model.shape_basis[:k] * model.shape_std[:k, None, None])
+    ex_basis = None if ne == 0 else model.expression_basis[:ne] * model.expression_std[:ne, None, None]
+    contour = ContourRows.from_model(model) if any(m.convention == "2d" for m in marks) else None
+    alpha = np.zeros(k)
+    expr = [np.zeros(ne) for _ in range(n)]
+    cams = [s.camera for s in starts]
+    ids = [np.asarray(s.vertex_ids if s.vertex_ids is not None else model.landmarks, np.int64).copy()
+           for s in starts]
+    inv_s2 = {}
+    for p in with_marks:
+        m = marks[p]
+        w = np.ones(len(m.points)) if m.weights is None else m.weights
+        inv_s2[p] = np.where(w > 0, w / np.maximum(m.sigma, 1e-9) ** 2, 0.0)
+
+    def positions(p, vids):
+        pts = model.shape_mean[vids].astype(np.float64) + np.tensordot(alpha, id_basis[:, vids], 1)
+        if ne:
+            pts = pts + np.tensordot(expr[p], ex_basis[:, vids], 1)
+        return pts
+
+    # start from the mean of the photos' own landmark shapes
+    alpha = np.mean([starts[p].alpha[:k] for p in with_marks], 0)
+    for _ in range(rounds):
+        rows, rhs = [], []
+        width = k + ne * n
+        for p in with_marks:
+            lm, cam, vids = marks[p].points, cams[p], ids[p]
+            q = np.sum((cam.project(positions(p, vids)) - lm) ** 2, 1) * inv_s2[p]
+            weight = 2.0 * _rho_slope(q, marks[p].nu or 0.0) * inv_s2[p]
+            A_id, A_ex, b = _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight)
+            A = np.zeros((len(b), width))
+            A[:, :k] = A_id
+            if ne:
+                A[:, k + p * ne:k + (p + 1) * ne] = A_ex
+            rows.append(A)
+            rhs.append(b)
+        A, b = np.concatenate(rows), np.concatenate(rhs)
+        # Σ w e² is twice the IRLS negative log-likelihood; the prior ½|u|² → the identity below
+        u = np.linalg.solve(A.T @ A + np.eye(width), -A.T @ b)
+        u = np.clip(u, -3.0, 3.0)
+        alpha = u[:k]
+        for p in with_marks:
+            if ne:
+                expr[p] = u[k + p * ne:k + (p + 1) * ne]
+            cams[p] = _refine_pose(cams[p], positions(p, ids[p]), marks[p].points, inv_s2[p], marks[p].nu or 0.0)
+            if contour is not None and marks[p].convention == "2d":
+                ids[p][:17] = contour.select_from(positions(p, contour.vertices), cams[p])
+    out = []
+    for p, s in enumerate(starts):
+        block = np.concatenate([alpha, expr[p]]) if ne else alpha.copy()
+        if p in inv_s2:
+            out.append(replace(s, camera=cams[p], alpha=block, vertex_ids=ids[p] if s.vertex_ids is not None
+                               else s.vertex_ids))
+        else:
+            out.append(replace(s, alpha=block))
+    return out
+
+
+def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):
+    """Rows ``A_id α + A_ex e + b ≈ 0`` (px-like units, √weight applied) of one photo's landmarks."""
+    mean = model.shape_mean[vids].astype(np.float64)
+    R, t, f = cam.R, cam.t, cam.focal
+    du, dv = lm[:, 0] - cam.cx, lm[:, 1] - cam.cy
+    z = mean @ R[2] + t[2]
+    a_u = f * R[0][None, :] - du[:, None] * R[2][None, :]
+    a_v = f * R[1][None, :] - dv[:, None] * R[2][None, :]
+    sw = np.sqrt(np.maximum(weight, 0.0)) / z
+
+    def project(basis):
+        bl = basis[:, vids, :].astype(np.float64)
+        return np.concatenate([np.einsum("lc,klc->lk", a_u, bl) * sw[:, None],
+                               np.einsum("lc,klc->lk", a_v, bl) * sw[:, None]])
+
+    b = np.concatenate([(np.sum(a_u * mean, 1) + f * t[0] - du * t[2]) * sw,
+                        (np.sum(a_v * mean, 1) + f * t[1] - dv * t[2]) * sw])
+    return project(id_basis), (None if ex_basis is None else project(ex_basis)), b
+
+
+# --------------------------------------------------------------------------- the stages
+def _multi_refresh(model, marks):
+    """Each photo's own stage refresh (blur, points on its visible surface, its jaw contour)."""
+    from ._pipeline import stage_refresh
+
+    hooks = [stage_refresh(model, m) for m in marks]
+
+    def refresh(multi: MultiPhotoObjective, stage, x_full: np.ndarray) -> None:
+        for p, (obj, hook) in enumerate(zip(multi.objectives, hooks)):
+            hook(obj, stage, multi.layout.photo_vector(x_full, p))
+    return refresh
+
+
+class _MultiSGDRunner(_SGDRunner):
+    """Blanz & Vetter's SGD on the combined vector: per iteration ``sgd_points`` random sample
+    points in every photo (each photo's colour term estimated as in a single-photo fit)."""
+
+    def __init__(self, objective: MultiPhotoObjective, opts: FitOptions, ga_settings: dict, rng):
+        self.objective, self.opts, self.rng = objective, opts, rng
+        self.layout = objective.layout
+        self.lower, self.upper = self.layout.free_bounds()
+        self.groups = self.layout.sgd_groups()
+
+    def run(self, stage, x_free, callback, time_limit):
+        from scipy.optimize import Bounds
+
+        from ..optimise import StochasticGradientDescent
+
+        obj, layout = self.objective, self.layout
+        pools = [o.K for o in obj.objectives]
+
+        def func_grad(xf, r):
+            idx = [r.choice(k, size=min(self.opts.sgd_points, k), replace=False) for k in pools]
+            e, g = obj.energy_and_gradient(layout.to_full(xf), idx)
+            obj.nfev += 1
+            return e, g[layout.free_index]
+
+        kwargs = dict(full_func=obj, groups=self.groups, iterations=stage.units, rng=self.rng,
+                      callback=callback, time_limit=time_limit)
+        kwargs.update(self.opts.sgd)
+        x0 = np.clip(x_free, self.lower, self.upper)
+        return StochasticGradientDescent(func_grad, x0, Bounds(self.lower, self.upper), **kwargs).solve()
+
+
+# --------------------------------------------------------------------------- the result
+def flag_outliers(scores: dict[str, np.ndarray], k: float = OUTLIER_Z,
+                  min_mad: float = MIN_LOG_MAD) -> tuple[np.ndarray, np.ndarray]:
+    """Which photos' residuals stay far above the others': per term (``colour``, ``landmarks``;
+    NaN where a photo has no such term) the modified z-score of the log residual,
+    ``0.6745 (s − median s) / max(MAD, min_mad)``; a photo is flagged when any term's exceeds ``k``.
+
+    Needs three photos with the term: of two, which one is the stranger cannot be told apart.
+    Returns ``(flagged (n,) bool, z (n,) float — the largest over the terms)``.
+    """
+    n = len(next(iter(scores.values())))
+    z_max = np.full(n, -np.inf)
+    for values in scores.values():
+        v = np.asarray(values, np.float64)
+        ok = np.isfinite(v) & (v > 0)
+        if ok.sum() < 3:
+            continue
+        s = np.log(v[ok])
+        med = np.median(s)
+        mad = max(float(np.median(np.abs(s - med))), min_mad)
+        z = np.full(n, -np.inf)
+        z[ok] = 0.6745 * (s - med) / mad
+        z_max = np.maximum(z_max, z)
+    return z_max > k, np.where(np.isfinite(z_max), z_max, np.nan)
+
+
+def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, opts,
+                 timer, names) -> FitResult:
+    from ._pipeline import make_result
+
+    layout = multi.layout
+    x = layout.to_full(outcome.x_free)
+    views, parts = [], []
+    for p, obj in enumerate(multi.objectives):
+        xp = layout.photo_vector(x, p)
+        sub = StagesOutcome(obj.layout.to_free(xp), outcome.results, outcome.energy_traces, outcome.stopped)
+        view = make_result(method, model, obj, marks[p], sub, opts, timer, starts[p])   # finest blur, photo energy
+        _, terms = obj.energy_full(xp[None], parts=True)
+        parts.append({"colour": float(terms["colour"][0]), "landmarks": float(terms["landmarks"][0]),
+                      "visible_fraction": float(np.asarray(terms["visible_fraction"])[0])})
+        views.append(view)
+    total = float(multi.energy_full(x[None])[0])
+    # the residuals compared: colour (mean squared error per point) and the landmark RMS in units of
+    # the photo's own noise scale (so detected and given landmarks, large and small faces compare)
+    lm_rms = []
+    for p, m in enumerate(marks):
+        if m.points is None:
+            lm_rms.append(np.nan)
+            continue
+        r = views[p].landmark_residuals_px
+        keep = (m.weights > 0) if m.weights is not None else np.ones(len(r), bool)
+        lm_rms.append(float(np.sqrt(np.mean((r[keep] / m.sigma[keep]) ** 2))))
+    flagged, z = flag_outliers({"colour": np.array([q["colour"] for q in parts]), "landmarks": np.array(lm_rms)})
+    warnings = []
+    ne = layout.n_expression
+    fits = []
+    for p, view in enumerate(views):
+        name = _photo_name(names, p)
+        parts[p]["landmark_rms_sigma"] = lm_rms[p]
+        expression = x[layout.expression_slice(p)].copy() if ne else None
+        fits.append(PhotoFit(p, name, view, expression, parts[p], float(z[p]), bool(flagged[p])))
+        if flagged[p]:
+            warnings.append(f"{name} may show somebody else: its residuals stay far above the other photos' "
+                            f"(modified z = {z[p]:.1f} > {OUTLIER_Z}; colour {parts[p]['colour']:.4g}, "
+                            f"landmarks {lm_rms[p]:.3g} σ)")
+    first = views[0]
+    ns, nc = layout.n_shape, layout.n_colour
+    timings = timer.finish()
+    return replace(first, alpha=x[:ns].copy(), beta=x[ns:ns + nc].copy(), energy=total,
+                   evaluations=int(multi.nfev), seconds=timings["total"], timings=timings, photos=fits,
+                   warnings=warnings)

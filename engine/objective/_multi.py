@@ -1,0 +1,286 @@
+"""The energy of one face seen in several photos: one :class:`Objective` per photo over one vector.
+
+The combined parameter vector is::
+
+    x = [α (shared identity), β (shared colour), ρ₁, e₁, ρ₂, e₂, …]
+
+with, per photo ``p``, its 24 rendering parameters ``ρ_p`` (camera, light, colour transform) and,
+when the model has an expression space, its expression coefficients ``e_p``. Photo ``p``'s own
+:class:`Objective` sees the single-photo vector ``[α, e_p, β, ρ_p]`` (the expression block is
+appended to the shape block, as in a single-photo fit), gathered by one index array.
+
+``E(x) = Σ_p E_p(x_p) + w_α‖α‖² + w_β‖β‖² + Σ_p w_e‖e_p‖²``
+
+where ``E_p`` is photo ``p``'s data energy (colour + landmark term + its focal prior; its own
+objective's shape and colour priors are set to 0 here so that the shared priors count once). Each
+``E_p`` is already normalised for the photo's size: the colour term is the *mean* over the same
+number ``K`` of sample points in every photo and the landmark term is in units of a noise scale
+proportional to the face's size in that photo, so a 12 MP photo weighs as much as a 512² one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._objective import Objective
+from ._params import N_RHO, RHO, ParameterLayout
+
+__all__ = ["MultiLayout", "MultiPhotoObjective"]
+
+
+@dataclass
+class MultiLayout:
+    """Names, start values, bounds and free mask of the combined vector, and where each photo's
+    single-photo vector comes from.
+
+    Built by :meth:`from_layouts` from the photos' own :class:`ParameterLayout` (which must agree
+    on the identity and colour counts); exposes the same interface the stage runners use
+    (``x_init``, ``free_bounds``, ``to_full``, ``to_free``, ``clip``, ``free_index``, ``size``).
+    """
+
+    n_shape: int              # shared identity coefficients
+    n_colour: int             # shared colour coefficients
+    n_expression: int         # per photo
+    x_init: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    free: np.ndarray
+    names: list
+    photo_index: list         # per photo: (D_p,) indices of its single-photo vector in the combined one
+
+    @classmethod
+    def from_layouts(cls, layouts: list[ParameterLayout], n_identity: int) -> "MultiLayout":
+        first = layouts[0]
+        ns, nc = int(n_identity), first.n_colour
+        ne = first.n_shape - ns
+        if ne < 0:
+            raise ValueError(f"the photos' layouts have {first.n_shape} shape entries, fewer than {ns} identity")
+        for i, lay in enumerate(layouts):
+            if lay.n_shape != first.n_shape or lay.n_colour != nc:
+                raise ValueError(f"photo {i + 1}'s layout has {lay.n_shape}/{lay.n_colour} shape/colour "
+                                 f"entries, photo 1's {first.n_shape}/{nc}")
+        head = np.r_[np.arange(ns), first.n_shape + np.arange(nc)]       # α, β in a photo's vector
+        parts = [(first.x_init[head], first.lower[head], first.upper[head], first.free[head],
+                  [first.names[i] for i in head])]
+        index, offset = [], ns + nc
+        for p, lay in enumerate(layouts):
+            tail = np.r_[lay.rho0 + np.arange(N_RHO), ns + np.arange(ne)]   # ρ_p then e_p
+            idx = np.empty(lay.size, np.int64)
+            idx[:ns] = np.arange(ns)
+            idx[lay.n_shape:lay.n_shape + nc] = ns + np.arange(nc)
+            idx[tail] = offset + np.arange(len(tail))
+            index.append(idx)
+            parts.append((lay.x_init[tail], lay.lower[tail], lay.upper[tail], lay.free[tail],
+                          [f"{lay.names[i]}@{p + 1}" for i in tail]))
+            offset += len(tail)
+        cat = lambda k: np.concatenate([part[k] for part in parts])  # noqa: E731
+        names = [n for part in parts for n in part[4]]
+        return cls(ns, nc, ne, cat(0).astype(np.float64), cat(1).astype(np.float64), cat(2).astype(np.float64),
+                   cat(3).astype(bool), names, index)
+
+    # the interface of ParameterLayout that the stage runners use
+    @property
+    def size(self) -> int:
+        return len(self.x_init)
+
+    @property
+    def n_photos(self) -> int:
+        return len(self.photo_index)
+
+    @property
+    def free_index(self) -> np.ndarray:
+        return np.flatnonzero(self.free)
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free.sum())
+
+    def free_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        idx = self.free_index
+        return self.lower[idx].copy(), self.upper[idx].copy()
+
+    def to_full(self, x_free: np.ndarray) -> np.ndarray:
+        x_free = np.asarray(x_free, np.float64)
+        out = np.broadcast_to(self.x_init, x_free.shape[:-1] + (self.size,)).copy()
+        out[..., self.free_index] = x_free
+        return out
+
+    def to_free(self, x_full: np.ndarray) -> np.ndarray:
+        return np.asarray(x_full, np.float64)[..., self.free_index].copy()
+
+    def clip(self, x_full: np.ndarray) -> np.ndarray:
+        return np.clip(x_full, self.lower, self.upper)
+
+    def photo_vector(self, x_full: np.ndarray, p: int) -> np.ndarray:
+        """Photo ``p``'s single-photo vector(s) ``[α, e_p, β, ρ_p]`` of combined vector(s)."""
+        return np.asarray(x_full, np.float64)[..., self.photo_index[p]]
+
+    def rho_start(self, p: int) -> int:
+        """Index of photo ``p``'s first ρ entry in the combined vector."""
+        return self.n_shape + self.n_colour + p * (N_RHO + self.n_expression)
+
+    def expression_slice(self, p: int) -> slice:
+        s = self.rho_start(p) + N_RHO
+        return slice(s, s + self.n_expression)
+
+    def sgd_groups(self) -> np.ndarray:
+        """SGD step-size groups (free parameters only): shared shape, shared colour, then the
+        single-photo groups of each photo's ρ (every photo's rotation shares one group, …) and
+        the expressions (:func:`engine.fitting._stages.sgd_groups` for one photo)."""
+        table = {"rot_x": 2, "rot_y": 2, "rot_z": 2, "trans_x": 3, "trans_y": 3, "trans_z": 4,
+                 "log_focal": 5, "ambient_r": 6, "ambient_g": 6, "ambient_b": 6, "diffuse_r": 7,
+                 "diffuse_g": 7, "diffuse_b": 7, "light_azimuth": 8, "light_elevation": 8,
+                 "specular": 9, "shininess": 9}
+        label = np.zeros(self.size, int)
+        label[self.n_shape:self.n_shape + self.n_colour] = 1
+        for p in range(self.n_photos):
+            r0 = self.rho_start(p)
+            for name, i in RHO.items():
+                label[r0 + i] = table.get(name, 10)
+            label[self.expression_slice(p)] = 11
+        _, dense = np.unique(label[self.free_index], return_inverse=True)
+        return dense
+
+
+class MultiPhotoObjective:
+    """The summed energy of several photos of one face, batched over a population.
+
+    Parameters
+    ----------
+    objectives : list of Objective
+        One per photo, built as for a single-photo fit (same model, same identity/colour counts);
+        their shape and colour priors are taken over here (and set to 0 in them).
+    layout : MultiLayout
+        The combined vector (:meth:`MultiLayout.from_layouts` of the objectives' layouts).
+    """
+
+    def __init__(self, objectives: list[Objective], layout: MultiLayout) -> None:
+        if not objectives:
+            raise ValueError("a multi-photo objective needs at least one photo")
+        self.objectives = list(objectives)
+        self.layout = layout
+        ns, ne = layout.n_shape, layout.n_expression
+        first = self.objectives[0]
+        # the shared priors, counted once: identity and colour from photo 1, each photo's expression
+        self.shape_prior = first.shape_prior[:ns].copy()
+        self.expression_prior = first.shape_prior[ns:ns + ne].copy()
+        self.colour_prior = first.colour_prior.copy()
+        for obj in self.objectives:
+            obj.shape_prior = np.zeros_like(obj.shape_prior)
+            obj.colour_prior = np.zeros_like(obj.colour_prior)
+        self.nfev = 0
+        self.model = first.model
+
+    # ------------------------------------------------------------ bookkeeping the runners use
+    @property
+    def n_photos(self) -> int:
+        return len(self.objectives)
+
+    @property
+    def K(self) -> int:
+        """Sample points of all photos together (SGD draws its points from this pool)."""
+        return int(sum(obj.K for obj in self.objectives))
+
+    @property
+    def ns(self) -> int:
+        return self.layout.n_shape
+
+    @property
+    def blur_sigma(self) -> float:
+        return self.objectives[0].blur_sigma
+
+    def set_blur(self, sigma: float) -> None:
+        for obj in self.objectives:
+            obj.set_blur(sigma)
+
+    def resample(self, x_full: np.ndarray, n_points: int | None = None) -> int:
+        """New sample points in every photo (``n_points`` per photo) on the surface visible at ``x_full``."""
+        return sum(obj.resample(self.layout.photo_vector(x_full, p), n_points=n_points)
+                   for p, obj in enumerate(self.objectives))
+
+    def camera_for(self, x_full: np.ndarray, p: int = 0):
+        return self.objectives[p].camera_for(self.layout.photo_vector(x_full, p))
+
+    # ------------------------------------------------------------ energies
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """Energies ``(P,)`` of free-parameter vectors ``X`` ``(P, n_free)``."""
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        return self.energy_full(self.layout.to_full(X))
+
+    def _prior(self, X: np.ndarray) -> np.ndarray:
+        lay = self.layout
+        ns, nc = lay.n_shape, lay.n_colour
+        e = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
+        if lay.n_expression:
+            for p in range(self.n_photos):
+                e = e + X[:, lay.expression_slice(p)] ** 2 @ self.expression_prior
+        return e
+
+    def energy_full(self, X: np.ndarray, parts: bool = False):
+        """Energies of combined full vectors ``(P, D)``: one batched call per photo, summed.
+
+        ``parts=True`` also returns ``{"photos": (n_photos, P) data energies, "prior": (P,),
+        "colour"/"landmarks": (n_photos, P)}``.
+        """
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        self.nfev += X.shape[0]
+        prior = self._prior(X)
+        total = prior.copy()
+        per_photo, colour, marks = [], [], []
+        for p, obj in enumerate(self.objectives):
+            e, terms = obj.energy_full(self.layout.photo_vector(X, p), parts=True)
+            total = total + e
+            per_photo.append(e)
+            colour.append(np.asarray(terms["colour"], np.float64))
+            marks.append(np.asarray(terms["landmarks"], np.float64))
+        total = np.where(np.isfinite(total), total, np.inf)
+        if parts:
+            return total, {"photos": np.array(per_photo), "prior": prior, "colour": np.array(colour),
+                           "landmarks": np.array(marks)}
+        return total
+
+    def energy_and_gradient(self, x_full: np.ndarray, points=None):
+        """``E`` and ``dE/dx`` (combined full vector) for one ``x_full``.
+
+        ``points``: None (every sample point of every photo), indices into the pooled points of
+        all photos (photo 1's first), or a list with one index array per photo.
+        """
+        x = np.asarray(x_full, np.float64)
+        lay = self.layout
+        ns, nc = lay.n_shape, lay.n_colour
+        per_photo = self._split_points(points)
+        grad = np.zeros(lay.size)
+        e = 0.0
+        for p, obj in enumerate(self.objectives):
+            idx = per_photo[p]
+            if idx is not None and len(idx) == 0:
+                raise ValueError(f"photo {p + 1} has no sample point in this batch")
+            ep, gp = obj.energy_and_gradient(lay.photo_vector(x, p), idx)
+            e += ep
+            grad[lay.photo_index[p]] += gp
+        e += float(x[:ns] ** 2 @ self.shape_prior + x[ns:ns + nc] ** 2 @ self.colour_prior)
+        grad[:ns] += 2 * self.shape_prior * x[:ns]
+        grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]
+        if lay.n_expression:
+            for p in range(self.n_photos):
+                s = lay.expression_slice(p)
+                e += float(x[s] ** 2 @ self.expression_prior)
+                grad[s] += 2 * self.expression_prior * x[s]
+        return e, grad
+
+    def _split_points(self, points):
+        if points is None:
+            return [None] * self.n_photos
+        if isinstance(points, (list, tuple)):
+            if len(points) != self.n_photos:
+                raise ValueError(f"points: one index array per photo ({self.n_photos}), got {len(points)}")
+            return [np.asarray(q, np.int64) for q in points]
+        idx = np.asarray(points, np.int64)
+        out, start = [], 0
+        for obj in self.objectives:
+            sel = idx[(idx >= start) & (idx < start + obj.K)] - start
+            out.append(sel)
+            start += obj.K
+        return out

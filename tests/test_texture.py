@@ -96,6 +96,24 @@ def test_several_photos_blend_by_visibility(face):
     assert error.mean() < 0.01
 
 
+def test_a_view_with_its_own_mesh(face):
+    """A photo of a different expression brings its own vertices: texels are looked up on that mesh."""
+    model, vertices, _ = face
+    grey = np.full_like(vertices, 0.5)
+    view = photo_of(face, 0.3)
+    moved = vertices + np.array([0.0, 0.0, -30.0])            # this photo's mesh sits 30 mm back …
+    own = PhotoView(view.image, Camera(view.camera.R, view.camera.t + view.camera.R @ [0.0, 0.0, 30.0],
+                                       view.camera.focal, view.camera.cx, view.camera.cy, SIZE, SIZE),
+                    view.light, vertices=moved)                # … and its camera with it: the same picture
+    a = bake_photo_texture(vertices, grey, model.triangles, model.uv, [view], size=SIZE)
+    b = bake_photo_texture(vertices, grey, model.triangles, model.uv, [own], size=SIZE)
+    np.testing.assert_allclose(a.weight, b.weight, atol=1e-6)
+    assert np.abs(a.image.astype(int) - b.image.astype(int)).max() <= 1
+    wrong = PhotoView(view.image, own.camera, view.light)      # the shared mesh with the moved camera
+    assert bake_photo_texture(vertices, grey, model.triangles, model.uv, [wrong], size=SIZE).photo_fraction \
+        != pytest.approx(a.photo_fraction, abs=1e-3)
+
+
 def test_disc_uv_does_not_fold(face):
     model, _, _ = face
     uv = disc_uv(model.shape_mean, model.triangles)

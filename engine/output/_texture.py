@@ -41,11 +41,15 @@ class PhotoView:
         The fitted camera (model coordinates → pixels). A photo of another size is resized to it.
     light : engine.render.Light
         The fitted light and colour transform.
+    vertices : (N, 3) array, optional
+        The mesh as this photo shows it, when it differs from the shared one (a multi-photo fit
+        with a per-photo expression: ``FitResult.photos[i].result.vertices``).
     """
 
     image: np.ndarray
     camera: object
     light: object
+    vertices: np.ndarray | None = None
 
 
 @dataclass
@@ -255,17 +259,24 @@ def bake_photo_texture(vertices: np.ndarray, colours: np.ndarray, triangles: np.
     feather = size / 48.0 if feather is None else float(feather)
     chart, tri_ids, bary = texel_surface(uv, tri, size)
     corners = tri[tri_ids]                                             # (M, 3)
-    point = np.einsum("mk,mkc->mc", bary, v[corners])                  # surface point, mm
-    normal = np.einsum("mk,mkc->mc", bary, vertex_normals(v, tri)[corners])
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    shared_point = np.einsum("mk,mkc->mc", bary, v[corners])           # surface point, mm
+    shared_normal = np.einsum("mk,mkc->mc", bary, vertex_normals(v, tri)[corners])
+    shared_normal /= np.maximum(np.linalg.norm(shared_normal, axis=1, keepdims=True), 1e-12)
     model_colour = np.einsum("mk,mkc->mc", bary, col[corners])
     acc = np.zeros_like(model_colour)                                  # Σ ω · albedo
-    acc_w = np.zeros(len(point))                                       # Σ ω
-    confidence = np.zeros(len(point))                                  # best view's confidence
+    acc_w = np.zeros(len(shared_point))                                # Σ ω
+    confidence = np.zeros(len(shared_point))                           # best view's confidence
     for view in views:
         cam = view.camera
         light = view.light if view.light is not None else Light()
         photo = _as_float_photo(view.image, cam)
+        mesh = v if view.vertices is None else np.asarray(view.vertices, np.float64)
+        point, normal = shared_point, shared_normal
+        if view.vertices is not None:
+            # this photo's own expression: its texel points and normals on its own mesh
+            point = np.einsum("mk,mkc->mc", bary, mesh[corners])
+            normal = np.einsum("mk,mkc->mc", bary, vertex_normals(mesh, tri)[corners])
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         xc = point @ cam.R.T + cam.t
         nc = normal @ cam.R.T
         z = xc[:, 2]
@@ -276,7 +287,7 @@ def bake_photo_texture(vertices: np.ndarray, colours: np.ndarray, triangles: np.
         cos = np.sum(nc * to_eye, 1)
         inside = (z > 1e-6) & (u >= 0) & (u <= cam.width - 1) & (w >= 0) & (w <= cam.height - 1)
         # z-buffer of the fitted mesh seen by this camera: is the texel the nearest surface there?
-        vc = v @ cam.R.T + cam.t
+        vc = mesh @ cam.R.T + cam.t
         with np.errstate(divide="ignore", invalid="ignore"):
             puv = cam.focal * vc[:, :2] / vc[:, 2:3] + np.array([cam.cx, cam.cy])
         depth = rasterise(puv, vc[:, 2], tri, cam.width, cam.height, cull_back=True).depth

@@ -34,11 +34,14 @@ def register(subparsers) -> None:
         "fit", help="fit the morphable model to one photo: writes mesh.glb, report.json, overlay.png",
         description="Fit the 3D morphable model to a face photo. Writes OUT/mesh.glb (binary glTF, metres), "
                     "OUT/report.json and OUT/overlay.png.")
-    fit.add_argument("photo", type=Path, help="the photo (JPEG, PNG or WebP)")
+    fit.add_argument("photo", type=Path, nargs="+",
+                     help="the photo (JPEG, PNG or WebP); several photos of one person make one fit (one "
+                          "identity; overlay.png for the first photo, overlay_2.png, ... and neutral.glb)")
     marks = fit.add_mutually_exclusive_group()
-    marks.add_argument("--landmarks", type=Path, metavar="PTS|JSON",
+    marks.add_argument("--landmarks", type=Path, metavar="PTS|JSON", nargs="+",
                        help="68 iBUG landmarks: a .pts file (1-based) or a JSON array of 68 [x, y] (0-based "
-                            "pixels); default: detect them automatically")
+                            "pixels), one per photo in the photos' order ('detect' for a photo to detect "
+                            "them, 'none' for none); default: detect them automatically")
     marks.add_argument("--no-landmarks", action="store_true",
                        help="photo only, no landmark term (the paper's setting)")
     fit.add_argument("--method", choices=("ga", "sgd"), default="ga",
@@ -121,23 +124,36 @@ def _run_fit(args: argparse.Namespace) -> int:
     from engine.io import ImageError, load_image
     from engine.landmarks import NoFaceError, parse_landmarks
 
-    try:
-        image = load_image(args.photo, max_pixels=args.max_pixels)
-    except ImageError as exc:
-        message = str(exc)
-        raise CommandError(message if str(args.photo) in message else f"{args.photo}: {message}") from None
+    photos = list(args.photo)
+    images = []
+    for photo in photos:
+        try:
+            images.append(load_image(photo, max_pixels=args.max_pixels))
+        except ImageError as exc:
+            message = str(exc)
+            raise CommandError(message if str(photo) in message else f"{photo}: {message}") from None
     model = _load_model(args.model or default_model_path())
     if args.landmarks is not None:
-        if not args.landmarks.exists():
-            raise CommandError(f"no such landmarks file: {args.landmarks}")
-        try:
-            landmarks = parse_landmarks(args.landmarks, image.shape)
-        except ValueError as exc:
-            raise CommandError(f"{args.landmarks}: {exc}") from None
+        if len(args.landmarks) != len(photos):
+            raise CommandError(f"{len(args.landmarks)} landmark files for {len(photos)} photos: give one per "
+                               "photo, in the same order ('detect' or 'none' for a photo without a file)")
+        landmarks = []
+        for path, image in zip(args.landmarks, images):
+            if str(path) in ("detect", "none"):
+                landmarks.append("detect" if str(path) == "detect" else None)
+                continue
+            if not path.exists():
+                raise CommandError(f"no such landmarks file: {path}")
+            try:
+                landmarks.append(parse_landmarks(path, image.shape))
+            except ValueError as exc:
+                raise CommandError(f"{path}: {exc}") from None
     elif args.no_landmarks:
-        landmarks = None
+        landmarks = [None] * len(photos)
     else:
-        landmarks = "detect"
+        landmarks = ["detect"] * len(photos)
+    several = len(photos) > 1
+    image, landmarks = (images, landmarks) if several else (images[0], landmarks[0])
     options = {key: value for key, value in (("population", args.population), ("generations", args.generations),
                                             ("iterations", args.iterations), ("time_limit", args.time_limit),
                                             ("seed", args.seed), ("landmark_convention", args.landmark_convention))
@@ -146,10 +162,12 @@ def _run_fit(args: argparse.Namespace) -> int:
         options.update(focal=args.focal, focal_source="given")
     else:
         from engine.io import exif_focal_options
-        options.update(exif_focal_options(args.photo.read_bytes(), image.shape))
+        exif = [exif_focal_options(p.read_bytes(), im.shape) for p, im in zip(photos, images)]
+        if all(e == exif[0] for e in exif):   # one focal for every photo (one camera), else each searched
+            options.update(exif[0])
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
-    from engine.fitting import FitError, FitOptions, fit
+    from engine.fitting import FitError, FitOptions, fit, fit_multi
     from engine.output import write_outputs
 
     try:
@@ -159,17 +177,23 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     progress = _Progress(enabled=not args.quiet, method=args.method)
     try:
-        result = fit(image, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
-                     callback=progress)
+        if several:
+            result = fit_multi(images, model, method=args.method, landmarks=landmarks, options=fit_options,
+                               rng=rng, callback=progress, names=[str(p) for p in photos])
+        else:
+            result = fit(image, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
+                         callback=progress)
     except NoFaceError as exc:
-        raise CommandError(f"{args.photo}: {exc}") from None
+        raise CommandError(str(exc) if several else f"{photos[0]}: {exc}") from None
     except FitError as exc:  # input the fit cannot use; anything else is a bug and keeps its traceback
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
     paths = write_outputs(result, model, image, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
-    print(f"fitted {args.photo} with {args.method} in {getattr(result, 'seconds', float('nan')):.2f} s "
+    for warning in getattr(result, "warnings", []):
+        print(f"facefit fit: warning: {warning}", file=sys.stderr)
+    print(f"fitted {' + '.join(map(str, photos))} with {args.method} in {getattr(result, 'seconds', float('nan')):.2f} s "
           f"(E = {energy:.6g}, {getattr(result, 'evaluations', '?')} evaluations)")
     for name, path in paths.items():
         print(f"  {name:12s} {path}")

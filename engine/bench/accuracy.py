@@ -8,6 +8,11 @@ errors, the ratio of the means, and the worst photo's ratio (the robustness rule
 5 % worse than its mean face). All figures also go to ``bench/results/accuracy.json``.
 
 Detected landmarks are cached in ``bench/results/detected/`` (they do not depend on the fit).
+
+``--multi`` fits several photos of one person at once (issue 8, ``engine.fit([...])``): james left +
+right; each xpop face's frontal + turned (scored against the frontal ground truth) and all three
+photos (each scored against its own ground truth with that photo's expression); and james + another
+person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
 """
 
 from __future__ import annotations
@@ -95,6 +100,85 @@ def _fit_and_score(photo, source, method, model_path, options, seed):
     return rec
 
 
+def _multi_job(args):
+    try:
+        return _multi_fit_and_score(*args)
+    except Exception as exc:  # reported, not a crash
+        kind, photos, source, method = args[:4]
+        return {"set": photos[0].set, "photo": "+".join(p.name for p in photos), "condition": kind,
+                "source": source, "method": method, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed):
+    """One multi-photo fit; ``kind``: ``pair`` (score the identity against photo 1's ground truth),
+    ``all`` (each photo's mesh, with its expression, against its own ground truth) or ``stranger``
+    (the last photo is somebody else: also fit without it, compare the identities)."""
+    from engine.fitting import fit
+    from engine.io import load_image, read_pts
+
+    model = _model(model_path)
+    images = [load_image(p.image) for p in photos]
+    if source == "given":
+        lms = [read_pts(p.pts) for p in photos]
+    else:
+        lms = ["detect" if detected_landmarks(p, im) is not None else None for p, im in zip(photos, images)]
+    rec = {"set": photos[0].set, "photo": "+".join(p.name for p in photos), "condition": kind,
+           "source": source, "method": method}
+    t = time.perf_counter()
+    res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
+    rec["seconds"] = time.perf_counter() - t
+    gt = GroundTruth()
+    mean = model.shape(np.zeros(model.n_shape)).astype(np.float64)
+    rec["warnings"] = res.warnings
+    rec["flagged"] = [pf.outlier for pf in res.photos]
+    rec["z"] = [pf.score for pf in res.photos]
+    if kind == "all":
+        errs = [gt.error(model, pf.result.vertices, ph).mean for pf, ph in zip(res.photos, photos)]
+        means = [gt.error(model, mean, ph).mean for ph in photos]
+        rec["per_photo_mm"] = errs
+        rec["per_photo_mean_face_mm"] = means
+        rec["fit_mm"], rec["mean_face_mm"] = float(np.mean(errs)), float(np.mean(means))
+        rec["worst_photo_ratio"] = float(max(e / m for e, m in zip(errs, means)))
+    else:
+        neutral = model.shape(res.alpha).astype(np.float64)
+        rec["fit_mm"] = gt.error(model, neutral, photos[0]).mean
+        rec["mean_face_mm"] = gt.error(model, mean, photos[0]).mean
+    if kind == "stranger":
+        alone = fit(images[:-1], model, method=method, landmarks=lms[:-1], options=options, rng=seed)
+        base = model.shape(alone.alpha).astype(np.float64)
+        rec["without_mm"] = gt.error(model, base, photos[0]).mean
+        rec["error_change"] = rec["fit_mm"] / rec["without_mm"] - 1.0
+        # identity change relative to how far the fit without it moved from the mean face
+        rec["identity_change"] = float(np.linalg.norm(neutral - base) / np.linalg.norm(base - mean))
+        rec["stranger_flagged"] = bool(res.photos[-1].outlier)
+        rec["others_flagged"] = bool(any(pf.outlier for pf in res.photos[:-1]))
+    rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
+    return rec
+
+
+def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None):
+    """The multi-photo fits of ``--multi`` (see the module docstring)."""
+    jobs = []
+    for src in landmarks:
+        for m in methods:
+            if "james" in sets:
+                james = load_set("james")
+                jobs.append(("pair", james, src, m, model_path, options, seed))
+                stranger = load_set("xpop", conditions=["frontal"], limit=1)
+                jobs.append(("stranger", james + stranger, src, m, model_path, options, seed))
+            if "xpop" in sets:
+                by_face: dict[str, dict] = {}
+                for ph in load_set("xpop", limit=limit):
+                    by_face.setdefault(ph.face, {})[ph.condition] = ph
+                for face, d in sorted(by_face.items()):
+                    if "frontal" in d and "turned" in d:
+                        jobs.append(("pair", [d["frontal"], d["turned"]], src, m, model_path, options, seed))
+                    if len(d) == 3:
+                        jobs.append(("all", [d["frontal"], d["turned"], d["expressive"]], src, m, model_path,
+                                     options, seed))
+    return jobs
+
+
 def summarise(records: list[dict]) -> list[dict]:
     """Per set × condition × source × method: mean errors, ratio of means, worst photo."""
     groups: dict[tuple, list[dict]] = {}
@@ -105,10 +189,10 @@ def summarise(records: list[dict]) -> list[dict]:
     for (s, c, src, m), rs in sorted(groups.items()):
         fit_mm = float(np.mean([r["fit_mm"] for r in rs]))
         mean_mm = float(np.mean([r["mean_face_mm"] for r in rs]))
-        worst = max(rs, key=lambda r: r["ratio"])
+        worst = max(rs, key=lambda r: r.get("worst_photo_ratio", r["ratio"]))   # "all": its worst photo
         rows.append({"set": s, "condition": c, "landmarks": src, "method": m, "n": len(rs),
                      "mean_face_mm": mean_mm, "fit_mm": fit_mm, "ratio": fit_mm / mean_mm,
-                     "worst_ratio": worst["ratio"], "worst_photo": worst["photo"],
+                     "worst_ratio": worst.get("worst_photo_ratio", worst["ratio"]), "worst_photo": worst["photo"],
                      "seconds": float(np.median([r["seconds"] for r in rs]))})
     return rows
 
@@ -139,22 +223,32 @@ def main(argv=None) -> int:
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--out", default=str(RESULTS / "accuracy.json"))
     p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
+    p.add_argument("--multi", action="store_true", help="several photos of one person per fit (issue 8)")
     args = p.parse_args(argv)
     model_path = args.model or str(default_model_path())
-    jobs = [(ph, src, m, model_path, args.options, args.seed)
-            for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)
-            for src in args.landmarks for m in args.methods]
+    if args.multi:
+        job, jobs = _multi_job, multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,
+                                           args.seed, args.limit)
+    else:
+        job, jobs = _job, [(ph, src, m, model_path, args.options, args.seed)
+                           for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)
+                           for src in args.landmarks for m in args.methods]
     t0 = time.perf_counter()
     if args.processes > 1:
         with ProcessPoolExecutor(args.processes) as pool:
-            records = list(pool.map(_job, jobs))
+            records = list(pool.map(job, jobs))
     else:
-        records = [_job(j) for j in jobs]
+        records = [job(j) for j in jobs]
     if args.verbose:
         for r in records:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     rows = summarise(records)
     print(markdown(rows))
+    for r in records:
+        if r.get("condition") == "stranger" and "fit_mm" in r:
+            print(f"stranger {r['photo']} ({r['source']}): flagged {r['stranger_flagged']}, others flagged "
+                  f"{r['others_flagged']}, z {[round(z, 2) for z in r['z']]}; identity change "
+                  f"{r['identity_change']:.3f}, error {r['without_mm']:.3f} -> {r['fit_mm']:.3f} mm")
     failed = [r for r in records if "error" in r]
     for r in failed:
         print(f"FAILED {r['set']} {r['photo']} {r['source']} {r['method']}: {r['error']}")

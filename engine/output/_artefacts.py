@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ._glb import export_glb
+from ._multi import extra_exporters, multi_report, photo_views
 from ._overlay import render_overlay
 from ._report import make_report
 from ._texture import TEXTURES, PhotoView
@@ -21,7 +22,10 @@ __all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "repo
 
 def report_json(result, model, image=None, **options) -> bytes:
     """``report.json``: :func:`make_report` as indented UTF-8 JSON (NaN/inf already ``null``)."""
-    return (json.dumps(make_report(result, model), indent=1, allow_nan=False) + "\n").encode("utf-8")
+    report = make_report(result, model)
+    if getattr(result, "photos", None):       # several photos (issue 8): per-photo sections
+        report.update(multi_report(result))
+    return (json.dumps(report, indent=1, allow_nan=False) + "\n").encode("utf-8")
 
 
 def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
@@ -30,11 +34,14 @@ def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -
     if image is None:
         raise ValueError("mesh.glb with texture='photo' needs the photo the fit was made on; "
                          "pass the image, or texture='model'")
-    # one photo today; a multi-photo fit (issue 8) passes one view per photo
+    if getattr(result, "photos", None):       # several photos (issue 8): one view per photo
+        return export_glb(result, model, photos=photo_views(result, image))
     return export_glb(result, model, photos=[PhotoView(image, result.camera, result.light)])
 
 
 def _overlay_png(result, model, image, **options) -> bytes:
+    if isinstance(image, (list, tuple)):      # several photos (issue 8): the first one's
+        image = image[0]
     if image is None:
         raise ValueError("overlay.png needs the photo the fit was made on")
     return render_overlay(image, result, model)
@@ -61,8 +68,9 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     result : FitResult
     model : MorphableModel
         The model the fit used (triangles, UVs, landmark vertices, provenance).
-    image : (H, W, 3) uint8 or None
-        The photo (for ``overlay.png``).
+    image : (H, W, 3) uint8 or None, or a list of photos
+        The photo (for ``overlay.png``); for a fit of several photos the list of them, in order
+        (``neutral.glb``, ``overlay_2.png``, … are added: :mod:`engine.output._multi`).
     names : iterable of str, optional
         Which artefacts (keys of :data:`EXPORTERS`; default all).
     texture : "photo" | "model"
@@ -75,13 +83,14 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     dict
         ``{"mesh.glb": bytes, "report.json": bytes, "overlay.png": bytes}`` (or the ``names`` asked for).
     """
-    names = OUTPUT_NAMES if names is None else tuple(names)
-    unknown = [n for n in names if n not in EXPORTERS]
+    table = {**EXPORTERS, **extra_exporters(result)}   # + neutral.glb, overlay_2.png, … for several photos
+    names = tuple(table) if names is None else tuple(names)
+    unknown = [n for n in names if n not in table]
     if unknown:
-        raise ValueError(f"unknown artefact(s) {unknown}; known: {list(EXPORTERS)}")
+        raise ValueError(f"unknown artefact(s) {unknown}; known: {list(table)}")
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
-    return {name: EXPORTERS[name](result, model, image, texture=texture) for name in names}
+    return {name: table[name](result, model, image, texture=texture) for name in names}
 
 
 def write_outputs(result, model, image, out_dir: str | os.PathLike, *,

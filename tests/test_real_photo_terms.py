@@ -209,3 +209,36 @@ def test_exif_absent_or_not_a_jpeg():
     assert read_exif_focal(buf.getvalue(), (32, 32)) is None
     assert read_exif_focal(b"\x89PNG\r\n\x1a\n" + b"\0" * 40, (32, 32)) is None
     assert read_exif_focal(b"\xff\xd8\xff\xe1\x00\x10Exif\x00\x00MM\x00*", (32, 32)) is None
+
+
+@pytest.mark.parametrize("blur", [0.0, 3.0])
+def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
+    """White noise counts one observation per pixel; noise blurred by a Gaussian of σ_b px is
+    correlated over 4π σ_b² px, so N_eff = area / (4π σ_b²)."""
+    import cv2
+
+    m = tiny_model
+    rng = np.random.default_rng(11)
+    a, b = m.sample(rng)
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
+    clean = render(m.shape(0.3 * a), np.clip(m.colour(0.3 * b), 0, 1), m.triangles, cam, light,
+                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    noise = rng.normal(0, 1, clean.shape).astype(np.float32)
+    if blur:
+        noise = cv2.GaussianBlur(noise, (0, 0), blur)
+    noise *= 0.05 / noise.std()
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    x = lay.x_init.copy()
+    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = 0.3 * a, 0.3 * b
+    r0 = lay.rho0
+    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
+    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
+    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
+    x[r0 + RHO["specular"]] = 0.0
+    lay.x_init = x
+    obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
+    est = obj.residual_noise(x)
+    assert np.sqrt(est["sigma2"]) == pytest.approx(0.05, rel=0.15)
+    expected = est["area_px"] / (4 * np.pi * blur ** 2) if blur else est["area_px"]
+    assert est["n_eff"] == pytest.approx(expected, rel=0.5)

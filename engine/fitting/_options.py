@@ -84,6 +84,11 @@ class FitOptions:
     focal_prior_mm, focal_prior_sd : float
         Log-normal prior over the full-frame-equivalent focal length when it is unknown: median
         (mm, default 50) and s.d. of its log (default 0.5: ±2 s.d. is 18–136 mm).
+    photo_noise : {"estimated", "fixed"}
+        ``"estimated"`` (default): the weight of every prior and landmark term relative to the
+        photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals at the start
+        (variance and correlation area, :meth:`engine.objective.Objective.residual_noise`);
+        ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
     landmark_weight : float
         ``w_lm`` of the landmark term (default 50; see :class:`engine.objective.Objective`).
     jaw_weight : float
@@ -138,6 +143,7 @@ class FitOptions:
     focal_source: str | None = None
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
+    photo_noise: str = "estimated"
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
     shape_prior: float = 5e-5
@@ -185,6 +191,8 @@ class FitOptions:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
         if self.landmark_noise not in ("measured", "legacy"):
             raise ValueError(f"option landmark_noise: expected 'measured' or 'legacy', got {self.landmark_noise!r}")
+        if self.photo_noise not in ("estimated", "fixed"):
+            raise ValueError(f"option photo_noise: expected 'estimated' or 'fixed', got {self.photo_noise!r}")
         if self.landmark_convention not in (None, "2d", "3d"):
             raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")
         for name in ("given_landmark_scale", "focal_prior_mm", "focal_prior_sd"):

@@ -89,12 +89,14 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
     with timer("light"):
         layout = objective.layout
         layout.x_init = layout.clip(initial_light(objective, layout.x_init))
+    with timer("noise"):
+        noise = photo_noise(objective, layout.x_init, opts, photo_only=marks.points is None)
     with timer("optimise"):
         ga_settings = opts.ga_settings(marks.points is not None)
         stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
         outcome = run_stages(method, objective, stages, opts, ga_settings, streams.optimiser,
                              callback=callback, fit_start=timer.start, refresh=stage_refresh(model, marks))
-    return make_result(method, model, objective, marks, outcome, opts, timer, start)
+    return make_result(method, model, objective, marks, outcome, opts, timer, start, noise)
 
 
 # --------------------------------------------------------------------------- step 1: landmarks
@@ -278,6 +280,31 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     return objective
 
 
+def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, photo_only: bool = False) -> dict:
+    """Step 4b: the photo term's weight from its own residuals at the start (MAP).
+
+    Every other term is a negative log-likelihood or log-prior; dividing the total by the colour
+    term's factor ``N_eff / (2σ²)`` leaves ``E_I + λ (…)`` with ``λ = 2σ² / N_eff``, ``σ²`` the
+    residuals' per-channel variance and ``N_eff`` the independent observations they amount to
+    (:meth:`Objective.residual_noise`). A photo the model explains badly (a real photo's
+    lighting and skin) thus counts for less, by its own measure. ``photo_noise="fixed"`` keeps
+    ``λ = 2 · shape_prior`` (the earlier constant).
+    """
+    unit = 2.0 * opts.shape_prior
+    out = {"mode": opts.photo_noise, "lambda": unit}
+    if opts.photo_noise != "estimated" or photo_only:
+        return out
+    blur = objective.blur_sigma
+    objective.set_blur(0.0)             # the noise of the photo itself, not of a blurred copy
+    stats = objective.residual_noise(x_full)
+    objective.set_blur(blur)
+    if not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+        return {**out, **stats}
+    lam = 2.0 * stats["sigma2"] / stats["n_eff"]
+    objective.rescale_priors(lam / unit)
+    return {**out, **stats, "lambda": lam}
+
+
 def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
     """Step 4: least-squares light at the start pose (:func:`engine.pose._light.initial_light`)."""
     from ..pose._light import initial_light as least_squares_light
@@ -320,7 +347,8 @@ def light_from(x: np.ndarray, r0: int) -> Light:
 
 
 def make_result(method: str, model, objective: Objective, marks: Landmarks2D, outcome: StagesOutcome,
-                opts: FitOptions, timer: "_StepTimer", start: InitialPose | None = None) -> FitResult:
+                opts: FitOptions, timer: "_StepTimer", start: InitialPose | None = None,
+                noise: dict | None = None) -> FitResult:
     """The :class:`FitResult`; its energy is on the finest stage's photo, whichever stage a time
     limit ended in."""
     layout, lm = objective.layout, marks.points
@@ -347,7 +375,7 @@ def make_result(method: str, model, objective: Objective, marks: Landmarks2D, ou
         options=opts.to_dict(), stopped=outcome.stopped, optimizer_result=last,
         parameters={name: float(x[r0 + i]) for name, i in RHO.items()}, landmarks_source=marks.source,
         landmark_convention=marks.convention, landmark_vertices=objective.lm_ids.copy(),
-        focal_source=start.focal_source if start is not None else None)
+        focal_source=start.focal_source if start is not None else None, noise=noise or {})
 
 
 # --------------------------------------------------------------------------- plumbing

@@ -62,6 +62,7 @@ class FitResult:
     landmark_convention: str | None = None           # "2d" (jaw on the contour), "3d", or None
     landmark_vertices: np.ndarray | None = None      # the model vertex each landmark was tied to
     focal_source: str | None = None                  # "given", "exif:…", "prior", "search", "default"
+    noise: dict = field(default_factory=dict)        # the photo term's noise estimate and the MAP unit λ
     photos: list = field(default_factory=list)       # several photos (issue 8): one PhotoFit each, in order
     warnings: list = field(default_factory=list)     # e.g. a photo that looks like somebody else
 

@@ -217,6 +217,7 @@ class Objective:
             uv = cam.focal * xc[:, :2] / xc[:, 2:3] + np.array([cam.cx, cam.cy])
         ras = rasterise(uv, xc[:, 2], self.model.triangles, self.width, self.height)
         covered = np.flatnonzero(ras.triangle_ids.ravel() >= 0)
+        self.covered_px = int(len(covered))
         if len(covered) < 10:
             raise ValueError("the face is not visible in the image for the initial pose "
                              f"({len(covered)} pixels covered); check the landmarks or the pose")
@@ -448,6 +449,54 @@ class Objective:
             return 0.5 * (self.lm_nu + 2.0) * self.lm_inv_s2 / (self.lm_nu + d2 * self.lm_inv_s2)
         return 0.5 * self.lm_inv_s2 + 0.0 * d2
 
+    def residual_noise(self, x_full: np.ndarray, max_pairs: int = 200_000, rng=0) -> dict:
+        """The photo residual's noise at ``x_full``: per-channel variance, correlation length, and
+        the number of independent observations it amounts to.
+
+        The colour residuals of neighbouring points are not independent (a misfit of shading or
+        albedo spans a region), so the K samples carry the evidence of only about
+        ``N_eff = A / (2π ℓ²)`` independent ones, where ``A`` is the face's area in the photo (px)
+        and ``ℓ`` the length (px) over which the residuals' correlation falls to ``e^{-1/2}``
+        (a Gaussian correlation has integral ``2π ℓ²``).
+        """
+        u, v, res, valid = self.energy_and_gradient(x_full, _residuals=True)
+        r = res[:, valid].T
+        pts = np.stack([u[valid], v[valid]], 1)
+        if len(r) < 50:
+            return {"sigma2": float("nan"), "length_px": float("nan"), "n_eff": float("nan")}
+        r = r - r.mean(0)
+        var = float(np.mean(r * r))                                    # per channel
+        g = np.random.default_rng(rng)
+        n = len(r)
+        i, j = g.integers(0, n, max_pairs), g.integers(0, n, max_pairs)
+        d = np.linalg.norm(pts[i] - pts[j], axis=1)
+        prod = np.sum(r[i] * r[j], 1) / (3 * var)
+        # correlation by distance (1-px bins up to the face's size); ℓ where it first drops below e^-1/2
+        span = float(np.sqrt(self.covered_px))
+        edges = np.arange(0.0, span, max(1.0, span / 200))
+        idx = np.digitize(d, edges) - 1
+        ok = (idx >= 0) & (idx < len(edges) - 1)
+        corr = np.bincount(idx[ok], prod[ok], len(edges) - 1) / np.maximum(np.bincount(idx[ok], None, len(edges) - 1), 1)
+        # the correlation area ∫ρ dA = Σ ρ(d) 2πd Δd out to where ρ first falls to zero (a pixel's own
+        # variance counts one pixel): N_eff = A / ∫ρ
+        step = edges[1] - edges[0]
+        mid = edges[:-1] + 0.5 * step
+        stop = np.flatnonzero(corr[1:] <= 0)
+        last = 1 + stop[0] if len(stop) else len(corr)
+        area_corr = 1.0 + float(np.sum(corr[1:last] * 2 * np.pi * mid[1:last] * step))
+        length = float(np.sqrt(area_corr / (2 * np.pi)))
+        n_eff = max(self.covered_px / area_corr, 1.0)
+        return {"sigma2": var, "length_px": length, "n_eff": float(n_eff), "area_px": float(self.covered_px)}
+
+    def rescale_priors(self, factor: float) -> None:
+        """Multiply every term but the colour term by ``factor`` (the MAP unit ``λ`` changed)."""
+        self.shape_prior = self.shape_prior * factor
+        self.colour_prior = self.colour_prior * factor
+        self.landmark_weight *= factor
+        if self.focal_prior is not None:
+            mu, sd, w = self.focal_prior
+            self.focal_prior = (mu, sd, w * factor)
+
     def landmarks_projected(self, x_full: np.ndarray) -> np.ndarray:
         """Pixel positions ``(68, 2)`` of the model's landmark vertices for ``x_full``."""
         cam = self.camera_for(x_full)
@@ -455,7 +504,8 @@ class Objective:
         return cam.project(lm3)
 
     # ------------------------------------------------------- gradient path
-    def energy_and_gradient(self, x_full: np.ndarray, points: np.ndarray | None = None):
+    def energy_and_gradient(self, x_full: np.ndarray, points: np.ndarray | None = None, *,
+                            _residuals: bool = False):
         """``E`` and ``dE/dx`` (full vector) for one ``x_full``, on the sample ``points`` (indices
         into the current sample; default all). float64 throughout.
         """
@@ -528,6 +578,8 @@ class Objective:
         Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T          # (3, K)
         Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
         res = J - I                                                   # (3, K)
+        if _residuals:
+            return u, v, res, valid
         sq = np.sum(res * res, 0)
         e_col = float(np.mean(np.where(valid, sq, self.penalty)))
         vm = valid.astype(float) * (2.0 / K)          # d mean / d point energy, masked, with the 2 of the square

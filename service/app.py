@@ -55,10 +55,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.keyring = _keyring(settings)
     app.state.decode_slots = threading.BoundedSemaphore(settings.max_concurrent_decodes)
     app.state.fit_parameters = make_fit_parameters(settings)
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,
+    app.add_middleware(BodyLimitMiddleware,   # every photo of a multi-photo fit may be as large as one
+                       max_body_bytes=settings.max_photos * (settings.max_upload_bytes + FORM_OVERHEAD_BYTES),
                        max_upload_bytes=settings.max_upload_bytes)
     errors.install(app)
-    app.include_router(fits.router(app.state.fit_parameters))
+    app.include_router(fits.router(app.state.fit_parameters, max_photos=settings.max_photos))
     app.include_router(meta.router)
     app.include_router(page.router)
     app.mount("/static", StaticFiles(directory=page.STATIC_DIR, check_dir=False), name="static")

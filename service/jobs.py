@@ -42,6 +42,11 @@ from .settings import Settings
 #: The RQ job function (imported by the worker only: the API never imports the engine's fit).
 JOB_FUNCTION = "worker.tasks.run_fit"
 INPUT_NAME = "input.image"
+
+
+def input_name(k: int) -> str:
+    """The store name of photo ``k`` (1-based) of a job: ``input.image``, ``input.image.2``, …"""
+    return INPUT_NAME if k == 1 else f"{INPUT_NAME}.{k}"
 #: Values of a job's cancel flag: stop the fit, or stop it and erase every trace of the job.
 CANCEL, ERASE = b"1", b"erase"
 
@@ -251,6 +256,7 @@ def describe(job: Job, settings: Settings, base_url: str = "", n_attempts: int |
         "worker": job.worker_name or meta.get("worker"),
         "cancel_requested": bool(meta.get("cancel_requested")), "error": None,
         "result": meta.get("summary") if status == "succeeded" else None, "links": links,
+        "photos": int(request.get("photos", 1)), "warnings": list(meta.get("warnings", ())),
     }
     if status == "failed":
         doc["error"] = _failure(job, doc["attempts"])
@@ -338,8 +344,12 @@ class JobQueue:
     def _active_key(self, owner: str) -> str:
         return self.settings.key(self.settings.queue_name, "active", owner)
 
-    def submit(self, request: dict[str, Any], image: bytes, owner: str | None = None) -> str:
+    def submit(self, request: dict[str, Any], image: bytes, owner: str | None = None,
+               more_images: list[bytes] = ()) -> str:
         """Store the photo and queue its fit in one step; return the job id.
+
+        ``more_images``: the other photos of a multi-photo fit, stored first as
+        :func:`input_name` ``(2)``, ``(3)``, … so that the worker finds them all.
 
         Raises :class:`QueueFull`, or :class:`TooManyActive` when ``owner`` (an API key's owner id)
         already has ``max_active_fits_per_key`` fits queued or running.
@@ -355,12 +365,16 @@ class JobQueue:
         meta = {"owner": owner} if owner is not None else {}
         input_ttl = s.queued_ttl + s.job_timeout + 60
         try:
+            for k, more in enumerate(more_images, start=2):
+                self.store.put(job_id, input_name(k), more, input_ttl)
             self.store.put_with(job_id, INPUT_NAME, image, input_ttl,
                                 lambda pipe: enqueue_fit(s, self.connection, job_id, request, pipeline=pipe,
                                                          extra_meta=meta))
         except BaseException:
             if owner is not None:
                 self.connection.zrem(self._active_key(owner), job_id)
+            if more_images:
+                self.store.delete(job_id)
             raise
         return job_id
 

@@ -52,6 +52,8 @@ class Settings(BaseSettings):
     max_concurrent_decodes: int = Field(4, ge=1, description="images the API decodes at once (a 40 MP photo "
                                                              "takes 120 MB while it is checked)")
     max_queued_jobs: int = Field(1000, ge=1, description="POST answers 503 while this many jobs are waiting")
+    max_photos: int = Field(8, ge=1, le=32, description="most photos of one person in one fit (several 'image' "
+                                                        "parts; each photo meets every per-photo limit)")
 
     # --- fit option bounds (enforced by the request schema)
     max_population: int = Field(500, ge=4, description="largest GA population a request may ask for")

@@ -304,3 +304,43 @@ def test_facefit_serve_over_real_http(settings_env, workers, photo, tmp_path):
     finally:
         api.terminate()
         api.wait(10)
+
+
+def test_fit_of_several_photos_end_to_end(client, shared, photo):
+    """Issue 8: two photos (with their landmarks, in order) → one fit, an overlay per photo (the worker's
+    model is the tiny synthetic one, so the plumbing is tested here, the accuracy by the bench)."""
+    dev = shared / "data" / "benchmark" / "dev"
+    second = (dev / "face_01_frontal.jpg").read_bytes(), (dev / "face_01_frontal.pts").read_bytes()
+    files = [("image", ("a.jpg", photo[0], "image/jpeg")), ("image", ("b.jpg", second[0], "image/jpeg")),
+             ("landmarks", ("a.pts", photo[1], "text/plain")), ("landmarks", ("b.pts", second[1], "text/plain"))]
+    r = client.post("/v1/fits", files=files, data={"population": "16", "generations": "4", "seed": "3"})
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    done = wait_status(client, job_id, TERMINAL, 120)
+    assert done["status"] == "succeeded", done["error"]
+    assert done["photos"] == 2 and done["warnings"] == []
+    assert set(done["links"]) >= {"mesh", "neutral", "report", "overlay", "overlay_2"}
+    doc = json.loads(client.get(done["links"]["report"]).content)
+    assert [p["overlay"] for p in doc["photos"]] == ["overlay.png", "overlay_2.png"]
+    cams = [p["camera"]["R"] for p in doc["photos"]]
+    assert not np.allclose(cams[0], cams[1], atol=1e-3)     # each photo its own pose
+    for name in ("overlay_2.png", "neutral.glb"):
+        got = client.get(f"/v1/fits/{job_id}/{name}")
+        assert got.status_code == 200 and len(got.content) > 1000, name
+    assert [p["overlay"] for p in done["result"]["photos"]] == ["overlay.png", "overlay_2.png"]
+    # both uploads left the store with the job; the results stay until erased
+    assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb", "overlay_2.png"}
+    assert_erased(client, job_id)
+
+
+def test_several_photos_are_checked_one_by_one(client, photo):
+    files = [("image", ("a.jpg", photo[0], "image/jpeg")), ("image", ("b.png", b"not an image", "image/png"))]
+    r = client.post("/v1/fits", files=files)
+    assert r.status_code in (400, 415, 422), r.text
+    assert "photo 2 of 2" in r.json()["detail"]
+    files = [("image", ("a.jpg", photo[0], "image/jpeg"))] * 2 + [("landmarks", ("a.pts", photo[1], "text/plain"))]
+    r = client.post("/v1/fits", files=files)
+    assert r.status_code == 422 and "1 'landmarks' parts for 2 photos" in r.json()["detail"], r.text
+    files = [("image", ("a.jpg", photo[0], "image/jpeg"))] * (client_settings().max_photos + 1)
+    r = client.post("/v1/fits", files=files)
+    assert r.status_code == 422 and r.json()["type"].endswith("too-many-photos"), r.text

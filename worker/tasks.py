@@ -126,8 +126,9 @@ def run_fit(request: dict[str, Any]) -> dict[str, Any]:
     try:
         return _run(job, request, settings, store, reporter)
     finally:
-        if job.meta.get("outcome") == "failed":  # final (never retried): the photo is not needed any more
-            store.delete(job.id, jobs.INPUT_NAME)
+        if job.meta.get("outcome") == "failed":  # final (never retried): the photos are not needed any more
+            for k in range(1, int(request.get("photos", 1)) + 1):
+                store.delete(job.id, jobs.input_name(k))
 
 
 def _run(job, request, settings, store, reporter) -> dict[str, Any]:
@@ -144,6 +145,9 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         image = load_image(data, max_pixels=settings.max_pixels)
         model = models.get_model(settings.model_dir, request.get("model") or settings.default_model)
         landmarks = request.get("landmarks", "detect")  # 68 [x, y] | "detect" | None (photo only)
+        n_photos = int(request.get("photos", 1))
+        if n_photos > 1:
+            return _run_several(job, request, settings, store, reporter, data, image, model, n_photos)
         if isinstance(landmarks, list):
             landmarks = np.asarray(landmarks, dtype=np.float64)
         fit, export_artefacts = _engine()
@@ -190,6 +194,56 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             _fail(job, "fit-failed", "Fit failed",
                   f"the fit failed inside the worker ({type(exc).__name__}); the error was logged on the worker")
         raise
+
+
+def _run_several(job, request, settings, store, reporter, data, image, model, n_photos) -> dict[str, Any]:
+    """A fit of several photos of one person (issue 8): the same steps over every stored photo;
+    a photo that seems to show somebody else is a warning in the status, not a failure."""
+    from engine.fitting import fit_multi
+    from engine.io import exif_focal_options, load_image
+    from engine.output import export_artefacts
+
+    datas, images = [data], [image]
+    for k in range(2, n_photos + 1):
+        more = store.get(job.id, jobs.input_name(k))
+        if more is None:
+            _fail(job, "input-missing", "Input missing",
+                  f"photo {k} of {n_photos} is no longer stored (it expired while the job waited); submit again")
+            raise RuntimeError(f"input image {k} missing from the store")
+        datas.append(more)
+        images.append(load_image(more, max_pixels=settings.max_pixels))
+    landmarks = [np.asarray(m, np.float64) if isinstance(m, list) else m
+                 for m in (request.get("landmarks") or ["detect"] * n_photos)]
+    exif = [exif_focal_options(d, im.shape) for d, im in zip(datas, images)]
+    focal = exif[0] if all(e == exif[0] for e in exif) else {}     # one camera's focal for all, else each searched
+    options = {**focal, **dict(request.get("options") or {})}
+    t0 = time.perf_counter()
+    result = fit_multi(images, model, method=request.get("method", "ga"), landmarks=landmarks, options=options,
+                       callback=reporter, names=[f"photo {k}" for k in range(1, n_photos + 1)])
+    fit_seconds = time.perf_counter() - t0
+    if reporter.cancelled or reporter.check_cancel():
+        return _cancelled(job, store)
+    t0 = time.perf_counter()
+    outputs = export_artefacts(result, model, images, texture=request.get("texture") or "photo")
+    for name, blob in outputs.items():
+        store.put(job.id, name, blob, settings.result_ttl)
+    if reporter.check_cancel():
+        return _cancelled(job, store)
+    timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items() if _number(v) is not None}
+    timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
+    summary = _summary(result)
+    summary["photos"] = [{"name": pf.name, "overlay": name, "outlier": pf.outlier,
+                          "landmark_error_px": _number(np.nanmean(pf.result.landmark_residuals_px))}
+                         for pf, name in zip(result.photos, [n for n in outputs if n.startswith("overlay")])]
+    job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary,
+                    warnings=list(result.warnings))
+    last = job.meta.get("progress") or {}
+    job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0, "iteration": last.get("iteration") or 0,
+                            "best_energy": summary["energy"], "evaluations": summary["evaluations"]}
+    job.save_meta()
+    for k in range(1, n_photos + 1):
+        store.delete(job.id, jobs.input_name(k))
+    return summary
 
 
 def _fail_timeout(job) -> None:

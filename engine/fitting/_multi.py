@@ -213,7 +213,7 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
     Gauss–Newton, its own focal kept) and the jaw contour re-found; ``rounds`` times.
     """
     from ..pose._contour import ContourRows
-    from ..pose._landmark_fit import _refine_pose, _rho_slope
+    from ..pose._landmark_fit import _initial_pose, _refine_pose, _rho_slope
 
     k, ne, n = n_identity, n_expression, len(starts)
     with_marks = [p for p, m in enumerate(marks) if m.points is not None]
@@ -240,7 +240,8 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         return pts
 
     # start from the mean of the photos' own landmark shapes
-    alpha = np.mean([starts[p].alpha[:k] for p in with_marks], 0)
+    own = [starts[p].alpha[:k] for p in with_marks if np.all(np.isfinite(starts[p].alpha[:k]))]
+    alpha = np.mean(own, 0) if own else np.zeros(k)      # a failed per-photo shape (NaN) is left out
     for _ in range(rounds):
         rows, rhs = [], []
         width = k + ne * n
@@ -257,13 +258,22 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
             rhs.append(b)
         A, b = np.concatenate(rows), np.concatenate(rhs)
         # Σ w e² is twice the IRLS negative log-likelihood; the prior ½|u|² → the identity below
-        u = np.linalg.solve(A.T @ A + np.eye(width), -A.T @ b)
-        u = np.clip(u, -3.0, 3.0)
+        ok = np.all(np.isfinite(A), 1) & np.isfinite(b)       # a photo's degenerate rows are left out
+        u = np.linalg.solve(A[ok].T @ A[ok] + np.eye(width), -A[ok].T @ b[ok])
+        u = np.clip(np.nan_to_num(u), -3.0, 3.0)
         alpha = u[:k]
         for p in with_marks:
             if ne:
                 expr[p] = u[k + p * ne:k + (p + 1) * ne]
-            cams[p] = _refine_pose(cams[p], positions(p, ids[p]), marks[p].points, inv_s2[p], marks[p].nu or 0.0)
+            pts, nu = positions(p, ids[p]), marks[p].nu or 0.0
+            if not math.isfinite(_robust_cost(cams[p], pts, marks[p].points, inv_s2[p], nu)):
+                c = cams[p]   # the photo's own estimate failed: solvePnP again with the shared shape
+                cams[p] = _initial_pose(pts, marks[p].points, c.focal, c.cx, c.cy, c.width, c.height, inv_s2[p] > 0)
+            refined = _refine_pose(cams[p], pts, marks[p].points, inv_s2[p], nu)
+            # keep a refined pose only when it is finite and explains the landmarks better
+            if _robust_cost(refined, pts, marks[p].points, inv_s2[p], nu) < _robust_cost(
+                    cams[p], pts, marks[p].points, inv_s2[p], nu):
+                cams[p] = refined
             if contour is not None and marks[p].convention == "2d":
                 ids[p][:17] = contour.select_from(positions(p, contour.vertices), cams[p])
     out = []
@@ -275,6 +285,19 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         else:
             out.append(replace(s, alpha=block))
     return out
+
+
+def _robust_cost(cam, pts, lm, inv_s2, nu) -> float:
+    from ..pose._landmark_fit import _rho
+
+    if not (np.all(np.isfinite(cam.R)) and np.all(np.isfinite(cam.t))):
+        return math.inf
+    xc = cam.to_camera(pts)
+    if np.any(xc[:, 2] <= 1e-3):
+        return math.inf
+    q = np.sum((cam.project(pts) - lm) ** 2, 1) * inv_s2
+    cost = float(np.sum(_rho(q, nu)))
+    return cost if math.isfinite(cost) else math.inf
 
 
 def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):

@@ -20,15 +20,22 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
             for code in codes}
 
 
-def multipart_schema(params_model) -> dict[str, Any]:
+def multipart_schema(params_model, max_photos: int = 8) -> dict[str, Any]:
     schema = params_model.model_json_schema()
     props = {
-        "image": {"type": "string", "format": "binary", "description": "the photo: JPEG, PNG or WebP (content "
-                  "is sniffed, the file name is ignored); EXIF orientation is honoured"},
-        "landmarks": {"type": "string", "format": "binary", "description": "optional: an iBUG .pts file (1-based "
+        "image": {"type": "array", "minItems": 1, "maxItems": max_photos,
+                  "items": {"type": "string", "format": "binary"},
+                  "description": f"the photo: JPEG, PNG or WebP (content is sniffed, the file name is ignored); "
+                  f"EXIF orientation is honoured. 1 to {max_photos} 'image' parts (FACEFIT_MAX_PHOTOS) are several "
+                  "photos of one person, one fit: one identity, per photo its own pose, light and expression; "
+                  "results overlay.png (photo 1), overlay_2.png, …, neutral.glb. Every per-photo limit applies "
+                  "to each"},
+        "landmarks": {"type": "array", "items": {"type": "string", "format": "binary"},
+                      "description": "optional: an iBUG .pts file (1-based "
                       "pixels) or a JSON array of 68 [x, y] (0-based pixels), as a file or a text field; "
                       "'detect' (the default when left out) finds them in the photo, 'none' fits the "
-                      "photo alone (no landmark term)"},
+                      "photo alone (no landmark term). With several photos: none, or one part per 'image' "
+                      "part in the same order"},
     }
     for name, prop in schema["properties"].items():
         prop = {k: v for k, v in prop.items() if k != "title"}

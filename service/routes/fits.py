@@ -28,40 +28,48 @@ FILE_FIELDS = ("image", "landmarks")
 
 
 # ---------------------------------------------------------------------- submit
-async def _read_form(request: Request, settings: Settings) -> tuple[bytes, bytes | str | None, dict[str, Any]]:
-    """The image bytes, the raw landmarks and the other (text) fields of the multipart body."""
+async def _read_form(request: Request, settings: Settings) -> tuple[list[bytes], list, dict[str, Any]]:
+    """The photos' bytes, the raw landmarks (one per photo, None where left out) and the other
+    (text) fields of the multipart body; 1 to ``FACEFIT_MAX_PHOTOS`` 'image' parts (issue 8)."""
     ctype = request.headers.get("content-type", "")
     if not ctype.startswith("multipart/form-data"):
         raise Problem(415, "not-multipart", "Send multipart/form-data",
                       f"POST /v1/fits takes multipart/form-data with an 'image' file part, not "
                       f"{ctype.split(';')[0] or 'no content type'}; e.g. curl -F image=@face.jpg")
-    form = await request.form(max_files=8, max_fields=32)
+    n_max = settings.max_photos
+    form = await request.form(max_files=max(8, 2 * n_max), max_fields=32 + 2 * n_max)
     try:
-        for k in FILE_FIELDS:
-            if len(form.getlist(k)) > 1:
-                raise Problem(422, "invalid-request", "Invalid request",
-                              f"send one '{k}' part, not {len(form.getlist(k))}: this service fits one photo "
-                              "per request")
-        image_part = form.get("image")
-        if image_part is None:
+        image_parts, landmark_parts = form.getlist("image"), form.getlist("landmarks")
+        if not image_parts:
             raise Problem(422, "missing-image", "Missing image",
                           "the form has no 'image' part; attach the photo as a file field named 'image'")
-        if not isinstance(image_part, UploadFile):
-            raise Problem(422, "missing-image", "Image must be a file",
-                          "'image' must be a file part (curl -F image=@face.jpg), not a text field")
-        data = await image_part.read(settings.max_upload_bytes + 1)
-        landmarks_part = form.get("landmarks")
-        if isinstance(landmarks_part, UploadFile):
-            landmarks_raw: bytes | str | None = await landmarks_part.read(FORM_OVERHEAD_BYTES)
-        else:
-            landmarks_raw = landmarks_part
+        if len(image_parts) > n_max:
+            raise Problem(422, "too-many-photos", "Too many photos",
+                          f"{len(image_parts)} 'image' parts: one fit takes 1 to {n_max} photos of one person "
+                          "(FACEFIT_MAX_PHOTOS)", limit=n_max)
+        if landmark_parts and len(landmark_parts) != len(image_parts):
+            raise Problem(422, "invalid-request", "Invalid request",
+                          f"{len(landmark_parts)} 'landmarks' parts for {len(image_parts)} photos: send none, or "
+                          "one per 'image' part in the same order ('detect' or 'none' for a photo without)")
+        datas = []
+        for k, image_part in enumerate(image_parts, start=1):
+            if not isinstance(image_part, UploadFile):
+                raise Problem(422, "missing-image", "Image must be a file",
+                              f"'image' part {k} must be a file part (curl -F image=@face.jpg), not a text field")
+            datas.append(await image_part.read(settings.max_upload_bytes + 1))
+        landmarks_raw: list = []
+        for landmarks_part in landmark_parts or [None] * len(image_parts):
+            if isinstance(landmarks_part, UploadFile):
+                landmarks_raw.append(await landmarks_part.read(FORM_OVERHEAD_BYTES))
+            else:
+                landmarks_raw.append(landmarks_part)
         fields = {k: v for k, v in form.multi_items() if k not in FILE_FIELDS}
     finally:
         await form.close()
     for key, value in fields.items():
         if isinstance(value, UploadFile):
             raise Problem(422, "invalid-request", "Invalid request", f"'{key}' must be a text field, not a file")
-    return data, landmarks_raw, fields
+    return datas, landmarks_raw, fields
 
 
 def _parameters(model: type[FitParametersBase], fields: dict[str, Any]) -> FitParametersBase:
@@ -81,7 +89,7 @@ def _landmarks(raw: bytes | str | None, width: int, height: int) -> list | str |
     return parse_landmarks(raw, width, height)
 
 
-def _accept(params: FitParametersBase, data: bytes, landmarks_raw, *, settings: Settings, jobs: JobQueue,
+def _accept(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, *, settings: Settings, jobs: JobQueue,
             catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore, principal: Principal) -> JSONResponse:
     if catalogue.get(params.model) is None:
         known = sorted(catalogue.entries())
@@ -92,13 +100,24 @@ def _accept(params: FitParametersBase, data: bytes, landmarks_raw, *, settings: 
     # the schema's bounds are the engine's (FitOptions.validate); the API does not import the
     # fitting code, so an option the engine still refuses fails the job with its message
     options = params.engine_options()
-    with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
-        width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
+    sizes, marks = [], []
+    for k, (data, raw) in enumerate(zip(datas, landmarks_raw), start=1):
+        try:
+            with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
+                width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
+            marks.append(_landmarks(raw, width, height))
+        except Problem as exc:
+            if len(datas) > 1:     # name the photo of several that failed
+                exc.detail = f"photo {k} of {len(datas)}: {exc.detail}"
+            raise
+        sizes.append([width, height])
+    several = len(datas) > 1
     request_doc = {"method": params.method, "model": params.model, "options": options,
-                   "landmarks": _landmarks(landmarks_raw, width, height), "image_size": [width, height],
+                   "landmarks": marks if several else marks[0], "image_size": sizes if several else sizes[0],
+                   "photos": len(datas),
                    "texture": params.texture}   # read by worker.tasks (engine.output.export_artefacts)
     try:
-        job_id = jobs.submit(request_doc, data, owner=principal.owner)
+        job_id = jobs.submit(request_doc, datas[0], owner=principal.owner, more_images=datas[1:])
     except jobs_module.QueueFull:
         raise Problem(503, "queue-full", "Queue full",
                       f"{settings.max_queued_jobs} fits are already waiting; retry in a minute",
@@ -118,9 +137,9 @@ async def submit_fit(request: Request, settings: Settings = Depends(get_settings
                      catalogue: ModelCatalogue = Depends(get_catalogue),
                      decode_slots: threading.BoundedSemaphore = Depends(get_decode_slots),
                      principal: Principal = Depends(get_principal)):
-    data, landmarks_raw, fields = await _read_form(request, settings)
+    datas, landmarks_raw, fields = await _read_form(request, settings)
     params = _parameters(request.app.state.fit_parameters, fields)
-    return await run_in_threadpool(_accept, params, data, landmarks_raw, settings=settings, jobs=jobs,
+    return await run_in_threadpool(_accept, params, datas, landmarks_raw, settings=settings, jobs=jobs,
                                    catalogue=catalogue, decode_slots=decode_slots, principal=principal)
 
 
@@ -181,7 +200,19 @@ def _result(job_id: str, name: str, jobs: JobQueue, principal: Principal) -> Res
         raise Problem(404, "result-missing", "Result not found",
                       f"fit {job_id} has no {name} (it expired or was not produced); submit the photo again")
     headers = {"Content-Disposition": f'attachment; filename="{job_id}-{name}"'}
-    return Response(data, media_type=MEDIA_TYPES[name], headers=headers)
+    return Response(data, media_type=MEDIA_TYPES.get(name) or _media_type(name), headers=headers)
+
+
+def _media_type(name: str) -> str:
+    return "image/png" if name.endswith(".png") else "model/gltf-binary"
+
+
+def _download_photo_overlay(job_id: str, index: int, jobs: JobQueue = Depends(get_jobs),
+                            principal: Principal = Depends(get_principal)):
+    """``overlay_2.png``, … of a fit of several photos."""
+    if index < 2:
+        raise Problem(404, "result-missing", "Result not found", f"photo {index}'s overlay is overlay.png")
+    return _result(job_id, f"overlay_{index}.png", jobs, principal)
 
 
 def _download(name: str):
@@ -192,11 +223,11 @@ def _download(name: str):
 
 
 # ---------------------------------------------------------------------- the router
-def router(fit_parameters: type[FitParametersBase]) -> APIRouter:
+def router(fit_parameters: type[FitParametersBase], max_photos: int = 8) -> APIRouter:
     """The ``/v1/fits`` routes; ``fit_parameters`` (bounds from the settings) documents the form."""
     r = APIRouter(prefix="/v1/fits")
     r.add_api_route("", submit_fit, methods=["POST"], status_code=202, response_model=FitAccepted, tags=["fits"],
-                    summary="Submit a photo for fitting", openapi_extra=multipart_schema(fit_parameters),
+                    summary="Submit a photo for fitting", openapi_extra=multipart_schema(fit_parameters, max_photos),
                     responses={**problem_responses(400, 401, 413, 415, 422, 429, 503),
                                202: {"description": "queued; poll the status URL (also in Location)",
                                      "headers": {"Location": {"schema": {"type": "string"}}}}})
@@ -216,6 +247,17 @@ def router(fit_parameters: type[FitParametersBase]) -> APIRouter:
                         operation_id=f"get_{name.replace('.', '_')}",
                         responses={200: {"content": {MEDIA_TYPES[name]: {}}, "description": name},
                                    **problem_responses(401, 404, 409, 503)})
+    # a fit of several photos (issue 8): the identity without expression and one overlay per photo
+    r.add_api_route("/{job_id}/neutral.glb", _download("neutral.glb"), methods=["GET"], tags=["results"],
+                    summary="Download neutral.glb (several photos: the shared identity, no expression)",
+                    response_class=Response, operation_id="get_neutral_glb",
+                    responses={200: {"content": {"model/gltf-binary": {}}, "description": "neutral.glb"},
+                               **problem_responses(401, 404, 409, 503)})
+    r.add_api_route("/{job_id}/overlay_{index:int}.png", _download_photo_overlay, methods=["GET"], tags=["results"],
+                    summary="Download overlay_N.png (several photos: photo N's overlay, N ≥ 2)",
+                    response_class=Response, operation_id="get_overlay_n_png",
+                    responses={200: {"content": {"image/png": {}}, "description": "overlay of photo N"},
+                               **problem_responses(401, 404, 409, 503)})
     return r
 
 

@@ -1,0 +1,149 @@
+"""Several photos of one person, one fit (issue 8): engine.fit([...]) on renders of the tiny model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from engine.fitting import FitError, fit
+from engine.fitting._multi import flag_outliers
+from engine.render import Camera, Light, render
+
+FAST = {"population": 30, "generations": 60, "n_points": 1000}
+
+
+def _rotation(rx, ry, rz):
+    from engine.objective import euler_matrices
+    return euler_matrices(np.array([rx, ry, rz])) @ np.diag([1.0, -1.0, -1.0])
+
+
+@pytest.fixture(scope="module")
+def face(tiny_model):
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(7))
+    return 0.8 * a, 0.6 * b
+
+
+def _shot(model, face, yaw, seed, size=256):
+    a, b = face
+    s = size / 256
+    cam = Camera(_rotation(0.05, yaw, 0.03), [8.0, -4.0, 950.0], 1300.0 * s, (size - 1) / 2, (size - 1) / 2, size, size)
+    light = Light(direction=[0.3, -0.2, -0.93], ambient=[0.5, 0.5, 0.45], diffuse=[0.5, 0.45, 0.45])
+    bg = (np.random.default_rng(seed).random((size, size, 3)) * 0.5 + 0.2).astype(np.float32)
+    img = render(model.shape(a), np.clip(model.colour(b), 0, 1), model.triangles, cam, light, background=bg).to_uint8()
+    return img, cam.project(model.landmark_positions(a))
+
+
+def _rms(model, vertices, alpha):
+    return float(np.sqrt(np.mean(np.sum((vertices - model.shape(alpha)) ** 2, 1))))
+
+
+def test_two_renders_recover_the_face_better_than_either_alone(tiny_model, face):
+    m, (a, _) = tiny_model, face
+    (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
+    alone = [_rms(m, fit(i, m, landmarks=lm, options=FAST, rng=0).vertices, a) for i, lm in ((i1, l1), (i2, l2))]
+    both = fit([i1, i2], m, landmarks=[l1, l2], options=FAST, rng=0)
+    err = _rms(m, m.shape(both.alpha), a)
+    assert err < min(alone), (err, alone)
+    assert len(both.photos) == 2 and both.warnings == []
+    # every single-photo field is the first photo's; each photo has its own camera
+    assert np.allclose(both.camera.R, both.photos[0].result.camera.R)
+    assert not np.allclose(both.photos[0].result.camera.R, both.photos[1].result.camera.R, atol=1e-2)
+    for pf, lm in zip(both.photos, (l1, l2)):
+        assert np.mean(pf.result.landmark_residuals_px) < 2.0
+        assert np.allclose(pf.result.landmarks2d_input, lm)
+
+
+def test_sgd_runs_on_several_photos(tiny_model, face):
+    m, (a, _) = tiny_model, face
+    (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
+    res = fit([i1, i2], m, method="sgd", landmarks=[l1, l2], options={"iterations": 200, "n_points": 1000}, rng=0)
+    assert _rms(m, m.shape(res.alpha), a) < 0.5 * _rms(m, m.shape_mean, a)
+
+
+def test_a_big_photo_does_not_outweigh_a_small_one(tiny_model, face):
+    """Each photo's energy is normalised: the same view at 2x the resolution costs about the same."""
+    from engine.fitting import FitOptions
+    from engine.fitting._pipeline import build_objective, find_landmarks, initial_pose
+    from engine.fitting._multi import _PhotoStreams
+
+    m, opts = tiny_model, FitOptions(n_points=3000)
+    energies = []
+    for size in (256, 512):
+        img, lm = _shot(m, face, 0.2, 1, size)
+        marks = find_landmarks(lm, img, opts)
+        start = initial_pose(img, m, marks, opts, _PhotoStreams(np.random.default_rng(0)))
+        obj = build_objective(m, img, marks, start, opts, np.random.default_rng(0))
+        _, parts = obj.energy_full(obj.layout.x_init[None], parts=True)
+        energies.append((float(parts["colour"][0]), float(parts["landmarks"][0])))
+    (c1, l1), (c2, l2) = energies
+    assert c2 == pytest.approx(c1, rel=0.25) and l2 == pytest.approx(l1, rel=0.5, abs=1e-4)
+
+
+def test_multi_objective_is_the_sum_and_its_gradient_is_exact(tiny_model, face):
+    from engine.fitting import FitOptions
+    from engine.fitting._multi import _PhotoStreams
+    from engine.fitting._pipeline import build_objective, find_landmarks, initial_pose
+    from engine.objective._multi import MultiLayout, MultiPhotoObjective
+
+    m, opts = tiny_model, FitOptions(n_points=500)
+    objs = []
+    for yaw, seed in ((0.3, 1), (-0.3, 2)):
+        img, lm = _shot(m, face, yaw, seed)
+        marks = find_landmarks(lm, img, opts)
+        start = initial_pose(img, m, marks, opts, _PhotoStreams(np.random.default_rng(seed)))
+        objs.append(build_objective(m, img, marks, start, opts, np.random.default_rng(seed)))
+    w_shape = objs[0].shape_prior.copy()
+    layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
+    multi = MultiPhotoObjective(objs, layout)
+    x = layout.x_init + 0.01 * np.random.default_rng(0).standard_normal(layout.size) * layout.free
+    total, parts = multi.energy_full(x[None], parts=True)
+    singles = [o.energy_full(layout.photo_vector(x, p)[None])[0] for p, o in enumerate(objs)]
+    prior = x[:m.n_shape] ** 2 @ w_shape + x[m.n_shape:m.n_shape + m.n_colour] ** 2 @ multi.colour_prior
+    assert total[0] == pytest.approx(sum(singles) + prior, rel=1e-5)      # the prior counted once
+    e, g = multi.energy_and_gradient(x)
+    i = layout.free_index[[0, m.n_shape + 1, layout.rho_start(1) + 4]]     # α, β, photo 2's trans_y
+    for j in i:
+        h = np.zeros(layout.size)
+        h[j] = 1e-5
+        fd = (multi.energy_and_gradient(x + h)[0] - multi.energy_and_gradient(x - h)[0]) / 2e-5
+        assert g[j] == pytest.approx(fd, rel=1e-3, abs=1e-7)
+
+
+def test_per_photo_landmarks_are_checked_with_a_clear_error(tiny_model, face):
+    m = tiny_model
+    (i1, l1), (i2, l2) = _shot(m, face, 0.3, 1), _shot(m, face, -0.3, 2)
+    with pytest.raises(FitError, match="3 landmark entries for 2 photos"):
+        fit([i1, i2], m, landmarks=[l1, l2, l2])
+    with pytest.raises(FitError, match="photo 2: expected 68 landmarks, got 67"):
+        fit([i1, i2], m, landmarks=[l1, l2[:67]])
+    mirrored = l2.copy()
+    mirrored[:, 0] = 255 - mirrored[:, 0]            # a left-right flipped file
+    with pytest.raises(FitError, match="photo 2: the landmarks are not in iBUG 68 order"):
+        fit([i1, i2], m, landmarks=[l1, mirrored])
+    with pytest.raises(FitError, match="photo 1: .*outside"):
+        fit([i1, i2], m, landmarks=[l1 + 400, l2])
+
+
+def test_outlier_rule():
+    flagged, z = flag_outliers({"colour": np.array([0.010, 0.012, 0.011, 0.060]),
+                                "landmarks": np.array([1.0, 1.1, 0.9, 1.0])})
+    assert flagged.tolist() == [False, False, False, True] and z[3] > 3.5
+    # ordinary spread of one person's photos is not flagged, and of two photos neither can be singled out
+    assert not flag_outliers({"colour": np.array([0.010, 0.013, 0.011, 0.015])})[0].any()
+    assert not flag_outliers({"colour": np.array([0.01, 0.5])})[0].any()
+
+
+def test_outputs_of_several_photos(tiny_model, face, tmp_path):
+    from engine.output import write_outputs
+
+    m = tiny_model
+    (i1, l1), (i2, l2) = _shot(m, face, 0.3, 1), _shot(m, face, -0.3, 2)
+    res = fit([i1, i2], m, landmarks=[l1, l2], options={"population": 16, "generations": 4, "n_points": 500}, rng=0)
+    paths = write_outputs(res, m, [i1, i2], tmp_path, texture="model")
+    assert set(paths) == {"mesh.glb", "neutral.glb", "report.json", "overlay.png", "overlay_2.png"}
+    doc = json.loads(paths["report.json"].read_text())
+    assert [p["overlay"] for p in doc["photos"]] == ["overlay.png", "overlay_2.png"]
+    assert doc["warnings"] == [] and len(doc["photos"][1]["landmarks2d"]["fitted"]) == 68

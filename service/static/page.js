@@ -130,10 +130,28 @@ async function showResult(doc) {
   const overlayUrl = URL.createObjectURL(overlay);
   current.urls.push(overlayUrl);
   $('overlay').src = overlayUrl;
+  // several photos: overlay_2.png, … beside the first, and the warning naming a photo of somebody else
+  const more = $('more-overlays');
+  more.replaceChildren();
+  const extra = [];
+  for (let k = 2; doc.links[`overlay_${k}`]; k += 1) {
+    const blob = await download(doc.links[`overlay_${k}`]);
+    const img = document.createElement('img');
+    img.src = URL.createObjectURL(blob);
+    img.alt = `the fitted face drawn over photo ${k}`;
+    current.urls.push(img.src);
+    more.appendChild(img);
+    extra.push([`overlay_${k}.png`, `overlay of photo ${k} (PNG)`, blob]);
+  }
+  if (doc.links.neutral) extra.push(['neutral.glb', 'neutral mesh (glTF)', await download(doc.links.neutral)]);
+  $('warnings').textContent = (doc.warnings || []).join(' ');
+  $('warnings').hidden = !(doc.warnings || []).length;
   const links = $('downloads');
   links.replaceChildren();
-  for (const [name, label] of RESULTS) {
-    const blob = name === 'mesh.glb' ? glb : name === 'overlay.png' ? overlay : await download(doc.links.report);
+  const report = await download(doc.links.report);
+  const all = RESULTS.map(([name, label]) => [name, label,
+    name === 'mesh.glb' ? glb : name === 'overlay.png' ? overlay : report]).concat(extra);
+  for (const [name, label, blob] of all) {
     const a = document.createElement('a');
     a.href = URL.createObjectURL(blob);
     a.download = `${doc.id}-${name}`;
@@ -187,6 +205,8 @@ function resetResult() {
   clearMesh();
   $('result').hidden = true;
   $('overlay').removeAttribute('src');
+  $('more-overlays').replaceChildren();
+  $('warnings').hidden = true;
   $('downloads').replaceChildren();
   $('progress').value = 0;
   $('energy').textContent = '';

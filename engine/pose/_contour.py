@@ -93,11 +93,13 @@ class ContourRows:
         p = np.add.reduceat(cand, self.offsets[:-1], axis=0) / counts[:, None]
         a, b = camera.project(p), camera.project(p + 10.0 * self.directions)
         dirn = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1, keepdims=True), 1e-9)
-        score = np.einsum("ij,ij->i", uv, dirn[row_of])
+        score = np.nan_to_num(np.einsum("ij,ij->i", uv, dirn[row_of]), nan=-np.inf)  # behind the camera: never
         best = np.maximum.reduceat(score, self.offsets[:-1])
         first = np.flatnonzero(score >= best[row_of])
-        _, pick = np.unique(row_of[first], return_index=True)
-        return self.vertices[first[pick]]
+        rows, pick = np.unique(row_of[first], return_index=True)
+        out = self.vertices[self.offsets[:-1]].copy()          # a row with no finite score keeps its first
+        out[rows] = self.vertices[first[pick]]
+        return out
 
 
 def contour_landmarks(model, rows: ContourRows, vertices: np.ndarray, camera) -> np.ndarray:

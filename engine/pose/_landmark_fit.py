@@ -200,11 +200,16 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
             if shape and k:
                 q = np.sum((cam.project(positions(alpha, ids)) - lm) ** 2, 1) * inv_s2
                 weights = 2.0 * _rho_slope(q, nu) * inv_s2      # Σ w e² + |α|² is 2 × the IRLS MAP
-                alpha = fit_shape_to_landmarks(lm, _IdsView(model, ids), cam, n_shape=k, sigma_px=1.0,
-                                               weights=weights)
+                new = fit_shape_to_landmarks(lm, _IdsView(model, ids), cam, n_shape=k, sigma_px=1.0,
+                                             weights=weights)
+                if not np.all(np.isfinite(new)):
+                    break
+                alpha = new
         cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu)
         q = np.sum((cam.project(positions(alpha, ids)) - lm) ** 2, 1) * inv_s2
         cost = float(np.sum(_rho(q, nu)) + 0.5 * alpha @ alpha)
+        if not np.isfinite(cost):        # a focal so short that the face would sit behind the lens
+            return np.inf, LandmarkFit(cam, np.zeros(k), ids, np.inf, np.zeros(len(lm)))
         if prior is not None:
             cost += 0.5 * ((math.log(f) - prior[0]) / prior[1]) ** 2
         rel = np.where(keep, _rho_slope(q, nu) / (_rho_slope(np.zeros(1), nu)[0]), 0.0)

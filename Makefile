@@ -30,13 +30,15 @@ $(VENV)/.installed: pyproject.toml tools/gltf-validate/package-lock.json
 
 ## the morphable models (build outputs, git-ignored). default = the NICP-registered model, which
 ## fits the dev benchmark best (README, "Model building"); resample = the paper's patch resampling.
+## Both with the ICT-FaceKit expression space (docs/model.md, "Expressions"); a model file made
+## before it gets one with `facefit model add-expressions IN OUT` (seconds, identity unchanged).
 model: $(MODELS)/default.npz $(MODELS)/resample.npz
 
 $(MODELS)/default.npz: | setup
-	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method nricp --out $@
+	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method nricp --expressions ict --out $@
 
 $(MODELS)/resample.npz: | setup
-	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method resample --out $@
+	$(VENV)/bin/facefit model build $(SHARED)/data/scans --method resample --expressions ict --out $@
 
 ## the main job: fit one benchmark photo, print where the mesh is
 demo: setup model

@@ -104,6 +104,9 @@ def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
     assert model.n_shape == 3 and model.n_colour == 3           # 4 scans -> 3 components
     assert model.provenance["scan_count"] == 4 and model.provenance["method"] == "nricp"
     assert model.provenance["registered_landmark_error_mm"]["mean"] < 1.5
+    # the expression space by default, through the crop map the registration recorded
+    assert model.n_expression == 20 and model.expression_names[0] == "pc01_jawOpen"
+    assert model.provenance["expressions"]["transfer"]["template_ids"] == "recorded by the registration"
     # the registered scans share one topology, in the scans' own coordinates
     written = sorted(reg_dir.glob("scan_*.ply"))
     assert [p.stem for p in written] == ["scan_000", "scan_001", "scan_002", "scan_003"]
@@ -125,10 +128,11 @@ def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
 def test_cli_builds_a_small_resample_model(shared, tmp_path):
     out = tmp_path / "resample.npz"
     code = facefit_main(["model", "build", str(shared / "data" / "scans"), "--out", str(out),
-                         "--method", "resample", "--limit", "4", "--quiet"])
+                         "--method", "resample", "--limit", "4", "--quiet", "--expressions", "none"])
     assert code == 0
     model = MorphableModel.load(out)
     assert model.provenance["method"] == "resample" and model.n_shape == 3
+    assert model.n_expression == 0 and model.provenance["expressions"] == {"source": "none"}
 
 
 def test_cli_refuses_resample_when_missing(shared, tmp_path, capsys, monkeypatch):

@@ -2,7 +2,8 @@
 its expression space.
 
     python -m engine.bench.model_limit --models models/default.npz models/resample.npz \\
-        [--sets xpop james dev] [--limit N] [--out bench/results/model_limit.json]
+        [--sets xpop james dev] [--limit N] [--conditions frontal expressive] [--regularisation 1]
+        [--iterations 20] [--out bench/results/model_limit.json]
 
 For every ground truth (``xpop``: one per photo, the expression changes the surface; ``james``: the
 scan cropped to 95 mm around the nose tip; ``dev``: one per face), the model is fitted to the
@@ -29,11 +30,13 @@ from engine.bench.model_quality import fit_to_surface
 from engine.model import load_model
 
 
-def ground_truths(sets, limit=None):
+def ground_truths(sets, limit=None, conditions=None):
     """One entry per distinct ground truth: (set, condition, photo) with the photo naming it."""
     seen, out = set(), []
     for name in sets:
         for photo in load_set(name, limit=limit):
+            if conditions and name == "xpop" and photo.condition not in conditions:
+                continue
             key = (str(photo.gt_mesh), photo.crop)
             if key in seen:
                 continue
@@ -43,7 +46,7 @@ def ground_truths(sets, limit=None):
     return out
 
 
-def evaluate(model, entries, gt: GroundTruth, iterations: int = 20) -> list[dict]:
+def evaluate(model, entries, gt: GroundTruth, iterations: int = 20, regularisation: float = 1.0) -> list[dict]:
     from engine.bench._sets import CROP_RADIUS_MM, NOSE_TIP
     from engine.io import load_scan
 
@@ -63,7 +66,7 @@ def evaluate(model, entries, gt: GroundTruth, iterations: int = 20) -> list[dict
                 continue
             t = time.perf_counter()
             x = fit_to_surface(model, np.asarray(scan.vertices, np.float64), tri, lm, expressions=expr,
-                               iterations=iterations)
+                               iterations=iterations, regularisation=regularisation)
             row[f"{label}_seconds"] = round(time.perf_counter() - t, 2)
             row[label] = gt.error(model, x, photo).mean
         rows.append(row)
@@ -95,14 +98,16 @@ def main(argv=None) -> int:
     p.add_argument("--sets", nargs="+", default=["xpop", "james", "dev"])
     p.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     p.add_argument("--iterations", type=int, default=20, help="closest-point rounds per fit (default 20)")
+    p.add_argument("--regularisation", type=float, default=1.0, help="mm² per σ² (default 1, as model_quality)")
+    p.add_argument("--conditions", nargs="+", help="xpop conditions to keep (default all)")
     p.add_argument("--out", default=str(PROJECT_DIR / "bench" / "results" / "model_limit.json"))
     args = p.parse_args(argv)
-    entries = ground_truths(args.sets, args.limit)
+    entries = ground_truths(args.sets, args.limit, args.conditions)
     gt = GroundTruth()
     results = {}
     for path in args.models:
         model = load_model(path)
-        results[model.name] = evaluate(model, entries, gt, args.iterations)
+        results[model.name] = evaluate(model, entries, gt, args.iterations, args.regularisation)
         print(markdown(model.name, results[model.name]), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=1))

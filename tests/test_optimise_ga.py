@@ -1,4 +1,4 @@
-"""The paper's improved GA (engine.optimise.ga): operators as specified, elitism, adaptation, convergence."""
+"""The paper's improved GA (engine.optimise, _ga.py): operators as specified, elitism, adaptation, convergence."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Blanz & Vetter's stochastic gradient descent (engine.optimise.sgd): convergence, bounds, no divergence."""
+"""Blanz & Vetter's stochastic gradient descent (engine.optimise, _sgd.py): convergence, bounds, no divergence."""
 
 from __future__ import annotations
 

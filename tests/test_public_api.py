@@ -1,6 +1,7 @@
 """The packages' public API: what the ``__init__.pyi`` stubs tell type checkers is what the lazy
-``__init__.py`` gives at run time, and every listed name resolves; the layout rules of the model
-and registration packages."""
+``__init__.py`` gives at run time, and every listed name resolves; the layout rules of ``engine/``,
+``worker/`` and ``service/`` (no folder named like a build output, no function over 150 lines, private
+``_name.py`` modules in ``engine/``)."""
 
 from __future__ import annotations
 
@@ -71,12 +72,50 @@ def test_no_source_folder_is_named_like_a_build_output():
     assert not bad, bad
 
 
-@pytest.mark.parametrize("package", ["engine/model", "engine/registration"])
-def test_modules_are_private_and_functions_short(package):
-    for path in (ROOT / package).rglob("*.py"):
-        if path.name != "__init__.py":
-            assert path.name.startswith("_"), f"{path}: a private module is _name.py (public names via __init__)"
-        for node in ast.walk(ast.parse(path.read_text())):
+#: Source trees the layout rules cover; benchmarks aside (they print tables and are run by hand).
+SOURCE = ("engine", "worker", "service")
+BENCHMARKS = ("engine/bench",)
+#: Modules of ``engine`` that are public by design, and why; every other module there is ``_name.py``.
+PUBLIC_MODULES = {
+    "engine/cli.py": "the `facefit fit`/`facefit bench` registration that facefit/cli.py imports by name",
+    "engine/metrics.py": "the benchmark metric, a contract of its own (docs/INTERFACES.md section 2)",
+}
+
+
+def source_files():
+    for top in SOURCE:
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if "node_modules" not in path.parts and not rel.startswith(tuple(b + "/" for b in BENCHMARKS)):
+                yield rel, path
+
+
+def test_the_layout_rules_cover_every_source_folder():
+    files = [rel for rel, _ in source_files()]
+    for top in SOURCE:
+        assert any(rel.startswith(top + "/") for rel in files), top
+    assert not any(rel.startswith("engine/bench/") for rel in files)
+    assert "engine/fitting/_pipeline.py" in files and "service/routes/fits.py" in files
+
+
+def test_no_function_is_over_150_lines():
+    """``engine/fitting.py`` ``_fit`` and ``service/app.py`` ``create_app`` were 235-line closures."""
+    long = []
+    for rel, path in source_files():
+        for node in ast.walk(ast.parse(path.read_text(), filename=rel)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 length = node.end_lineno - node.lineno + 1
-                assert length <= 150, f"{path}:{node.lineno} {node.name} has {length} lines"
+                if length > 150:
+                    long.append(f"{rel}:{node.lineno} {node.name} ({length} lines)")
+    assert not long, "functions over 150 lines:\n" + "\n".join(long)
+
+
+def test_engine_modules_are_private():
+    public = []
+    for rel, path in source_files():
+        if rel.startswith("engine/") and path.name != "__init__.py" and not path.name.startswith("_"):
+            if rel not in PUBLIC_MODULES:
+                public.append(rel)
+    assert not public, f"a private module is _name.py, its public names re-exported by __init__: {public}"
+    for rel in PUBLIC_MODULES:
+        assert (ROOT / rel).is_file(), f"{rel} is listed as public but is gone"

@@ -256,19 +256,6 @@ def test_submit_is_atomic_for_every_store(make_client, photo, store, tmp_path):
     assert_problem(post(c, photo), 503, "queue-full")  # max_queued_jobs=1: the limit still applies
 
 
-def test_no_function_in_service_is_over_150_lines():
-    """``create_app`` was a 235-line closure holding every route."""
-    root = Path(__file__).resolve().parent.parent / "service"
-    long = []
-    for path in root.rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
-                if n > 150:
-                    long.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({n} lines)")
-    assert not long, long
-
-
 def test_routes_reach_redis_and_rq_only_through_the_job_queue():
     """The handlers used to call RQ, the store and Redis directly (and branch on the store's class)."""
     root = Path(__file__).resolve().parent.parent / "service" / "routes"

@@ -13,8 +13,8 @@ history, seconds``; ``status`` is 0 (iteration cap), 1 (stopped by callback) or 
 """
 
 from ._common import STATUS_CALLBACK, STATUS_COMPLETED, STATUS_TIME_LIMIT
-from .ga import STRATEGIES, GeneticOptimizer, genetic_minimize
-from .sgd import STATUS_DIVERGED, StochasticGradientDescent, sgd_minimize
+from ._ga import STRATEGIES, GeneticOptimizer, genetic_minimize
+from ._sgd import STATUS_DIVERGED, StochasticGradientDescent, sgd_minimize
 
 __all__ = ["GeneticOptimizer", "genetic_minimize", "STRATEGIES",
            "StochasticGradientDescent", "sgd_minimize",

@@ -84,6 +84,10 @@ class FitOptions:
     focal_prior_mm, focal_prior_sd : float
         Log-normal prior over the full-frame-equivalent focal length when it is unknown: median
         (mm, default 50) and s.d. of its log (default 0.5: ±2 s.d. is 18–136 mm).
+    expressions : bool
+        Fit the model's expression space with the identity, each with its N(0, 1) prior (default
+        True; no effect for a model without one). ``mesh.glb`` is then the face with the fitted
+        expression and ``neutral.glb`` the identity alone.
     photo_noise : {"estimated", "fixed"}
         ``"estimated"`` (default): the weight of every prior and landmark term relative to the
         photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals at the start
@@ -144,6 +148,7 @@ class FitOptions:
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
+    expressions: bool = True
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
     shape_prior: float = 5e-5

@@ -78,7 +78,11 @@ def fit(image: np.ndarray, model, *, method: str = "ga", landmarks="detect",
 
 def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
     """The steps in order, each timed (the timings do not overlap)."""
+    from ._expression import fit_view
+
     timer = _StepTimer()
+    output_model = model
+    model = fit_view(model, _n_components(model, opts)[0], opts.expressions)  # identity (+ expression)
     streams = _RandomStreams(opts.seed if rng is None else rng)
     with timer("landmarks"):
         marks = find_landmarks(landmarks, photo, opts)
@@ -96,7 +100,7 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
         outcome = run_stages(method, objective, stages, opts, ga_settings, streams.optimiser,
                              callback=callback, fit_start=timer.start, refresh=stage_refresh(model, marks))
-    return make_result(method, model, objective, marks, outcome, opts, timer, start, noise)
+    return make_result(method, model, objective, marks, outcome, opts, timer, start, noise, output_model)
 
 
 # --------------------------------------------------------------------------- step 1: landmarks
@@ -184,7 +188,12 @@ class InitialPose:
 
 
 def _n_components(model, opts: FitOptions) -> tuple[int, int]:
-    ns = model.n_shape if opts.n_shape is None else min(opts.n_shape, model.n_shape)
+    from ._expression import ShapeWithExpression
+
+    if isinstance(model, ShapeWithExpression):      # identity already cut to n_shape, + expression
+        ns = model.n_shape
+    else:
+        ns = model.n_shape if opts.n_shape is None else min(opts.n_shape, model.n_shape)
     nc = model.n_colour if opts.n_colour is None else min(opts.n_colour, model.n_colour)
     return ns, nc
 
@@ -348,7 +357,7 @@ def light_from(x: np.ndarray, r0: int) -> Light:
 
 def make_result(method: str, model, objective: Objective, marks: Landmarks2D, outcome: StagesOutcome,
                 opts: FitOptions, timer: "_StepTimer", start: InitialPose | None = None,
-                noise: dict | None = None) -> FitResult:
+                noise: dict | None = None, output_model=None) -> FitResult:
     """The :class:`FitResult`; its energy is on the finest stage's photo, whichever stage a time
     limit ended in."""
     layout, lm = objective.layout, marks.points
@@ -358,9 +367,14 @@ def make_result(method: str, model, objective: Objective, marks: Landmarks2D, ou
         objective.set_blur(opts.blur[-1])
         objective.resample(x)
     final_e = float(objective.energy_full(x[None])[0])
-    alpha, beta = x[:ns].copy(), x[ns:ns + nc].copy()
+    beta = x[ns:ns + nc].copy()
+    if hasattr(model, "split"):                      # identity + expression fitted together
+        alpha, expression = model.split(x[:ns])
+    else:
+        alpha, expression = x[:ns].copy(), np.zeros(0)
+    model = output_model if output_model is not None else model
     cam = objective.camera_for(x)
-    vertices = model.shape(alpha).astype(np.float64)
+    vertices = model.shape(alpha, expression if len(expression) else None).astype(np.float64)
     colours = np.clip(model.colour(beta), 0, 1).astype(np.float64)
     fitted = cam.project(vertices[objective.lm_ids])
     residuals = np.linalg.norm(fitted - lm, axis=1) if lm is not None else np.full(len(fitted), np.nan)
@@ -375,7 +389,8 @@ def make_result(method: str, model, objective: Objective, marks: Landmarks2D, ou
         options=opts.to_dict(), stopped=outcome.stopped, optimizer_result=last,
         parameters={name: float(x[r0 + i]) for name, i in RHO.items()}, landmarks_source=marks.source,
         landmark_convention=marks.convention, landmark_vertices=objective.lm_ids.copy(),
-        focal_source=start.focal_source if start is not None else None, noise=noise or {})
+        focal_source=start.focal_source if start is not None else None, noise=noise or {},
+        expression=expression, expression_names=tuple(getattr(model, "expression_names", ())[:len(expression)]))
 
 
 # --------------------------------------------------------------------------- plumbing

@@ -63,6 +63,8 @@ class FitResult:
     landmark_vertices: np.ndarray | None = None      # the model vertex each landmark was tied to
     focal_source: str | None = None                  # "given", "exif:…", "prior", "search", "default"
     noise: dict = field(default_factory=dict)        # the photo term's noise estimate and the MAP unit λ
+    expression: np.ndarray = field(default_factory=lambda: np.zeros(0))   # expression coefficients (σ units)
+    expression_names: tuple = ()                     # the model's names of those components
     photos: list = field(default_factory=list)       # several photos (issue 8): one PhotoFit each, in order
     warnings: list = field(default_factory=list)     # e.g. a photo that looks like somebody else
 

@@ -53,7 +53,8 @@ def extra_exporters(result) -> dict:
     """``{name: exporter}`` of a multi-photo result's extra artefacts (empty for one photo)."""
     photos = getattr(result, "photos", None) or []
     if not photos:
-        return {}
+        # one photo: the identity alone beside the face with its expression, when one was fitted
+        return {"neutral.glb": _neutral_glb_single} if len(getattr(result, "expression", ())) else {}
     table = {"neutral.glb": _neutral_glb}
     for p in range(1, len(photos)):
         table[overlay_name(p)] = _overlay_of(p)
@@ -68,6 +69,17 @@ def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options
     if texture == "model":
         return export_glb(neutral, model)
     return export_glb(neutral, model, photos=photo_views(result, image))
+
+
+def _neutral_glb_single(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
+    """One photo's identity without its expression, textured from the photo seen on the expressive face."""
+    from ._glb import export_glb
+    from ._texture import PhotoView
+
+    neutral = replace(result, vertices=np.asarray(model.shape(result.alpha), np.float64))
+    if texture == "model" or image is None:
+        return export_glb(neutral, model)
+    return export_glb(neutral, model, photos=[PhotoView(image, result.camera, result.light, result.vertices)])
 
 
 def _overlay_of(p: int):

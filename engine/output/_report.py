@@ -25,12 +25,16 @@ REPORT_KEYS = {
     "stopped": "true when the callback stopped the run early",
     "options": "the fit options used (dict)",
     "alpha": "shape coefficients, in standard deviations of the model's components (list of K)",
+    "expression": "{name: coefficient} of the fitted expression components (σ units; {} without an "
+                  "expression space)",
     "beta": "colour coefficients, in standard deviations (list of L)",
     "camera": "R (3x3, object to camera), t (mm), focal (px), cx, cy (px), width, height; OpenCV axes; "
               "focal_source: 'given' | 'exif:<tag>' | 'prior' (estimated under the focal prior) | 'search' | 'default'",
     "parameters": "every fitted pose/light parameter by name (dict, from FitResult.parameters; {} if absent)",
     "light": "direction (camera space, towards the light), ambient, diffuse (RGB), specular, shininess, gain, "
              "offset (RGB), contrast",
+    "noise": "the photo term's noise estimate at the start: sigma2 (per channel), length_px, n_eff, area_px, "
+             "and lambda, the weight of the priors and landmark terms relative to the photo term (MAP)",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "
                    "of landmarks3d, 'source': 'given' | 'detected' (FitResult.landmarks_source) | 'none' "
@@ -132,10 +136,13 @@ def make_report(result, model) -> dict:
         "stopped": bool(getattr(result, "stopped", False)),
         "options": options,
         "alpha": getattr(result, "alpha", None),
+        "expression": dict(zip(getattr(result, "expression_names", ()) or (),
+                               np.asarray(getattr(result, "expression", ()), np.float64).tolist())),
         "beta": getattr(result, "beta", None),
         "camera": {**_camera_dict(result.camera), "focal_source": getattr(result, "focal_source", None)},
         "parameters": getattr(result, "parameters", None) or {},
         "light": to_jsonable(getattr(result, "light", None)),
+        "noise": to_jsonable(getattr(result, "noise", None) or {}),
         "landmarks3d": landmarks3d,
         "landmarks2d": {"input": input2d, "fitted": fitted2d, "source": source,
                         "convention": getattr(result, "landmark_convention", None), "vertices": lm_vertices},

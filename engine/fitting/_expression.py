@@ -1,0 +1,60 @@
+"""Identity and expression fitted together: the model as the fit sees it.
+
+The fit's shape block is ``[α (identity, n_shape), e (expression, n_expression)]``, both in σ
+units with their N(0, 1) priors, so every step written for identity alone — the landmark MAP fit,
+the batched objective's GEMMs and gradient, the GA's bounds — handles the expression too, through
+a view of the model whose shape basis is the two bases stacked. The result splits them again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["ShapeWithExpression", "fit_view"]
+
+
+class ShapeWithExpression:
+    """A :class:`~engine.model.MorphableModel` whose shape basis is ``[identity[:ns], expression[:ne]]``.
+
+    Everything but the shape basis (mean, triangles, landmarks, colour, UVs, provenance) is the
+    model's own.
+    """
+
+    def __init__(self, model, n_identity: int, n_expression: int) -> None:
+        self._model = model
+        self.n_identity = int(n_identity)
+        self.n_expression_fitted = int(n_expression)
+        self.shape_basis = np.concatenate([model.shape_basis[:self.n_identity],
+                                           model.expression_basis[:self.n_expression_fitted]])
+        self.shape_std = np.concatenate([model.shape_std[:self.n_identity],
+                                         model.expression_std[:self.n_expression_fitted]]).astype(np.float32)
+
+    @property
+    def n_shape(self) -> int:
+        return self.n_identity + self.n_expression_fitted
+
+    def split(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(α, e)`` from the stacked shape block."""
+        c = np.asarray(coefficients, np.float64)
+        return c[:self.n_identity].copy(), c[self.n_identity:self.n_shape].copy()
+
+    def shape(self, coefficients: np.ndarray | None = None, expression=None) -> np.ndarray:
+        """Vertices for the stacked coefficients (identity + expression)."""
+        if coefficients is None:
+            return self._model.shape()
+        a, e = self.split(coefficients)
+        return self._model.shape(a, e if len(e) else None)
+
+    def landmark_positions(self, coefficients: np.ndarray | None = None) -> np.ndarray:
+        return self.shape(coefficients)[self._model.landmarks]
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+
+def fit_view(model, n_shape: int, use_expressions: bool):
+    """The model as the fit sees it: ``model`` itself, or identity + expression stacked."""
+    ne = model.n_expression if use_expressions and getattr(model, "n_expression", 0) else 0
+    if ne == 0:
+        return model
+    return ShapeWithExpression(model, n_shape, ne)

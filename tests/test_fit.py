@@ -196,3 +196,27 @@ def test_ga_stages_share_one_solver(tiny_model, photo, monkeypatch):
     assert len(made) == 1
     assert np.array_equal(np.unique(res.history["stage"]), [0, 1, 2])
     assert len(res.energy_history) == 20
+
+
+def test_fit_recovers_an_expression(photo):
+    """A face rendered with an open jaw: identity and expression fitted together recover the
+    expression, and the face comes out closer than a fit without the expression space."""
+    from engine.model import synthetic_model
+
+    m = synthetic_model(n_expression=4)
+    img0, lm0, a, b, cam = photo
+    e_true = np.array([1.5, 0.0, 0.0, 0.0])
+    light = Light(direction=[0.3, -0.2, -0.93], ambient=[0.5, 0.5, 0.45], diffuse=[0.5, 0.45, 0.45])
+    bg = (np.random.default_rng(1).random((256, 256, 3)) * 0.5 + 0.2).astype(np.float32)
+    truth = m.shape(a, e_true)
+    img = render(truth, np.clip(m.colour(b), 0, 1), m.triangles, cam, light, background=bg).to_uint8()
+    lm = cam.project(truth[m.landmarks])
+    with_e = fit(img, m, landmarks=lm, options=FAST, rng=0)
+    without = fit(img, m, landmarks=lm, options={**FAST, "expressions": False}, rng=0)
+    assert with_e.expression.shape == (4,) and without.expression.shape == (0,)
+    assert with_e.expression_names == m.expression_names
+    assert abs(with_e.expression[0] - e_true[0]) < 0.5, with_e.expression
+    rms = lambda v: float(np.sqrt(np.mean(np.sum((v - truth) ** 2, 1))))  # noqa: E731
+    assert rms(with_e.vertices) < 0.8 * rms(without.vertices)
+    # the identity alone (neutral.glb) is the mesh without the expression displacement
+    np.testing.assert_allclose(m.shape(with_e.alpha, with_e.expression), with_e.vertices, atol=1e-4)

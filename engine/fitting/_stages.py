@@ -283,6 +283,6 @@ def run_stages(method: str, objective: Objective, stages: list[Stage], opts: Fit
         if res.status == STATUS_CALLBACK:
             outcome.stopped = True
             break
-        if opts.time_limit is not None and time.perf_counter() - t_opt >= opts.time_limit:
-            break
+        # a spent time limit does not skip the later stages: they get their minimal share, so the
+        # result is always optimised on the finest photo
     return outcome

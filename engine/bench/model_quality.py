@@ -64,8 +64,9 @@ def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles:
     accepted closest-point pairs), (2) for every model vertex the closest point on the ground-truth
     surface (rejected if farther than ``max_distance`` mm or on the ground truth's boundary; a
     rejected vertex keeps its current position as its target), and (3) regularised least-squares
-    coefficients (:meth:`MorphableModel.project`, ``regularisation`` in mm² per σ²; with
-    ``expressions``, identity and expression jointly by :meth:`MorphableModel.project_shape_expression`).
+    coefficients (:meth:`MorphableModel.project`, ``regularisation`` in mm² per σ², or one value per
+    iteration; with ``expressions``, identity and expression jointly by
+    :meth:`MorphableModel.project_shape_expression`).
     """
     from engine.io import Scan
     from engine.registration._nricp import _ScanSurface
@@ -75,7 +76,9 @@ def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles:
     alpha = np.zeros(model.n_shape)
     x = model.shape(alpha).astype(np.float64)
     s, r, t = umeyama(x[model.landmarks], gt_landmarks)
-    for _ in range(iterations):
+    schedule = np.broadcast_to(np.asarray(regularisation, np.float64), (iterations,))
+    for it in range(iterations):
+        regularisation = float(schedule[it])
         y = s * x @ r.T + t
         closest, dist, _, on_boundary, _, _ = surface.closest(y)
         valid = (dist < max_distance) & ~on_boundary

@@ -640,27 +640,32 @@ class Objective:
             zf = (np.log(f) - mu) / sd
             e += 0.5 * wf * zf * zf
             grad[r0 + _R["log_focal"]] += wf * zf / sd
-        # landmarks
         if self.landmarks2d is not None and self.landmark_weight > 0:
-            Lm = self.lm_mean + np.tensordot(x[:ns], self.lm_basis, 1)      # (3, 68)
-            Xl = Q @ Lm + T[:, None]
-            zl = Xl[2]
-            ul = f * Xl[0] / zl + cx
-            vl = f * Xl[1] / zl + cy
-            du = ul - self.landmarks2d[:, 0]
-            dv = vl - self.landmarks2d[:, 1]
-            d2 = du * du + dv * dv
-            c = self.landmark_weight
-            e += c * float(np.sum(self._landmark_cost(d2)))
-            slope = c * self._landmark_cost_slope(d2)
-            gu_l = 2 * slope * du
-            gv_l = 2 * slope * dv
-            gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
-            grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
-            grad[r0 + 3:r0 + 6] += gXl.sum(1)
-            if ns:
-                grad[:ns] += np.einsum("cl,ncl->n", Q.T @ gXl, self.lm_basis)
-            for j in range(3):
-                A = dRd[j] @ self.R0
-                grad[r0 + j] += np.sum(gXl * (A @ Lm))
+            e += self._landmark_energy_and_gradient(x, Q, T, f, dRd, grad)
         return e, grad
+
+    def _landmark_energy_and_gradient(self, x, Q, T, f, dRd, grad) -> float:
+        """The landmark term of :meth:`energy_and_gradient`; adds its gradient to ``grad`` in place."""
+        ns, r0 = self.ns, self.layout.rho0
+        cx, cy = self.camera0.cx, self.camera0.cy
+        Lm = self.lm_mean + np.tensordot(x[:ns], self.lm_basis, 1)      # (3, 68)
+        Xl = Q @ Lm + T[:, None]
+        zl = Xl[2]
+        ul = f * Xl[0] / zl + cx
+        vl = f * Xl[1] / zl + cy
+        du = ul - self.landmarks2d[:, 0]
+        dv = vl - self.landmarks2d[:, 1]
+        d2 = du * du + dv * dv
+        c = self.landmark_weight
+        slope = c * self._landmark_cost_slope(d2)
+        gu_l = 2 * slope * du
+        gv_l = 2 * slope * dv
+        gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
+        grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
+        grad[r0 + 3:r0 + 6] += gXl.sum(1)
+        if ns:
+            grad[:ns] += np.einsum("cl,ncl->n", Q.T @ gXl, self.lm_basis)
+        for j in range(3):
+            A = dRd[j] @ self.R0
+            grad[r0 + j] += np.sum(gXl * (A @ Lm))
+        return c * float(np.sum(self._landmark_cost(d2)))

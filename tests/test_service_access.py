@@ -189,11 +189,10 @@ def test_info_states_version_limits_and_retention(make_client):
     assert info["methods"] == ["ga", "sgd"]
 
 
-def test_several_images_are_refused_with_a_problem(make_client, photo):
-    c, _ = make_client()
-    r = c.post("/v1/fits", files=[("image", ("a.jpg", photo[0], "image/jpeg")),
-                                  ("image", ("b.jpg", photo[0], "image/jpeg"))])
-    assert_problem(r, 422, "invalid-request", "one 'image' part, not 2")
+def test_more_images_than_the_limit_are_refused_with_a_problem(make_client, photo):
+    c, _ = make_client(max_photos=2)
+    r = c.post("/v1/fits", files=[("image", (f"{k}.jpg", photo[0], "image/jpeg")) for k in "abc"])
+    assert_problem(r, 422, "too-many-photos", "1 to 2 photos")
 
 
 # ------------------------------------------------------------------------- defects the refactor fixed

@@ -279,7 +279,8 @@ def test_facefit_serve_over_real_http(settings_env, workers, photo, tmp_path):
     from service.testing import free_port
 
     port = free_port()
-    api = start_api({**settings_env, "FACEFIT_WORKERS": "1"}, port, tmp_path / "api.log")
+    # one photo per fit: the body limit is then one upload's (it grows with FACEFIT_MAX_PHOTOS)
+    api = start_api({**settings_env, "FACEFIT_WORKERS": "1", "FACEFIT_MAX_PHOTOS": "1"}, port, tmp_path / "api.log")
     try:
         base = f"http://127.0.0.1:{port}"
         ready = httpx.get(f"{base}/readyz").json()

@@ -222,7 +222,8 @@ def test_model_catalogue_uses_the_model_schema(tmp_path):
     model = synthetic_model(n_shape=3, n_colour=3, resolution=16)
     model.save(tmp_path / "good.npz")
     arrays = dict(np.load(tmp_path / "good.npz"))
-    np.savez(tmp_path / "newer.npz", **{**arrays, "schema_version": np.array(2, np.int64)})
+    from engine.model._format import SCHEMA_VERSION
+    np.savez(tmp_path / "newer.npz", **{**arrays, "schema_version": np.array(SCHEMA_VERSION + 1, np.int64)})
     np.savez(tmp_path / "mismatch.npz", **{**arrays, "shape_std": arrays["shape_std"][:2]})
     np.savez(tmp_path / "nocolour.npz", **{k: v for k, v in arrays.items() if k != "colour_mean"})
     catalogue = ModelCatalogue(tmp_path)

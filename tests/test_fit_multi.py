@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from engine.fitting import FitError, fit
-from engine.fitting._multi import flag_outliers
+from engine.fitting._multi import odd_photo
 from engine.render import Camera, Light, render
 
 FAST = {"population": 30, "generations": 60, "n_points": 1000}
@@ -43,8 +43,10 @@ def _rms(model, vertices, alpha):
 def test_two_renders_recover_the_face_better_than_either_alone(tiny_model, face):
     m, (a, _) = tiny_model, face
     (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
-    alone = [_rms(m, fit(i, m, landmarks=lm, options=FAST, rng=0).vertices, a) for i, lm in ((i1, l1), (i2, l2))]
-    both = fit([i1, i2], m, landmarks=[l1, l2], options=FAST, rng=0)
+    # enough generations for the joint genome (40 shared + 2 x 24): at 60 the GA's luck decides
+    opts = {**FAST, "generations": 120}
+    alone = [_rms(m, fit(i, m, landmarks=lm, options=opts, rng=0).vertices, a) for i, lm in ((i1, l1), (i2, l2))]
+    both = fit([i1, i2], m, landmarks=[l1, l2], options=opts, rng=0)
     err = _rms(m, m.shape(both.alpha), a)
     assert err < min(alone), (err, alone)
     assert len(both.photos) == 2 and both.warnings == []
@@ -127,13 +129,82 @@ def test_per_photo_landmarks_are_checked_with_a_clear_error(tiny_model, face):
         fit([i1, i2], m, landmarks=[l1 + 400, l2])
 
 
-def test_outlier_rule():
-    flagged, z = flag_outliers({"colour": np.array([0.010, 0.012, 0.011, 0.060]),
-                                "landmarks": np.array([1.0, 1.1, 0.9, 1.0])})
-    assert flagged.tolist() == [False, False, False, True] and z[3] > 3.5
-    # ordinary spread of one person's photos is not flagged, and of two photos neither can be singled out
-    assert not flag_outliers({"colour": np.array([0.010, 0.013, 0.011, 0.015])})[0].any()
-    assert not flag_outliers({"colour": np.array([0.01, 0.5])})[0].any()
+def test_a_photo_of_somebody_else_is_left_out_of_the_identity(tiny_model, face):
+    """Two renders of one face and one of another: the stranger is flagged by the leave-one-out
+    check, named in the warnings, and the identity is the one of the two photos without it."""
+    m, (a, _) = tiny_model, face
+    a2, b2 = m.sample(np.random.default_rng(11))
+    shots = [_shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2), _shot(m, (0.8 * a2, 0.6 * b2), 0.1, 3)]
+    images, marks = [s[0] for s in shots], [s[1] for s in shots]
+    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    assert [pf.outlier for pf in res.photos] == [False, False, True]
+    assert len(res.warnings) == 1 and res.warnings[0].startswith("photo 3 may show somebody else")
+    assert res.photos[2].score > 1.5 * max(res.photos[0].score, res.photos[1].score)
+    # the stranger no longer pulls the identity: it is the fit of the two photos without it
+    pair = fit(images[:2], m, landmarks=marks[:2], options=FAST, rng=0)
+    assert pair.warnings == []
+    assert np.allclose(res.alpha, pair.alpha) and np.allclose(res.beta, pair.beta)
+    assert _rms(m, m.shape(res.alpha), a) < 0.5 * _rms(m, m.shape_mean, a)
+    # its own camera is still fitted to its photo (for its overlay), with the shared identity
+    assert np.mean(res.photos[2].result.landmark_residuals_px) < 5.0
+
+
+def test_the_odd_photo_rule():
+    check = {"photos": [0, 1, 2], "per_coefficient": np.array([0.3, 0.1, 2.0]), "cut": 0.9}
+    assert odd_photo(check) == 2
+    assert odd_photo({**check, "per_coefficient": np.array([0.3, 0.1, 0.8])}) is None
+    # of two photos that disagree the first is the reference
+    assert odd_photo({"photos": [0, 2], "per_coefficient": np.array([3.0, 2.0]), "cut": 0.9}) == 2
+    # the cut is the chi-square quantile per coefficient: ~1/2 nat each for many coefficients
+    from engine.fitting._multi import identity_cut
+    assert identity_cut(40) == pytest.approx(0.918, abs=0.01)
+    assert 0.5 < identity_cut(198) < identity_cut(40)
+
+
+def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
+    """photo_noise per photo: a noisier photo's colour term counts for less (c_p = λ/λ_p), the
+    landmark terms and the priors are in the common unit λ, and the energy / λ is in nats."""
+    from engine.fitting import FitOptions
+    from engine.fitting._multi import _PhotoStreams
+    from engine.fitting._pipeline import build_objective, find_landmarks, initial_light, initial_pose, photo_noise
+    from engine.objective._multi import MultiLayout, MultiPhotoObjective
+
+    m, opts = tiny_model, FitOptions(n_points=1500)
+    clean, lm = _shot(m, face, 0.3, 1)
+    import cv2
+    # blotchy noise (a shading/skin misfit the model cannot explain): larger σ², longer correlation
+    blotches = cv2.GaussianBlur(np.random.default_rng(5).normal(0, 1, clean.shape).astype(np.float32), (0, 0), 4)
+    noisy = np.clip(clean + 25 * blotches / blotches.std(), 0, 255).astype(np.uint8)
+    objs, lams, data = [], [], []
+    for img in (clean, noisy):
+        marks = find_landmarks(lm, img, opts)
+        start = initial_pose(img, m, marks, opts, _PhotoStreams(np.random.default_rng(0)))
+        obj = build_objective(m, img, marks, start, opts, np.random.default_rng(0))
+        obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
+        lams.append(photo_noise(obj, obj.layout.x_init, opts)["lambda"])
+        objs.append(obj)
+    lams = np.array(lams)
+    assert lams[1] > 2 * lams[0]                   # the noisy photo's residual variance is larger
+    layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
+    x = layout.x_init + 0.01 * np.random.default_rng(0).standard_normal(layout.size) * layout.free
+    ns, nc = m.n_shape, m.n_colour
+    colour, nll = [], []
+    for p, (o, lam) in enumerate(zip(objs, lams)):
+        xp = layout.photo_vector(x, p)
+        e, parts = o.energy_full(xp[None], parts=True)
+        prior = xp[:ns] ** 2 @ o.shape_prior + xp[ns:ns + nc] ** 2 @ o.colour_prior
+        colour.append(parts["colour"][0])
+        nll.append((e[0] - parts["colour"][0] - prior) / lam)      # landmarks + focal prior, in nats
+    unit = 2 / np.sum(1 / lams)
+    multi = MultiPhotoObjective(objs, layout, photo_weights=unit / lams, unit=unit)
+    prior_nats = 0.5 * (x[:ns] @ x[:ns]) + (opts.colour_prior / opts.shape_prior) * 0.5 * (x[ns:ns + nc] @ x[ns:ns + nc])
+    expected = sum(c / lam * unit for c, lam in zip(colour, lams)) + unit * (sum(nll) + prior_nats)
+    total = multi.energy_full(x[None])[0]
+    assert total == pytest.approx(expected, rel=1e-6)
+    # in nats: each colour term divided by its own noise factor 2σ²/N_eff, the priors once
+    assert multi.nats(total) == pytest.approx(sum(c / lam for c, lam in zip(colour, lams)) + sum(nll) + prior_nats,
+                                              rel=1e-6)
+    assert multi.photo_weights[1] < 0.5 * multi.photo_weights[0] and np.mean(multi.photo_weights) == pytest.approx(1)
 
 
 def test_outputs_of_several_photos(tiny_model, face, tmp_path):

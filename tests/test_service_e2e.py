@@ -311,7 +311,7 @@ def test_fit_of_several_photos_end_to_end(client, shared, photo):
     """Issue 8: two photos (with their landmarks, in order) → one fit, an overlay per photo (the worker's
     model is the tiny synthetic one, so the plumbing is tested here, the accuracy by the bench)."""
     dev = shared / "data" / "benchmark" / "dev"
-    second = (dev / "face_01_frontal.jpg").read_bytes(), (dev / "face_01_frontal.pts").read_bytes()
+    second = (dev / "face_00_turned.jpg").read_bytes(), (dev / "face_00_turned.pts").read_bytes()  # the same person
     files = [("image", ("a.jpg", photo[0], "image/jpeg")), ("image", ("b.jpg", second[0], "image/jpeg")),
              ("landmarks", ("a.pts", photo[1], "text/plain")), ("landmarks", ("b.pts", second[1], "text/plain"))]
     r = client.post("/v1/fits", files=files, data={"population": "16", "generations": "4", "seed": "3"})

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -27,15 +27,8 @@ from ._options import METHODS, FitError, FitOptions
 from ._result import FitProgress, FitResult, PhotoFit
 from ._stages import STAGE_RUNNERS, StagesOutcome, _SGDRunner, plan_stages, run_stages
 
-__all__ = ["fit_multi", "joint_landmark_shape", "flag_outliers", "check_landmark_order", "OUTLIER_Z"]
-
-#: Modified z-score above which a photo's residual is an outlier (Iglewicz & Hoaglin 1993: 3.5,
-#: with MAD/0.6745 as σ; a Gaussian sample exceeds it with probability ≈ 2·10⁻⁴).
-OUTLIER_Z = 3.5
-#: Smallest MAD of the photos' log residuals: the photo-to-photo spread of one person's photos
-#: (xpop, 3 photos per face, docs/fitting.md "Several photos") — below it "far above the others"
-#: would flag ordinary differences of light and pose when the other photos happen to agree closely.
-MIN_LOG_MAD = 0.15
+__all__ = ["fit_multi", "joint_landmark_shape", "identity_check", "odd_photo",
+           "check_landmark_order", "identity_cut", "IDENTITY_ALPHA"]
 
 
 def _photo_name(names, p: int) -> str:
@@ -91,7 +84,7 @@ def fit_multi(images, model, *, method: str = "ga", landmarks="detect", options:
     FitResult
         The shared ``alpha``/``beta``; every single-photo field (camera, light, landmarks, …) is the
         first photo's; ``photos`` one :class:`PhotoFit` per photo; ``warnings`` names a photo whose
-        residuals stay far above the others' (:func:`flag_outliers`).
+        identity the other photos' explains far worse than its own (:func:`identity_check`).
     """
     from ._pipeline import _check_image, _StepTimer, _thread_limits
 
@@ -112,11 +105,13 @@ def fit_multi(images, model, *, method: str = "ga", landmarks="detect", options:
             raise FitError(f"{_photo_name(names, p)}: {exc}") from None
     marks_in = _landmark_list(landmarks, len(photos))
     with _thread_limits(opts.threads):
+        names = names if names is not None else [f"photo {p + 1}" for p in range(len(photos))]
         return _run(photos, model, method, marks_in, opts, rng, callback, names, _StepTimer())
 
 
-def _run(photos, model, method, marks_in, opts, rng, callback, names, timer) -> FitResult:
-    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose
+def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, found=None) -> FitResult:
+    """The fit of ``photos``; ``found``: their landmark step's output, when already done."""
+    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose, photo_noise
 
     n = len(photos)
     root = np.random.default_rng(opts.seed if rng is None else rng)
@@ -124,7 +119,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer) -> 
     marks, starts = [], []
     with timer("landmarks"):
         for p, (photo, given) in enumerate(zip(photos, marks_in)):
-            marks.append(_find(find_landmarks, given, photo, opts, _photo_name(names, p)))
+            marks.append(found[p] if found is not None else
+                         _find(find_landmarks, given, photo, opts, _photo_name(names, p)))
     with timer("pose"):
         for p, photo in enumerate(photos):
             streams = _PhotoStreams(photo_rngs[p])
@@ -146,15 +142,150 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer) -> 
         for obj in objectives:
             obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
         layout = MultiLayout.from_layouts([o.layout for o in objectives], n_identity)
-        multi = MultiPhotoObjective(objectives, layout)
+    with timer("noise"):
+        noises = [photo_noise(obj, obj.layout.x_init, opts, photo_only=m.points is None)
+                  for obj, m in zip(objectives, marks)]
+        lams = np.array([nz["lambda"] for nz in noises])
+        unit = len(lams) / float(np.sum(1.0 / lams))         # harmonic mean: the weights c_p average 1
+        multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
     with timer("optimise"):
         with_marks = any(m.points is not None for m in marks)
         ga_settings = opts.ga_settings(with_marks)
         stages = plan_stages(method, opts, opts.total_units(method, with_marks), ga_settings)
+        runners = {**STAGE_RUNNERS, "sgd": _MultiSGDRunner}
+        refresh = _multi_refresh(model, marks)
         outcome = run_stages(method, multi, stages, opts, ga_settings, optimiser_rng, callback=callback,
-                             fit_start=timer.start, refresh=_multi_refresh(model, marks),
-                             runners={**STAGE_RUNNERS, "sgd": _MultiSGDRunner})
-    return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names)
+                             fit_start=timer.start, refresh=refresh, runners=runners)
+    if n > 1 and opts.identity_check:
+        with timer("identity check"):
+            check = identity_check(multi, layout.to_full(outcome.x_free), list(range(n)), opts,
+                                   optimiser_rng.spawn(1)[0])
+            odd = odd_photo(check)
+        if odd is not None:
+            # the fit again without the odd photo (the same seed: the fit the photos would get without
+            # it), so that its photo and landmarks do not pull α, β; then its own pose for that identity
+            keep = [p for p in range(n) if p != odd]
+            inner = _run([photos[p] for p in keep], model, method, [marks_in[p] for p in keep], opts, rng,
+                         callback, [names[p] for p in keep], timer, found=[marks[p] for p in keep])
+            return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, opts, timer,
+                                  names, check, optimiser_rng.spawn(1)[0])
+        return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names, noises, check)
+    return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names, noises, None)
+
+
+# --------------------------------------------------------------------------- a photo of somebody else
+#: False-alarm rate of the identity check: a photo of the same person, its likelihood calibrated,
+#: is left out with this probability (Wilks: twice the nats its own identity gains is χ² with one
+#: degree of freedom per shared coefficient; the cut is that χ²'s 1 − IDENTITY_ALPHA quantile).
+IDENTITY_ALPHA = 1e-3
+
+
+def identity_cut(k: int, alpha: float = IDENTITY_ALPHA) -> float:
+    """The identity check's cut in nats per shared coefficient: ``χ²_k(1 − alpha) / (2k)``."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(1.0 - alpha, k) / (2.0 * k)) if k > 0 else math.inf
+
+
+def _continue(multi: MultiPhotoObjective, photos: list[int], x_full: np.ndarray, opts: FitOptions, rng,
+              shared: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """SGD from ``x_full`` on the photos ``photos`` alone, ``opts.iterations`` iterations (a
+    single-photo SGD fit's budget; L-BFGS-B stops at the energy's kinks — bilinear sampling,
+    visibility — and fewer SGD iterations stop short); with ``shared`` the identity and colour
+    are fixed to it. Returns (the subset's x, its energy in nats)."""
+    sub, index = multi.subset(photos)
+    lay = sub.layout
+    x0 = x_full[index].copy()
+    head = lay.n_shape + lay.n_colour
+    if shared is not None:
+        x0[:head] = shared
+        lay.free[:head] = False
+    lay.x_init = x0
+    runner = _MultiSGDRunner(sub, opts, {}, rng)
+    res = runner.run(_CheckStage(opts.iterations), lay.to_free(x0), None, None)
+    x = lay.to_full(res.x)
+    return x, float(sub.nats(sub.energy_full(x[None])[0]))
+
+
+@dataclass(frozen=True)
+class _CheckStage:
+    units: int
+    index: int = -1
+
+
+def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions,
+                   rng) -> dict:
+    """Leave-one-out: for each photo ``p`` of ``photos``, how many nats worse the identity fitted to
+    the OTHER photos explains it (its own pose, light and expression refitted) than an identity of
+    its own does — ``D_p = E_p(α₋ₚ, β₋ₚ) − E_p(α_p, β_p)``, both minimised from the joint fit
+    by SGD (:func:`_continue`) on photo ``p``'s joint negative log-posterior (colour term in its
+    own noise units, landmarks, priors). Returns ``{"photos", "nats" (per photo), "per_coefficient"
+    (nats / shared coefficients), "cut" (:func:`identity_cut`)}``.
+    """
+    lay = multi.layout
+    head = lay.n_shape + lay.n_colour
+    k = int(np.count_nonzero(lay.free[:head]))
+    cache: dict[tuple, tuple] = {}
+
+    def fitted(group):
+        if group not in cache:
+            cache[group] = _continue(multi, list(group), x_full, opts, rng)
+        return cache[group]
+
+    nats = []
+    for p in photos:
+        _, own = fitted((p,))
+        x_others, _ = fitted(tuple(q for q in photos if q != p))
+        _, held = _continue(multi, [p], x_full, opts, rng, shared=x_others[:head])
+        nats.append(held - own)
+    nats = np.array(nats)
+    return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k)}
+
+
+def odd_photo(check: dict) -> int | None:
+    """The photo the identity check leaves out, or None: the one whose ``D_p`` per shared coefficient
+    is largest, when above the cut. Of two photos that disagree neither can be told apart as the
+    stranger: the first photo (the one the mesh shows) is the reference, the other is left out."""
+    per = np.asarray(check["per_coefficient"])
+    if not np.any(per > check["cut"]):
+        return None
+    photos = check["photos"]
+    if len(photos) == 2:
+        return photos[1]
+    return photos[int(np.argmax(per))]
+
+
+def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises, opts,
+                   timer, names, check: dict, rng) -> FitResult:
+    """The fit of the photos ``keep`` (``inner``) with photo ``odd`` added back: its camera, light
+    and expression fitted for the shared identity and colour, which it no longer moves; the
+    photos in their order, each with its score of ``check``; a warning naming it."""
+    layout = multi.layout
+    head = layout.n_shape + layout.n_colour
+    x = layout.x_init.copy()
+    x[:head] = np.concatenate([inner.alpha, inner.beta])
+    xp, _ = _continue(multi, [odd], x, opts, rng, shared=x[:head])
+    _, index = multi.subset([odd])
+    x[index] = xp
+    left = _photo_fit(method, model, multi, x, odd, marks, starts, noises, opts, timer, names)
+    fits = list(inner.photos)
+    fits.insert(odd, left)
+    score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
+    fits = [replace(pf, index=p, name=names[p], score=float(score.get(p, np.nan)),
+                    outlier=pf.outlier or p == odd) for p, pf in enumerate(fits)]
+    d = score[odd]
+    others = ", ".join(names[p] for p in keep)
+    warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it {d:.2f} nats per "
+               f"coefficient worse than its own (cut {check['cut']:.2f}); it was left out of the shared identity "
+               "and colour")
+    first = fits[0].result
+    timings = timer.finish()
+    single = {k: getattr(first, k) for k in ("camera", "light", "landmarks2d_input", "landmarks2d_fitted",
+                                             "landmark_residuals_px", "parameters", "landmarks_source",
+                                             "landmark_convention", "landmark_vertices", "focal_source", "noise",
+                                             "vertices")}
+    return replace(inner, **single, photos=fits, warnings=[warning] + list(inner.warnings),
+                   evaluations=int(inner.evaluations + multi.nfev), seconds=timings["total"], timings=timings)
 
 
 def _find(find_landmarks, given, photo, opts, name):
@@ -365,73 +496,38 @@ class _MultiSGDRunner(_SGDRunner):
 
 
 # --------------------------------------------------------------------------- the result
-def flag_outliers(scores: dict[str, np.ndarray], k: float = OUTLIER_Z,
-                  min_mad: float = MIN_LOG_MAD) -> tuple[np.ndarray, np.ndarray]:
-    """Which photos' residuals stay far above the others': per term (``colour``, ``landmarks``;
-    NaN where a photo has no such term) the modified z-score of the log residual,
-    ``0.6745 (s − median s) / max(MAD, min_mad)``; a photo is flagged when any term's exceeds ``k``.
+def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int, marks, starts, noises, opts,
+               timer, names) -> PhotoFit:
+    """Photo ``p``'s :class:`PhotoFit` at the combined vector ``x`` (its view as a single-photo fit)."""
+    from ._pipeline import make_result
 
-    Needs three photos with the term: of two, which one is the stranger cannot be told apart.
-    Returns ``(flagged (n,) bool, z (n,) float — the largest over the terms)``.
-    """
-    n = len(next(iter(scores.values())))
-    z_max = np.full(n, -np.inf)
-    for values in scores.values():
-        v = np.asarray(values, np.float64)
-        ok = np.isfinite(v) & (v > 0)
-        if ok.sum() < 3:
-            continue
-        s = np.log(v[ok])
-        med = np.median(s)
-        mad = max(float(np.median(np.abs(s - med))), min_mad)
-        z = np.full(n, -np.inf)
-        z[ok] = 0.6745 * (s - med) / mad
-        z_max = np.maximum(z_max, z)
-    return z_max > k, np.where(np.isfinite(z_max), z_max, np.nan)
+    layout, obj = multi.layout, multi.objectives[p]
+    xp = layout.photo_vector(x, p)
+    sub = StagesOutcome(obj.layout.to_free(xp))
+    view = make_result(method, model, obj, marks[p], sub, opts, timer, starts[p], noises[p])   # finest blur
+    _, terms = obj.energy_full(xp[None], parts=True)
+    parts = {"colour": float(terms["colour"][0]), "landmarks": float(terms["landmarks"][0]),
+             "visible_fraction": float(np.asarray(terms["visible_fraction"])[0]),
+             "photo_weight": float(multi.photo_weights[p])}
+    expression = x[layout.expression_slice(p)].copy() if layout.n_expression else None
+    return PhotoFit(p, names[p], view, expression, parts)
 
 
 def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, opts,
-                 timer, names) -> FitResult:
-    from ._pipeline import make_result
-
+                 timer, names, noises, check: dict | None) -> FitResult:
     layout = multi.layout
     x = layout.to_full(outcome.x_free)
-    views, parts = [], []
-    for p, obj in enumerate(multi.objectives):
-        xp = layout.photo_vector(x, p)
-        sub = StagesOutcome(obj.layout.to_free(xp), outcome.results, outcome.energy_traces, outcome.stopped)
-        view = make_result(method, model, obj, marks[p], sub, opts, timer, starts[p])   # finest blur, photo energy
-        _, terms = obj.energy_full(xp[None], parts=True)
-        parts.append({"colour": float(terms["colour"][0]), "landmarks": float(terms["landmarks"][0]),
-                      "visible_fraction": float(np.asarray(terms["visible_fraction"])[0])})
-        views.append(view)
+    fits = [_photo_fit(method, model, multi, x, p, marks, starts, noises, opts, timer, names)
+            for p in range(layout.n_photos)]
     total = float(multi.energy_full(x[None])[0])
-    # the residuals compared: colour (mean squared error per point) and the landmark RMS in units of
-    # the photo's own noise scale (so detected and given landmarks, large and small faces compare)
-    lm_rms = []
-    for p, m in enumerate(marks):
-        if m.points is None:
-            lm_rms.append(np.nan)
-            continue
-        r = views[p].landmark_residuals_px
-        keep = (m.weights > 0) if m.weights is not None else np.ones(len(r), bool)
-        lm_rms.append(float(np.sqrt(np.mean((r[keep] / m.sigma[keep]) ** 2))))
-    flagged, z = flag_outliers({"colour": np.array([q["colour"] for q in parts]), "landmarks": np.array(lm_rms)})
-    warnings = []
-    ne = layout.n_expression
-    fits = []
-    for p, view in enumerate(views):
-        name = _photo_name(names, p)
-        parts[p]["landmark_rms_sigma"] = lm_rms[p]
-        expression = x[layout.expression_slice(p)].copy() if ne else None
-        fits.append(PhotoFit(p, name, view, expression, parts[p], float(z[p]), bool(flagged[p])))
-        if flagged[p]:
-            warnings.append(f"{name} may show somebody else: its residuals stay far above the other photos' "
-                            f"(modified z = {z[p]:.1f} > {OUTLIER_Z}; colour {parts[p]['colour']:.4g}, "
-                            f"landmarks {lm_rms[p]:.3g} σ)")
-    first = views[0]
+    if check is not None:       # each photo's excess (nats per shared coefficient) for the report
+        fits = [replace(pf, score=float(d)) for pf, d in zip(fits, check["per_coefficient"])]
+    # the single-photo fields are the first photo's; its energy history is the optimiser's
+    first = replace(fits[0].result, energy_history=outcome.energy_history(), history=outcome.history(),
+                    stopped=outcome.stopped, optimizer_result=outcome.results[-1] if outcome.results
+                    else fits[0].result.optimizer_result)
     ns, nc = layout.n_shape, layout.n_colour
     timings = timer.finish()
     return replace(first, alpha=x[:ns].copy(), beta=x[ns:ns + nc].copy(), energy=total,
                    evaluations=int(multi.nfev), seconds=timings["total"], timings=timings, photos=fits,
-                   warnings=warnings)
+                   warnings=[])

@@ -93,6 +93,9 @@ class FitOptions:
         photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals at the start
         (variance and correlation area, :meth:`engine.objective.Objective.residual_noise`);
         ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
+    identity_check : bool
+        Several photos: leave out of the shared identity a photo the others' identity explains far
+        worse than its own, with a warning (default True; ``engine.fitting._multi.identity_check``).
     landmark_weight : float
         ``w_lm`` of the landmark term (default 50; see :class:`engine.objective.Objective`).
     jaw_weight : float
@@ -148,6 +151,7 @@ class FitOptions:
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
+    identity_check: bool = True
     expressions: bool = True
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0

@@ -90,8 +90,9 @@ class PhotoFit:
     ``result`` is that photo's view as a single-photo :class:`FitResult` (shared identity and
     colour, its own camera, light, expression and landmarks; its ``energy`` is the photo's data
     energy), so the overlay and texture code take it as they take a one-photo fit.
-    ``energy_parts`` holds its ``colour`` and ``landmarks`` terms; ``score`` the normalised
-    energy the outlier rule compares (``engine.fitting._multi.flag_outliers``).
+    ``energy_parts`` holds its ``colour`` and ``landmarks`` terms and its ``photo_weight``; ``score``
+    the identity check's excess in nats per shared coefficient (``engine.fitting._multi.identity_check``),
+    ``outlier`` whether it was left out of the shared identity.
     """
 
     index: int

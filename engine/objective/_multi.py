@@ -9,13 +9,19 @@ when the model has an expression space, its expression coefficients ``e_p``. Pho
 :class:`Objective` sees the single-photo vector ``[α, e_p, β, ρ_p]`` (the expression block is
 appended to the shape block, as in a single-photo fit), gathered by one index array.
 
-``E(x) = Σ_p E_p(x_p) + w_α‖α‖² + w_β‖β‖² + Σ_p w_e‖e_p‖²``
+``E(x) = Σ_p c_p E_p(x_p) + w_α‖α‖² + w_β‖β‖² + Σ_p w_e‖e_p‖²``
 
 where ``E_p`` is photo ``p``'s data energy (colour + landmark term + its focal prior; its own
 objective's shape and colour priors are set to 0 here so that the shared priors count once). Each
 ``E_p`` is already normalised for the photo's size: the colour term is the *mean* over the same
 number ``K`` of sample points in every photo and the landmark term is in units of a noise scale
 proportional to the face's size in that photo, so a 12 MP photo weighs as much as a 512² one.
+
+``c_p`` is the photo's weight (``photo_weights``): with the photo term's noise estimated per photo
+(``engine.fitting._pipeline.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
+``λ_p = 2σ_p²/N_eff,p``), ``c_p = λ/λ_p`` makes the sum ``Σ_p (λ/λ_p) E_I,p + λ (Σ_p nll_p + prior)``:
+every photo's colour term divided by its own noise factor, ``λ`` times one joint negative
+log-likelihood (:meth:`MultiPhotoObjective.nats`), the priors once at the common unit ``λ``.
 """
 
 from __future__ import annotations
@@ -154,24 +160,61 @@ class MultiPhotoObjective:
         their shape and colour priors are taken over here (and set to 0 in them).
     layout : MultiLayout
         The combined vector (:meth:`MultiLayout.from_layouts` of the objectives' layouts).
+    photo_weights : (n_photos,) array, optional
+        ``c_p``, each photo's energy factor (default 1); the shared priors are photo 1's times ``c_1``.
+    unit : float, optional
+        ``λ``, the energy per nat of the joint likelihood (:meth:`nats`); default ``2 · w_α`` of
+        photo 1, the single-photo fit's fixed unit.
     """
 
-    def __init__(self, objectives: list[Objective], layout: MultiLayout) -> None:
+    def __init__(self, objectives: list[Objective], layout: MultiLayout, photo_weights=None,
+                 unit: float | None = None) -> None:
         if not objectives:
             raise ValueError("a multi-photo objective needs at least one photo")
         self.objectives = list(objectives)
         self.layout = layout
         ns, ne = layout.n_shape, layout.n_expression
         first = self.objectives[0]
+        n = len(self.objectives)
+        self.photo_weights = np.ones(n) if photo_weights is None else np.asarray(photo_weights, np.float64)
+        if self.photo_weights.shape != (n,) or not np.all(self.photo_weights > 0):
+            raise ValueError(f"photo_weights: {n} positive factors expected, got {photo_weights!r}")
+        c1 = float(self.photo_weights[0])
         # the shared priors, counted once: identity and colour from photo 1, each photo's expression
-        self.shape_prior = first.shape_prior[:ns].copy()
-        self.expression_prior = first.shape_prior[ns:ns + ne].copy()
-        self.colour_prior = first.colour_prior.copy()
+        self.shape_prior = c1 * first.shape_prior[:ns].copy()
+        self.expression_prior = c1 * first.shape_prior[ns:ns + ne].copy()
+        self.colour_prior = c1 * first.colour_prior.copy()
+        self.unit = float(unit) if unit is not None else float(2.0 * first.shape_prior[0]) if ns else 1.0
         for obj in self.objectives:
             obj.shape_prior = np.zeros_like(obj.shape_prior)
             obj.colour_prior = np.zeros_like(obj.colour_prior)
         self.nfev = 0
         self.model = first.model
+
+    def subset(self, photos: list[int]) -> tuple["MultiPhotoObjective", np.ndarray]:
+        """The objective of some of the photos (same priors, weights and unit; the photos'
+        objectives are shared, not copied) and the indices of its vector in this one's."""
+        lay = self.layout
+        head = np.arange(lay.n_shape + lay.n_colour)
+        block = N_RHO + lay.n_expression
+        index = np.concatenate([head] + [lay.rho_start(p) + np.arange(block) for p in photos])
+        sub = MultiLayout(lay.n_shape, lay.n_colour, lay.n_expression, lay.x_init[index].copy(),
+                          lay.lower[index].copy(), lay.upper[index].copy(), lay.free[index].copy(),
+                          [lay.names[i] for i in index], [])
+        for j, p in enumerate(photos):       # photo p's single-photo vector, re-pointed into the subset
+            where = np.empty(self.layout.size, np.int64)
+            where[index] = np.arange(len(index))
+            sub.photo_index.append(where[lay.photo_index[p]])
+        out = MultiPhotoObjective.__new__(MultiPhotoObjective)
+        out.objectives = [self.objectives[p] for p in photos]
+        out.layout, out.photo_weights, out.unit = sub, self.photo_weights[list(photos)].copy(), self.unit
+        out.shape_prior, out.expression_prior = self.shape_prior, self.expression_prior
+        out.colour_prior, out.nfev, out.model = self.colour_prior, 0, self.model
+        return out, index
+
+    def nats(self, energy):
+        """An energy of this objective as a negative log-posterior (nats, up to a constant)."""
+        return np.asarray(energy, np.float64) / self.unit
 
     # ------------------------------------------------------------ bookkeeping the runners use
     @property
@@ -221,7 +264,7 @@ class MultiPhotoObjective:
     def energy_full(self, X: np.ndarray, parts: bool = False):
         """Energies of combined full vectors ``(P, D)``: one batched call per photo, summed.
 
-        ``parts=True`` also returns ``{"photos": (n_photos, P) data energies, "prior": (P,),
+        ``parts=True`` also returns ``{"photos": (n_photos, P) data energies (times c_p), "prior": (P,),
         "colour"/"landmarks": (n_photos, P)}``.
         """
         X = np.atleast_2d(np.asarray(X, np.float64))
@@ -231,6 +274,7 @@ class MultiPhotoObjective:
         per_photo, colour, marks = [], [], []
         for p, obj in enumerate(self.objectives):
             e, terms = obj.energy_full(self.layout.photo_vector(X, p), parts=True)
+            e = self.photo_weights[p] * e
             total = total + e
             per_photo.append(e)
             colour.append(np.asarray(terms["colour"], np.float64))
@@ -258,8 +302,8 @@ class MultiPhotoObjective:
             if idx is not None and len(idx) == 0:
                 raise ValueError(f"photo {p + 1} has no sample point in this batch")
             ep, gp = obj.energy_and_gradient(lay.photo_vector(x, p), idx)
-            e += ep
-            grad[lay.photo_index[p]] += gp
+            e += self.photo_weights[p] * ep
+            grad[lay.photo_index[p]] += self.photo_weights[p] * gp
         e += float(x[:ns] ** 2 @ self.shape_prior + x[ns:ns + nc] ** 2 @ self.colour_prior)
         grad[:ns] += 2 * self.shape_prior * x[:ns]
         grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]

@@ -117,5 +117,5 @@ def multi_report(result) -> dict:
                                       "median": float(np.nanmedian(res)) if finite else None,
                                       "max": float(np.nanmax(res)) if finite else None},
             "focal_source": r.focal_source, "energy": r.energy, "energy_parts": pf.energy_parts,
-            "outlier_z": pf.score, "outlier": pf.outlier})
+            "identity_excess_nats": pf.score, "outlier": pf.outlier})
     return to_jsonable({"photos": photos, "warnings": list(result.warnings)})

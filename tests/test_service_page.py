@@ -130,19 +130,25 @@ def test_fit_through_the_page(driver, stack, dev):
 
 
 def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
+    # self-contained: the key is typed here (a key remembered from an earlier test's tab is not relied on)
     driver.get(stack.url + "/")
     wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
-    # two photos: this API version fits one per request, and the page shows its answer
     key = driver.find_element("id", "apikey")
-    assert key.get_attribute("value") == KEY  # remembered for this tab
     key.clear()
     key.send_keys(KEY)
+    # two photos but one landmarks file: the service wants one per photo, and the page shows its answer
     photos = "\n".join(str(dev / n) for n in ("face_00_frontal.jpg", "face_00_turned.jpg"))
     driver.find_element("id", "photo").send_keys(photos)
+    driver.find_element("id", "landmarks").send_keys(str(dev / "face_00_frontal.pts"))
     assert len(driver.find_elements("css selector", "#chosen li")) == 2
     driver.find_element("id", "submit").click()
     assert wait_over(driver, 30).endswith("failed")
-    assert "one 'image' part, not 2" in driver.find_element("id", "problem-detail").text
+    assert "1 'landmarks' parts for 2 photos" in driver.find_element("id", "problem-detail").text
+    # the key is remembered for this tab: a reload offers it again
+    driver.refresh()
+    wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start again")
+    key = driver.find_element("id", "apikey")
+    assert key.get_attribute("value") == KEY
     # a wrong key: the service's 401 problem, and the key field stays offered
     driver.find_element("id", "photo").send_keys(str(dev / "face_00_frontal.jpg"))
     key.clear()

@@ -13,6 +13,11 @@ Detected landmarks are cached in ``bench/results/detected/`` (they do not depend
 right; each xpop face's frontal + turned (scored against the frontal ground truth) and all three
 photos (each scored against its own ground truth with that photo's expression); and james + another
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
+
+``--multi-cost`` measures what several photos cost (issue 8's targets), each case in a fresh
+process: wall and CPU seconds of one 512² dev photo against two (with and without the identity
+check), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
+``.pts`` scaled; ``--cost-options`` may shorten that fit: memory does not depend on the budget).
 """
 
 from __future__ import annotations
@@ -156,16 +161,17 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
     return rec
 
 
-def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None):
-    """The multi-photo fits of ``--multi`` (see the module docstring)."""
+def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None, strangers=1):
+    """The multi-photo fits of ``--multi`` (see the module docstring); ``strangers``: how many xpop
+    faces (frontal) are each mixed into james as somebody else."""
     jobs = []
     for src in landmarks:
         for m in methods:
             if "james" in sets:
                 james = load_set("james")
                 jobs.append(("pair", james, src, m, model_path, options, seed))
-                stranger = load_set("xpop", conditions=["frontal"], limit=1)
-                jobs.append(("stranger", james + stranger, src, m, model_path, options, seed))
+                for stranger in load_set("xpop", conditions=["frontal"], limit=strangers):
+                    jobs.append(("stranger", james + [stranger], src, m, model_path, options, seed))
             if "xpop" in sets:
                 by_face: dict[str, dict] = {}
                 for ph in load_set("xpop", limit=limit):
@@ -177,6 +183,55 @@ def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None):
                         jobs.append(("all", [d["frontal"], d["turned"], d["expressive"]], src, m, model_path,
                                      options, seed))
     return jobs
+
+
+def _cost_job(args):
+    """One fit in a fresh process: seconds, CPU seconds, peak RSS (MB) before and after it."""
+    import resource
+
+    from engine.fitting import fit
+    from engine.io import load_image, read_pts
+
+    names, scale, model_path, options, seed = args
+    dev = {p.name: p for p in load_set("dev")}
+    model = _model(model_path)
+    images, marks = [], []
+    for n in names:
+        im = load_image(dev[n].image)
+        lm = np.asarray(read_pts(dev[n].pts), np.float64)
+        if scale != 1.0:
+            import cv2
+
+            h, w = im.shape[:2]
+            size = (int(round(w * scale[0])), int(round(h * scale[1])))
+            im = cv2.resize(im, size, interpolation=cv2.INTER_CUBIC)
+            lm = (lm + 0.5) * np.array(scale) - 0.5
+        images.append(im)
+        marks.append(lm)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t, c = time.perf_counter(), time.process_time()
+    res = fit(images if len(images) > 1 else images[0], model, landmarks=marks if len(marks) > 1 else marks[0],
+              options=options, rng=seed)
+    return {"photos": names, "pixels": int(images[0].shape[0] * images[0].shape[1]), "options": options,
+            "seconds": time.perf_counter() - t, "cpu_seconds": time.process_time() - c,
+            "peak_rss_mb_before": rss0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "timings": {k: round(float(v), 2) for k, v in res.timings.items()}}
+
+
+def multi_cost(model_path, options, seed, cost_options) -> list[dict]:
+    """Time (one vs two 512² photos) and memory (8 photos of 12 MP), one fresh process per case."""
+    pair = ["face_00_frontal", "face_00_turned"]
+    off = {**(options or {}), "identity_check": False}
+    eight = pair * 4                            # 8 photos of one person (each its own upscaled copy)
+    twelve = (4000 / 512, 3000 / 512)          # 512² → 4000 × 3000 = 12 MP (non-uniform: what a camera gives)
+    cases = [(pair[:1], 1.0, model_path, options, seed), (pair, 1.0, model_path, options, seed),
+             (pair, 1.0, model_path, off, seed),
+             (eight, twelve, model_path, {**(options or {}), **(cost_options or {})}, seed)]
+    out = []
+    for case in cases:                          # one at a time: the timings do not share the cores
+        with ProcessPoolExecutor(1, max_tasks_per_child=1) as pool:
+            out.append(pool.submit(_cost_job, case).result())
+    return out
 
 
 def summarise(records: list[dict]) -> list[dict]:
@@ -224,11 +279,30 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(RESULTS / "accuracy.json"))
     p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
     p.add_argument("--multi", action="store_true", help="several photos of one person per fit (issue 8)")
+    p.add_argument("--strangers", type=int, default=1, help="--multi: xpop faces mixed into james, one per fit")
+    p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos (issue 8)")
+    p.add_argument("--cost-options", type=json.loads, default=None, help="FitOptions of the 8 x 12 MP fit")
     args = p.parse_args(argv)
     model_path = args.model or str(default_model_path())
+    if args.multi_cost:
+        rows = multi_cost(model_path, args.options, args.seed, args.cost_options)
+        one = rows[0]
+        print("| photos | pixels | options | s | CPU s | ratio to one photo (wall / CPU) | peak RSS (MB) |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {len(r['photos'])} | {r['pixels'] / 1e6:.2f} MP | {r['options']} | {r['seconds']:.1f} | "
+                  f"{r['cpu_seconds']:.1f} | {r['seconds'] / one['seconds']:.2f} / "
+                  f"{r['cpu_seconds'] / one['cpu_seconds']:.2f} | {r['peak_rss_mb']:.0f} "
+                  f"(before the fit {r['peak_rss_mb_before']:.0f}) |")
+        for r in rows:
+            print(len(r["photos"]), "photos:", r["timings"])
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"cost": rows, "options": args.options}, indent=1))
+        return 0
     if args.multi:
         job, jobs = _multi_job, multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,
-                                           args.seed, args.limit)
+                                           args.seed, args.limit, args.strangers)
     else:
         job, jobs = _job, [(ph, src, m, model_path, args.options, args.seed)
                            for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)

@@ -165,6 +165,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
             # the fit again without the odd photo (the same seed: the fit the photos would get without
             # it), so that its photo and landmarks do not pull α, β; then its own pose for that identity
             keep = [p for p in range(n) if p != odd]
+            for p in keep:          # the re-run builds its own: drop these (a 12 MP photo's planes are 150 MB)
+                multi.objectives[p] = None
             inner = _run([photos[p] for p in keep], model, method, [marks_in[p] for p in keep], opts, rng,
                          callback, [names[p] for p in keep], timer, found=[marks[p] for p in keep])
             return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, opts, timer,

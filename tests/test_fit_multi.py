@@ -218,3 +218,22 @@ def test_outputs_of_several_photos(tiny_model, face, tmp_path):
     doc = json.loads(paths["report.json"].read_text())
     assert [p["overlay"] for p in doc["photos"]] == ["overlay.png", "overlay_2.png"]
     assert doc["warnings"] == [] and len(doc["photos"][1]["landmarks2d"]["fitted"]) == 68
+
+
+def test_large_photos_are_fitted_at_a_working_scale_and_reported_in_their_own_pixels(tiny_model, face):
+    from engine.fitting._multi import working_scales
+
+    assert working_scales([(3000, 4000, 3)] * 8, 16_000_000) == pytest.approx([(16 / 96) ** 0.5] * 8, rel=1e-3)
+    assert working_scales([(3000, 4000, 3)], 16_000_000) == [1.0]       # one 12 MP photo: as it is
+    m, (a, _) = tiny_model, face
+    (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
+    opts = {"population": 16, "generations": 20, "n_points": 800, "identity_check": False}
+    res = fit([i1, i2], m, landmarks=[l1, l2], options={**opts, "multi_pixels": 256 * 256})   # each at 0.71
+    for pf, lm in zip(res.photos, (l1, l2)):
+        r = pf.result
+        assert (r.camera.width, r.camera.height) == (256, 256) and pf.result.noise["fitted_at_scale"] < 0.75
+        assert np.allclose(r.landmarks2d_input, lm)
+        # the camera in the photo's own pixels projects the fitted face onto its landmarks
+        fitted = r.camera.project(m.shape(res.alpha)[r.landmark_vertices])
+        assert np.allclose(fitted, r.landmarks2d_fitted, atol=0.05)
+        assert np.median(np.linalg.norm(fitted - lm, axis=1)) < 2.5

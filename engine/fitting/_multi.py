@@ -106,7 +106,62 @@ def fit_multi(images, model, *, method: str = "ga", landmarks="detect", options:
     marks_in = _landmark_list(landmarks, len(photos))
     with _thread_limits(opts.threads):
         names = names if names is not None else [f"photo {p + 1}" for p in range(len(photos))]
-        return _run(photos, model, method, marks_in, opts, rng, callback, names, _StepTimer())
+        scales = working_scales([ph.shape for ph in photos], opts.multi_pixels)
+        work = [_downscale(ph, s) for ph, s in zip(photos, scales)]
+        marks_work = [m if s == 1.0 or m is None or isinstance(m, str) else _to_work(m, s)
+                      for m, s in zip(marks_in, scales)]
+        result = _run(work, model, method, marks_work, opts, rng, callback, names, _StepTimer())
+        return _in_photo_pixels(result, scales, [ph.shape for ph in photos])
+
+
+# --------------------------------------------------------------------------- the working resolution
+def working_scales(shapes, max_pixels: int) -> list[float]:
+    """Per photo the factor its width and height are fitted at: 1 when all photos together have at
+    most ``max_pixels``, else one common factor (rounded to whole pixels per photo) that brings
+    them there — the colour term samples the same K points in each photo, its resolution beyond
+    that only costs memory."""
+    total = sum(int(h) * int(w) for h, w, *_ in shapes)
+    if total <= max_pixels:
+        return [1.0] * len(shapes)
+    s = math.sqrt(max_pixels / total)
+    return [max(16, round(w * s)) / w for h, w, *_ in shapes]
+
+
+def _downscale(photo: np.ndarray, s: float) -> np.ndarray:
+    if s == 1.0:
+        return photo
+    import cv2
+
+    h, w = photo.shape[:2]
+    size = (int(round(w * s)), max(16, int(round(h * s))))
+    return cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
+
+
+def _to_work(points, s: float) -> np.ndarray:
+    """Pixel positions (0-based, integer = pixel centre) in a photo scaled by ``s``."""
+    return (np.asarray(points, np.float64) + 0.5) * s - 0.5
+
+
+def _in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
+    """The fit at the working resolution given in each photo's own pixels (camera, landmarks)."""
+    if all(s == 1.0 for s in scales):
+        return result
+
+    def back(view: FitResult, s: float, shape) -> FitResult:
+        if s == 1.0:
+            return view
+        cam = view.camera
+        camera = replace(cam, focal=cam.focal / s, cx=(cam.cx + 0.5) / s - 0.5, cy=(cam.cy + 0.5) / s - 0.5,
+                         width=int(shape[1]), height=int(shape[0]))
+        px = lambda a: None if a is None else (np.asarray(a, np.float64) + 0.5) / s - 0.5  # noqa: E731
+        res = view.landmark_residuals_px
+        return replace(view, camera=camera, landmarks2d_input=px(view.landmarks2d_input),
+                       landmarks2d_fitted=px(view.landmarks2d_fitted),
+                       landmark_residuals_px=None if res is None else np.asarray(res) / s,
+                       noise={**(view.noise or {}), "fitted_at_scale": s})
+    photos = [replace(pf, result=back(pf.result, scales[pf.index], shapes[pf.index])) for pf in result.photos]
+    first = back(result, scales[0], shapes[0])
+    return replace(first, photos=photos)
 
 
 def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, found=None) -> FitResult:

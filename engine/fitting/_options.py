@@ -96,6 +96,10 @@ class FitOptions:
     identity_check : bool
         Several photos: leave out of the shared identity a photo the others' identity explains far
         worse than its own, with a warning (default True; ``engine.fitting._multi.identity_check``).
+    multi_pixels : int
+        Several photos: the pixels all photos together are fitted at (default 16 MP); above it every
+        photo is fitted at one smaller scale and the result given in its own pixels (the memory of
+        a fit grows ≈ 40 MB per fitted megapixel; one photo of up to 16 MP is fitted as it is).
     landmark_weight : float
         ``w_lm`` of the landmark term (default 50; see :class:`engine.objective.Objective`).
     jaw_weight : float
@@ -152,6 +156,7 @@ class FitOptions:
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
     identity_check: bool = True
+    multi_pixels: int = 16_000_000
     expressions: bool = True
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
@@ -183,7 +188,7 @@ class FitOptions:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"option {name}: expected a positive integer, got {v!r}")
 
-        for name in ("population", "iterations", "n_points", "sgd_points", "threads"):
+        for name in ("population", "iterations", "n_points", "sgd_points", "threads", "multi_pixels"):
             positive_int(name)
         if self.generations is not None:
             positive_int("generations")

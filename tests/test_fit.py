@@ -211,8 +211,9 @@ def test_fit_recovers_an_expression(photo):
     truth = m.shape(a, e_true)
     img = render(truth, np.clip(m.colour(b), 0, 1), m.triangles, cam, light, background=bg).to_uint8()
     lm = cam.project(truth[m.landmarks])
-    with_e = fit(img, m, landmarks=lm, options=FAST, rng=0)
-    without = fit(img, m, landmarks=lm, options={**FAST, "expressions": False}, rng=0)
+    exact = {**FAST, "given_landmark_scale": 0.005}     # the model's own landmark vertices, projected
+    with_e = fit(img, m, landmarks=lm, options=exact, rng=0)
+    without = fit(img, m, landmarks=lm, options={**exact, "expressions": False}, rng=0)
     assert with_e.expression.shape == (4,) and without.expression.shape == (0,)
     assert with_e.expression_names == m.expression_names
     assert abs(with_e.expression[0] - e_true[0]) < 0.5, with_e.expression

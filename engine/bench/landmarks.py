@@ -231,6 +231,42 @@ def noise_samples(shared: Path) -> dict[str, list[dict]]:
     return out
 
 
+def definition_samples(shared: Path, model_path: Path) -> dict[str, list[dict]]:
+    """Annotations against the model's landmark vertices on the best-fitting face.
+
+    Each ground truth of ``dev``, ``xpop`` and james is projected onto the model in 3D (identity +
+    expression, :func:`engine.bench.model_quality.fit_to_surface`); the model's landmark vertices,
+    aligned to the ground truth's landmarks by the metric's similarity (51 inner points), are then
+    compared with them in the frontal x–y plane. What remains is where the two conventions differ —
+    the error even exact given landmarks have against the model.
+    """
+    from engine.bench._sets import GroundTruth, load_set
+    from engine.bench.model_quality import fit_to_surface
+    from engine.io import load_scan
+    from engine.metrics import INNER_LANDMARKS, umeyama
+    from engine.model import load_model
+
+    model, gt, seen = load_model(model_path), GroundTruth(), set()
+    out: dict[str, list[dict]] = {}
+    for name in ("dev", "xpop", "james"):
+        out[name] = []
+        for ph in load_set(name, shared):
+            if str(ph.gt_mesh) in seen:
+                continue
+            seen.add(str(ph.gt_mesh))
+            _, gl = gt.get(ph)
+            scan = load_scan(ph.gt_mesh)
+            keep = (np.linalg.norm(scan.vertices - gl[30], axis=1) <= 95.0) if ph.crop else np.ones(len(scan.vertices), bool)
+            index = np.cumsum(keep) - 1
+            faces = index[scan.faces[np.all(keep[scan.faces], 1)]]
+            x = fit_to_surface(model, scan.vertices[keep], faces, gl, iterations=12, expressions=model.has_expressions)
+            lm = x[model.landmarks]
+            sc, rot, t = umeyama(lm[INNER_LANDMARKS], gl[INNER_LANDMARKS])
+            y = sc * lm @ rot.T + t
+            out[name].append({"name": ph.name, "found": y[:, :2], "truth": gl[:, :2], "jaw": True})
+    return out
+
+
 def noise_model(samples: dict[str, list[dict]]) -> dict:
     """Maximum-likelihood Student-t ``(s, ν)`` per landmark group and source (and pooled)."""
     from engine.landmarks._noise import GROUPS, face_size, fit_student_t
@@ -298,9 +334,14 @@ def main(argv: list[str] | None = None) -> int:
     shared = args.shared or shared_dir()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.noise:
+        from engine._paths import default_model_path
+
         table = noise_model(noise_samples(shared))
-        print(noise_markdown(table))
-        args.out.with_name("landmark_noise.json").write_text(json.dumps(table, indent=1))
+        print("Detection (detector against annotations):\n\n" + noise_markdown(table))
+        definition = noise_model(definition_samples(shared, args.model or default_model_path()))
+        print("\nDefinition (annotations against the model's landmark vertices):\n\n" + noise_markdown(definition))
+        args.out.with_name("landmark_noise.json").write_text(json.dumps({"detection": table,
+                                                                         "definition": definition}, indent=1))
         return 0
     if not args.only_fit:
         results = run(shared, cnn_fallback=not args.no_cnn, repeat=max(1, args.repeat))

@@ -67,9 +67,10 @@ class FitOptions:
         group, scaled by the face size; detected and given landmarks have their own scales), in
         the same units as the priors, so its weight follows from the noise (MAP): no hand-set
         weight. ``"legacy"``: the earlier ``landmark_weight``/``landmark_sigma_px`` Gaussian form.
-    given_landmark_scale : float
-        Noise scale of *given* landmarks, as a fraction of the outer-eye-corner distance
-        (default :data:`engine.landmarks._noise.GIVEN_SCALE`).
+    given_landmark_scale : float or None
+        Noise scale of *given* landmarks, as a fraction of the outer-eye-corner distance, for all
+        68; None (default): the measured difference between annotations and the model's landmark
+        vertices, per group (:data:`engine.landmarks._noise.DEFINITION_SCALE`).
     landmark_convention : {"2d", "3d"} or None
         ``"2d"``: jaw points 1–17 lie on the face's outline in the photo (a detector, a person
         annotating it) and are matched to the model's occluding contour at the current pose;
@@ -148,7 +149,7 @@ class FitOptions:
     n_shape: int | None = None
     n_colour: int | None = None
     landmark_noise: str = "measured"
-    given_landmark_scale: float = 0.01
+    given_landmark_scale: float | None = None
     landmark_convention: str | None = None
     focal: float | None = None
     focal_source: str | None = None
@@ -209,7 +210,11 @@ class FitOptions:
             raise ValueError(f"option photo_noise: expected 'estimated' or 'fixed', got {self.photo_noise!r}")
         if self.landmark_convention not in (None, "2d", "3d"):
             raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")
-        for name in ("given_landmark_scale", "focal_prior_mm", "focal_prior_sd"):
+        if self.given_landmark_scale is not None and not (
+                isinstance(self.given_landmark_scale, (int, float)) and self.given_landmark_scale > 0):
+            raise ValueError(f"option given_landmark_scale: expected a number > 0 or None, got "
+                             f"{self.given_landmark_scale!r}")
+        for name in ("focal_prior_mm", "focal_prior_sd"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"option {name}: expected a finite number > 0, got {v!r}")

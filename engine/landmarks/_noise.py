@@ -6,11 +6,17 @@ outer-eye-corner distance, iBUG 37–46) and ``s_j`` the landmark's group scale:
 
     −log p(r) = (ν + 2)/2 · log(1 + |r|² / (ν σ²)) + 2 log σ + const
 
-so one misplaced point costs only logarithmically and cannot bend the face. The group scales of
-*detected* landmarks are measured, not chosen: ``python -m engine.bench.landmarks --noise`` fits
-``(s, ν)`` per group by maximum likelihood to the detector's errors on the annotated real photos
-and the ``xpop`` renders (``docs/landmarks.md``). Landmarks given by a user get one smaller scale
-(:data:`GIVEN_SCALE`, a setting of the fit).
+so one misplaced point costs only logarithmically and cannot bend the face. Two measured parts
+make up a landmark's error against the model vertex it is tied to (``python -m
+engine.bench.landmarks --noise``, maximum likelihood per group, ``docs/landmarks.md``):
+
+* **definition**: even on the best-fitting face (each ground truth projected onto the model in 3D)
+  the model's landmark vertices are not where another data set's annotation puts the landmarks
+  (``dev``, ``xpop``, james pooled) — the whole error of exact *given* landmarks;
+* **detection**: the detector against the annotation (the annotated real photos and ``xpop``).
+
+Detected landmarks get both (their variances add), given ones the definition part alone — or one
+scale for all when the user says how good their annotation is (``FitOptions.given_landmark_scale``).
 """
 
 from __future__ import annotations
@@ -23,14 +29,13 @@ import numpy as np
 GROUPS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36), "eyes": range(36, 48),
           "mouth": range(48, 68)}
 
-#: Detected landmarks: per-group Student-t scale (fraction of the outer-eye-corner distance) and
-#: ν, fitted by ``python -m engine.bench.landmarks --noise`` (figures and data in docs/landmarks.md).
-DETECTED_SCALE = {"jaw": 0.038, "brows": 0.045, "nose": 0.022, "eyes": 0.020, "mouth": 0.023}
+#: Per-group Student-t scales (fraction of the outer-eye-corner distance) and ν, fitted by
+#: ``python -m engine.bench.landmarks --noise`` (figures and data in docs/landmarks.md):
+#: the detector against annotations, and annotations against the model's landmark vertices.
+DETECTION_SCALE = {"jaw": 0.038, "brows": 0.045, "nose": 0.022, "eyes": 0.020, "mouth": 0.023}
+DEFINITION_SCALE = {"jaw": 0.066, "brows": 0.034, "nose": 0.018, "eyes": 0.027, "mouth": 0.029}
 DETECTED_NU = 2.0
-
-#: Landmarks given by the user (a careful annotation, or exact projections): one scale for all.
-GIVEN_SCALE = 0.01
-GIVEN_NU = 2.0
+GIVEN_NU = 5.0
 
 OUTER_EYE_CORNERS = (36, 45)
 
@@ -44,10 +49,16 @@ class LandmarkNoise:
 
     @classmethod
     def detected(cls) -> "LandmarkNoise":
-        return cls(group_scales(DETECTED_SCALE), DETECTED_NU)
+        """Detection and definition errors together (independent: variances add)."""
+        scale = np.hypot(group_scales(DETECTION_SCALE), group_scales(DEFINITION_SCALE))
+        return cls(scale, DETECTED_NU)
 
     @classmethod
-    def given(cls, scale: float = GIVEN_SCALE, nu: float = GIVEN_NU) -> "LandmarkNoise":
+    def given(cls, scale: float | None = None, nu: float = GIVEN_NU) -> "LandmarkNoise":
+        """Exact landmarks of another convention (``scale=None``: the measured definition error), or
+        an annotation the user trusts to ``scale`` of the eye-corner distance."""
+        if scale is None:
+            return cls(group_scales(DEFINITION_SCALE), float(nu))
         return cls(np.full(68, float(scale)), float(nu))
 
     def sigma_px(self, landmarks2d: np.ndarray) -> np.ndarray:

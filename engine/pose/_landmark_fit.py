@@ -185,10 +185,23 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
     keep = inv_s2 > 0
     nu = float(nu) if nu else 0.0
     k = model.n_shape if n_shape is None else min(int(n_shape), model.n_shape)
-    basis = model.shape_basis[:k] * model.shape_std[:k, None, None]
+    # only the landmark vertices and the contour candidates are ever needed: their rows, once
+    pool = np.unique(np.concatenate([np.asarray(model.landmarks), [] if contour is None else contour.vertices]))
+    pool = pool.astype(np.int64)
+    pool_mean = model.shape_mean[pool].astype(np.float64)
+    pool_basis = (model.shape_basis[:k, pool] * model.shape_std[:k, None, None]).astype(np.float64)
 
     def positions(alpha, ids):
-        return model.shape_mean[ids].astype(np.float64) + np.tensordot(alpha, basis[:, ids], 1)
+        at = np.searchsorted(pool, ids)
+        return pool_mean[at] + np.tensordot(alpha, pool_basis[:, at], 1)
+
+    if contour is not None:          # the candidates' rows in their order, flat: one GEMV per round
+        at = np.searchsorted(pool, contour.vertices)
+        cand_mean = pool_mean[at]
+        cand_flat = np.ascontiguousarray(pool_basis[:, at].reshape(k, -1))
+
+    def candidates(alpha):
+        return cand_mean + (alpha @ cand_flat).reshape(-1, 3)
 
     def at_focal(f):
         alpha, ids = np.zeros(k), np.asarray(model.landmarks, np.int64).copy()
@@ -196,7 +209,7 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         for _ in range(rounds):
             cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu)
             if contour is not None:
-                ids[:17] = contour.select_from(positions(alpha, contour.vertices), cam)
+                ids[:17] = contour.select_from(candidates(alpha), cam)
             if shape and k:
                 q = np.sum((cam.project(positions(alpha, ids)) - lm) ** 2, 1) * inv_s2
                 weights = 2.0 * _rho_slope(q, nu) * inv_s2      # Σ w e² + |α|² is 2 × the IRLS MAP

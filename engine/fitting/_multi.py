@@ -4,10 +4,15 @@
 
     photos ─► find_landmarks (each: detected, given or none) ─► initial_pose (each, its own landmarks)
            ─► joint_landmark_shape (one linear MAP shape from all photos' landmarks; poses refined)
-           ─► build_objective + initial_light (each) ─► MultiPhotoObjective (shared α, β; ρ, e per photo)
+           ─► build_objective + initial_light + photo_noise (each) ─► MultiPhotoObjective (shared α, β;
+              ρ, e per photo; each colour term divided by its own noise factor, the priors once)
            ─► run_stages (the same GA / SGD runners on the combined vector)
+           ─► identity_check (leave-one-out, nats) ─► a photo of somebody else: the fit re-run without it
            ─► one FitResult: the shared coefficients, FitResult.photos (camera, light, expression,
               landmarks, residuals per photo), FitResult.warnings (a photo of somebody else)
+
+Photos beyond ``FitOptions.multi_pixels`` in all are fitted at one smaller scale, the result given
+in each photo's own pixels.
 
 The GA's genome is the combined free vector (shared block, then one block per photo) with the
 paper's operators unchanged; SGD draws ``sgd_points`` sample points in every photo per iteration.
@@ -16,7 +21,6 @@ paper's operators unchanged; SGD draws ``sgd_points`` sample points in every pho
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, replace
 from typing import Callable
 

@@ -274,3 +274,24 @@ def test_report_says_where_the_landmarks_came_from(model, fitted, source, expect
 
     report = make_report(replace(fitted, landmarks_source=source), model)
     assert report["landmarks2d"]["source"] == expected     # None: a result that does not say (photo-only is "none")
+
+
+def test_one_photo_texture_is_baked_once_for_mesh_and_neutral(model, fitted, photo, monkeypatch):
+    """mesh.glb and neutral.glb share one bake of the photo (same UVs, same photo on the same face)."""
+    import dataclasses
+
+    from engine.output import _texture, export_artefacts
+
+    moved = fitted.vertices + np.array([0.0, -0.5, 0.3])       # as if an expression had moved the face
+    expressive = dataclasses.replace(fitted, vertices=moved, expression=np.array([0.5]), expression_names=("pc01",))
+    calls = []
+    real = _texture.bake_photo_texture
+    monkeypatch.setattr(_texture, "bake_photo_texture", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = export_artefacts(expressive, model, photo)
+    assert {"mesh.glb", "neutral.glb"} <= set(out) and len(calls) == 1
+    mesh, neutral = trimesh.load(io.BytesIO(out["mesh.glb"]), file_type="glb", force="mesh"), \
+        trimesh.load(io.BytesIO(out["neutral.glb"]), file_type="glb", force="mesh")
+    a = np.asarray(mesh.visual.material.baseColorTexture)
+    b = np.asarray(neutral.visual.material.baseColorTexture)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(mesh.vertices, neutral.vertices)     # two meshes, one texture

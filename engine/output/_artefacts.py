@@ -36,7 +36,24 @@ def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -
                          "pass the image, or texture='model'")
     if getattr(result, "photos", None):       # several photos (issue 8): one view per photo
         return export_glb(result, model, photos=photo_views(result, image))
-    return export_glb(result, model, photos=[PhotoView(image, result.camera, result.light)])
+    photos = [PhotoView(image, result.camera, result.light)]
+    return export_glb(result, model, photos=photos, baked=single_photo_texture(result, model, photos, options))
+
+
+def single_photo_texture(result, model, photos, options):
+    """The photo texture of a one-photo fit, baked once per :func:`export_artefacts` call (``mesh.glb``
+    and ``neutral.glb`` share it: same UVs, same photo seen on the same fitted face)."""
+    memo = options.get("memo")
+    if memo is not None and "photo_texture" in memo:
+        return memo["photo_texture"]
+    from ._texture import bake_photo_texture, disc_uv
+
+    uv = getattr(model, "uv", None)
+    uv = disc_uv(model.shape_mean, model.triangles) if uv is None else uv
+    baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=512)
+    if memo is not None:
+        memo["photo_texture"] = baked
+    return baked
 
 
 def _overlay_png(result, model, image, **options) -> bytes:
@@ -90,7 +107,8 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
         raise ValueError(f"unknown artefact(s) {unknown}; known: {list(table)}")
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
-    return {name: table[name](result, model, image, texture=texture) for name in names}
+    memo: dict = {}                           # work the exporters share (the photo texture)
+    return {name: table[name](result, model, image, texture=texture, memo=memo) for name in names}
 
 
 def write_outputs(result, model, image, out_dir: str | os.PathLike, *,

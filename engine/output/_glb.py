@@ -227,7 +227,7 @@ def _generator() -> str:
 
 def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = None, *,
                texture: bool | None = None, texture_size: int = 512, texture_format: str = "jpeg",
-               photos=None) -> bytes:
+               photos=None, baked=None) -> bytes:
     """The fitted face of ``result`` as binary glTF 2.0; also written to ``file_obj`` if given.
 
     Parameters
@@ -245,6 +245,9 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
         Bake these photos into the texture (:func:`bake_photo_texture`: albedo where they see the
         face, the model colour elsewhere) instead of the vertex colours. A model without UVs gets
         :func:`disc_uv` of its mean shape.
+    baked : PhotoTexture, optional
+        That texture already baked for these photos on this topology (e.g. for ``mesh.glb``, reused
+        for ``neutral.glb``: the texture lives in UV space, so it is the same for both meshes).
 
     Returns
     -------
@@ -261,7 +264,8 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
             raise ValueError("photos are baked into a texture; texture=False writes vertex colours only")
         if uv is None:
             uv = disc_uv(model.shape_mean, model.triangles)
-        baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=texture_size)
+        if baked is None:
+            baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=texture_size)
         texture_image, texture = baked.image, True
         extras.update(texture="photo", photos=len(photos), photo_fraction=round(baked.photo_fraction, 4))
     else:

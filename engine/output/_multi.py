@@ -76,10 +76,14 @@ def _neutral_glb_single(result, model, image=None, *, texture: str = "photo", **
     from ._glb import export_glb
     from ._texture import PhotoView
 
+    from ._artefacts import single_photo_texture
+
     neutral = replace(result, vertices=np.asarray(model.shape(result.alpha), np.float64))
     if texture == "model" or image is None:
         return export_glb(neutral, model)
-    return export_glb(neutral, model, photos=[PhotoView(image, result.camera, result.light, result.vertices)])
+    photos = [PhotoView(image, result.camera, result.light, result.vertices)]
+    # the texture mesh.glb got: the photo sampled on the expressive face it shows, in the shared UVs
+    return export_glb(neutral, model, photos=photos, baked=single_photo_texture(result, model, photos, options))
 
 
 def _overlay_of(p: int):

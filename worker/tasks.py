@@ -150,7 +150,7 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             return _run_several(job, request, settings, store, reporter, data, image, model, n_photos)
         if isinstance(landmarks, list):
             landmarks = np.asarray(landmarks, dtype=np.float64)
-        fit, export_artefacts = _engine()
+        fit, _ = _engine()
         t0 = time.perf_counter()
         from engine.io import exif_focal_options
 
@@ -160,17 +160,10 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         fit_seconds = time.perf_counter() - t0
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)
-        t0 = time.perf_counter()
-        # the same bytes `facefit fit` writes; jobs queued before the texture field have none: photo
-        outputs = export_artefacts(result, model, image, texture=request.get("texture") or "photo")
-        for name, blob in outputs.items():
-            store.put(job.id, name, blob, settings.result_ttl)
-        if reporter.check_cancel():  # cancelled or erased while the outputs were written: keep none
+        stored = _store_outputs(job, store, settings, reporter, result, model, image, request, fit_seconds)
+        if stored is None:
             return _cancelled(job, store)
-        timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items()
-                   if _number(v) is not None}
-        timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
-        summary = _summary(result)
+        outputs, timings, summary = stored
         job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary)
         last = job.meta.get("progress") or {}
         job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0,
@@ -201,7 +194,6 @@ def _run_several(job, request, settings, store, reporter, data, image, model, n_
     a photo that seems to show somebody else is a warning in the status, not a failure."""
     from engine.fitting import fit_multi
     from engine.io import exif_focal_options, load_image
-    from engine.output import export_artefacts
 
     datas, images = [data], [image]
     for k in range(2, n_photos + 1):
@@ -223,15 +215,10 @@ def _run_several(job, request, settings, store, reporter, data, image, model, n_
     fit_seconds = time.perf_counter() - t0
     if reporter.cancelled or reporter.check_cancel():
         return _cancelled(job, store)
-    t0 = time.perf_counter()
-    outputs = export_artefacts(result, model, images, texture=request.get("texture") or "photo")
-    for name, blob in outputs.items():
-        store.put(job.id, name, blob, settings.result_ttl)
-    if reporter.check_cancel():
+    stored = _store_outputs(job, store, settings, reporter, result, model, images, request, fit_seconds)
+    if stored is None:
         return _cancelled(job, store)
-    timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items() if _number(v) is not None}
-    timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
-    summary = _summary(result)
+    outputs, timings, summary = stored
     summary["photos"] = [{"name": pf.name, "overlay": name, "outlier": pf.outlier,
                           "landmark_error_px": _number(np.nanmean(pf.result.landmark_residuals_px))}
                          for pf, name in zip(result.photos, [n for n in outputs if n.startswith("overlay")])]
@@ -244,6 +231,22 @@ def _run_several(job, request, settings, store, reporter, data, image, model, n_
     for k in range(1, n_photos + 1):
         store.delete(job.id, jobs.input_name(k))
     return summary
+
+
+def _store_outputs(job, store, settings, reporter, result, model, image, request, fit_seconds):
+    """Export and store the artefacts; ``(outputs, timings, summary)``, or None when the job was
+    cancelled or erased while they were written (then none are kept)."""
+    _, export_artefacts = _engine()
+    t0 = time.perf_counter()
+    # the same bytes `facefit fit` writes; jobs queued before the texture field have none: photo
+    outputs = export_artefacts(result, model, image, texture=request.get("texture") or "photo")
+    for name, blob in outputs.items():
+        store.put(job.id, name, blob, settings.result_ttl)
+    if reporter.check_cancel():
+        return None
+    timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items() if _number(v) is not None}
+    timings.update(fit=round(fit_seconds, 4), outputs=round(time.perf_counter() - t0, 4))
+    return outputs, timings, _summary(result)
 
 
 def _fail_timeout(job) -> None:

@@ -535,25 +535,9 @@ class _MultiSGDRunner(_SGDRunner):
         self.lower, self.upper = self.layout.free_bounds()
         self.groups = self.layout.sgd_groups()
 
-    def run(self, stage, x_free, callback, time_limit):
-        from scipy.optimize import Bounds
-
-        from ..optimise import StochasticGradientDescent
-
-        obj, layout = self.objective, self.layout
-        pools = [o.K for o in obj.objectives]
-
-        def func_grad(xf, r):
-            idx = [r.choice(k, size=min(self.opts.sgd_points, k), replace=False) for k in pools]
-            e, g = obj.energy_and_gradient(layout.to_full(xf), idx)
-            obj.nfev += 1
-            return e, g[layout.free_index]
-
-        kwargs = dict(full_func=obj, groups=self.groups, iterations=stage.units, rng=self.rng,
-                      callback=callback, time_limit=time_limit)
-        kwargs.update(self.opts.sgd)
-        x0 = np.clip(x_free, self.lower, self.upper)
-        return StochasticGradientDescent(func_grad, x0, Bounds(self.lower, self.upper), **kwargs).solve()
+    def sample_points(self, r):
+        """``sgd_points`` random sample points in every photo (one index array per photo)."""
+        return [r.choice(o.K, size=min(self.opts.sgd_points, o.K), replace=False) for o in self.objective.objectives]
 
 
 # --------------------------------------------------------------------------- the result

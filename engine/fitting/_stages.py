@@ -161,14 +161,16 @@ class _SGDRunner:
     def skips(self, stage: Stage) -> bool:
         return False
 
+    def sample_points(self, r: np.random.Generator):
+        """The iteration's random subset of the sample points (Blanz & Vetter's minibatch)."""
+        pool = self.objective.K
+        return r.choice(pool, size=min(self.opts.sgd_points, pool), replace=False)
+
     def run(self, stage: Stage, x_free: np.ndarray, callback, time_limit) -> OptimizeResult:
         obj, layout = self.objective, self.layout
-        pool = obj.K
-        m = min(self.opts.sgd_points, pool)
 
         def func_grad(xf, r):
-            idx = r.choice(pool, size=m, replace=False)
-            e, g = obj.energy_and_gradient(layout.to_full(xf), idx)
+            e, g = obj.energy_and_gradient(layout.to_full(xf), self.sample_points(r))
             obj.nfev += 1
             return e, g[layout.free_index]
 

@@ -31,13 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._objective import Objective
-from ._params import N_RHO, RHO, ParameterLayout
+from ._params import N_RHO, RHO, FreeVector, ParameterLayout
 
 __all__ = ["MultiLayout", "MultiPhotoObjective"]
 
 
 @dataclass
-class MultiLayout:
+class MultiLayout(FreeVector):
     """Names, start values, bounds and free mask of the combined vector, and where each photo's
     single-photo vector comes from.
 
@@ -94,30 +94,6 @@ class MultiLayout:
     @property
     def n_photos(self) -> int:
         return len(self.photo_index)
-
-    @property
-    def free_index(self) -> np.ndarray:
-        return np.flatnonzero(self.free)
-
-    @property
-    def n_free(self) -> int:
-        return int(self.free.sum())
-
-    def free_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        idx = self.free_index
-        return self.lower[idx].copy(), self.upper[idx].copy()
-
-    def to_full(self, x_free: np.ndarray) -> np.ndarray:
-        x_free = np.asarray(x_free, np.float64)
-        out = np.broadcast_to(self.x_init, x_free.shape[:-1] + (self.size,)).copy()
-        out[..., self.free_index] = x_free
-        return out
-
-    def to_free(self, x_full: np.ndarray) -> np.ndarray:
-        return np.asarray(x_full, np.float64)[..., self.free_index].copy()
-
-    def clip(self, x_full: np.ndarray) -> np.ndarray:
-        return np.clip(x_full, self.lower, self.upper)
 
     def photo_vector(self, x_full: np.ndarray, p: int) -> np.ndarray:
         """Photo ``p``'s single-photo vector(s) ``[α, e_p, β, ρ_p]`` of combined vector(s)."""

@@ -67,8 +67,38 @@ def direction_angles(direction) -> tuple[float, float]:
     return a, e
 
 
+class FreeVector:
+    """The free/full vector plumbing shared by every layout (``x_init``, ``lower``, ``upper``,
+    ``free`` arrays and a ``size``): the optimisers see only the free entries."""
+
+    @property
+    def free_index(self) -> np.ndarray:
+        return np.flatnonzero(self.free)
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free.sum())
+
+    def free_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        idx = self.free_index
+        return self.lower[idx].copy(), self.upper[idx].copy()
+
+    def to_full(self, x_free: np.ndarray) -> np.ndarray:
+        """Free vector(s) ``(..., n_free)`` → full vector(s) ``(..., D)``."""
+        x_free = np.asarray(x_free, np.float64)
+        out = np.broadcast_to(self.x_init, x_free.shape[:-1] + (self.size,)).copy()
+        out[..., self.free_index] = x_free
+        return out
+
+    def to_free(self, x_full: np.ndarray) -> np.ndarray:
+        return np.asarray(x_full, np.float64)[..., self.free_index].copy()
+
+    def clip(self, x_full: np.ndarray) -> np.ndarray:
+        return np.clip(x_full, self.lower, self.upper)
+
+
 @dataclass
-class ParameterLayout:
+class ParameterLayout(FreeVector):
     """Names, initial values, bounds and the free mask of a full parameter vector.
 
     Parameters
@@ -147,27 +177,3 @@ class ParameterLayout:
         for n in names:
             self.free[self.index(n)] = False
 
-    @property
-    def free_index(self) -> np.ndarray:
-        return np.flatnonzero(self.free)
-
-    @property
-    def n_free(self) -> int:
-        return int(self.free.sum())
-
-    def free_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        idx = self.free_index
-        return self.lower[idx].copy(), self.upper[idx].copy()
-
-    def to_full(self, x_free: np.ndarray) -> np.ndarray:
-        """Free vector(s) ``(..., n_free)`` → full vector(s) ``(..., D)``."""
-        x_free = np.asarray(x_free, np.float64)
-        out = np.broadcast_to(self.x_init, x_free.shape[:-1] + (self.size,)).copy()
-        out[..., self.free_index] = x_free
-        return out
-
-    def to_free(self, x_full: np.ndarray) -> np.ndarray:
-        return np.asarray(x_full, np.float64)[..., self.free_index].copy()
-
-    def clip(self, x_full: np.ndarray) -> np.ndarray:
-        return np.clip(x_full, self.lower, self.upper)

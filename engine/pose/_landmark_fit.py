@@ -135,20 +135,10 @@ def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarra
 
 
 def _initial_pose(pts, lm, f, cx, cy, w, h, keep) -> Camera:
-    import cv2
+    """A start for the robust steps: solvePnP of the landmarks that count (:func:`engine.pose._solve_pnp`)."""
+    from . import _solve_pnp
 
-    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-    ok, rvec, tvec = cv2.solvePnP(np.ascontiguousarray(pts[keep]).reshape(-1, 1, 3),
-                                  np.ascontiguousarray(lm[keep]).reshape(-1, 1, 2), K, None,
-                                  flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
-        raise ValueError("could not estimate a pose from the landmarks (solvePnP failed); "
-                         "check that they are 68 iBUG points in pixel coordinates")
-    R, _ = cv2.Rodrigues(rvec)
-    t = tvec.ravel()
-    if t[2] <= 0:
-        raise ValueError("pose estimate puts the face behind the camera; check the landmark order")
-    return Camera(R, t, f, cx, cy, w, h)
+    return _solve_pnp(pts[keep], lm[keep], f, cx, cy, w, h)
 
 
 def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.ndarray, nu: float | None,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.objective import Objective, ParameterLayout, RHO, direction_angles
+from engine.objective import Objective, ParameterLayout, RHO
 from engine.render import Camera, Light, render
 
 
@@ -22,14 +22,7 @@ def scene(tiny_model):
     img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
                  background=np.array([0.2, 0.3, 0.4])).to_uint8()
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    x = lay.x_init.copy()
-    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = a, b
-    r0 = lay.rho0
-    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
-    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
-    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
-    x[r0 + RHO["specular"]], x[r0 + RHO["shininess"]] = 0.1, 18
-    lay.x_init = x
+    lay.x_init = x = lay.vector(a, b, light)
     lm = cam.project(m.landmark_positions(a))
     obj = Objective(m, img, lay, cam, lm, n_points=400, rng=0)
     return obj, x

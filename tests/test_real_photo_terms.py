@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from engine.landmarks._noise import GROUPS, LandmarkNoise, face_size, fit_student_t
-from engine.objective import RHO, Objective, ParameterLayout, direction_angles
+from engine.objective import Objective, ParameterLayout
 from engine.pose._contour import ContourRows
 from engine.pose._landmark_fit import fit_landmarks, focal_prior
 from engine.render import Camera, Light, render
@@ -33,14 +33,7 @@ def scene(tiny_model):
     img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
                  background=np.array([0.2, 0.3, 0.4])).to_uint8()
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    x = lay.x_init.copy()
-    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = a, b
-    r0 = lay.rho0
-    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
-    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
-    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
-    x[r0 + RHO["specular"]], x[r0 + RHO["shininess"]] = 0.1, 18
-    lay.x_init = x
+    lay.x_init = x = lay.vector(a, b, light)
     return m, img, lay, cam, x, cam.project(m.landmark_positions(a)), a
 
 
@@ -229,14 +222,7 @@ def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
         noise = cv2.GaussianBlur(noise, (0, 0), blur)
     noise *= 0.05 / noise.std()
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    x = lay.x_init.copy()
-    x[:m.n_shape], x[m.n_shape:m.n_shape + m.n_colour] = 0.3 * a, 0.3 * b
-    r0 = lay.rho0
-    x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
-    x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
-    x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
-    x[r0 + RHO["specular"]] = 0.0
-    lay.x_init = x
+    lay.x_init = x = lay.vector(0.3 * a, 0.3 * b, light)     # the light's specular is 0
     obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
     est = obj.residual_noise(x)
     assert np.sqrt(est["sigma2"]) == pytest.approx(0.05, rel=0.15)

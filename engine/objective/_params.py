@@ -173,6 +173,22 @@ class ParameterLayout(FreeVector):
         self.lower[i] = min(self.lower[i], value)
         self.upper[i] = max(self.upper[i], value)
 
+    def vector(self, alpha=None, beta=None, light=None) -> np.ndarray:
+        """``x_init`` with these coefficients and this :class:`~engine.render.Light` (ambient, diffuse,
+        direction, specular, shininess) filled in; the pose offsets stay as they are."""
+        x = self.x_init.copy()
+        if alpha is not None:
+            x[:self.n_shape] = alpha
+        if beta is not None:
+            x[self.n_shape:self.n_shape + self.n_colour] = beta
+        if light is not None:
+            r0 = self.rho0
+            x[r0 + RHO["ambient_r"]:r0 + RHO["ambient_r"] + 3] = light.ambient
+            x[r0 + RHO["diffuse_r"]:r0 + RHO["diffuse_r"] + 3] = light.diffuse
+            x[r0 + RHO["light_azimuth"]], x[r0 + RHO["light_elevation"]] = direction_angles(light.direction)
+            x[r0 + RHO["specular"]], x[r0 + RHO["shininess"]] = light.specular, light.shininess
+        return x
+
     def fix(self, names) -> None:
         for n in names:
             self.free[self.index(n)] = False

@@ -299,31 +299,52 @@ class TooManyActive(Exception):
     """The caller's key has ``FACEFIT_MAX_ACTIVE_FITS_PER_KEY`` fits queued or running."""
 
 
-# Reserve a slot in an owner's set of active fits, pruning ended ones only when the set is full (so a
-# POST under the limit costs O(log n)); an id without a record yet is counted for `grace` seconds
-# (it is reserved before it is enqueued). Atomic, so concurrent POSTs cannot overshoot the limit.
-_RESERVE = """
-local n = redis.call('ZCARD', KEYS[1])
-local limit, now, grace = tonumber(ARGV[1]), tonumber(ARGV[3]), tonumber(ARGV[4])
-if n >= limit then
-  local ids = redis.call('ZRANGE', KEYS[1], 0, -1, 'WITHSCORES')
-  for i = 1, #ids, 2 do
-    local status = redis.call('HGET', ARGV[6] .. ids[i], 'status')
-    local active
-    if status then
-      active = status ~= 'finished' and status ~= 'failed' and status ~= 'stopped' and status ~= 'canceled'
-    else
-      active = now - tonumber(ids[i + 1]) < grace
+# The whole submission in one atomic script, one round trip: refuse when the queue is full (-2) or the
+# owner's set of active fits is (-1), else reserve the owner's slot and replay the writes the caller
+# staged on a redis-py pipeline (RQ's enqueue, the photos) from ARGV: count, then per command its
+# length and its words. An owner's ended fits are pruned only when the set is full (so a POST under the
+# limit costs O(log n)); an id without a record is counted for `grace` seconds.
+_SUBMIT = """
+if redis.call('LLEN', KEYS[1]) >= tonumber(ARGV[1]) then return -2 end
+local n = 0
+if ARGV[2] ~= '' then
+  local limit, now, grace = tonumber(ARGV[3]), tonumber(ARGV[5]), tonumber(ARGV[6])
+  n = redis.call('ZCARD', KEYS[2])
+  if n >= limit then
+    local ids = redis.call('ZRANGE', KEYS[2], 0, -1, 'WITHSCORES')
+    for i = 1, #ids, 2 do
+      local status = redis.call('HGET', ARGV[8] .. ids[i], 'status')
+      local active
+      if status then
+        active = status ~= 'finished' and status ~= 'failed' and status ~= 'stopped' and status ~= 'canceled'
+      else
+        active = now - tonumber(ids[i + 1]) < grace
+      end
+      if not active then redis.call('ZREM', KEYS[2], ids[i]) end
     end
-    if not active then redis.call('ZREM', KEYS[1], ids[i]) end
+    n = redis.call('ZCARD', KEYS[2])
+    if n >= limit then return -1 end
   end
-  n = redis.call('ZCARD', KEYS[1])
-  if n >= limit then return -1 end
+  redis.call('ZADD', KEYS[2], now, ARGV[4])
+  redis.call('EXPIRE', KEYS[2], ARGV[7])
 end
-redis.call('ZADD', KEYS[1], now, ARGV[2])
-redis.call('EXPIRE', KEYS[1], ARGV[5])
+local i = 10
+for _ = 1, tonumber(ARGV[9]) do
+  local words = tonumber(ARGV[i])
+  redis.call(unpack(ARGV, i + 1, i + words))
+  i = i + words + 1
+end
 return n + 1
 """
+
+
+def _flatten(command_stack) -> list:
+    """A redis-py pipeline's staged commands as ``_SUBMIT``'s ARGV tail: count, then length + words each."""
+    out: list = [len(command_stack)]
+    for args, _options in command_stack:
+        out.append(len(args))
+        out.extend(args)
+    return out
 
 
 class JobQueue:
@@ -338,7 +359,7 @@ class JobQueue:
         self.connection = connection
         self.store = store
         self.queue = queue(settings, connection)
-        self._reserve = connection.register_script(_RESERVE)
+        self._submit = connection.register_script(_SUBMIT)
 
     # ------------------------------------------------------------------ submit
     def _active_key(self, owner: str) -> str:
@@ -348,34 +369,41 @@ class JobQueue:
                more_images: list[bytes] = ()) -> str:
         """Store the photo and queue its fit in one step; return the job id.
 
-        ``more_images``: the other photos of a multi-photo fit, stored first as
-        :func:`input_name` ``(2)``, ``(3)``, … so that the worker finds them all.
+        ``more_images``: the other photos of a multi-photo fit, stored as :func:`input_name`
+        ``(2)``, ``(3)``, … so that the worker finds them all. With the Redis store, the limit
+        checks, the owner's slot, the photos and RQ's enqueue are one Lua script (one round trip,
+        all or nothing); with another store the photos are written first and removed on refusal.
 
         Raises :class:`QueueFull`, or :class:`TooManyActive` when ``owner`` (an API key's owner id)
         already has ``max_active_fits_per_key`` fits queued or running.
         """
         s = self.settings
-        if self.queue.count >= s.max_queued_jobs:
-            raise QueueFull(s.max_queued_jobs)
         job_id = new_job_id()
-        if owner is not None:
-            args = [s.max_active_fits_per_key, job_id, time.time(), 60, marker_ttl(s), Job.redis_job_namespace_prefix]
-            if self._reserve(keys=[self._active_key(owner)], args=args) == -1:
-                raise TooManyActive(s.max_active_fits_per_key)
         meta = {"owner": owner} if owner is not None else {}
         input_ttl = s.queued_ttl + s.job_timeout + 60
+        photos = {input_name(k): data for k, data in enumerate([image, *more_images], start=1)}
+        # a transaction pipeline only collects the writes here: _SUBMIT runs them after its checks
+        staged = self.connection.pipeline(transaction=True)
+        enqueue_fit(s, self.connection, job_id, request, pipeline=staged, extra_meta=meta)
+        in_redis = self.store.stage(job_id, photos, input_ttl, staged)
+        if not in_redis:  # another store: the photos first, so a worker never sees the job without them
+            for name, data in photos.items():
+                self.store.put(job_id, name, data, input_ttl)
+        args = [s.max_queued_jobs, owner or "", s.max_active_fits_per_key, job_id, time.time(), 60, marker_ttl(s),
+                Job.redis_job_namespace_prefix, *_flatten(staged.command_stack)]
+        staged.reset()
         try:
-            for k, more in enumerate(more_images, start=2):
-                self.store.put(job_id, input_name(k), more, input_ttl)
-            self.store.put_with(job_id, INPUT_NAME, image, input_ttl,
-                                lambda pipe: enqueue_fit(s, self.connection, job_id, request, pipeline=pipe,
-                                                         extra_meta=meta))
+            code = self._submit(keys=[self.queue.key, self._active_key(owner or "-")], args=args)
         except BaseException:
-            if owner is not None:
-                self.connection.zrem(self._active_key(owner), job_id)
-            if more_images:
+            if not in_redis:
                 self.store.delete(job_id)
             raise
+        if code < 0:
+            if not in_redis:
+                self.store.delete(job_id)
+            if code == -2:
+                raise QueueFull(s.max_queued_jobs)
+            raise TooManyActive(s.max_active_fits_per_key)
         return job_id
 
     # ------------------------------------------------------------------ look up

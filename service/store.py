@@ -59,6 +59,12 @@ class ResultStore(ABC):
             raise
 
 
+    def stage(self, job_id: str, items: dict[str, bytes], ttl: int, pipeline) -> bool:
+        """Add the writes of ``items`` to ``pipeline`` (a Redis pipeline the caller runs) and return
+        True, when this store lives in that Redis; else return False and write nothing."""
+        return False
+
+
 class RedisResultStore(ResultStore):
     """One Redis hash per job (``<prefix>:result:<job id>``, field = name) with a TTL."""
 
@@ -82,6 +88,13 @@ class RedisResultStore(ResultStore):
     def get(self, job_id: str, name: str) -> bytes | None:
         _check(job_id, name)
         return self.connection.hget(self._key(job_id), name)
+
+    def stage(self, job_id: str, items: dict[str, bytes], ttl: int, pipeline) -> bool:
+        if pipeline.connection_pool is not self.connection.connection_pool:  # another Redis
+            return False
+        for name, data in items.items():
+            self.put(job_id, name, data, ttl, pipeline=pipeline)
+        return True
 
     def put_with(self, job_id: str, name: str, data: bytes, ttl: int, action: Callable[[Any], None]) -> None:
         # one MULTI/EXEC: the action (RQ's enqueue starts the MULTI) and the data land together or not at all

@@ -6,10 +6,13 @@ from .errors import Problem
 
 
 def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]:
-    """Sniff, size-check and fully decode the image; return ``(width, height)`` after EXIF orientation.
+    """Sniff, size-check and decode the image; return ``(width, height)`` after EXIF orientation.
 
-    Decoding the whole image here (a few ms for a phone photo) is what lets the API refuse a
-    truncated or corrupt file with a 422 at once instead of a failed job minutes later.
+    Decoding it here is what lets the API refuse a truncated or corrupt file with a 422 at once
+    instead of a failed job minutes later. A JPEG is decoded at 1/8 scale: libjpeg still reads and
+    entropy-decodes every block of every scan (so it refuses the same files as a full decode) but
+    skips most of the inverse DCT, the upsampling and the colour conversion, and holds 1/64 of the
+    pixels. PNG and WebP decoders cannot scale while decoding, so those are decoded in full.
     """
     from engine.io import ImageError, load_image, read_image_header, sniff_format
 
@@ -32,10 +35,42 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
                       f"more than the limit of {max_pixels / 1e6:g} megapixels; downscale it and upload again",
                       width=header.width, height=header.height, max_pixels=max_pixels)
     try:
+        if header.format == "jpeg":
+            size = _jpeg_decoded_size(data, header)
+            if size is not None:
+                return size
         image = load_image(data, max_pixels=max_pixels)
     except ImageError as exc:
         raise Problem(422, "invalid-image", "Invalid image", str(exc)) from None
     return int(image.shape[1]), int(image.shape[0])
+
+
+def _jpeg_decoded_size(data: bytes, header) -> tuple[int, int] | None:
+    """Decode the JPEG at 1/8 scale with the checks of ``engine.io.load_image``; return the full
+    ``(width, height)`` after EXIF orientation, or ``None`` when the small image cannot tell whether
+    the orientation turned it (non-square, both sides the same in eighths: decode in full)."""
+    import cv2
+    import numpy as np
+
+    from engine.io import ImageError
+    from engine.io._image import check_complete
+
+    check_complete(data, "jpeg")  # truncation: libjpeg would pad a cut-off file with grey
+    try:
+        small = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
+    except cv2.error as exc:
+        raise ImageError(f"corrupt JPEG: the decoder failed ({str(exc).strip()[:120]})") from exc
+    if small is None:
+        raise ImageError("corrupt JPEG: its header is readable but the image data cannot be decoded; "
+                         "re-export or re-upload it")
+    w, h = header.width, header.height
+    upright, turned = (-(-h // 8), -(-w // 8)), (-(-w // 8), -(-h // 8))  # libjpeg rounds scaled sizes up
+    if small.shape[:2] not in (upright, turned):
+        raise ImageError(f"corrupt JPEG: the header says {w}x{h} but {small.shape[1] * 8}x{small.shape[0] * 8} "
+                         "pixels (at 1/8 scale) were decoded")
+    if upright == turned:
+        return (w, h) if w == h else None
+    return (w, h) if small.shape[:2] == upright else (h, w)
 
 
 def _too_large(max_bytes: int) -> Problem:

@@ -31,6 +31,10 @@ from ._params import RHO, ParameterLayout, light_direction
 
 _R = RHO
 
+#: Populations up to this size reuse one set of GEMM output buffers (larger, rare calls such as
+#: the curvature probes allocate their own).
+_BUFFER_ROWS = 256
+
 
 def euler_matrices(angles: np.ndarray) -> np.ndarray:
     """``Rz(c) @ Ry(b) @ Rx(a)`` for ``(..., 3)`` angles ``(a, b, c)`` → ``(..., 3, 3)``."""
@@ -261,6 +265,7 @@ class Objective:
         self._c_aug32[self.nc] = cmu.reshape(-1)
         self.s_basis32, self.s_mean32 = self._s_aug32[:self.ns], self._s_aug32[self.ns]
         self.c_basis32, self.c_mean32 = self._c_aug32[:self.nc], self._c_aug32[self.nc]
+        self._gemm_out = None                               # the GEMMs' outputs, sized on first use
         n_ref, n_basis = self._normal_rows(corners, bary, ref_shape)
         self.normals = n_ref                                # (3, K) unit, at the reference shape
         self.n_ref, self.n_basis = n_ref, n_basis          # (3, K) and (ns, 3, K)
@@ -314,9 +319,10 @@ class Objective:
         A[:, ns + 1:ns + 1 + nc] = X[:, ns:ns + nc]
         A[:, ns] = 1.0
         A[:, ns + 1 + nc] = 1.0
-        S = A[:, :ns + 1] @ self._s_aug32
-        C = A[:, ns + 1:] @ self._c_aug32
-        Nrm = A[:, :ns + 1] @ self._n_aug32
+        S, C, Nrm = self._synthesis_buffers(P)
+        np.matmul(A[:, :ns + 1], self._s_aug32, out=S)
+        np.matmul(A[:, ns + 1:], self._c_aug32, out=C)
+        np.matmul(A[:, :ns + 1], self._n_aug32, out=Nrm)
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
@@ -360,6 +366,16 @@ class Objective:
             return total, {"colour": e_col, "prior": e_prior, "landmarks": e_lm,
                            "visible_fraction": vis}
         return total
+
+    def _synthesis_buffers(self, P: int):
+        """``(P, 3K)`` float32 outputs of the three GEMMs, reused across calls of up to
+        ``_BUFFER_ROWS`` members (fresh pages cost more than the GEMMs' own writes)."""
+        if P > _BUFFER_ROWS:
+            return tuple(np.empty((P, 3 * self.K), np.float32) for _ in range(3))
+        buf = self._gemm_out
+        if buf is None or buf.shape[1] < P or buf.shape[2] != 3 * self.K:
+            buf = self._gemm_out = np.empty((3, max(P, 0 if buf is None else buf.shape[1]), 3 * self.K), np.float32)
+        return buf[0, :P], buf[1, :P], buf[2, :P]
 
     def _colour_energy_numpy(self, S, C, M, Q, T, f, d, amb, dif, ks, nu, gain, off, con):
         """The numpy version of the fused kernel (reference and fallback)."""

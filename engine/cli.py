@@ -132,6 +132,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         except ImageError as exc:
             message = str(exc)
             raise CommandError(message if str(photo) in message else f"{photo}: {message}") from None
+    _start_detection(args, images)
     model = _load_model(args.model or default_model_path())
     if args.landmarks is not None:
         if len(args.landmarks) != len(photos):
@@ -168,7 +169,10 @@ def _run_fit(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
     from engine.fitting import FitError, FitOptions, fit, fit_multi
+    from engine.objective._kernel import preload
     from engine.output import write_outputs
+
+    preload()   # numba's kernels load while the landmarks are detected in the other process
 
     try:
         fit_options = FitOptions.from_dict(options)
@@ -198,6 +202,22 @@ def _run_fit(args: argparse.Namespace) -> int:
     for name, path in paths.items():
         print(f"  {name:12s} {path}")
     return 0
+
+
+def _start_detection(args: argparse.Namespace, images: list) -> None:
+    """Detect the landmarks of the photos that need them in another process while this one loads
+    the model and the fitting code; the fit then takes the child's landmarks
+    (:func:`engine.landmarks._detect.prefetch_landmarks`: the same detector on the same pixels)."""
+    if args.no_landmarks:
+        return
+    wanted = [str(p) == "detect" for p in args.landmarks] if args.landmarks is not None else [True] * len(images)
+    if not any(wanted):
+        return
+    from engine.landmarks._detect import prefetch_landmarks
+
+    for image, detect in zip(images, wanted):
+        if detect:
+            prefetch_landmarks(image)
 
 
 class _Progress:

@@ -137,3 +137,44 @@ def test_preload_models_caches():
     preload_models()
     assert _detect._shape_predictor() is _detect._shape_predictor()
     assert _detect._hog_detector.cache_info().currsize == 1
+
+
+def test_saved_detector_finds_what_dlibs_built_in_one_finds(real_photo, tmp_path, monkeypatch):
+    import dlib
+
+    from engine.landmarks import _detect
+
+    monkeypatch.setenv("FACEFIT_CACHE_DIR", str(tmp_path))
+    _detect._hog_detector.cache_clear()
+    try:
+        first = _detect._hog_detector()                    # built, then saved
+        assert list(tmp_path.glob("frontal_face_detector-dlib*.svm"))
+        _detect._hog_detector.cache_clear()
+        saved = _detect._hog_detector()                    # read back from the saved copy
+    finally:
+        _detect._hog_detector.cache_clear()
+    image = real_photo[0]
+    built_in = dlib.get_frontal_face_detector()
+    for detector in (first, saved):
+        for upsample in (0, 1):
+            rects, scores, kinds = detector.run(image, upsample, 0.0)
+            want = built_in.run(image, upsample, 0.0)
+            assert [(r.left(), r.top(), r.right(), r.bottom()) for r in rects] == \
+                [(r.left(), r.top(), r.right(), r.bottom()) for r in want[0]]
+            assert list(scores) == list(want[1]) and list(kinds) == list(want[2])
+
+
+def test_prefetched_landmarks_are_the_ones_found_here(real_photo):
+    from engine.landmarks import _detect
+
+    image = real_photo[0]
+    here = _detect._detect_here(image, True)
+    assert _detect.prefetch_landmarks(image)
+    other = np.ascontiguousarray(image[::-1])
+    assert _detect._claim_prefetch(other, True) is None            # another photo: not this prefetch
+    job = _detect._PREFETCHES[0]
+    assert np.array_equal(detect_landmarks(image.copy()), here)   # the child's answer, bit for bit
+    assert job.reply is not None and not _detect._PREFETCHES
+    assert _detect.prefetch_landmarks(np.full((256, 256, 3), 128, np.uint8))
+    with pytest.raises(NoFaceError, match="no face found in the 256x256 photo"):
+        detect_landmarks(np.full((256, 256, 3), 128, np.uint8))

@@ -20,7 +20,12 @@ a 3D fit of a turned face (see docs/landmarks.md).
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
+import json
+import os
+import subprocess
+import sys
 import threading
 from functools import lru_cache
 from pathlib import Path
@@ -67,7 +72,44 @@ def _dlib():
 
 @lru_cache(maxsize=1)
 def _hog_detector():
-    return _dlib().get_frontal_face_detector()
+    """dlib's frontal face detector, read from its saved copy when there is one.
+
+    ``get_frontal_face_detector()`` decompresses the detector from a string built into dlib
+    (≈ 0.3 s of CPU); dlib's own ``save`` writes the same detector uncompressed and
+    ``fhog_object_detector(path)`` reads it back in about a millisecond, so the first process
+    saves it (:func:`_detector_cache_path`) and later ones read it.
+    """
+    dlib = _dlib()
+    path = _detector_cache_path(dlib)
+    if path is not None and path.is_file():
+        try:
+            return dlib.fhog_object_detector(str(path))
+        except Exception:  # a damaged or foreign file: rebuilt and saved again below
+            pass
+    detector = dlib.get_frontal_face_detector()
+    if path is not None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            detector.save(str(tmp))
+            os.replace(tmp, path)   # a reader never sees half a file
+        except Exception:  # read-only install: built each time, as before
+            tmp.unlink(missing_ok=True)
+    return detector
+
+
+def _detector_cache_path(dlib) -> Path | None:
+    """Where the saved detector lives: ``$FACEFIT_CACHE_DIR``, else this package's ``__pycache__``
+    when it is writable (as numba's kernel cache, ``engine/objective/_kernel.py``); None: no copy."""
+    name = f"frontal_face_detector-dlib{getattr(dlib, '__version__', 'unknown')}.svm"
+    folder = os.environ.get("FACEFIT_CACHE_DIR")
+    if folder:
+        return Path(folder) / name
+    here = Path(__file__).resolve().parent
+    cache = here / "__pycache__"
+    if os.access(cache if cache.is_dir() else here, os.W_OK):
+        return cache / name
+    return None
 
 
 @lru_cache(maxsize=1)
@@ -168,6 +210,14 @@ def detect_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> np.ndar
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"detect_landmarks needs an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
+    prefetched = _claim_prefetch(image, cnn_fallback)
+    if prefetched is not None:
+        return prefetched
+    return _detect_here(image, cnn_fallback)
+
+
+def _detect_here(image: np.ndarray, cnn_fallback: bool) -> np.ndarray:
+    """:func:`detect_landmarks` in this process."""
     dlib = _dlib()
     faces = detect_faces(image, cnn_fallback=cnn_fallback)
     if not faces:
@@ -184,3 +234,113 @@ def detect_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> np.ndar
     points[:, 0] = np.clip(points[:, 0], 0, image.shape[1] - 1)
     points[:, 1] = np.clip(points[:, 1], 0, image.shape[0] - 1)
     return points
+
+
+# --------------------------------------------------------------------------- detection ahead of time
+#: Seconds a prefetch may take before its process is killed and the photo is detected in this one.
+PREFETCH_TIMEOUT = 300.0
+
+_PREFETCHES: list["_Prefetch"] = []
+_PREFETCH_LOCK = threading.Lock()
+
+
+def prefetch_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> bool:
+    """Start detecting the landmarks of ``image`` in a separate process, now.
+
+    Loading dlib's models takes most of a detection (the 68-point model is 100 MB) and holds
+    the interpreter lock, so a caller with other work before the fit (imports, the model file)
+    starts it here; the child runs this module's own :func:`detect_landmarks`, and a later
+    ``detect_landmarks`` of an equal image (same shape and pixels) returns the child's answer,
+    so the landmarks are the ones this process would have found. If the child fails,
+    ``detect_landmarks`` detects here as before. Returns False when no process could be started.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        return False
+    try:
+        job = _Prefetch(image, cnn_fallback)
+    except OSError:
+        return False
+    with _PREFETCH_LOCK:
+        _PREFETCHES.append(job)
+    return True
+
+
+class _Prefetch:
+    """One child process detecting one photo; its reply is read by a thread (``communicate``)."""
+
+    def __init__(self, image: np.ndarray, cnn_fallback: bool) -> None:
+        self.shape, self.cnn_fallback = image.shape, bool(cnn_fallback)
+        self.pixels = np.ascontiguousarray(image).tobytes()      # also the copy the claim compares with
+        package_root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+        code = "from engine.landmarks._detect import _prefetch_child; _prefetch_child()"
+        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, env=env)
+        self.reply: dict | None = None
+        self.thread = threading.Thread(target=self._talk, name="landmark-prefetch", daemon=True)
+        self.thread.start()
+
+    def _talk(self) -> None:
+        header = json.dumps({"shape": list(self.shape), "cnn_fallback": self.cnn_fallback}).encode() + b"\n"
+        try:
+            out, _ = self.proc.communicate(header + self.pixels, timeout=PREFETCH_TIMEOUT)
+            if self.proc.returncode == 0:
+                self.reply = json.loads(out.decode("utf-8"))
+        except Exception:  # timeout, a broken pipe, garbage: detected in this process instead
+            self.kill()
+
+    def matches(self, image: np.ndarray, cnn_fallback: bool) -> bool:
+        return (image.shape == self.shape and bool(cnn_fallback) == self.cnn_fallback
+                and np.array_equal(np.frombuffer(self.pixels, np.uint8).reshape(self.shape), image))
+
+    def result(self) -> np.ndarray | None:
+        """The child's landmarks, None if it failed; raises its :class:`NoFaceError`."""
+        self.thread.join()
+        reply = self.reply or {}
+        if reply.get("error") == "NoFaceError":
+            raise NoFaceError(reply.get("message", "no face found"))
+        points = reply.get("points")
+        if points is None:
+            return None
+        points = np.asarray(points, np.float64)
+        return points if points.shape == (68, 2) else None
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _claim_prefetch(image: np.ndarray, cnn_fallback: bool) -> np.ndarray | None:
+    """The landmarks a prefetch of an equal image found (it is then used up), or None."""
+    with _PREFETCH_LOCK:
+        job = next((j for j in _PREFETCHES if j.matches(image, cnn_fallback)), None)
+        if job is not None:
+            _PREFETCHES.remove(job)
+    return None if job is None else job.result()
+
+
+def _prefetch_child() -> None:
+    """The child of :func:`prefetch_landmarks`: a header line and the pixels on stdin, a JSON reply on stdout."""
+    stdin = sys.stdin.buffer
+    header = json.loads(stdin.readline())
+    shape = tuple(int(n) for n in header["shape"])
+    pixels = stdin.read(int(np.prod(shape)))
+    image = np.frombuffer(pixels, np.uint8).reshape(shape).copy()
+    try:
+        reply = {"points": _detect_here(image, bool(header["cnn_fallback"])).tolist()}
+    except NoFaceError as exc:
+        reply = {"error": "NoFaceError", "message": str(exc)}
+    sys.stdout.write(json.dumps(reply))
+    sys.stdout.flush()
+
+
+@atexit.register
+def _end_prefetches() -> None:
+    """Prefetches nobody claimed (the fit failed before its landmarks) end with this process."""
+    with _PREFETCH_LOCK:
+        jobs, _PREFETCHES[:] = list(_PREFETCHES), []
+    for job in jobs:
+        job.kill()

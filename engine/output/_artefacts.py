@@ -46,10 +46,9 @@ def single_photo_texture(result, model, photos, options):
     memo = options.get("memo")
     if memo is not None and "photo_texture" in memo:
         return memo["photo_texture"]
-    from ._texture import bake_photo_texture, disc_uv
+    from ._texture import bake_photo_texture, model_uv
 
-    uv = getattr(model, "uv", None)
-    uv = disc_uv(model.shape_mean, model.triangles) if uv is None else uv
+    uv = model_uv(model)
     baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=512)
     if memo is not None:
         memo["photo_texture"] = baked
@@ -108,7 +107,19 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
     memo: dict = {}                           # work the exporters share (the photo texture)
-    return {name: table[name](result, model, image, texture=texture, memo=memo) for name in names}
+    with _one_blas_thread():
+        return {name: table[name](result, model, image, texture=texture, memo=memo) for name in names}
+
+
+def _one_blas_thread():
+    """BLAS on one thread while exporting: its products are (M, 3) @ (3, 3), where threads cost more
+    than they share (the products are the same on any number of threads)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl missing: as many threads as BLAS likes
+        from contextlib import nullcontext
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def write_outputs(result, model, image, out_dir: str | os.PathLike, *,

@@ -65,9 +65,9 @@ def bake_texture(uv: np.ndarray, colours: np.ndarray, triangles: np.ndarray, siz
 
     ``uv`` follows the OpenGL/OBJ convention (v up, origin bottom-left); texture row 0 is v = 1.
     """
-    from ._texture import _grow_charts, texel_surface
+    from ._texture import _grow_charts, _texel_surface
 
-    chart, tri_ids, bary = texel_surface(uv, triangles, size)
+    chart, tri_ids, bary = _texel_surface(uv, triangles, size)
     texture = np.zeros((size, size, 3), np.float32)
     corners = np.asarray(triangles)[tri_ids]
     texture[chart] = np.einsum("mk,mkc->mc", bary, np.asarray(colours, np.float64)[corners])
@@ -254,7 +254,7 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
     bytes
         The ``.glb`` file. Positions are in metres (glTF's unit): 1 mm of the model = 0.001.
     """
-    from ._texture import bake_photo_texture, disc_uv
+    from ._texture import bake_photo_texture, model_uv
 
     uv = getattr(model, "uv", None)
     extras = {"model": getattr(model, "name", "model"), "units": "metres", "method": getattr(result, "method", None)}
@@ -263,7 +263,7 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
         if texture is False:
             raise ValueError("photos are baked into a texture; texture=False writes vertex colours only")
         if uv is None:
-            uv = disc_uv(model.shape_mean, model.triangles)
+            uv = model_uv(model)
         if baked is None:
             baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=texture_size)
         texture_image, texture = baked.image, True

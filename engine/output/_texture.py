@@ -19,6 +19,9 @@ unit disc, which cannot fold over.
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,6 +165,51 @@ def _longest_boundary_loop(tri: np.ndarray, n: int) -> np.ndarray:
     return np.asarray(best, np.int64)
 
 
+#: Results that depend on the model alone (its disc UVs, its texel rasterisation), by the
+#: contents of the arrays they came from; a process fitting many photos computes them once.
+_MEMO: OrderedDict = OrderedDict()
+_MEMO_ENTRIES = 8
+_MEMO_LOCK = threading.Lock()
+
+
+def _memoised(kind: str, arrays, compute):
+    """``compute()`` (a tuple of arrays, or one array), kept read-only under the contents of ``arrays``."""
+    digest = hashlib.blake2b(kind.encode(), digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        digest.update(f"{a.dtype.str}{a.shape}".encode())
+        digest.update(a.data)
+    key = digest.digest()
+    with _MEMO_LOCK:
+        if key in _MEMO:
+            _MEMO.move_to_end(key)
+            return _MEMO[key]
+    value = compute()
+    for a in value if isinstance(value, tuple) else (value,):
+        a.flags.writeable = False
+    with _MEMO_LOCK:
+        _MEMO[key] = value
+        while len(_MEMO) > _MEMO_ENTRIES:
+            _MEMO.popitem(last=False)
+    return value
+
+
+def model_uv(model) -> np.ndarray:
+    """``model.uv``, or for a model without UVs :func:`disc_uv` of its mean shape (read-only, computed
+    once per model)."""
+    uv = getattr(model, "uv", None)
+    if uv is not None:
+        return uv
+    return _memoised("disc_uv", (model.shape_mean, model.triangles),
+                     lambda: disc_uv(model.shape_mean, model.triangles))
+
+
+def _texel_surface(uv: np.ndarray, triangles: np.ndarray, size: int):
+    """:func:`texel_surface`, read-only, computed once per UV layout and size."""
+    return _memoised(f"texels{int(size)}", (np.asarray(uv, np.float64), np.asarray(triangles)),
+                     lambda: texel_surface(uv, triangles, size))
+
+
 def texel_surface(uv: np.ndarray, triangles: np.ndarray, size: int):
     """Which triangle and barycentric coordinates every texel centre has (UV rasterisation).
 
@@ -257,7 +305,7 @@ def bake_photo_texture(vertices: np.ndarray, colours: np.ndarray, triangles: np.
     col = np.clip(np.asarray(colours, np.float64), 0.0, 1.0)
     views = [view if isinstance(view, PhotoView) else PhotoView(*view) for view in views]
     feather = size / 48.0 if feather is None else float(feather)
-    chart, tri_ids, bary = texel_surface(uv, tri, size)
+    chart, tri_ids, bary = _texel_surface(uv, tri, size)
     corners = tri[tri_ids]                                             # (M, 3)
     shared_point = np.einsum("mk,mkc->mc", bary, v[corners])           # surface point, mm
     shared_normal = np.einsum("mk,mkc->mc", bary, vertex_normals(v, tri)[corners])
@@ -312,7 +360,7 @@ def bake_photo_texture(vertices: np.ndarray, colours: np.ndarray, triangles: np.
     texture[chart] = texel
     weight = np.zeros((size, size), np.float32)
     weight[chart] = confidence
-    return PhotoTexture(_grow_charts(texture, chart, dilate), weight, chart)
+    return PhotoTexture(_grow_charts(texture, chart, dilate), weight, chart.copy())
 
 
 def _feather(q: np.ndarray, chart: np.ndarray, feather: float) -> np.ndarray:

@@ -8,6 +8,7 @@ bad landmarks or options) print one line ``facefit fit: error: ...`` and exit wi
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import sys
 from pathlib import Path
@@ -96,11 +97,14 @@ def run_bench(args: argparse.Namespace) -> int:
 
 
 def run_fit(args: argparse.Namespace) -> int:
+    gc.disable()     # the imports make many objects and little garbage: no collections until the fit
     try:
         return _run_fit(args)
     except CommandError as exc:
         print(f"facefit fit: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        gc.enable()
 
 
 def _load_model(path: Path):
@@ -173,6 +177,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     from engine.output import write_outputs
 
     preload()   # numba's kernels load while the landmarks are detected in the other process
+    gc.freeze()  # the collector need not re-scan the imported modules (numba's are large) ...
+    gc.enable()
 
     try:
         fit_options = FitOptions.from_dict(options)
@@ -201,6 +207,7 @@ def _run_fit(args: argparse.Namespace) -> int:
           f"(E = {energy:.6g}, {getattr(result, 'evaluations', '?')} evaluations)")
     for name, path in paths.items():
         print(f"  {name:12s} {path}")
+    gc.freeze()      # ... nor the fit's objects as the interpreter exits
     return 0
 
 

@@ -36,6 +36,19 @@ _R = RHO
 _BUFFER_ROWS = 256
 
 
+def _blend(mean: np.ndarray, corner_rows: list, corners: np.ndarray, bary: np.ndarray):
+    """The points' mean ``(3, K)`` and basis rows ``(n, 3, K)``, float64: the barycentric blend of their
+    corners' (``corner_rows``: ``(n, 3, K)`` per corner), summed corner by corner as
+    ``einsum("kj,nkjc->nck")`` sums them."""
+    mu = np.einsum("kj,kjc->ck", bary, mean[corners].astype(np.float64))          # (3, K)
+    if corner_rows[0].shape[0] == 0:
+        return mu, np.zeros((0, 3, len(corners)))
+    rows = corner_rows[0] * bary[:, 0]
+    rows += corner_rows[1] * bary[:, 1]
+    rows += corner_rows[2] * bary[:, 2]
+    return mu, rows
+
+
 def euler_matrices(angles: np.ndarray) -> np.ndarray:
     """``Rz(c) @ Ry(b) @ Rx(a)`` for ``(..., 3)`` angles ``(a, b, c)`` → ``(..., 3, 3)``."""
     a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
@@ -239,17 +252,12 @@ class Objective:
         k = len(corners)
         self.K = k
         self.corners, self.bary = corners, bary
-
-        def rows(mean, basis):
-            mu = np.einsum("kj,kjc->ck", bary, mean[corners].astype(np.float64))          # (3, K)
-            if basis.shape[0] == 0:
-                return mu, np.zeros((0, 3, k))
-            b = np.einsum("kj,nkjc->nck", bary, basis[:, corners, :].astype(np.float64))   # (n, 3, K)
-            return mu, b
-
-        smu, sb = rows(m.shape_mean, self._shape_basis)
+        planar_shape, planar_colour = self._planar_bases()
+        # each corner's basis rows, (n, 3, K): gathered once, for the shape and for its normals
+        shape_rows = [planar_shape[:, :, corners[:, j]] for j in range(3)]
+        smu, sb = _blend(m.shape_mean, shape_rows, corners, bary)
         self.alpha_ref = np.zeros(self.ns) if alpha_ref is None else np.asarray(alpha_ref, np.float64)[:self.ns]
-        cmu, cb = rows(m.colour_mean, self._colour_basis)
+        cmu, cb = _blend(m.colour_mean, [planar_colour[:, :, corners[:, j]] for j in range(3)], corners, bary)
         self.s_mean = smu - self.pivot[:, None]           # centred at the pivot, (3, K)
         self.s_basis = sb                                 # (ns, 3, K) float64 (gradient path)
         self.c_mean, self.c_basis = cmu, cb
@@ -266,7 +274,7 @@ class Objective:
         self.s_basis32, self.s_mean32 = self._s_aug32[:self.ns], self._s_aug32[self.ns]
         self.c_basis32, self.c_mean32 = self._c_aug32[:self.nc], self._c_aug32[self.nc]
         self._gemm_out = None                               # the GEMMs' outputs, sized on first use
-        n_ref, n_basis = self._normal_rows(corners, bary, ref_shape)
+        n_ref, n_basis = self._normal_rows(corners, bary, ref_shape, shape_rows)
         self.normals = n_ref                                # (3, K) unit, at the reference shape
         self.n_ref, self.n_basis = n_ref, n_basis          # (3, K) and (ns, 3, K)
         # [x, 1] @ _n_aug32 = n_ref + (α − α_ref)·n_basis, the linearised normal of every member
@@ -274,13 +282,22 @@ class Objective:
         self._n_aug32[:self.ns] = n_basis.reshape(self.ns, 3 * k)
         self._n_aug32[self.ns] = (n_ref - np.tensordot(self.alpha_ref, n_basis, 1)).reshape(-1)
 
-    def _normal_rows(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray):
+    def _planar_bases(self) -> tuple[np.ndarray, np.ndarray]:
+        """The σ-scaled bases as ``(n, 3, N)`` copies (their dtype kept), made on first use: the
+        corners' rows then come out planar, as every later step wants them."""
+        if getattr(self, "_planar", None) is None:
+            self._planar = (np.ascontiguousarray(self._shape_basis.transpose(0, 2, 1)),
+                            np.ascontiguousarray(self._colour_basis.transpose(0, 2, 1)))
+        return self._planar
+
+    def _normal_rows(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray, shape_rows=None):
         """The unit normals at the points and their first-order change with ``α``.
 
         At the reference shape the normal is the interpolated area-weighted vertex normal; its
         change is that of the point's face normal ``(B − A) × (C − A)``, bilinear in the corners,
         so ``d n̂ / dα_i = (I − n̂ n̂ᵀ) (ΔB_i − ΔA_i) × (C − A) + (B − A) × (ΔC_i − ΔA_i)) / |n|``
-        costs K cross products per component instead of one per face.
+        costs K cross products per component instead of one per face. ``shape_rows``: the
+        corners' basis rows (``(ns, 3, K)`` each), when the caller has them.
         """
         vn = vertex_normals(ref_shape, self.model.triangles)
         n_ref = np.einsum("kj,kjc->ck", bary, vn[corners])
@@ -289,13 +306,29 @@ class Objective:
         e1, e2 = b - a, c - a
         fn = np.cross(e1, e2)                                               # (K, 3)
         length = np.maximum(np.linalg.norm(fn, axis=1), 1e-12)
-        unit = fn / length[:, None]
-        basis = self._shape_basis                                           # (ns, N, 3)
-        d1 = basis[:, corners[:, 1]] - basis[:, corners[:, 0]]
-        d2 = basis[:, corners[:, 2]] - basis[:, corners[:, 0]]
-        dfn = (np.cross(d1, e2[None]) + np.cross(e1[None], d2)) / length[None, :, None]   # (ns, K, 3)
-        dfn -= unit[None] * np.sum(dfn * unit[None], axis=2, keepdims=True)
-        return n_ref, dfn.transpose(0, 2, 1).copy()                         # (3, K), (ns, 3, K)
+        unit = np.ascontiguousarray((fn / length[:, None]).T)              # (3, K)
+        if shape_rows is None:
+            shape_rows = [self._planar_bases()[0][:, :, corners[:, j]] for j in range(3)]
+        d1 = shape_rows[1] - shape_rows[0]                                  # (ns, 3, K), basis dtype
+        d2 = shape_rows[2] - shape_rows[0]
+        e1, e2 = np.ascontiguousarray(e1.T), np.ascontiguousarray(e2.T)
+        dfn = np.empty((len(d1), 3, len(corners)))
+        for i in range(3):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            # (d1 × e2 + e1 × d2)_i with numpy.cross's own products and differences (the same bits)
+            c1 = d1[:, j] * e2[k]
+            c1 -= d1[:, k] * e2[j]
+            c2 = e1[j] * d2[:, k]
+            c2 -= e1[k] * d2[:, j]
+            c1 += c2
+            c1 /= length
+            dfn[:, i] = c1
+        along = dfn[:, 0] * unit[0]
+        along += dfn[:, 1] * unit[1]
+        along += dfn[:, 2] * unit[2]
+        for i in range(3):
+            dfn[:, i] -= unit[i] * along
+        return n_ref, dfn                                                   # (3, K), (ns, 3, K)
 
     # ----------------------------------------------------------- batched E
     def __call__(self, X: np.ndarray) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from engine.io import ImageError, read_image_header
+
 from .errors import Problem
 
 
@@ -14,7 +16,7 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
     skips most of the inverse DCT, the upsampling and the colour conversion, and holds 1/64 of the
     pixels. PNG and WebP decoders cannot scale while decoding, so those are decoded in full.
     """
-    from engine.io import ImageError, load_image, read_image_header, sniff_format
+    from engine.io import load_image, sniff_format
 
     if len(data) == 0:
         raise Problem(422, "empty-image", "Empty image",
@@ -52,7 +54,6 @@ def _jpeg_decoded_size(data: bytes, header) -> tuple[int, int] | None:
     import cv2
     import numpy as np
 
-    from engine.io import ImageError
     from engine.io._image import check_complete
 
     check_complete(data, "jpeg")  # truncation: libjpeg would pad a cut-off file with grey
@@ -95,4 +96,4 @@ def parse_landmarks(raw: bytes | str, width: int, height: int) -> list[list[floa
         raise Problem(422, "invalid-landmarks", "Invalid landmarks", str(exc)) from None
 
 
-__all__ = ["check_image", "parse_landmarks"]
+__all__ = ["check_image", "parse_landmarks", "read_image_header", "ImageError"]

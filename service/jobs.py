@@ -26,10 +26,11 @@ it is asked about a running job, so a dead worker's job never reads ``running`` 
 
 from __future__ import annotations
 
+import asyncio
 import time
 import uuid
 from datetime import datetime, timezone
-from typing import Any
+from typing import Any, NamedTuple
 
 import redis
 from rq import Queue, Retry
@@ -59,6 +60,15 @@ def connect(settings: Settings) -> redis.Redis:
     return redis.Redis.from_url(settings.redis_url, socket_connect_timeout=settings.redis_timeout,
                                 socket_timeout=max(settings.redis_timeout, 1.0), health_check_interval=15,
                                 retry_on_timeout=False)
+
+
+def connect_async(settings: Settings):
+    """:func:`connect` for asyncio (``redis.asyncio``), with the same timeouts."""
+    import redis.asyncio
+
+    return redis.asyncio.Redis.from_url(settings.redis_url, socket_connect_timeout=settings.redis_timeout,
+                                        socket_timeout=max(settings.redis_timeout, 1.0), health_check_interval=15,
+                                        retry_on_timeout=False)
 
 
 def queue(settings: Settings, connection: redis.Redis) -> Queue:
@@ -347,6 +357,17 @@ def _flatten(command_stack) -> list:
     return out
 
 
+class _Submission(NamedTuple):
+    """A submission staged by :meth:`JobQueue._prepare`: ``_SUBMIT``'s keys and arguments."""
+
+    job_id: str
+    keys: list[str]
+    args: list
+    photos: dict[str, bytes]
+    ttl: int
+    in_redis: bool  # the photos' writes are in ``args`` (else the caller stores them first)
+
+
 class JobQueue:
     """The fit jobs of one queue as the API sees them: submit, look up, cancel, erase, results, readiness.
 
@@ -360,6 +381,7 @@ class JobQueue:
         self.store = store
         self.queue = queue(settings, connection)
         self._submit = connection.register_script(_SUBMIT)
+        self._async: tuple[asyncio.AbstractEventLoop, Any] | None = None
 
     # ------------------------------------------------------------------ submit
     def _active_key(self, owner: str) -> str:
@@ -377,34 +399,61 @@ class JobQueue:
         Raises :class:`QueueFull`, or :class:`TooManyActive` when ``owner`` (an API key's owner id)
         already has ``max_active_fits_per_key`` fits queued or running.
         """
+        return self._submit_prepared(self._prepare(request, [image, *more_images], owner))
+
+    async def submit_async(self, request: dict[str, Any], image: bytes, owner: str | None = None,
+                           more_images: list[bytes] = ()) -> str:
+        """:meth:`submit` for the event loop: with the Redis store its one round trip is awaited on an
+        asyncio Redis client, so no thread is woken; another store's file writes run in a thread."""
+        sub = self._prepare(request, [image, *more_images], owner)
+        if not sub.in_redis:
+            from anyio import to_thread
+
+            return await to_thread.run_sync(self._submit_prepared, sub)
+        return self._outcome(sub, await self._async_submit_script()(keys=sub.keys, args=sub.args))
+
+    def _prepare(self, request: dict[str, Any], images: list[bytes], owner: str | None) -> "_Submission":
         s = self.settings
         job_id = new_job_id()
         meta = {"owner": owner} if owner is not None else {}
-        input_ttl = s.queued_ttl + s.job_timeout + 60
-        photos = {input_name(k): data for k, data in enumerate([image, *more_images], start=1)}
+        ttl = s.queued_ttl + s.job_timeout + 60
+        photos = {input_name(k): data for k, data in enumerate(images, start=1)}
         # a transaction pipeline only collects the writes here: _SUBMIT runs them after its checks
         staged = self.connection.pipeline(transaction=True)
         enqueue_fit(s, self.connection, job_id, request, pipeline=staged, extra_meta=meta)
-        in_redis = self.store.stage(job_id, photos, input_ttl, staged)
-        if not in_redis:  # another store: the photos first, so a worker never sees the job without them
-            for name, data in photos.items():
-                self.store.put(job_id, name, data, input_ttl)
+        in_redis = self.store.stage(job_id, photos, ttl, staged)
         args = [s.max_queued_jobs, owner or "", s.max_active_fits_per_key, job_id, time.time(), 60, marker_ttl(s),
                 Job.redis_job_namespace_prefix, *_flatten(staged.command_stack)]
         staged.reset()
+        return _Submission(job_id, [self.queue.key, self._active_key(owner or "-")], args, photos, ttl, in_redis)
+
+    def _submit_prepared(self, sub: "_Submission") -> str:
+        if not sub.in_redis:  # another store: the photos first, so a worker never sees the job without them
+            for name, data in sub.photos.items():
+                self.store.put(sub.job_id, name, data, sub.ttl)
         try:
-            code = self._submit(keys=[self.queue.key, self._active_key(owner or "-")], args=args)
+            code = self._submit(keys=sub.keys, args=sub.args)
         except BaseException:
-            if not in_redis:
-                self.store.delete(job_id)
+            if not sub.in_redis:
+                self.store.delete(sub.job_id)
             raise
-        if code < 0:
-            if not in_redis:
-                self.store.delete(job_id)
-            if code == -2:
-                raise QueueFull(s.max_queued_jobs)
-            raise TooManyActive(s.max_active_fits_per_key)
-        return job_id
+        return self._outcome(sub, code)
+
+    def _outcome(self, sub: "_Submission", code: int) -> str:
+        if code >= 0:
+            return sub.job_id
+        if not sub.in_redis:
+            self.store.delete(sub.job_id)
+        if code == -2:
+            raise QueueFull(self.settings.max_queued_jobs)
+        raise TooManyActive(self.settings.max_active_fits_per_key)
+
+    def _async_submit_script(self):
+        # asyncio connections belong to the loop that opened them (a test client runs a loop per request)
+        loop = asyncio.get_running_loop()
+        if self._async is None or self._async[0] is not loop:
+            self._async = (loop, connect_async(self.settings).register_script(_SUBMIT))
+        return self._async[1]
 
     # ------------------------------------------------------------------ look up
     def view(self, job_id: str, owner: str | None = None) -> JobView | None:

@@ -75,6 +75,12 @@ class ModelCatalogue:
         self.refresh()
         return dict(self._errors)
 
+    def cached(self, name: str) -> ModelEntry | None:
+        """The entry from the last scan while it is fresh, without waiting or scanning (else ``None``)."""
+        if time.monotonic() - self._scanned_at > self.refresh_seconds:
+            return None
+        return self._entries.get(name)
+
     def get(self, name: str) -> ModelEntry | None:
         entry = self.entries().get(name)
         if entry is None:  # maybe just added: look again now rather than after the refresh period

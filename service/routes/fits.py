@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import threading
 from typing import Any
 
@@ -15,7 +16,7 @@ from .. import jobs as jobs_module
 from ..auth import Principal
 from ..deps import get_catalogue, get_decode_slots, get_jobs, get_principal, get_settings
 from ..errors import Problem
-from ..inputs import check_image, parse_landmarks
+from ..inputs import ImageError, check_image, parse_landmarks, read_image_header
 from ..jobs import JobQueue, JobView
 from ..limits import FORM_OVERHEAD_BYTES
 from ..models import ModelCatalogue
@@ -25,6 +26,8 @@ from ._openapi import multipart_schema, problem_responses
 
 MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
 FILE_FIELDS = ("image", "landmarks")
+#: JPEG photos up to these sizes in all are checked on the event loop, larger ones (or PNG, WebP) in a thread.
+INLINE_CHECK_BYTES, INLINE_CHECK_PIXELS = 128 * 1024, 2_000_000
 
 
 # ---------------------------------------------------------------------- submit
@@ -89,8 +92,9 @@ def _landmarks(raw: bytes | str | None, width: int, height: int) -> list | str |
     return parse_landmarks(raw, width, height)
 
 
-def _accept(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, *, settings: Settings, jobs: JobQueue,
-            catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore, principal: Principal) -> JSONResponse:
+def _checked_request(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, *, settings: Settings,
+                     catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore | None) -> dict[str, Any]:
+    """The job's request document once the model, every photo and its landmarks pass their checks."""
     if catalogue.get(params.model) is None:
         known = sorted(catalogue.entries())
         raise Problem(422, "unknown-model", "Unknown model",
@@ -103,8 +107,11 @@ def _accept(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, 
     sizes, marks = [], []
     for k, (data, raw) in enumerate(zip(datas, landmarks_raw), start=1):
         try:
-            with decode_slots:  # bounds the API's memory: each decode holds a full-size RGB copy
+            if decode_slots is None:
                 width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
+            else:
+                with decode_slots:  # bounds the API's memory: a PNG or WebP decode holds a full-size RGB copy
+                    width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
             marks.append(_landmarks(raw, width, height))
         except Problem as exc:
             if len(datas) > 1:     # name the photo of several that failed
@@ -112,12 +119,42 @@ def _accept(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, 
             raise
         sizes.append([width, height])
     several = len(datas) > 1
-    request_doc = {"method": params.method, "model": params.model, "options": options,
-                   "landmarks": marks if several else marks[0], "image_size": sizes if several else sizes[0],
-                   "photos": len(datas),
-                   "texture": params.texture}   # read by worker.tasks (engine.output.export_artefacts)
+    return {"method": params.method, "model": params.model, "options": options,
+            "landmarks": marks if several else marks[0], "image_size": sizes if several else sizes[0],
+            "photos": len(datas),
+            "texture": params.texture}   # read by worker.tasks (engine.output.export_artefacts)
+
+
+def _check_inline(datas: list[bytes], catalogue: ModelCatalogue, model: str) -> bool:
+    """Whether the checks are cheap enough to run on the event loop: small JPEGs (decoded at 1/8
+    scale, about a millisecond for a web photo) and a model the catalogue knows without rescanning."""
+    if sum(map(len, datas)) > INLINE_CHECK_BYTES or catalogue.cached(model) is None:
+        return False
+    pixels = 0
+    for data in datas:
+        try:
+            header = read_image_header(data)
+        except ImageError:
+            return False  # the thread path's check says what is wrong with it
+        if header.format != "jpeg":
+            return False
+        pixels += header.pixels
+    return pixels <= INLINE_CHECK_PIXELS
+
+
+async def submit_fit(request: Request, settings: Settings = Depends(get_settings), jobs: JobQueue = Depends(get_jobs),
+                     catalogue: ModelCatalogue = Depends(get_catalogue),
+                     decode_slots: threading.BoundedSemaphore = Depends(get_decode_slots),
+                     principal: Principal = Depends(get_principal)):
+    datas, landmarks_raw, fields = await _read_form(request, settings)
+    params = _parameters(request.app.state.fit_parameters, fields)
+    check = functools.partial(_checked_request, params, datas, landmarks_raw, settings=settings, catalogue=catalogue)
+    if _check_inline(datas, catalogue, params.model):
+        request_doc = check(decode_slots=None)   # a thread hop would cost more than the check
+    else:                                        # large photos, PNG, WebP, a model rescan: off the event loop
+        request_doc = await run_in_threadpool(check, decode_slots=decode_slots)
     try:
-        job_id = jobs.submit(request_doc, datas[0], owner=principal.owner, more_images=datas[1:])
+        job_id = await jobs.submit_async(request_doc, datas[0], owner=principal.owner, more_images=datas[1:])
     except jobs_module.QueueFull:
         raise Problem(503, "queue-full", "Queue full",
                       f"{settings.max_queued_jobs} fits are already waiting; retry in a minute",
@@ -131,16 +168,6 @@ def _accept(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, 
     body = {"id": job_id, "status": "queued", "status_url": url,
             "links": {"self": url, "cancel": f"{url}/cancel", "erase": url}}
     return JSONResponse(body, status_code=202, headers={"Location": url})
-
-
-async def submit_fit(request: Request, settings: Settings = Depends(get_settings), jobs: JobQueue = Depends(get_jobs),
-                     catalogue: ModelCatalogue = Depends(get_catalogue),
-                     decode_slots: threading.BoundedSemaphore = Depends(get_decode_slots),
-                     principal: Principal = Depends(get_principal)):
-    datas, landmarks_raw, fields = await _read_form(request, settings)
-    params = _parameters(request.app.state.fit_parameters, fields)
-    return await run_in_threadpool(_accept, params, datas, landmarks_raw, settings=settings, jobs=jobs,
-                                   catalogue=catalogue, decode_slots=decode_slots, principal=principal)
 
 
 # ---------------------------------------------------------------------- status, cancel, erase

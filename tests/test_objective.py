@@ -99,3 +99,20 @@ def test_free_vector_round_trip(scene):
     xf = lay.to_free(x)
     np.testing.assert_array_equal(lay.to_full(xf), x)
     np.testing.assert_allclose(obj(xf[None]), obj.energy_full(x[None]))
+
+
+def test_population_threads_give_the_same_energies(scene):
+    from engine.objective import _objective
+
+    obj, x = scene
+    lay = obj.layout
+    X = np.clip(x + 0.02 * np.random.default_rng(4).standard_normal((40, lay.size)) * (lay.upper - lay.lower),
+                lay.lower, lay.upper)
+    one = obj.energy_full(X)
+    previous = _objective.set_population_threads(2)
+    try:
+        two, again = obj.energy_full(X), obj.energy_full(X)     # the split checked, then used
+    finally:
+        _objective.set_population_threads(previous)
+    assert np.array_equal(one, two) and np.array_equal(one, again)
+    assert obj.energy_full(X[:1])[0] == obj.energy_full(X[:1])[0]

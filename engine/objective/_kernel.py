@@ -264,13 +264,14 @@ def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use 
 
 
 def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
-                  cx, cy, penalty, lum):
+                  cx, cy, penalty, lum, threads: int | None = None):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
 
     ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) shape (pivot-
     centred) and albedo *including* their means; ``img`` is the ``(H·W, 3)`` float32 photo; the rest
     are per-member parameters (float32) and ``normals`` the ``(P, 3K)`` planar object-space normals
-    of every member (unnormalised; the kernel normalises them).
+    of every member (unnormalised; the kernel normalises them). ``threads``: numba threads for this
+    call (members are split between them; each member's loop is the same), default the caller's.
     """
     if not HAVE_NUMBA or _BROKEN:
         return None
@@ -287,11 +288,31 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     try:
         if kernel not in _CALLED:   # (a set lookup: `kernel.signatures` costs ~60 µs)
             _load_kernel(integer)
-        kernel(*args)
+        with _numba_threads(threads):
+            kernel(*args)
     except Exception as exc:  # pragma: no cover
         _fail(exc)
         return None
     return out_e, out_vis
+
+
+@contextmanager
+def _numba_threads(n: int | None):
+    """numba's thread count of this thread set to ``n`` for a call (capped by its pool), then restored."""
+    if n is None:
+        yield
+        return
+    import numba
+    before = numba.get_num_threads()
+    want = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
+    if want == before:
+        yield
+        return
+    numba.set_num_threads(want)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def _c32(a):

@@ -23,6 +23,8 @@ gradient of the energy that is evaluated.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from ..render import LUMINANCE, Camera, rasterise, vertex_normals
@@ -34,6 +36,54 @@ _R = RHO
 #: Populations up to this size reuse one set of GEMM output buffers (larger, rare calls such as
 #: the curvature probes allocate their own).
 _BUFFER_ROWS = 256
+
+#: Threads that evaluate a population (:func:`set_population_threads`); 1: the caller's alone.
+_POPULATION_THREADS = 1
+#: Fewest rows in each half of a split product (BLAS treats a few rows as a matrix-vector product).
+_MIN_SPLIT_ROWS = 16
+_SPLIT_VERDICTS: dict = {}
+_HELPER = None
+_HELPER_LOCK = threading.Lock()
+
+
+def set_population_threads(n: int) -> int:
+    """Evaluate each population on up to ``n`` threads (1 or 2; returns the previous setting).
+
+    With 2, :meth:`Objective.energy_full` makes the second half of the rows of its GEMMs on a
+    helper thread while this one makes the first (BLAS itself stays on one thread), and the colour
+    kernel runs its members on two numba threads. Every member's energy is computed exactly as
+    on one thread (each is its own rows and its own kernel iteration; a split BLAS shape is first
+    checked to give the same bits), so only the wall time changes. Per process; ``facefit fit``
+    sets it on a machine with two or more CPUs.
+    """
+    global _POPULATION_THREADS
+    previous, _POPULATION_THREADS = _POPULATION_THREADS, max(1, min(int(n), 2))
+    return previous
+
+
+def _helper():
+    """The one helper thread of :func:`set_population_threads` (made on first use)."""
+    global _HELPER
+    with _HELPER_LOCK:
+        if _HELPER is None:
+            from concurrent.futures import ThreadPoolExecutor
+            _HELPER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-population")
+        return _HELPER
+
+
+def _split_agrees(objective, A: np.ndarray, S, C, Nrm) -> bool:
+    """Whether the GEMMs of this shape split in two halves give the single call's bits (compared
+    once per shape and process on the objective's own operands; the products are left in ``S, C, Nrm``
+    either way, the next call makes them again)."""
+    key = (A.shape, objective.ns, objective.nc, objective.K)
+    verdict = _SPLIT_VERDICTS.get(key)
+    if verdict is None:
+        whole = [np.empty_like(S), np.empty_like(C), np.empty_like(Nrm)]
+        objective._products(A, *whole, 0, len(A))
+        objective._products(A, S, C, Nrm, 0, len(A) // 2)
+        objective._products(A, S, C, Nrm, len(A) // 2, len(A))
+        verdict = _SPLIT_VERDICTS[key] = all(np.array_equal(a, b) for a, b in zip(whole, (S, C, Nrm)))
+    return verdict
 
 
 def _blend(mean: np.ndarray, corner_rows: list, corners: np.ndarray, bary: np.ndarray):
@@ -353,9 +403,7 @@ class Objective:
         A[:, ns] = 1.0
         A[:, ns + 1 + nc] = 1.0
         S, C, Nrm = self._synthesis_buffers(P)
-        np.matmul(A[:, :ns + 1], self._s_aug32, out=S)
-        np.matmul(A[:, ns + 1:], self._c_aug32, out=C)
-        np.matmul(A[:, :ns + 1], self._n_aug32, out=Nrm)
+        pending = self._synthesise(A, S, C, Nrm)      # the last rows may still be in the making
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
@@ -369,16 +417,6 @@ class Objective:
         gain = np.ascontiguousarray(r32[:, _R["gain_r"]:_R["gain_r"] + 3])
         off = np.ascontiguousarray(r32[:, _R["offset_r"]:_R["offset_r"] + 3])
         con = np.ascontiguousarray(r32[:, _R["contrast"]])
-        fused = None
-        if self.use_kernel:
-            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, Nrm,
-                                  self._img_flat, self.width, self.height, self.camera0.cx,
-                                  self.camera0.cy, self.penalty, self._lum32)
-        if fused is not None:
-            e_col, vis = fused
-        else:
-            e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Nrm.reshape(P, 3, K),
-                                                   Q, T, f[:, None], d, amb, dif, ks, nu, gain, off, con)
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
             mu, sd, wf = self.focal_prior
@@ -393,12 +431,48 @@ class Objective:
             if e_lm is None:
                 e_lm = self._landmark_energy(X, Q64, T64, f64[:, None])
             e_lm = self.landmark_weight * e_lm
+        if pending is not None:
+            pending.result()
+        fused = None
+        if self.use_kernel:
+            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, Nrm,
+                                  self._img_flat, self.width, self.height, self.camera0.cx,
+                                  self.camera0.cy, self.penalty, self._lum32, threads=_POPULATION_THREADS if _POPULATION_THREADS > 1 else None)
+        if fused is not None:
+            e_col, vis = fused
+        else:
+            e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Nrm.reshape(P, 3, K),
+                                                   Q, T, f[:, None], d, amb, dif, ks, nu, gain, off, con)
         total = e_col + e_prior + e_lm
         total = np.where(np.isfinite(total), total, np.inf)
         if parts:
             return total, {"colour": e_col, "prior": e_prior, "landmarks": e_lm,
                            "visible_fraction": vis}
         return total
+
+    def _products(self, A: np.ndarray, S, C, Nrm, lo: int, hi: int) -> None:
+        """Rows ``lo:hi`` of the shape, colour and normal GEMMs."""
+        ns = self.ns
+        np.matmul(A[lo:hi, :ns + 1], self._s_aug32, out=S[lo:hi])
+        np.matmul(A[lo:hi, ns + 1:], self._c_aug32, out=C[lo:hi])
+        np.matmul(A[lo:hi, :ns + 1], self._n_aug32, out=Nrm[lo:hi])
+
+    def _synthesise(self, A: np.ndarray, S, C, Nrm):
+        """The three GEMMs into ``S, C, Nrm``; with population threads the last half of the rows
+        on the helper thread, returned as a future to wait on (None: all done here).
+
+        A row of a product does not depend on the other rows, but BLAS picks its kernel by shape;
+        so the split is used only where, for this shape, it gave the single call's bits
+        (checked once per shape and process, :func:`_split_agrees`).
+        """
+        P = len(A)
+        half = P // 2
+        if _POPULATION_THREADS < 2 or half < _MIN_SPLIT_ROWS or not _split_agrees(self, A, S, C, Nrm):
+            self._products(A, S, C, Nrm, 0, P)
+            return None
+        job = _helper().submit(self._products, A, S, C, Nrm, half, P)
+        self._products(A, S, C, Nrm, 0, half)
+        return job
 
     def _synthesis_buffers(self, P: int):
         """``(P, 3K)`` float32 outputs of the three GEMMs, reused across calls of up to

@@ -228,3 +228,39 @@ def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
     assert np.sqrt(est["sigma2"]) == pytest.approx(0.05, rel=0.15)
     expected = est["area_px"] / (4 * np.pi * blur ** 2) if blur else est["area_px"]
     assert est["n_eff"] == pytest.approx(expected, rel=0.5)
+
+
+def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
+    """The start's residuals hold the start's misfit: re-measured at the true parameters the noise
+    (and so λ) drops to the noise put in, and every other term is rescaled by the same factor."""
+    from engine.fitting import FitOptions
+    from engine.fitting._pipeline import photo_noise, update_photo_noise
+
+    m = tiny_model
+    rng = np.random.default_rng(5)
+    a, b = m.sample(rng)
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
+    clean = render(m.shape(0.5 * a), np.clip(m.colour(0.5 * b), 0, 1), m.triangles, cam, light,
+                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    img = clean + rng.normal(0, 0.02, clean.shape).astype(np.float32)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    truth = lay.vector(0.5 * a, 0.5 * b, light)
+    lay.x_init = start = lay.vector(0 * a, 0 * b, light)       # the mean face and mean colour
+    obj = Objective(m, img, lay, cam, np.zeros((len(m.landmarks), 2)), n_points=4000, rng=0,
+                    shape_prior=5e-5, colour_prior=5e-5, landmark_sigma=5.0)
+    opts = FitOptions()
+    noise = photo_noise(obj, start, opts)
+    prior0, lm0 = obj.shape_prior.copy(), obj.landmark_weight
+    assert noise["lambda"] == noise["lambda_start"]
+    update_photo_noise(obj, truth, noise)
+    assert noise["sigma2"] == pytest.approx(0.02 ** 2, rel=0.3)
+    assert noise["lambda"] < 0.5 * noise["lambda_start"]
+    factor = noise["lambda"] / noise["lambda_start"]
+    assert np.allclose(obj.shape_prior, prior0 * factor)
+    assert obj.landmark_weight == pytest.approx(lm0 * factor)
+    assert len(noise["updates"]) == 1
+    fixed = photo_noise(obj, start, FitOptions(photo_noise="fixed"))
+    before = obj.shape_prior.copy()
+    update_photo_noise(obj, truth, fixed)                       # a fixed noise stays fixed
+    assert np.array_equal(obj.shape_prior, before) and "updates" not in fixed

@@ -89,11 +89,17 @@ class FitOptions:
         Fit the model's expression space with the identity, each with its N(0, 1) prior (default
         True; no effect for a model without one). ``mesh.glb`` is then the face with the fitted
         expression and ``neutral.glb`` the identity alone.
-    photo_noise : {"estimated", "fixed"}
+    photo_noise : {"estimated", "start", "fixed"}
         ``"estimated"`` (default): the weight of every prior and landmark term relative to the
-        photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals at the start
-        (variance and correlation area, :meth:`engine.objective.Objective.residual_noise`);
-        ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
+        photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals (variance and
+        correlation area, :meth:`engine.objective.Objective.residual_noise`) at the start and
+        re-measured at the current best before every later stage (EM); ``"start"``: measured at
+        the start only; ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
+    antialias : bool
+        Compare the photo at the model's resolution (default True): every stage's blur is
+        combined with the anti-aliasing Gaussian for the projected vertex spacing at the start
+        pose (:func:`engine.fitting._pipeline.model_resolution`); the photo noise is measured at
+        the finest stage's blur.
     identity_check : bool
         Several photos: leave out of the shared identity a photo the others' identity explains far
         worse than its own, with a warning (default True; ``engine.fitting._multi.identity_check``).
@@ -156,6 +162,7 @@ class FitOptions:
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
+    antialias: bool = True
     identity_check: bool = True
     multi_pixels: int = 16_000_000
     expressions: bool = True
@@ -206,8 +213,9 @@ class FitOptions:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
         if self.landmark_noise not in ("measured", "legacy"):
             raise ValueError(f"option landmark_noise: expected 'measured' or 'legacy', got {self.landmark_noise!r}")
-        if self.photo_noise not in ("estimated", "fixed"):
-            raise ValueError(f"option photo_noise: expected 'estimated' or 'fixed', got {self.photo_noise!r}")
+        if self.photo_noise not in ("estimated", "start", "fixed"):
+            raise ValueError("option photo_noise: expected 'estimated', 'start' or 'fixed', "
+                             f"got {self.photo_noise!r}")
         if self.landmark_convention not in (None, "2d", "3d"):
             raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")
         if self.given_landmark_scale is not None and not (

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -88,6 +88,7 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         marks = find_landmarks(landmarks, photo, opts)
     with timer("pose"):
         start = initial_pose(photo, model, marks, opts, streams)
+    opts = model_resolution(model, start, opts)
     with timer("objective"):
         objective = build_objective(model, photo, marks, start, opts, streams.points())
     with timer("light"):
@@ -99,7 +100,7 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         ga_settings = opts.ga_settings(marks.points is not None)
         stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
         outcome = run_stages(method, objective, stages, opts, ga_settings, streams.optimiser,
-                             callback=callback, fit_start=timer.start, refresh=stage_refresh(model, marks))
+                             callback=callback, fit_start=timer.start, refresh=stage_refresh(model, marks, noise))
     return make_result(method, model, objective, marks, outcome, opts, timer, start, noise, output_model)
 
 
@@ -266,6 +267,25 @@ def parameter_layout(ns: int, nc: int, start: InitialPose, opts: FitOptions) -> 
     return layout
 
 
+def model_resolution(model, start: InitialPose, opts: FitOptions) -> FitOptions:
+    """The options with every stage's blur widened to the model's resolution in this photo.
+
+    The model's colour is a per-vertex signal, so its image holds no detail finer than the
+    projected vertex spacing ``h`` (px); the photo is compared at that resolution, not at its
+    own (skin pores, hair and sensor noise of a large photo would steer the fit). The
+    anti-aliasing filter for a ``h``-fold downscale is a Gaussian of σ = (h − 1)/2 (the rule of
+    ``skimage.transform.rescale``), combined with each stage's own blur in quadrature.
+    """
+    if not opts.antialias:
+        return opts
+    v = start.camera.project(model.shape_mean.astype(np.float64))
+    t = np.asarray(model.triangles)
+    edges = np.concatenate([np.linalg.norm(v[t[:, i]] - v[t[:, (i + 1) % 3]], axis=1) for i in range(3)])
+    h = float(np.median(edges[np.isfinite(edges)])) if len(edges) else 1.0
+    sigma = max(h - 1.0, 0.0) / 2.0
+    return replace(opts, blur=tuple(float(np.hypot(b, sigma)) for b in opts.blur))
+
+
 def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: InitialPose, opts: FitOptions,
                     rng: np.random.Generator) -> Objective:
     """The batched energy at ``start`` (sample points drawn on the surface visible there, photo
@@ -301,17 +321,44 @@ def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, phot
     """
     unit = 2.0 * opts.shape_prior
     out = {"mode": opts.photo_noise, "lambda": unit}
-    if opts.photo_noise != "estimated" or photo_only:
+    if opts.photo_noise == "fixed" or photo_only:
         return out
     blur = objective.blur_sigma
-    objective.set_blur(0.0)             # the noise of the photo itself, not of a blurred copy
+    fine = float(opts.blur[-1])
+    objective.set_blur(fine)            # the noise of the photo at the finest stage's resolution
     stats = objective.residual_noise(x_full)
     objective.set_blur(blur)
+    out["blur"] = fine
     if not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
         return {**out, **stats}
     lam = 2.0 * stats["sigma2"] / stats["n_eff"]
     objective.rescale_priors(lam / unit)
-    return {**out, **stats, "lambda": lam}
+    if opts.photo_noise == "start":
+        return {**out, **stats, "lambda": lam}
+    return {**out, **stats, "lambda": lam, "lambda_start": lam, "updates": []}
+
+
+def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
+    """Re-measure the photo noise at the current best fit and rescale the priors to it (EM).
+
+    The start's residuals hold the initial estimate's misfit (mean colour, landmark-only shape)
+    besides the photo's noise, so its ``σ²`` and correlation area overstate the noise at the
+    optimum; the noise is a parameter of the posterior, re-estimated at the current fit before
+    every stage (the M-step of EM for a variance). ``noise`` is updated in place.
+    """
+    if "lambda_start" not in noise:          # fixed noise, or a photo-only fit
+        return
+    blur = objective.blur_sigma
+    objective.set_blur(noise.get("blur", 0.0))
+    stats = objective.residual_noise(x_full)
+    objective.set_blur(blur)
+    if not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+        return
+    lam = 2.0 * stats["sigma2"] / stats["n_eff"]
+    objective.rescale_priors(lam / noise["lambda"])
+    noise["updates"].append({k: float(v) for k, v in stats.items()})
+    noise.update({k: float(v) for k, v in stats.items()})
+    noise["lambda"] = lam
 
 
 def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
@@ -322,19 +369,25 @@ def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- step 5: the stages
-def stage_refresh(model, marks: Landmarks2D):
-    """The hook run before every stage: blur and sample points (:func:`refresh_stage`), and for
-    2D-convention landmarks the jaw's contour vertices re-found at the current best pose."""
+def stage_refresh(model, marks: Landmarks2D, noise: dict | None = None):
+    """The hook run before every stage: blur and sample points (:func:`refresh_stage`), the photo
+    noise re-measured at the current best (:func:`update_photo_noise`, from the second stage on),
+    and for 2D-convention landmarks the jaw's contour vertices re-found at the current best pose."""
     from ._stages import refresh_stage
 
+    def common(objective: Objective, stage, x_full: np.ndarray) -> None:
+        refresh_stage(objective, stage, x_full)
+        if noise is not None and stage.index > 0:
+            update_photo_noise(objective, x_full, noise)
+
     if marks.points is None or marks.convention != "2d" or marks.sigma is None:
-        return refresh_stage
+        return common
     from ..pose._contour import ContourRows
 
     rows = ContourRows.from_model(model)
 
     def refresh(objective: Objective, stage, x_full: np.ndarray) -> None:
-        refresh_stage(objective, stage, x_full)
+        common(objective, stage, x_full)
         ns = objective.ns
         cand = model.shape_mean[rows.vertices].astype(np.float64) + np.tensordot(
             x_full[:ns], objective._shape_basis[:, rows.vertices], 1)

@@ -185,7 +185,10 @@ def _run_fit(args: argparse.Namespace) -> int:
         fit_options.validate()
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    progress = _Progress(enabled=not args.quiet, method=args.method)
+    # the model's texture layout is rasterised on the other core once the optimiser runs (the
+    # landmark child has finished by then), under the fit's BLAS thread limit
+    layout = _Background(_prepare_bake(model) if args.texture == "photo" else None)
+    progress = _Progress(enabled=not args.quiet, method=args.method, on_first=layout.start)
     try:
         if several:
             result = fit_multi(images, model, method=args.method, landmarks=landmarks, options=fit_options,
@@ -199,6 +202,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
+        layout.join()
     paths = write_outputs(result, model, image, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
     for warning in getattr(result, "warnings", []):
@@ -227,10 +231,43 @@ def _start_detection(args: argparse.Namespace, images: list) -> None:
             prefetch_landmarks(image)
 
 
-class _Progress:
-    """tqdm progress bar driven by the fit callback (``FitProgress``: fraction, best_energy, ...)."""
+def _prepare_bake(model):
+    def prepare() -> None:
+        from engine.output._texture import prepare_bake
+        prepare_bake(model)
+    return prepare
 
-    def __init__(self, enabled: bool, method: str) -> None:
+
+class _Background:
+    """``work()`` on a thread from :meth:`start` (once); :meth:`join` waits for it. An error there only
+    loses the head start: the outputs then do the work themselves."""
+
+    def __init__(self, work) -> None:
+        self.work, self.thread = work, None
+
+    def start(self) -> None:
+        if self.work is not None and self.thread is None:
+            import threading
+            self.thread = threading.Thread(target=self._run, name="facefit-prepare", daemon=True)
+            self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.work()
+        except Exception:  # pragma: no cover - redone (and reported) by the outputs
+            pass
+
+    def join(self) -> None:
+        if self.thread is not None:
+            self.thread.join()
+
+
+class _Progress:
+    """tqdm progress bar driven by the fit callback (``FitProgress``: fraction, best_energy, ...);
+    ``on_first()`` runs at the first report (the optimiser has started)."""
+
+    def __init__(self, enabled: bool, method: str, on_first=None) -> None:
+        self.on_first = on_first
         self.bar = None
         if enabled:
             from tqdm import tqdm
@@ -240,6 +277,9 @@ class _Progress:
         self.done = 0
 
     def __call__(self, progress) -> None:
+        if self.on_first is not None:
+            start, self.on_first = self.on_first, None
+            start()
         if self.bar is None:
             return None
         fraction = min(max(float(getattr(progress, "fraction", 0.0) or 0.0), 0.0), 1.0)

@@ -204,6 +204,12 @@ def model_uv(model) -> np.ndarray:
                      lambda: disc_uv(model.shape_mean, model.triangles))
 
 
+def prepare_bake(model, size: int = 512) -> None:
+    """Compute now what a photo bake of this model needs from the model alone (its UVs, the texels'
+    triangles), so that :func:`bake_photo_texture` finds it memoised."""
+    _texel_surface(model_uv(model), model.triangles, size)
+
+
 def _texel_surface(uv: np.ndarray, triangles: np.ndarray, size: int):
     """:func:`texel_surface`, read-only, computed once per UV layout and size."""
     return _memoised(f"texels{int(size)}", (np.asarray(uv, np.float64), np.asarray(triangles)),

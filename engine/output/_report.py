@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -46,6 +47,7 @@ REPORT_KEYS = {
 }
 
 
+@lru_cache(maxsize=1)
 def facefit_version() -> str:
     try:
         from importlib.metadata import version

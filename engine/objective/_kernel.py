@@ -11,6 +11,7 @@ like the numpy path and the gradient).
 Integer-power specular, means folded into the GEMMs, unsigned flat-image indices, forced 16 × 2
 vector lanes and ``parallel=True`` are each there because they measured faster with
 ``python -m engine.bench.fit --experiments none --speed`` (figures: ``docs/fitting.md``, "Batched objective speed").
+``nogil`` lets two threads run halves of a population at once (``set_population_threads``).
 
 Reproducibility: with ``parallel=True`` numba compiles the loop body twice — once as the parfor's
 own library, which the compiling process runs, and once inlined into the cached object, which
@@ -113,7 +114,7 @@ def _make_colour_kernel(integer_exponent: bool):
     """The fused kernel; ``integer_exponent`` (a compile-time constant of the closure, part of
     numba's cache key) selects the power-by-squaring specular term instead of ``powf``."""
 
-    @njit(parallel=True, fastmath=True, cache=_CACHE)
+    @njit(parallel=True, fastmath=True, cache=_CACHE, nogil=True)
     def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
                umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
@@ -313,6 +314,18 @@ def _numba_threads(n: int | None):
         yield
     finally:
         numba.set_num_threads(before)
+
+
+def concurrent_kernels() -> bool:
+    """Whether two threads may run the colour kernel at once: numba's threading layer is loaded and
+    is not ``workqueue`` (which aborts on concurrent use); the kernel releases the interpreter lock."""
+    if not HAVE_NUMBA or _BROKEN:
+        return False
+    try:
+        import numba
+        return numba.threading_layer() != "workqueue"
+    except ValueError:   # no parallel kernel has run yet: the layer is chosen at the first one
+        return False
 
 
 def _c32(a):

@@ -28,7 +28,7 @@ import threading
 import numpy as np
 
 from ..render import LUMINANCE, Camera, rasterise, vertex_normals
-from ._kernel import HAVE_NUMBA, colour_energy, landmark_energy
+from ._kernel import HAVE_NUMBA, colour_energy, concurrent_kernels, landmark_energy
 from ._params import RHO, ParameterLayout, light_direction
 
 _R = RHO
@@ -49,12 +49,12 @@ _HELPER_LOCK = threading.Lock()
 def set_population_threads(n: int) -> int:
     """Evaluate each population on up to ``n`` threads (1 or 2; returns the previous setting).
 
-    With 2, :meth:`Objective.energy_full` makes the second half of the rows of its GEMMs on a
-    helper thread while this one makes the first (BLAS itself stays on one thread), and the colour
-    kernel runs its members on two numba threads. Every member's energy is computed exactly as
-    on one thread (each is its own rows and its own kernel iteration; a split BLAS shape is first
-    checked to give the same bits), so only the wall time changes. Per process; ``facefit fit``
-    sets it on a machine with two or more CPUs.
+    With 2, :meth:`Objective.energy_full` hands the second half of the population to a helper
+    thread: its rows of the three GEMMs and its members' colour kernel (BLAS and numba stay on one
+    thread each; both release the interpreter lock), while this thread does the first half and
+    the landmark and prior terms. Every member's energy is computed exactly as on one thread
+    (each is its own rows and its own kernel iteration; a split BLAS shape is first checked to
+    give the same bits), so only the wall time changes. Per process.
     """
     global _POPULATION_THREADS
     previous, _POPULATION_THREADS = _POPULATION_THREADS, max(1, min(int(n), 2))
@@ -403,20 +403,21 @@ class Objective:
         A[:, ns] = 1.0
         A[:, ns + 1 + nc] = 1.0
         S, C, Nrm = self._synthesis_buffers(P)
-        pending = self._synthesise(A, S, C, Nrm)      # the last rows may still be in the making
+        half = self._split_rows(A, S, C, Nrm)          # 0: every row here; else rows half: on the helper
+        made = _helper().submit(self._products, A, S, C, Nrm, half, P) if half else None
+        self._products(A, S, C, Nrm, 0, half or P)
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
         Q, T, f = Q64.astype(f32), T64.astype(f32), f64.astype(f32)
         d = light_direction(rho[:, _R["light_azimuth"]], rho[:, _R["light_elevation"]]).astype(f32)
         r32 = rho.astype(f32)
-        amb = np.ascontiguousarray(r32[:, _R["ambient_r"]:_R["ambient_r"] + 3])
-        dif = np.ascontiguousarray(r32[:, _R["diffuse_r"]:_R["diffuse_r"] + 3])
-        ks = np.ascontiguousarray(r32[:, _R["specular"]])
-        nu = np.ascontiguousarray(r32[:, _R["shininess"]])
-        gain = np.ascontiguousarray(r32[:, _R["gain_r"]:_R["gain_r"] + 3])
-        off = np.ascontiguousarray(r32[:, _R["offset_r"]:_R["offset_r"] + 3])
-        con = np.ascontiguousarray(r32[:, _R["contrast"]])
+        members = [Q, T, f, d] + [np.ascontiguousarray(r32[:, _R[name]:_R[name] + n]) if n > 1
+                                  else np.ascontiguousarray(r32[:, _R[name]])
+                                  for name, n in (("ambient_r", 3), ("diffuse_r", 3), ("specular", 1),
+                                                  ("shininess", 1), ("gain_r", 3), ("offset_r", 3), ("contrast", 1))]
+        # the helper's half of the colour term starts when its products are made (jobs run in order)
+        later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P) if half else None
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
             mu, sd, wf = self.focal_prior
@@ -431,18 +432,16 @@ class Objective:
             if e_lm is None:
                 e_lm = self._landmark_energy(X, Q64, T64, f64[:, None])
             e_lm = self.landmark_weight * e_lm
-        if pending is not None:
-            pending.result()
-        fused = None
-        if self.use_kernel:
-            fused = colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, Nrm,
-                                  self._img_flat, self.width, self.height, self.camera0.cx,
-                                  self.camera0.cy, self.penalty, self._lum32, threads=_POPULATION_THREADS if _POPULATION_THREADS > 1 else None)
+        fused = self._colour_rows(S, C, Nrm, members, 0, half or P)
+        if later is not None:
+            made.result()                              # (raises what the helper's products raised)
+            rest = later.result()
+            fused = None if fused is None or rest is None else tuple(map(np.concatenate, zip(fused, rest)))
         if fused is not None:
             e_col, vis = fused
         else:
             e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Nrm.reshape(P, 3, K),
-                                                   Q, T, f[:, None], d, amb, dif, ks, nu, gain, off, con)
+                                                   members[0], members[1], members[2][:, None], *members[3:])
         total = e_col + e_prior + e_lm
         total = np.where(np.isfinite(total), total, np.inf)
         if parts:
@@ -457,22 +456,27 @@ class Objective:
         np.matmul(A[lo:hi, ns + 1:], self._c_aug32, out=C[lo:hi])
         np.matmul(A[lo:hi, :ns + 1], self._n_aug32, out=Nrm[lo:hi])
 
-    def _synthesise(self, A: np.ndarray, S, C, Nrm):
-        """The three GEMMs into ``S, C, Nrm``; with population threads the last half of the rows
-        on the helper thread, returned as a future to wait on (None: all done here).
+    def _split_rows(self, A: np.ndarray, S, C, Nrm) -> int:
+        """Where the population splits between this thread and the helper (0: no split).
 
-        A row of a product does not depend on the other rows, but BLAS picks its kernel by shape;
-        so the split is used only where, for this shape, it gave the single call's bits
-        (checked once per shape and process, :func:`_split_agrees`).
+        A member's rows of the products and its iteration of the colour kernel do not depend on
+        the other members, but BLAS picks its kernel by shape; so a split is used only where, for
+        this shape, it gave the single call's bits (checked once per shape and process,
+        :func:`_split_agrees`), and only where numba's threads may be entered from two threads.
         """
-        P = len(A)
-        half = P // 2
-        if _POPULATION_THREADS < 2 or half < _MIN_SPLIT_ROWS or not _split_agrees(self, A, S, C, Nrm):
-            self._products(A, S, C, Nrm, 0, P)
+        half = len(A) // 2
+        if _POPULATION_THREADS < 2 or half < _MIN_SPLIT_ROWS or not (self.use_kernel and concurrent_kernels()):
+            return 0
+        return half if _split_agrees(self, A, S, C, Nrm) else 0
+
+    def _colour_rows(self, S, C, Nrm, members: list, lo: int, hi: int):
+        """The fused colour kernel on members ``lo:hi`` (None: no kernel; the numpy path is used)."""
+        if not self.use_kernel:
             return None
-        job = _helper().submit(self._products, A, S, C, Nrm, half, P)
-        self._products(A, S, C, Nrm, 0, half)
-        return job
+        rows = [a[lo:hi] for a in members]
+        return colour_energy(S[lo:hi], C[lo:hi], *rows, Nrm[lo:hi], self._img_flat, self.width, self.height,
+                             self.camera0.cx, self.camera0.cy, self.penalty, self._lum32,
+                             threads=1 if _POPULATION_THREADS > 1 else None)
 
     def _synthesis_buffers(self, P: int):
         """``(P, 3K)`` float32 outputs of the three GEMMs, reused across calls of up to

@@ -264,3 +264,25 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
     before = obj.shape_prior.copy()
     update_photo_noise(obj, truth, fixed)                       # a fixed noise stays fixed
     assert np.array_equal(obj.shape_prior, before) and "updates" not in fixed
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_photo_noise_counts_correlated_channels_once(tiny_model, shared):
+    """Noise independent per channel is three observations per point; the same noise in all three
+    channels (a shading misfit moves them together) is one, and λ is three times larger."""
+    from engine.fitting._pipeline import measure_photo_noise
+
+    m = tiny_model
+    rng = np.random.default_rng(3)
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
+    a, b = m.sample(rng)
+    clean = render(m.shape(0.3 * a), np.clip(m.colour(0.3 * b), 0, 1), m.triangles, cam, light,
+                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    noise = rng.normal(0, 0.03, clean.shape[:2] + ((1,) if shared else (3,))).astype(np.float32)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    lay.x_init = x = lay.vector(0.3 * a, 0.3 * b, light)
+    obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
+    est = measure_photo_noise(obj, x, 0.0)
+    assert est["channels"] == pytest.approx(1.0 if shared else 3.0, rel=0.1)
+    assert est["lambda"] == pytest.approx(2 * est["sigma2"] / (est["n_eff"] * est["channels"] / 3), rel=1e-9)

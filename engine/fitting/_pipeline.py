@@ -309,33 +309,53 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     return objective
 
 
+def measure_photo_noise(objective: Objective, x_full: np.ndarray, blur: float) -> dict:
+    """The photo residual's noise at ``x_full`` on the photo blurred by ``blur`` px, and its λ.
+
+    ``σ²``, the correlation length and ``N_eff`` come from :meth:`Objective.residual_noise`. The
+    colour term sums three channels per point as if independent, but a misfit of shading or albedo
+    moves them together (residual correlations 0.7–0.97): the point's evidence is that of
+    ``c = (tr Σ)² / tr(Σ²)`` independent channels (the participation ratio of the residuals'
+    3 × 3 covariance Σ; 1 when they move as one, 3 when independent), so
+    ``λ = 2σ² / (N_eff · c / 3)``.
+    """
+    before = objective.blur_sigma
+    objective.set_blur(blur)
+    stats = objective.residual_noise(x_full)
+    _, _, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
+    objective.set_blur(before)
+    r = res[:, valid]
+    if r.shape[1] < 50 or not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+        return {k: float(v) for k, v in stats.items()}
+    cov = np.cov(r)
+    channels = float(np.trace(cov) ** 2 / max(np.trace(cov @ cov), 1e-300))
+    lam = 2.0 * stats["sigma2"] / (stats["n_eff"] * channels / 3.0)
+    return {**{k: float(v) for k, v in stats.items()}, "channels": channels, "lambda": lam}
+
+
 def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, photo_only: bool = False) -> dict:
     """Step 4b: the photo term's weight from its own residuals at the start (MAP).
 
     Every other term is a negative log-likelihood or log-prior; dividing the total by the colour
-    term's factor ``N_eff / (2σ²)`` leaves ``E_I + λ (…)`` with ``λ = 2σ² / N_eff``, ``σ²`` the
-    residuals' per-channel variance and ``N_eff`` the independent observations they amount to
-    (:meth:`Objective.residual_noise`). A photo the model explains badly (a real photo's
-    lighting and skin) thus counts for less, by its own measure. ``photo_noise="fixed"`` keeps
-    ``λ = 2 · shape_prior`` (the earlier constant).
+    term's factor leaves ``E_I + λ (…)`` with ``λ = 2σ² / N_eff`` (per independent channel,
+    :func:`measure_photo_noise`), ``σ²`` the residuals' per-channel variance and ``N_eff`` the
+    independent observations they amount to. A photo the model explains badly (a real photo's
+    lighting and skin) thus counts for less, by its own measure. The noise is measured on the
+    photo at the finest stage's blur. ``photo_noise="fixed"`` keeps ``λ = 2 · shape_prior``
+    (the earlier constant).
     """
     unit = 2.0 * opts.shape_prior
     out = {"mode": opts.photo_noise, "lambda": unit}
     if opts.photo_noise == "fixed" or photo_only:
         return out
-    blur = objective.blur_sigma
-    fine = float(opts.blur[-1])
-    objective.set_blur(fine)            # the noise of the photo at the finest stage's resolution
-    stats = objective.residual_noise(x_full)
-    objective.set_blur(blur)
-    out["blur"] = fine
-    if not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+    out["blur"] = float(opts.blur[-1])
+    stats = measure_photo_noise(objective, x_full, out["blur"])
+    if "lambda" not in stats:
         return {**out, **stats}
-    lam = 2.0 * stats["sigma2"] / stats["n_eff"]
-    objective.rescale_priors(lam / unit)
+    objective.rescale_priors(stats["lambda"] / unit)
     if opts.photo_noise == "start":
-        return {**out, **stats, "lambda": lam}
-    return {**out, **stats, "lambda": lam, "lambda_start": lam, "updates": []}
+        return {**out, **stats}
+    return {**out, **stats, "lambda_start": stats["lambda"], "updates": []}
 
 
 def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
@@ -348,17 +368,12 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
     """
     if "lambda_start" not in noise:          # fixed noise, or a photo-only fit
         return
-    blur = objective.blur_sigma
-    objective.set_blur(noise.get("blur", 0.0))
-    stats = objective.residual_noise(x_full)
-    objective.set_blur(blur)
-    if not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+    stats = measure_photo_noise(objective, x_full, noise.get("blur", 0.0))
+    if "lambda" not in stats:
         return
-    lam = 2.0 * stats["sigma2"] / stats["n_eff"]
-    objective.rescale_priors(lam / noise["lambda"])
-    noise["updates"].append({k: float(v) for k, v in stats.items()})
-    noise.update({k: float(v) for k, v in stats.items()})
-    noise["lambda"] = lam
+    objective.rescale_priors(stats["lambda"] / noise["lambda"])
+    noise["updates"].append(stats)
+    noise.update(stats)
 
 
 def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:

@@ -12,7 +12,12 @@ Experiments (each printed as a markdown table; all figures also written to
   3D error, and how often each ends below the mean face's error.
 * ``equal-time`` — GA and SGD with the same wall-time budget on the same images: final E.
 * ``--speed`` — the batched objective's evaluations per second (K = 2000 points) against the
-  GEMM bound measured on this machine now.
+  GEMM bound measured on this machine now, beside the 29,000/s measured before the
+  shape-dependent normals (their third GEMM) and the 16,900/s after them.
+* ``--e2e`` — ``facefit fit PHOTO --out DIR`` with detected landmarks, each in a fresh process:
+  median wall and CPU time (the process and its children: the landmark detection runs in one)
+  over ``--e2e-photos`` photos of each of ``--e2e-sets``, the fit's step timings from
+  ``report.json``, and the load average around every run (wall times count on a quiet machine).
 """
 
 from __future__ import annotations
@@ -241,9 +246,10 @@ def run_speed(args, model, results):
             reps = []
             for _ in range(5):
                 t = time.perf_counter()
-                for _ in range(20):
+                for _ in range(20):      # the objective's three products: shape, colour, normals
                     A @ obj.s_basis32
                     A @ obj.c_basis32
+                    A @ obj._n_aug32[:-1]
                 reps.append((time.perf_counter() - t) / 20)
             bound = 100 / min(reps)
             for P in (50, 100, 200):
@@ -251,17 +257,19 @@ def run_speed(args, model, results):
                 for kernel in (True, False):
                     obj.use_kernel = kernel
                     obj(X)
-                    best = 0.0
+                    best = best_cpu = 0.0
                     for _ in range(5):
-                        n, t = 0, time.perf_counter()
+                        n, t, c = 0, time.perf_counter(), time.process_time()
                         while time.perf_counter() - t < 0.3:
                             obj(X)
                             n += P
                         best = max(best, n / (time.perf_counter() - t))
-                    rows.append([threads, P, "numba" if kernel else "numpy", f"{best:,.0f}",
-                                 f"{bound:,.0f}", f"{best / bound:.0%}", f"{best / 89000:.0%}"])
+                        best_cpu = max(best_cpu, n / max(time.process_time() - c, 1e-9))
+                    rows.append([threads, P, "numba" if kernel else "numpy", f"{best:,.0f}", f"{best_cpu:,.0f}",
+                                 f"{bound:,.0f}", f"{best / bound:.0%}", f"{best / EVALS_BEFORE_NORMALS:.0%}",
+                                 f"{best / EVALS_WITH_NORMALS:.0%}"])
                     rec.append(dict(threads=threads, population=P, kernel=kernel, evals_per_s=best,
-                                    gemm_bound=bound))
+                                    evals_per_cpu_s=best_cpu, gemm_bound=bound))
     obj.use_kernel = True
     # the gradient path (SGD): 100 points
     pts = np.arange(100)
@@ -272,12 +280,88 @@ def run_speed(args, model, results):
         n += 1
     grad_rate = n / (time.perf_counter() - t)
     print("\n### Batched objective speed (K = 2000 points, 99 + 99 components, 512x512 photo)\n")
-    print(_md(rows, ["threads", "P", "kernel", "evals / s", "GEMM bound now (evals / s)",
-                     "fraction of bound now", "fraction of 89,000"]))
+    print(_md(rows, ["threads", "P", "kernel", "evals / s", "evals / CPU s", "GEMM bound now (evals / s)",
+                     "fraction of bound now", f"vs {EVALS_BEFORE_NORMALS:,} (2 GEMMs)",
+                     f"vs {EVALS_WITH_NORMALS:,} (3 GEMMs, before)"]))
     print(f"\nGradient (SGD, 100 points): {grad_rate:,.0f} evaluations+gradients / s. "
           f"Load average: {open('/proc/loadavg').read().split()[:3]}", flush=True)
     results["speed"] = {"records": rec, "gradient_per_s": grad_rate,
                         "loadavg": open("/proc/loadavg").read().split()[:3]}
+
+
+#: Evaluations per second of the batched objective at P = 100 before the shape-dependent normals
+#: (two GEMMs) and with them (three), single thread, quiet machine (docs/speed.md).
+EVALS_BEFORE_NORMALS, EVALS_WITH_NORMALS = 29_000, 16_900
+
+
+def _e2e_photos(set_name: str, n: int) -> list:
+    """``n`` photos of a set, alternating its conditions (frontal, turned, expressive, ...)."""
+    from engine.bench._sets import load_set
+
+    photos = load_set(set_name)
+    by_condition: dict = {}
+    for p in photos:
+        by_condition.setdefault(p.condition, []).append(p)
+    picked, i = [], 0
+    while len(picked) < min(n, len(photos)):
+        for cond in sorted(by_condition):
+            if i < len(by_condition[cond]) and len(picked) < n:
+                picked.append(by_condition[cond][i])
+        i += 1
+    return picked
+
+
+def _e2e_run(photo, out_dir: Path, seed: int, model: str | None) -> dict:
+    """One ``facefit fit`` in a fresh interpreter: wall, CPU (with children), load, step timings."""
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "facefit.cli", "fit", str(photo.image), "--out", str(out_dir), "--quiet",
+           "--seed", str(seed)] + (["--model", model] if model else [])
+    load0 = os.getloadavg()[0]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"facefit fit {photo.image} failed:\n{done.stderr[-2000:]}")
+    report = json.loads((out_dir / "report.json").read_text())
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return dict(photo=photo.name, set=photo.set, wall=wall, cpu=cpu, load=[load0, os.getloadavg()[0]],
+                timings=report["timings"], energy=report["energy"], evaluations=report["evaluations"])
+
+
+def run_e2e(args, results):
+    """End to end with detection, a fresh process per photo (start-up, model load and outputs included)."""
+    import tempfile
+
+    rows, recs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for set_name in args.e2e_sets:
+            set_recs = []
+            for photo in _e2e_photos(set_name, args.e2e_photos):
+                rec = _e2e_run(photo, Path(tmp) / photo.name, args.seed, args.model)
+                set_recs.append(rec)
+                if args.verbose:
+                    tm = rec["timings"]
+                    print(f"  {set_name} {rec['photo']}: wall {rec['wall']:.2f} s, CPU {rec['cpu']:.2f} s, load "
+                          f"{rec['load'][0]:.2f}-{rec['load'][1]:.2f}; fit {tm['total']:.2f} (landmarks "
+                          f"{tm.get('landmarks', 0):.2f}, pose {tm.get('pose', 0):.2f}, optimise "
+                          f"{tm.get('optimise', 0):.2f}), E {rec['energy']:.6g}", flush=True)
+            recs += set_recs
+            med = lambda key, sub=None: float(np.median([r[key] if sub is None else r[key].get(sub, np.nan)  # noqa: E731
+                                                       for r in set_recs]))
+            loads = [v for r in set_recs for v in r["load"]]
+            rows.append([set_name, len(set_recs), f"{med('wall'):.2f}", f"{med('cpu'):.2f}",
+                         f"{med('timings', 'total'):.2f}", f"{med('timings', 'landmarks'):.2f}",
+                         f"{med('timings', 'pose'):.2f}", f"{med('timings', 'optimise'):.2f}",
+                         f"{min(loads):.2f}-{max(loads):.2f}"])
+    print("\n### End to end: `facefit fit PHOTO --out DIR` (detected landmarks, fresh process each)\n")
+    print(_md(rows, ["set", "photos", "wall s (median)", "CPU s (median, with children)", "fit s", "landmarks s",
+                     "pose s", "optimise s", "load average"]), flush=True)
+    results["e2e"] = {"rows": rows, "records": recs}
 
 
 def main(argv=None):
@@ -295,6 +379,9 @@ def main(argv=None):
                    choices=["table", "seeds", "equal-time", "none"])
     p.add_argument("--equal-time-limit", type=int, default=3, help="faces in the equal-time experiment")
     p.add_argument("--speed", action="store_true", help="also run the objective micro-benchmark")
+    p.add_argument("--e2e", action="store_true", help="also time `facefit fit` end to end (fresh processes)")
+    p.add_argument("--e2e-sets", nargs="+", default=["dev", "xpop"], choices=["dev", "xpop", "james"])
+    p.add_argument("--e2e-photos", type=int, default=5, help="photos per set for --e2e")
     p.add_argument("--model", default=None)
     p.add_argument("--options", type=json.loads, default=None, help="FitOptions as JSON")
     p.add_argument("--seed", type=int, default=0)
@@ -325,6 +412,8 @@ def main(argv=None):
             except SystemExit:
                 model = None
         run_speed(args, model, results)
+    if args.e2e:
+        run_e2e(args, results)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS {results['peak_rss_mb']:.0f} MB")
     out = Path(args.out)

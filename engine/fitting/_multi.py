@@ -31,7 +31,7 @@ from ._options import METHODS, FitError, FitOptions
 from ._result import FitProgress, FitResult, PhotoFit
 from ._stages import STAGE_RUNNERS, StagesOutcome, _SGDRunner, plan_stages, run_stages
 
-__all__ = ["fit_multi", "joint_landmark_shape", "identity_check", "odd_photo",
+__all__ = ["fit_multi", "joint_landmark_shape", "identity_check", "sgd_identity_check", "odd_photo",
            "check_landmark_order", "identity_cut", "IDENTITY_ALPHA"]
 
 
@@ -170,9 +170,13 @@ def _in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
 
 def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, found=None) -> FitResult:
     """The fit of ``photos``; ``found``: their landmark step's output, when already done."""
+    from ._expression import fit_view
     from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose, photo_noise
 
     n = len(photos)
+    n_identity = _identity_count(model, opts)
+    # the model as the fit sees it: the identity, and per photo its expression (as one photo's fit)
+    view = fit_view(model, n_identity, opts.expressions)
     root = np.random.default_rng(opts.seed if rng is None else rng)
     optimiser_rng, *photo_rngs = root.spawn(1 + n)
     marks, starts = [], []
@@ -184,18 +188,16 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         for p, photo in enumerate(photos):
             streams = _PhotoStreams(photo_rngs[p])
             try:
-                starts.append(initial_pose(photo, model, marks[p], opts, streams))
+                starts.append(initial_pose(photo, view, marks[p], opts, streams))
             except ValueError as exc:
                 raise FitError(f"{_photo_name(names, p)}: {exc}") from None
-        ns = starts[0].alpha.shape[0]
-        n_identity = _identity_count(model, opts)
-        ne = ns - n_identity
+        ne = starts[0].alpha.shape[0] - n_identity
         if opts.shape_from_landmarks and any(m.points is not None for m in marks) and n_identity > 0:
-            starts = joint_landmark_shape(model, marks, starts, n_identity, ne)
+            starts = joint_landmark_shape(view, marks, starts, n_identity, ne)
     with timer("objective"):
         objectives = []
         for p, photo in enumerate(photos):
-            obj = build_objective(model, photo, marks[p], starts[p], opts, photo_rngs[p].spawn(1)[0])
+            obj = build_objective(view, photo, marks[p], starts[p], opts, photo_rngs[p].spawn(1)[0])
             objectives.append(obj)
     with timer("light"):
         for obj in objectives:
@@ -212,7 +214,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         ga_settings = opts.ga_settings(with_marks)
         stages = plan_stages(method, opts, opts.total_units(method, with_marks), ga_settings)
         runners = {**STAGE_RUNNERS, "sgd": _MultiSGDRunner}
-        refresh = _multi_refresh(model, marks)
+        refresh = _multi_refresh(view, marks)
         outcome = run_stages(method, multi, stages, opts, ga_settings, optimiser_rng, callback=callback,
                              fit_start=timer.start, refresh=refresh, runners=runners)
     if n > 1 and opts.identity_check:
@@ -236,16 +238,128 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
 
 # --------------------------------------------------------------------------- a photo of somebody else
 #: False-alarm rate of the identity check: a photo of the same person, its likelihood calibrated,
-#: is left out with this probability (Wilks: twice the nats its own identity gains is χ² with one
-#: degree of freedom per shared coefficient; the cut is that χ²'s 1 − IDENTITY_ALPHA quantile).
+#: is left out with this probability (the cut is the 1 − IDENTITY_ALPHA quantile of its excess's
+#: distribution for the same person, :func:`identity_check`).
 IDENTITY_ALPHA = 1e-3
 
 
-def identity_cut(k: int, alpha: float = IDENTITY_ALPHA) -> float:
-    """The identity check's cut in nats per shared coefficient: ``χ²_k(1 − alpha) / (2k)``."""
+def identity_cut(weights, alpha: float = IDENTITY_ALPHA) -> float:
+    """The 1 − ``alpha`` quantile of ``½ Σ w_i Z_i²`` (Z_i independent N(0, 1)) per coefficient, in
+    nats; an int ``k`` is k weights of 1, i.e. ``χ²_k(1 − alpha) / (2k)`` (Wilks). Pearson's
+    approximation: the shifted, scaled χ² with the same first three cumulants (exact for equal
+    weights; within 1.5 % of Imhof's inversion at 10⁻³ on the identity check's weights)."""
     from scipy.stats import chi2
 
-    return float(chi2.ppf(1.0 - alpha, k) / (2.0 * k)) if k > 0 else math.inf
+    w = np.ones(int(weights)) if np.ndim(weights) == 0 else np.asarray(weights, np.float64)
+    k = len(w)
+    if k == 0 or not np.any(w > 0):
+        return math.inf
+    k1, k2, k3 = float(np.sum(w)), 2.0 * float(np.sum(w ** 2)), 8.0 * float(np.sum(w ** 3))
+    dof, scale = 8.0 * k2 ** 3 / k3 ** 2, k3 / (4.0 * k2)
+    return (k1 - scale * dof + scale * float(chi2.isf(alpha, dof))) / (2.0 * k)
+
+
+class _PhotoModel:
+    """Photo ``p``'s local quadratic model about the joint fit (:meth:`MultiPhotoObjective.photo_quadratic`)
+    over the shared coefficients ``shared``, its own pose, light and expression minimised out (Schur
+    complement): ``Ht``, ``gt``. An own entry at a bound that its gradient pushes against stays
+    there (as a bounded fit keeps it); one the photo does not constrain (no specular highlight)
+    adds nothing (pseudo-inverse)."""
+
+    def __init__(self, multi: MultiPhotoObjective, x_full: np.ndarray, p: int, shared: np.ndarray,
+                 colour_scale: float = 1.0) -> None:
+        index, g, H = multi.photo_quadratic(x_full, p, colour_scale)
+        lay = multi.layout
+        theta = np.isin(index, shared)
+        x = x_full[index]
+        pinned = ((x <= lay.lower[index]) & (g > 0)) | ((x >= lay.upper[index]) & (g < 0))
+        own = ~theta & ~pinned
+        pos = np.searchsorted(shared, index[theta])
+        k = len(shared)
+        Hx, Ho = H[np.ix_(theta, own)], H[np.ix_(own, own)]
+        sol = np.linalg.lstsq(Ho, np.c_[Hx.T, g[own]], rcond=1e-12)[0]
+        Ht, self.gt = np.zeros((k, k)), np.zeros(k)
+        Ht[np.ix_(pos, pos)] = H[np.ix_(theta, theta)] - Hx @ sol[:, :-1]
+        self.gt[pos] = g[theta] - Hx @ sol[:, -1]
+        self.Ht = 0.5 * (Ht + Ht.T)
+
+
+def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions | None = None,
+                   rng=None, alpha: float = IDENTITY_ALPHA, colour_scales=None) -> dict:
+    """Leave-one-out in the joint fit's local quadratic models: for each photo ``p`` of ``photos``,
+    how many nats worse the identity and colour fitted to the OTHER photos explain it than an
+    identity of its own does, its own pose, light and expression refitted in both —
+    ``D_p = F_p(θ₋ₚ) − F_p(θ_p)``, ``F_p`` photo ``p``'s negative log-posterior over the shared
+    coefficients θ (:class:`_PhotoModel`: Gauss–Newton about the joint fit, the own entries
+    profiled out, the shared priors once), ``θ_p`` its minimum and ``θ₋ₚ`` the minimum of the
+    other photos'. Laplace's approximation of the SGD minimisations of :func:`sgd_identity_check`
+    (Rao's score test in place of the likelihood ratio: the same statistic to second order, from the
+    joint fit's gradients alone), at the cost of one Jacobian per photo; where the energy's kinks
+    (bilinear sampling, visibility) stop a minimisation at the joint fit, the gradients still differ.
+
+    The cut is Wilks': twice the nats an identity of its own gains is χ² with at most k degrees of
+    freedom (k shared coefficients), cut at its ``1 − alpha`` quantile (:func:`identity_cut`).
+    Beside it, the same person's distribution in the quadratic model (every photo's likelihood
+    calibrated, one θ drawn from the prior): ``Δ = θ₋ₚ − θ_p`` is Gaussian with covariance
+    ``A_p⁻¹ + A₋ₚ⁻¹ − A_p⁻¹PA₋ₚ⁻¹ − A₋ₚ⁻¹PA_p⁻¹`` (``A`` the posterior precisions, ``P`` the
+    prior's), so ``2D_p = ΔᵀA_pΔ`` is a weighted sum of χ²₁: its mean (``expected``) and its
+    ``1 − alpha`` quantile (``null_cut``).
+
+    Returns ``{"photos", "nats" (D_p), "per_coefficient" (D_p / k), "cut" (nats per coefficient),
+    "expected" (E[D_p] for the same person, nats), "null_cut" (per photo, nats per coefficient), "k"}``.
+    """
+    lay = multi.layout
+    head = lay.n_shape + lay.n_colour
+    shared = np.flatnonzero(lay.free[:head])
+    k = len(shared)
+    P = multi.prior_precision()[shared]
+    b0 = P * x_full[shared]                       # the priors' gradient at the joint fit
+    scales = np.ones(len(photos)) if colour_scales is None else np.asarray(colour_scales, np.float64)
+    models = {p: _PhotoModel(multi, x_full, p, shared, c) for p, c in zip(photos, scales)}
+    nats, cuts, expected = [], [], []
+    for p in photos:
+        others = [q for q in photos if q != p]
+        Ap = models[p].Ht + np.diag(P)
+        Ao = sum(models[q].Ht for q in others) + np.diag(P)
+        Ap_inv, Ao_inv = np.linalg.inv(Ap), np.linalg.inv(Ao)
+        delta = Ao_inv @ (sum(models[q].gt for q in others) + b0) - Ap_inv @ (models[p].gt + b0)   # θ_p − θ₋ₚ
+        nats.append(0.5 * float(delta @ Ap @ delta))
+        cross = Ap_inv @ (P[:, None] * Ao_inv)
+        cov = Ap_inv + Ao_inv - cross - cross.T
+        L = np.linalg.cholesky(0.5 * (Ap + Ap.T))
+        w = np.clip(np.linalg.eigvalsh(L.T @ cov @ L), 0.0, None)     # 2D_p = Σ w_i Z_i² for the same person
+        cuts.append(identity_cut(w, alpha))
+        expected.append(0.5 * float(w.sum()))
+    nats = np.array(nats)
+    return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k),
+            "null_cut": np.array(cuts), "expected": np.array(expected), "k": k}
+
+
+def sgd_identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions,
+                       rng) -> dict:
+    """The identity check by minimisation (the reference :func:`identity_check` approximates): for
+    each photo, ``D_p`` from SGD minimisations from the joint fit (:func:`_continue`) of photo
+    ``p``'s negative log-posterior with its own identity and with the other photos', and of the
+    other photos'. Returns ``{"photos", "nats", "per_coefficient"}``; four single-photo fits' time
+    for two photos."""
+    lay = multi.layout
+    head = lay.n_shape + lay.n_colour
+    k = int(np.count_nonzero(lay.free[:head]))
+    cache: dict[tuple, tuple] = {}
+
+    def fitted(group):
+        if group not in cache:
+            cache[group] = _continue(multi, list(group), x_full, opts, rng)
+        return cache[group]
+
+    nats = []
+    for p in photos:
+        _, own = fitted((p,))
+        x_others, _ = fitted(tuple(q for q in photos if q != p))
+        _, held = _continue(multi, [p], x_full, opts, rng, shared=x_others[:head])
+        nats.append(held - own)
+    nats = np.array(nats)
+    return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1)}
 
 
 def _continue(multi: MultiPhotoObjective, photos: list[int], x_full: np.ndarray, opts: FitOptions, rng,
@@ -274,46 +388,17 @@ class _CheckStage:
     index: int = -1
 
 
-def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions,
-                   rng) -> dict:
-    """Leave-one-out: for each photo ``p`` of ``photos``, how many nats worse the identity fitted to
-    the OTHER photos explains it (its own pose, light and expression refitted) than an identity of
-    its own does — ``D_p = E_p(α₋ₚ, β₋ₚ) − E_p(α_p, β_p)``, both minimised from the joint fit
-    by SGD (:func:`_continue`) on photo ``p``'s joint negative log-posterior (colour term in its
-    own noise units, landmarks, priors). Returns ``{"photos", "nats" (per photo), "per_coefficient"
-    (nats / shared coefficients), "cut" (:func:`identity_cut`)}``.
-    """
-    lay = multi.layout
-    head = lay.n_shape + lay.n_colour
-    k = int(np.count_nonzero(lay.free[:head]))
-    cache: dict[tuple, tuple] = {}
-
-    def fitted(group):
-        if group not in cache:
-            cache[group] = _continue(multi, list(group), x_full, opts, rng)
-        return cache[group]
-
-    nats = []
-    for p in photos:
-        _, own = fitted((p,))
-        x_others, _ = fitted(tuple(q for q in photos if q != p))
-        _, held = _continue(multi, [p], x_full, opts, rng, shared=x_others[:head])
-        nats.append(held - own)
-    nats = np.array(nats)
-    return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k)}
-
-
 def odd_photo(check: dict) -> int | None:
-    """The photo the identity check leaves out, or None: the one whose ``D_p`` per shared coefficient
-    is largest, when above the cut. Of two photos that disagree neither can be told apart as the
+    """The photo the identity check leaves out, or None: of the photos whose ``D_p`` is above their
+    cut, the one furthest above it (relative to its cut). Of two photos that disagree neither can be told apart as the
     stranger: the first photo (the one the mesh shows) is the reference, the other is left out."""
-    per = np.asarray(check["per_coefficient"])
-    if not np.any(per > check["cut"]):
+    per, cut = np.asarray(check["per_coefficient"]), np.asarray(check["cut"])
+    if not np.any(per > cut):
         return None
     photos = check["photos"]
     if len(photos) == 2:
         return photos[1]
-    return photos[int(np.argmax(per))]
+    return photos[int(np.argmax(per / cut))]
 
 
 def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises, opts,
@@ -332,12 +417,13 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     fits = list(inner.photos)
     fits.insert(odd, left)
     score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
+    cut = dict(zip(check["photos"], np.broadcast_to(np.asarray(check["cut"], np.float64), (len(check["photos"]),))))
     fits = [replace(pf, index=p, name=names[p], score=float(score.get(p, np.nan)),
                     outlier=pf.outlier or p == odd) for p, pf in enumerate(fits)]
     d = score[odd]
     others = ", ".join(names[p] for p in keep)
     warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it {d:.2f} nats per "
-               f"coefficient worse than its own (cut {check['cut']:.2f}); it was left out of the shared identity "
+               f"coefficient worse than its own (cut {cut[odd]:.2f}); it was left out of the shared identity "
                "and colour")
     first = fits[0].result
     timings = timer.finish()
@@ -549,7 +635,9 @@ def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int,
     layout, obj = multi.layout, multi.objectives[p]
     xp = layout.photo_vector(x, p)
     sub = StagesOutcome(obj.layout.to_free(xp))
-    view = make_result(method, model, obj, marks[p], sub, opts, timer, starts[p], noises[p])   # finest blur
+    # the objective's model is the fit's view (identity + expression); the result's vertices the model's own
+    view = make_result(method, obj.model, obj, marks[p], sub, opts, timer, starts[p], noises[p],
+                       output_model=model)   # finest blur
     _, terms = obj.energy_full(xp[None], parts=True)
     parts = {"colour": float(terms["colour"][0]), "landmarks": float(terms["landmarks"][0]),
              "visible_fraction": float(np.asarray(terms["visible_fraction"])[0]),

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._objective import Objective
-from ._params import N_RHO, RHO, FreeVector, ParameterLayout
+from ._params import N_RHO, RHO, RHO_NAMES, FreeVector, ParameterLayout
 
 __all__ = ["MultiLayout", "MultiPhotoObjective"]
 
@@ -290,6 +290,76 @@ class MultiPhotoObjective:
                 grad[s] += 2 * self.expression_prior * x[s]
         return e, grad
 
+    # ------------------------------------------------------------ local quadratic models (nats)
+    def prior_precision(self) -> np.ndarray:
+        """The priors' curvature in nats per entry of the combined vector (diagonal; 0 off the
+        coefficients): ``2 w / λ`` of each identity, colour and expression coefficient."""
+        lay = self.layout
+        out = np.zeros(lay.size)
+        out[:lay.n_shape] = 2 * self.shape_prior / self.unit
+        out[lay.n_shape:lay.n_shape + lay.n_colour] = 2 * self.colour_prior / self.unit
+        for p in range(self.n_photos if lay.n_expression else 0):
+            out[lay.expression_slice(p)] = 2 * self.expression_prior / self.unit
+        return out
+
+    def photo_nats(self, X: np.ndarray, p: int) -> np.ndarray:
+        """Photo ``p``'s negative log-likelihood in nats at combined full vectors ``X`` ``(P, D)``:
+        its colour term over its noise ``λ_p``, its landmarks, focal prior and expression prior
+        (the shared priors not; one batched call)."""
+        lay = self.layout
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        e = self.objectives[p].energy_full(lay.photo_vector(X, p)) * self.photo_weights[p] / self.unit
+        if lay.n_expression:
+            s = lay.expression_slice(p)
+            e = e + X[:, s] ** 2 @ self.expression_prior / self.unit
+        return e
+
+    def shared_prior_nats(self, X: np.ndarray) -> np.ndarray:
+        """The identity and colour priors in nats at combined full vectors ``X`` ``(P, D)``."""
+        lay = self.layout
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        ns, nc = lay.n_shape, lay.n_colour
+        return (X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior) / self.unit
+
+    def photo_quadratic(self, x_full: np.ndarray, p: int, colour_scale: float = 1.0):
+        """Photo ``p``'s negative log-likelihood in nats around ``x_full`` — its colour term in its own
+        noise units (``E_I / λ_p``), its landmarks, its focal prior and its expression prior — as a
+        Gauss–Newton quadratic: ``(index, g, H)`` over the combined free entries it depends on
+        (``index``), ``g`` the exact gradient, ``H`` the Gauss–Newton Hessian (the landmarks' with
+        their IRLS weights). The shared identity and colour priors are not in it. ``colour_scale``
+        multiplies the colour term (another estimate of its noise: ``λ_p / λ'_p``).
+        """
+        lay, obj = self.layout, self.objectives[p]
+        idx = lay.photo_index[p]
+        xp = np.asarray(x_full, np.float64)[idx]
+        cols = np.flatnonzero(lay.free[idx])
+        lam_p = self.unit / self.photo_weights[p]
+        res, valid, J = colour_jacobian(obj, xp, cols)
+        scale = 2.0 * colour_scale / (lam_p * obj.K)    # d²/dx² of Σ|r|² / (K λ_p), Gauss–Newton
+        g = scale * np.einsum("ak,aki->i", res * valid, J)
+        Jf = J.reshape(-1, len(cols))
+        H = scale * (Jf.T @ Jf)
+        if obj.landmarks2d is not None and obj.landmark_weight > 0:
+            d, Jl = landmark_jacobian(obj, xp, cols)
+            q = np.sum(d * d, 1) * obj.lm_inv_s2
+            nu = obj.lm_nu
+            # dρ/dq of ρ(q) = q/2 (Gaussian) or (ν+2)/2 log(1 + q/ν), times dq/d(d²), in nats
+            w = 2.0 * obj.lm_inv_s2 * (0.5 * (nu + 2) / (nu + q) if nu > 0 else 0.5) * obj.landmark_weight / lam_p
+            g += np.einsum("l,la,lai->i", w, d, Jl)
+            H += np.einsum("l,lai,laj->ij", w, Jl, Jl)
+        j = obj.layout.rho0 + RHO["log_focal"]
+        if obj.focal_prior is not None and lay.free[idx[j]]:
+            mu, sd, wf = obj.focal_prior
+            i = int(np.searchsorted(cols, j))
+            g[i] += wf / lam_p * (np.log(obj.f0) + xp[j] - mu) / sd ** 2
+            H[i, i] += wf / lam_p / sd ** 2
+        if lay.n_expression:                            # this photo's own expression prior
+            prec = self.prior_precision()[idx[cols]]
+            own = np.isin(idx[cols], np.arange(lay.size)[lay.expression_slice(p)])
+            g[own] += prec[own] * xp[cols[own]]
+            H[own, own] += prec[own]
+        return idx[cols], g, H
+
     def _split_points(self, points):
         if points is None:
             return [None] * self.n_photos
@@ -304,3 +374,163 @@ class MultiPhotoObjective:
             out.append(sel)
             start += obj.K
         return out
+
+
+# --------------------------------------------------------------------------- local quadratic models
+def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None = None):
+    """The colour residuals ``r = I_photo − I_model`` of one photo's objective at ``x_full`` and their
+    Jacobian: ``(r (3, K), valid (K,), J (3, K, len(cols)))`` over the single-photo vector's entries
+    ``cols`` (default all). The derivatives of :meth:`Objective.energy_and_gradient`'s model, per
+    point (bilinear photo gradient, the linearised normals): its colour gradient is ``Σ 2 r·J / K``
+    over the visible points. An invisible point's rows are 0 (its cost is the constant penalty).
+    """
+    from ..render import LUMINANCE
+    from ._objective import _euler_derivatives, euler_matrices
+    from ._params import light_direction
+
+    x = np.asarray(x_full, np.float64)
+    ns, nc, r0 = obj.ns, obj.nc, obj.layout.rho0
+    cols = np.arange(len(x)) if cols is None else np.asarray(cols, np.int64)
+    u, v, res, valid = obj.energy_and_gradient(x, _residuals=True)
+    rho = x[r0:]
+    g = lambda name, n=1: rho[RHO[name]:RHO[name] + n]  # noqa: E731
+    S = obj.s_mean + np.tensordot(x[:ns], obj.s_basis, 1)
+    C = obj.c_mean + np.tensordot(x[ns:ns + nc], obj.c_basis, 1)
+    Q = euler_matrices(rho[0:3]) @ obj.R0
+    dRd = _euler_derivatives(rho[0:3])
+    Xc = Q @ S + (obj.T0 + rho[3:6])[:, None]
+    f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
+    z = Xc[2]
+    m_raw = obj.n_ref + np.tensordot(x[:ns] - obj.alpha_ref, obj.n_basis, 1)
+    m_len = np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3))
+    n0 = m_raw / m_len
+    N = Q @ n0
+    az, el = rho[RHO["light_azimuth"]], rho[RHO["light_elevation"]]
+    d = light_direction(az, el)
+    ndl = d @ N
+    lam, lam_on = np.maximum(ndl, 0), (ndl > 0).astype(float)
+    amb, dif, gain = g("ambient_r", 3), g("diffuse_r", 3), g("gain_r", 3)
+    ks, nu, con = rho[RHO["specular"]], rho[RHO["shininess"]], rho[RHO["contrast"]]
+    xlen = np.linalg.norm(Xc, axis=0)
+    w = -Xc / xlen
+    nw, dw = np.sum(N * w, 0), d @ w
+    rv = np.maximum(2 * ndl * nw - dw, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spec = np.where(rv > 0, rv ** nu, 0.0)
+        dspec = np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
+        logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
+    L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec        # (3, K)
+    M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
+    Mg = -M * gain[None, :]                        # d r / d L (the same 3x3 at every point)
+    # the photo's bilinear gradient at (u, v), as the objective's gradient takes it
+    img, W = obj._img_flat, obj.width
+    uc, vc = np.clip(u, 0, obj.width - 1.001), np.clip(v, 0, obj.height - 1.001)
+    x0, y0 = uc.astype(np.int64), vc.astype(np.int64)
+    fx, fy = (uc - x0)[:, None], (vc - y0)[:, None]
+    i00 = y0 * W + x0
+    I00, I01, I10, I11 = (img[i].astype(float) for i in (i00, i00 + 1, i00 + W, i00 + W + 1))
+    Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T                            # (3, K)
+    Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
+    # per point: d r / d Xc, d r / d N, d r / d d (3 x 3 each, channel x coordinate)
+    refl = 2 * ndl * N - d[:, None]
+    drv_dX = -(refl - np.sum(refl * w, 0) * w) / xlen
+    h_lam, h_rv = C * dif[:, None] * lam_on, ks * dif[:, None] * dspec                 # (3, K) dL/dlam, dL/drv
+    dudX = np.stack([f / z, np.zeros_like(z), -(u - cx) / z])
+    dvdX = np.stack([np.zeros_like(z), f / z, -(v - cy) / z])
+    dX = (Ju[:, None] * dudX[None] + Jv[:, None] * dvdX[None]
+          + np.einsum("ac,ck,dk->adk", Mg, h_rv, drv_dX))
+    dN = np.einsum("ac,ck,dk->adk", Mg, h_lam, np.broadcast_to(d[:, None], N.shape)) + np.einsum(
+        "ac,ck,dk->adk", Mg, h_rv, 2 * nw * d[:, None] + 2 * ndl * w)
+    dd = np.einsum("ac,ck,dk->adk", Mg, h_lam, N) + np.einsum("ac,ck,dk->adk", Mg, h_rv, 2 * nw * N - w)
+    dS = np.einsum("adk,de->aek", dX, Q)
+    dm = np.einsum("adk,de->aek", dN, Q)
+    dm = (dm - np.einsum("aek,ek,fk->afk", dm, n0, n0)) / m_len
+    J = np.zeros((3, len(res[0]), len(cols)))
+    sel = cols < ns
+    if np.any(sel):
+        J[:, :, sel] = (np.einsum("adk,idk->aki", dS, obj.s_basis[cols[sel]])
+                        + np.einsum("adk,idk->aki", dm, obj.n_basis[cols[sel]]))
+    sel = (cols >= ns) & (cols < ns + nc)
+    if np.any(sel):
+        dC = Mg[:, :, None] * (amb[:, None] + dif[:, None] * lam)[None]            # (3, 3, K)
+        J[:, :, sel] = np.einsum("adk,idk->aki", dC, obj.c_basis[cols[sel] - ns])
+    dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
+    dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
+    G = gain[:, None] * L
+    for jj in np.flatnonzero(cols >= r0):
+        name = RHO_NAMES[cols[jj] - r0]
+        J[:, :, jj] = _rho_column(name, dX, dN, dd, dRd, obj.R0, S, n0, Ju, Jv, u - cx, v - cy, Mg, M, C, L,
+                                  G, lam, spec, logrv, ks, dif, dd_daz, dd_del)
+    J[:, ~valid] = 0.0
+    return res, valid, J
+
+
+def _rho_column(name, dX, dN, dd, dRd, R0, S, n0, Ju, Jv, du, dv, Mg, M, C, L, G, lam, spec, logrv, ks, dif,
+                dd_daz, dd_del) -> np.ndarray:
+    """``d r / d ρ_name`` (3, K) at every point (see :func:`colour_jacobian`)."""
+    from ..render import LUMINANCE
+
+    if name in ("rot_x", "rot_y", "rot_z"):
+        A = dRd["xyz".index(name[-1])] @ R0
+        return np.einsum("adk,dk->ak", dX, A @ S) + np.einsum("adk,dk->ak", dN, A @ n0)
+    if name in ("trans_x", "trans_y", "trans_z"):
+        return dX[:, "xyz".index(name[-1])]
+    if name == "log_focal":
+        return Ju * du + Jv * dv
+    c = {"r": 0, "g": 1, "b": 2}.get(name[-1])
+    if name.startswith("ambient_"):
+        return Mg[:, c:c + 1] * C[c]
+    if name.startswith("diffuse_"):
+        return Mg[:, c:c + 1] * (C[c] * lam + ks * spec)
+    if name == "light_azimuth":
+        return np.einsum("adk,d->ak", dd, dd_daz)
+    if name == "light_elevation":
+        return np.einsum("adk,d->ak", dd, dd_del)
+    if name == "specular":
+        return Mg @ (dif[:, None] * spec)
+    if name == "shininess":
+        return Mg @ (ks * dif[:, None] * spec * logrv)
+    if name.startswith("gain_"):
+        return -M[:, c:c + 1] * L[c]
+    if name.startswith("offset_"):
+        out = np.zeros_like(Ju)
+        out[c] = -1.0
+        return out
+    if name == "contrast":
+        return -(G - LUMINANCE @ G)
+    raise KeyError(name)
+
+
+def landmark_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray):
+    """The landmark residuals (projected landmark vertex − given landmark, px) of one photo's
+    objective at ``x_full`` and their Jacobian: ``(d (68, 2), J (68, 2, len(cols)))`` over the
+    single-photo vector's entries ``cols`` (the projection of :meth:`Objective.energy_and_gradient`)."""
+    from ._objective import _euler_derivatives, euler_matrices
+
+    x = np.asarray(x_full, np.float64)
+    ns, r0 = obj.ns, obj.layout.rho0
+    cols = np.asarray(cols, np.int64)
+    rho = x[r0:]
+    Q = euler_matrices(rho[0:3]) @ obj.R0
+    dRd = _euler_derivatives(rho[0:3])
+    f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
+    Lm = obj.lm_mean + np.tensordot(x[:ns], obj.lm_basis, 1)                    # (3, 68)
+    Xl = Q @ Lm + (obj.T0 + rho[3:6])[:, None]
+    z = Xl[2]
+    u, v = f * Xl[0] / z + cx, f * Xl[1] / z + cy
+    d = np.stack([u, v], 1) - obj.landmarks2d
+    zero = np.zeros_like(z)
+    dP = np.stack([np.stack([f / z, zero, -(u - cx) / z], 1), np.stack([zero, f / z, -(v - cy) / z], 1)], 1)
+    J = np.zeros((len(z), 2, len(cols)))
+    sel = cols < ns
+    if np.any(sel):
+        J[:, :, sel] = np.einsum("lad,de,iel->lai", dP, Q, obj.lm_basis[cols[sel]])
+    for jj in np.flatnonzero(cols >= r0):
+        name = RHO_NAMES[cols[jj] - r0]
+        if name in ("rot_x", "rot_y", "rot_z"):
+            J[:, :, jj] = np.einsum("lad,dl->la", dP, dRd["xyz".index(name[-1])] @ obj.R0 @ Lm)
+        elif name in ("trans_x", "trans_y", "trans_z"):
+            J[:, :, jj] = dP[:, :, "xyz".index(name[-1])]
+        elif name == "log_focal":
+            J[:, :, jj] = np.stack([u - cx, v - cy], 1)
+    return d, J

@@ -1,0 +1,171 @@
+"""Several photos of one person (issue 8): each photo's expression, the local quadratic model of each
+photo's energy (Jacobians, Gauss–Newton) and the identity check built on it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine.fitting import fit
+from engine.render import Camera, Light, render
+
+FAST = {"population": 30, "generations": 60, "n_points": 1000}
+
+
+def _rotation(rx, ry, rz):
+    from engine.objective import euler_matrices
+    return euler_matrices(np.array([rx, ry, rz])) @ np.diag([1.0, -1.0, -1.0])
+
+
+def _shot(model, alpha, beta, yaw, seed, expression=None, size=256):
+    cam = Camera(_rotation(0.05, yaw, 0.03), [8.0, -4.0, 950.0], 1300.0 * size / 256, (size - 1) / 2,
+                 (size - 1) / 2, size, size)
+    light = Light(direction=[0.3, -0.2, -0.93], ambient=[0.5, 0.5, 0.45], diffuse=[0.5, 0.45, 0.45])
+    bg = (np.random.default_rng(seed).random((size, size, 3)) * 0.5 + 0.2).astype(np.float32)
+    shape = model.shape(alpha, expression)
+    img = render(shape, np.clip(model.colour(beta), 0, 1), model.triangles, cam, light, background=bg).to_uint8()
+    return img, cam.project(shape[model.landmarks])
+
+
+@pytest.fixture(scope="module")
+def expressive():
+    from engine.model import synthetic_model
+
+    m = synthetic_model(n_expression=4)
+    a, b = m.sample(np.random.default_rng(7))
+    return m, 0.8 * a, 0.6 * b
+
+
+def test_each_photo_gets_its_own_expression(expressive):
+    """Two photos of one face, the jaw open in the second: the identity is shared, each photo's
+    expression its own, and each photo's mesh carries its expression (as a one-photo fit's does)."""
+    m, a, b = expressive
+    e2 = np.array([1.5, 0.0, 0.0, 0.0])
+    shots = [_shot(m, a, b, 0.3, 1), _shot(m, a, b, -0.3, 2, e2)]
+    opts = {**FAST, "generations": 120, "given_landmark_scale": 0.005}
+    res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots], options=opts, rng=0)
+    assert res.alpha.shape == (m.n_shape,)
+    e = [pf.expression for pf in res.photos]
+    assert all(x.shape == (4,) for x in e)
+    assert abs(e[1][0] - 1.5) < 0.5 and abs(e[0][0]) < 0.5, e
+    for pf in res.photos:         # each photo's mesh: the shared identity with its own expression
+        np.testing.assert_allclose(pf.result.vertices, m.shape(res.alpha, pf.expression), atol=1e-3)
+    np.testing.assert_allclose(res.vertices, res.photos[0].result.vertices)
+
+
+@pytest.fixture(scope="module")
+def two_photo_objective(tiny_model):
+    """A MultiPhotoObjective of two renders of one face at a perturbed joint vector."""
+    from engine.fitting import FitOptions
+    from engine.fitting._multi import _PhotoStreams
+    from engine.fitting._pipeline import build_objective, find_landmarks, initial_light, initial_pose
+    from engine.objective._multi import MultiLayout, MultiPhotoObjective
+
+    m, opts = tiny_model, FitOptions(n_points=600)
+    a, b = m.sample(np.random.default_rng(7))
+    objs = []
+    for yaw, seed in ((0.3, 1), (-0.3, 2)):
+        img, lm = _shot(m, 0.8 * a, 0.6 * b, yaw, seed)
+        marks = find_landmarks(lm, img, opts)
+        start = initial_pose(img, m, marks, opts, _PhotoStreams(np.random.default_rng(seed)))
+        obj = build_objective(m, img, marks, start, opts, np.random.default_rng(seed))
+        obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
+        obj.layout.set("specular", 0.1)
+        objs.append(obj)
+    layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
+    multi = MultiPhotoObjective(objs, layout, photo_weights=np.array([0.8, 1.2]), unit=1e-4)
+    x = layout.x_init + 0.02 * np.random.default_rng(0).standard_normal(layout.size) * layout.free
+    return multi, x
+
+
+def test_the_colour_jacobian_is_the_objectives_derivative(two_photo_objective):
+    """colour_jacobian: finite differences of the residuals, and Σ 2 r·J / K is the objective's own
+    colour gradient (so it differentiates the model the fit evaluates)."""
+    from engine.objective._multi import colour_jacobian
+
+    multi, x = two_photo_objective
+    obj = multi.objectives[1]
+    xp = multi.layout.photo_vector(x, 1)
+    res, valid, J = colour_jacobian(obj, xp)
+    lw, fp = obj.landmark_weight, obj.focal_prior
+    obj.landmark_weight, obj.focal_prior = 0.0, None
+    try:
+        _, grad = obj.energy_and_gradient(xp)
+    finally:
+        obj.landmark_weight, obj.focal_prior = lw, fp
+    np.testing.assert_allclose(2 * np.einsum("ak,aki->i", res * valid, J) / obj.K, grad, rtol=1e-8, atol=1e-12)
+    names = obj.layout.names
+    for name in ("alpha_3", "beta_2", "rot_y", "trans_z", "log_focal", "light_azimuth", "diffuse_g", "specular"):
+        j = names.index(name)
+        h = 1e-6
+        xa, xb = xp.copy(), xp.copy()
+        xa[j] += h
+        xb[j] -= h
+        fd = (obj.energy_and_gradient(xa, _residuals=True)[2] - obj.energy_and_gradient(xb, _residuals=True)[2]) / (2 * h)
+        err = np.abs(fd - J[:, :, j])[:, valid]
+        # a step that crosses a pixel edge of the bilinear photo has another slope: most points agree
+        assert np.mean(err < 1e-4 * (np.abs(J[:, :, j]).max() + 1e-9)) > 0.98, name
+
+
+def test_the_photo_quadratic_has_the_objectives_gradient(two_photo_objective):
+    """photo_quadratic: its gradient is the photo's objective's (colour / λ_p, landmarks, focal
+    prior, in nats) over the photo's free entries; the Gauss–Newton Hessian symmetric, positive
+    semi-definite, its colour part Σ JᵀJ scaled as the gradient."""
+    multi, x = two_photo_objective
+    lay = multi.layout
+    for p in range(2):
+        index, g, H = multi.photo_quadratic(x, p)
+        obj = multi.objectives[p]
+        lam_p = multi.unit / multi.photo_weights[p]
+        _, grad = obj.energy_and_gradient(lay.photo_vector(x, p))
+        cols = np.flatnonzero(lay.free[lay.photo_index[p]])
+        np.testing.assert_array_equal(index, lay.photo_index[p][cols])
+        np.testing.assert_allclose(g, grad[cols] / lam_p, rtol=1e-8, atol=1e-10 * np.abs(g).max())
+        assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > -1e-8 * np.abs(H).max()
+        _, g2, H2 = multi.photo_quadratic(x, p, colour_scale=2.0)
+        _, g0, H0 = multi.photo_quadratic(x, p, colour_scale=0.0)
+        np.testing.assert_allclose(H2 - H0, 2 * (H - H0), rtol=1e-10, atol=1e-12 * np.abs(H).max())
+
+
+def test_the_identity_cut_is_the_quantile_of_a_weighted_chi_square():
+    """identity_cut: k equal weights give χ²_k's quantile; unequal weights the quantile of Σ w_i Z_i²
+    (checked by simulation)."""
+    from scipy.stats import chi2
+
+    from engine.fitting._multi import identity_cut
+
+    assert identity_cut(40) == pytest.approx(chi2.isf(1e-3, 40) / 80, rel=1e-6)
+    w = np.r_[np.full(10, 5.0), np.full(50, 0.3), np.full(100, 0.01)]
+    q = 2 * len(w) * identity_cut(w, 0.01)
+    z = np.random.default_rng(0).standard_normal((200_000, len(w)))
+    assert np.mean((z * z) @ w > q) == pytest.approx(0.01, abs=0.0015)
+
+
+def test_the_quadratic_identity_check_agrees_with_minimisation(tiny_model, monkeypatch):
+    """Two renders of one face and one of another: D_p of the local quadratic models against SGD
+    minimisations from the same joint fit: both put the stranger first, the quadratic one far
+    above the others (on real photos the two agree within 11 % in the median, r = 0.98)."""
+    from engine.fitting import FitOptions, _multi
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(7))
+    a2, b2 = m.sample(np.random.default_rng(11))
+    shots = [_shot(m, 0.8 * a, 0.6 * b, 0.35, 1), _shot(m, 0.8 * a, 0.6 * b, -0.35, 2),
+             _shot(m, 0.8 * a2, 0.6 * b2, 0.1, 3)]
+    seen = {}
+    real = _multi.identity_check
+
+    def spy(multi, x_full, photos, opts, rng):
+        out = real(multi, x_full, photos, opts, rng)
+        if "quad" not in seen:       # the first check, on all three photos (the re-run drops their objectives)
+            seen["quad"] = out
+            seen["sgd"] = _multi.sgd_identity_check(multi, x_full, photos, FitOptions(
+                **{**opts.to_dict(), "iterations": 1000}), np.random.default_rng(0))
+        return out
+
+    monkeypatch.setattr(_multi, "identity_check", spy)
+    fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots], options=FAST, rng=0)
+    quad, sgd = seen["quad"], seen["sgd"]
+    assert np.argmax(quad["nats"]) == np.argmax(sgd["nats"]) == 2
+    assert quad["nats"][2] > 3 * quad["nats"][:2].max()
+    assert np.all(quad["expected"] > 0) and np.all(quad["null_cut"] * quad["k"] > quad["expected"])

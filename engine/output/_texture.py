@@ -212,8 +212,8 @@ def prepare_bake(model, size: int = 512) -> None:
 
 def _texel_surface(uv: np.ndarray, triangles: np.ndarray, size: int):
     """:func:`texel_surface`, read-only, computed once per UV layout and size."""
-    return _memoised(f"texels{int(size)}", (np.asarray(uv, np.float64), np.asarray(triangles)),
-                     lambda: texel_surface(uv, triangles, size))
+    uv, triangles = np.asarray(uv, np.float64), np.asarray(triangles, np.int64)   # one key for int32 and int64
+    return _memoised(f"texels{int(size)}", (uv, triangles), lambda: texel_surface(uv, triangles, size))
 
 
 def texel_surface(uv: np.ndarray, triangles: np.ndarray, size: int):

@@ -64,6 +64,10 @@ def register(subparsers) -> None:
                           "given 3d")
     fit.add_argument("--texture", choices=("photo", "model"), default="photo",
                      help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
+    fit.add_argument("--threads", type=int, choices=(1, 2), default=None,
+                     help="threads evaluating the optimiser's population (the fit's results do not depend on it; "
+                          "its other steps stay on one thread). Default: 2 on a machine with 2 or more CPUs that "
+                          "are not busy (1-minute load average below CPUs - 0.5), else 1")
     fit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created if needed)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
     fit.set_defaults(func=run_fit)
@@ -174,9 +178,11 @@ def _run_fit(args: argparse.Namespace) -> int:
 
     from engine.fitting import FitError, FitOptions, fit, fit_multi
     from engine.objective._kernel import preload
+    from engine.objective._objective import set_population_threads
     from engine.output import write_outputs
 
     preload()   # numba's kernels load while the landmarks are detected in the other process
+    threads_before = set_population_threads(args.threads or _free_cpus())
     gc.freeze()  # the collector need not re-scan the imported modules (numba's are large) ...
     gc.enable()
 
@@ -203,6 +209,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     finally:
         progress.close()
         layout.join()
+        set_population_threads(threads_before)
     paths = write_outputs(result, model, image, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
     for warning in getattr(result, "warnings", []):
@@ -213,6 +220,21 @@ def _run_fit(args: argparse.Namespace) -> int:
         print(f"  {name:12s} {path}")
     gc.freeze()      # ... nor the fit's objects as the interpreter exits
     return 0
+
+
+def _free_cpus() -> int:
+    """2 when this process may use two CPUs that others are not keeping busy, else 1."""
+    import os
+
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    try:
+        busy = os.getloadavg()[0]
+    except OSError:  # pragma: no cover - no load average on this platform
+        busy = 0.0
+    return 2 if cpus >= 2 and busy < cpus - 0.5 else 1
 
 
 def _start_detection(args: argparse.Namespace, images: list) -> None:

@@ -10,6 +10,7 @@ the caller) as FastAPI dependencies (:mod:`service.deps`) from ``app.state``.
 
 from __future__ import annotations
 
+import gc
 import threading
 
 from fastapi import FastAPI
@@ -66,10 +67,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
+def freeze_startup_heap() -> None:
+    """Collect once, then keep every object alive now out of later collections (``gc.freeze``).
+
+    The API's start-up heap (FastAPI, pydantic, RQ, numpy, OpenCV, …) is ~100k tracked objects:
+    each full collection walked them all with the GIL held, stalling every request in flight by
+    40–130 ms a few times a minute. They live as long as the process anyway.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def __getattr__(name: str):
-    # `uvicorn service.app:app` builds the app from the environment on first access
+    # `uvicorn service.app:app` builds the app from the environment on first access, in each server process
     if name == "app":
         global app
         app = create_app()
+        freeze_startup_heap()
         return app
     raise AttributeError(name)

@@ -6,10 +6,13 @@
    concurrent connections. Plain wrk is closed-loop (each connection sends its next request as
    soon as the answer arrives), so it measures the saturated server. The open-loop runs
    (``--rates``) use a small raw-socket asyncio client: 50 keep-alive connections sending on
-   independent random schedules at ``rate`` requests per second in total, latency counted from
-   each request's scheduled time. Each run also reports the API process's own CPU time per
-   request (from ``/proc``), which hardly depends on what else loads the machine. ``--api-keys``
-   runs the same with API keys on (every request authenticated, per-key limit raised).
+   independent random schedules at ``rate`` requests per second in total, latency counted on the
+   client from each request's scheduled time. Each open-loop run sends ``--requests`` (3000)
+   requests after ``--warmup`` seconds of the same load, and reports p50/p90/p95/p99 with a 95 %
+   confidence interval of the p99, the API process's own CPU time per request (from ``/proc``,
+   which hardly depends on what else loads the machine) and the machine's load average before and
+   after. ``--api-keys`` runs the same with API keys on (every request authenticated, per-key
+   limit raised); ``--ab N`` instead runs only ``POST`` at 50 req/s with keys off and on, N times.
 2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
    reports jobs per minute from the jobs' own start/end times.
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import re
 import shutil
@@ -151,11 +155,22 @@ async def _paced(host: str, port: int, request: bytes, clients: int, rate: float
     t0 = time.perf_counter()
     await asyncio.gather(*(client(i) for i in range(clients)))
     elapsed = time.perf_counter() - t0
-    latencies.sort()
-    q = lambda p: latencies[min(len(latencies) - 1, int(p * len(latencies)))] if latencies else None
-    return {"clients": clients, "target_rps": rate, "requests": len(latencies), "rps": len(latencies) / elapsed,
-            "p50_ms": q(0.50), "p90_ms": q(0.90), "p99_ms": q(0.99), "max_ms": latencies[-1] if latencies else None,
+    return {"clients": clients, "target_rps": rate, "rps": len(latencies) / elapsed, **quantiles(latencies),
             "errors": errors, "error_kinds": kinds}
+
+
+def quantiles(latencies: list[float]) -> dict:
+    """p50/p90/p95/p99/max of ``latencies`` (ms), and a 95 % confidence interval of the p99 from the
+    order statistics (binomial ranks), which says whether a run had enough requests to tell."""
+    xs = sorted(latencies)
+    n = len(xs)
+    if not n:
+        return {"requests": 0, "p50_ms": None, "p90_ms": None, "p95_ms": None, "p99_ms": None, "max_ms": None}
+    rank = lambda r: xs[min(n - 1, max(0, int(r)))]
+    half = 1.96 * math.sqrt(n * 0.99 * 0.01)
+    return {"requests": n, "p50_ms": rank(0.50 * n), "p90_ms": rank(0.90 * n), "p95_ms": rank(0.95 * n),
+            "p99_ms": rank(0.99 * n), "p99_ci_ms": [rank(0.99 * n - half), rank(0.99 * n + half + 1)],
+            "max_ms": xs[-1]}
 
 
 def _http_request(method: str, path: str, port: int, body: bytes = b"", content_type: str | None = None,
@@ -180,10 +195,12 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _measured(pid: int, label: str, run) -> dict:
-    # the API's own CPU per request hardly depends on other load, unlike the latencies
-    c0 = _cpu_seconds(pid)
+    # the API's own CPU per request hardly depends on other load, unlike the latencies; the machine's
+    # 1-minute load average before and after says how much other load there was
+    load0, c0 = os.getloadavg()[0], _cpu_seconds(pid)
     r = run()
-    return {"label": label, **r, "api_cpu_ms": (_cpu_seconds(pid) - c0) * 1e3 / max(r["requests"], 1)}
+    return {"label": label, **r, "api_cpu_ms": (_cpu_seconds(pid) - c0) * 1e3 / max(r["requests"], 1),
+            "load": [load0, os.getloadavg()[0]]}
 
 
 def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, float]:
@@ -196,17 +213,33 @@ def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, f
     return len(jobs) / span * 60.0, span
 
 
+def _print_runs(runs: list[dict]) -> None:
+    print("| run | requests | req/s | p50 ms | p90 ms | p95 ms | p99 ms (95 % CI) | max ms | errors "
+          "| API CPU ms / request | load average before → after |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in runs:
+        ci = r.get("p99_ci_ms")
+        ci = f" ({ci[0]:.1f}–{ci[1]:.1f})" if ci else ""
+        p95 = f"{r['p95_ms']:.1f}" if r.get("p95_ms") is not None else "–"
+        load = r.get("load")
+        load = f"{load[0]:.1f} → {load[1]:.1f}" if load else "–"
+        print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {p95} | "
+              f"**{r['p99_ms']:.1f}**{ci} | {r.get('max_ms') or float('nan'):.1f} | {r['errors']} | "
+              f"{r.get('api_cpu_ms', float('nan')):.2f} | {load} |")
+
+
 def _print_report(args, results: dict) -> None:
-    if not args.skip_latency:
+    if not args.skip_latency and not args.ab:
         print(f"\n## API latency, {args.clients} concurrent clients, loopback, uvicorn workers: {args.uvicorn_workers}, "
               f"API keys {'on' if args.api_keys else 'off'} "
               f"(load average before: {results['load_before'][0]:.1f} on {os.cpu_count()} CPUs)\n")
-        print("| run | requests | req/s | p50 ms | p90 ms | p99 ms | errors | API CPU ms / request |")
-        print("|---|---|---|---|---|---|---|---|")
-    for key, r in results.items():
-        if isinstance(r, dict) and "label" in r and r.get("p99_ms") is not None:
-            print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | "
-                  f"{r['p99_ms']:.1f} | {r['errors']} | {r.get('api_cpu_ms', float('nan')):.2f} |")
+    runs = [r for r in results.values() if isinstance(r, dict) and "label" in r and r.get("p99_ms") is not None]
+    if runs:
+        _print_runs(runs)
+    if results.get("ab"):
+        print(f"\n## POST fit, open loop {args.ab_rate:g} req/s, {args.clients} clients: API keys off and on "
+              f"alternately, a fresh API process each run\n")
+        _print_runs(results["ab"])
     if "scaling" in results:
         s = results["scaling"]
         print(f"\n## Worker scaling: {s['jobs']} fits ({s['fit']})\n")
@@ -224,7 +257,12 @@ def _print_report(args, results: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--seconds", type=int, default=10, help="duration of each latency run")
+    ap.add_argument("--seconds", type=int, default=10, help="duration of each closed-loop run, shortest open-loop run")
+    ap.add_argument("--requests", type=int, default=3000,
+                    help="requests per open-loop run (it lasts requests / rate seconds): enough for a p99 that "
+                         "a re-run reproduces (its 95 %% confidence interval is printed)")
+    ap.add_argument("--warmup", type=float, default=3.0, help="seconds of the same load before each open-loop run, "
+                                                             "not counted")
     ap.add_argument("--uvicorn-workers", type=int, default=1)
     ap.add_argument("--rates", type=lambda t: [float(x) for x in t.split(",") if x], default=[50.0, 100.0],
                     help="total request rates of the paced runs, comma-separated (empty: none)")
@@ -235,6 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model-dir", help="models for the API/workers (default: a synthetic test model)")
     ap.add_argument("--api-keys", action="store_true", help="keys on: 20 configured keys, every request sends one "
                                                             "(per-key limit raised so no request is refused)")
+    ap.add_argument("--ab", type=int, default=0, metavar="ROUNDS",
+                    help="instead of the other runs: POST open loop at --ab-rate with keys off and on, ROUNDS "
+                         "times in ABBA order (a fresh API process each run), for a fair comparison on a loaded machine")
+    ap.add_argument("--ab-rate", type=float, default=50.0)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.json"))
     args = ap.parse_args(argv)
     if shutil.which("wrk") is None:
@@ -252,11 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     env = {"FACEFIT_REDIS_URL": server.url, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": name,
            "FACEFIT_KEY_PREFIX": name, "FACEFIT_WORKERS": str(args.uvicorn_workers),
            "FACEFIT_MAX_QUEUED_JOBS": str(10**8), "FACEFIT_RESULT_TTL": "600", "FACEFIT_QUEUED_TTL": "600"}
-    auth: dict[str, str] = {}
+    keys = [uuid.uuid4().hex for _ in range(20)]
+    keys_env = {"FACEFIT_API_KEYS": ",".join(keys), "FACEFIT_MAX_ACTIVE_FITS_PER_KEY": str(10**8)}
+    keys_auth = {"Authorization": f"Bearer {keys[-1]}"}  # the last: every configured digest is compared anyway
+    auth: dict[str, str] = keys_auth if args.api_keys else {}
     if args.api_keys:
-        keys = [uuid.uuid4().hex for _ in range(20)]
-        env.update(FACEFIT_API_KEYS=",".join(keys), FACEFIT_MAX_ACTIVE_FITS_PER_KEY=str(10**8))
-        auth = {"Authorization": f"Bearer {keys[-1]}"}  # the last: every configured digest is compared anyway
+        env.update(keys_env)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     dev = _shared() / "data" / "benchmark" / "dev"
@@ -264,6 +307,16 @@ def main(argv: list[str] | None = None) -> int:
     body, boundary = multipart_body(image, pts, {"method": "ga", "generations": "5"})
     body_file = work / "body.bin"
     body_file.write_bytes(body)
+    if args.ab:
+        try:
+            results = {"clients": args.clients, "cpus": os.cpu_count(), "ab": _ab_runs(
+                args, {k: v for k, v in env.items() if k not in keys_env}, keys_env, keys_auth, body, boundary, work,
+                redis.Redis.from_url(server.url))}
+        finally:
+            server.close()
+            shutil.rmtree(work, ignore_errors=True)
+        _print_report(args, results)
+        return _write(args, results)
     api = start_api(env, port, work / "api.log")
     results: dict = {"uvicorn_workers": args.uvicorn_workers, "clients": args.clients, "api_keys": args.api_keys,
                      "cpus": os.cpu_count(), "load_before": os.getloadavg()}
@@ -288,8 +341,7 @@ def main(argv: list[str] | None = None) -> int:
                                      headers=auth)
                 for kind, request in (("get", get), ("post", post)):
                     label = f"{'GET status' if kind == 'get' else 'POST fit'}, open loop {rate:g} req/s"
-                    results[f"{kind}_paced_{rate:g}"] = _measured(api.pid, label, lambda: asyncio.run(
-                        _paced("127.0.0.1", port, request, args.clients, rate, args.seconds)))
+                    results[f"{kind}_paced_{rate:g}"] = _open_loop(args, api.pid, label, port, request, rate)
             status_url = fresh_status_url()
             results["get_closed"] = _measured(api.pid, "GET status, closed loop (wrk)", lambda: run_wrk(
                 status_url, args.clients, args.seconds, headers=auth))
@@ -338,6 +390,10 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work, ignore_errors=True)
 
     _print_report(args, results)
+    return _write(args, results)
+
+
+def _write(args, results: dict) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     for r in results.values():
@@ -346,6 +402,34 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps(results, indent=1, default=str))
     print(f"\nwrote {out}")
     return 0
+
+
+def _open_loop(args, pid: int, label: str, port: int, request: bytes, rate: float) -> dict:
+    """One open-loop run of ``args.requests`` requests at ``rate``, after ``args.warmup`` seconds of the same load."""
+    if args.warmup > 0:
+        asyncio.run(_paced("127.0.0.1", port, request, args.clients, rate, args.warmup, seed=1))
+    seconds = max(float(args.seconds), args.requests / rate)
+    return _measured(pid, label, lambda: asyncio.run(_paced("127.0.0.1", port, request, args.clients, rate, seconds)))
+
+
+def _ab_runs(args, env: dict, keys_env: dict, keys_auth: dict, body: bytes, boundary: str, work: Path,
+             conn) -> list[dict]:
+    """POST open loop at ``args.ab_rate``, keys off/on, ``args.ab`` rounds; a fresh API process each run."""
+    runs = []
+    for round_ in range(1, args.ab + 1):
+        for keys_on in ((False, True) if round_ % 2 else (True, False)):  # ABBA: a load trend favours neither
+            conn.flushdb()
+            port = free_port()
+            api = start_api({**env, **(keys_env if keys_on else {})}, port, work / "api.log")
+            try:
+                post = _http_request("POST", "/v1/fits", port, body, f"multipart/form-data; boundary={boundary}",
+                                     headers=keys_auth if keys_on else {})
+                label = f"keys {'on' if keys_on else 'off'}, round {round_}"
+                runs.append({**_open_loop(args, api.pid, label, port, post, args.ab_rate), "api_keys": keys_on})
+            finally:
+                api.terminate()
+                api.wait(10)
+    return runs
 
 
 if __name__ == "__main__":

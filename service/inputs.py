@@ -1,8 +1,17 @@
-"""Turning an untrusted upload into a checked photo and landmarks, or a :class:`Problem` saying what to fix."""
+"""Turning an untrusted upload into a checked photo and landmarks, or a :class:`Problem` saying what to fix.
+
+Its imports (OpenCV, the engine's image and landmark readers) are at module level so that they
+are part of the API's start-up heap, which ``service.app`` freezes out of the garbage collector's sight.
+"""
 
 from __future__ import annotations
 
-from engine.io import ImageError, read_image_header
+import cv2
+import numpy as np
+
+from engine.io import ImageError, load_image, read_image_header, sniff_format
+from engine.io._image import check_complete
+from engine.landmarks import parse_landmarks as _engine_parse_landmarks
 
 from .errors import Problem
 
@@ -16,8 +25,6 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
     skips most of the inverse DCT, the upsampling and the colour conversion, and holds 1/64 of the
     pixels. PNG and WebP decoders cannot scale while decoding, so those are decoded in full.
     """
-    from engine.io import load_image, sniff_format
-
     if len(data) == 0:
         raise Problem(422, "empty-image", "Empty image",
                       "the image part is empty (0 bytes); attach a JPEG, PNG or WebP photo as 'image'")
@@ -51,11 +58,6 @@ def _jpeg_decoded_size(data: bytes, header) -> tuple[int, int] | None:
     """Decode the JPEG at 1/8 scale with the checks of ``engine.io.load_image``; return the full
     ``(width, height)`` after EXIF orientation, or ``None`` when the small image cannot tell whether
     the orientation turned it (non-square, both sides the same in eighths: decode in full)."""
-    import cv2
-    import numpy as np
-
-    from engine.io._image import check_complete
-
     check_complete(data, "jpeg")  # truncation: libjpeg would pad a cut-off file with grey
     try:
         small = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
@@ -88,10 +90,8 @@ def parse_landmarks(raw: bytes | str, width: int, height: int) -> list[list[floa
     inside the ``width`` x ``height`` image); its message becomes the 422's detail. Returns 0-based
     pixel coordinates.
     """
-    from engine.landmarks import parse_landmarks as engine_parse
-
     try:
-        return engine_parse(raw, (height, width)).tolist()
+        return _engine_parse_landmarks(raw, (height, width)).tolist()
     except ValueError as exc:
         raise Problem(422, "invalid-landmarks", "Invalid landmarks", str(exc)) from None
 

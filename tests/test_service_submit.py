@@ -155,3 +155,17 @@ def test_429_with_retry_after_then_a_freed_slot(server, model_dir, photo):
         auth = {"Authorization": f"Bearer {KEY}"}
         assert c.post(f"{first.headers['location']}/cancel", headers=auth).json()["status"] == "cancelled"
         assert _post(c, photo, KEY).status_code == 202
+
+
+def test_the_served_app_freezes_its_start_up_heap(model_dir):
+    """A full collection walked the ~100k start-up objects with the GIL held: a 40-130 ms stall of every request."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import gc, service.app as m; m.app; import cv2, engine.landmarks; "
+            "assert gc.get_freeze_count() > 20000, gc.get_freeze_count(); "
+            "assert len(gc.get_objects()) < gc.get_freeze_count() / 5, len(gc.get_objects())")
+    env = {**os.environ, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": unique_name("freeze")}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]

@@ -2,7 +2,7 @@
 
 ``create_app(settings)`` builds the application; ``service.app:app`` is the instance uvicorn runs
 (settings from the environment). The API is HTTP only: it checks the upload (size while
-reading, pixel count from the header, content sniffing, a full decode, landmarks), stores the
+reading, pixel count from the header, content sniffing, a decode, landmarks), stores the
 photo, queues an RQ job and reports on it; the fitting happens in ``worker``. The routes live
 in :mod:`service.routes` and get what they need (settings, the job queue, the model catalogue,
 the caller) as FastAPI dependencies (:mod:`service.deps`) from ``app.state``.
@@ -71,8 +71,9 @@ def freeze_startup_heap() -> None:
     """Collect once, then keep every object alive now out of later collections (``gc.freeze``).
 
     The API's start-up heap (FastAPI, pydantic, RQ, numpy, OpenCV, …) is ~100k tracked objects:
-    each full collection walked them all with the GIL held, stalling every request in flight by
-    40–130 ms a few times a minute. They live as long as the process anyway.
+    a full collection (due whenever the objects that survived collections grow by a quarter) walked
+    them all with the GIL held, stalling every request in flight by 40–130 ms on the 2-core
+    development machine. They live as long as the process anyway.
     """
     gc.collect()
     gc.freeze()

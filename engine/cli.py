@@ -109,6 +109,8 @@ def run_fit(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     finally:
         gc.enable()
+        if "engine.landmarks._detect" in sys.modules:    # a detection the fit did not take (it failed first)
+            sys.modules["engine.landmarks._detect"].discard_prefetches()
 
 
 def _load_model(path: Path):

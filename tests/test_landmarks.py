@@ -169,12 +169,13 @@ def test_prefetched_landmarks_are_the_ones_found_here(real_photo):
 
     image = real_photo[0]
     here = _detect._detect_here(image, True)
+    _detect.discard_prefetches()
     assert _detect.prefetch_landmarks(image)
     other = np.ascontiguousarray(image[::-1])
     assert _detect._claim_prefetch(other, True) is None            # another photo: not this prefetch
     job = _detect._PREFETCHES[0]
     assert np.array_equal(detect_landmarks(image.copy()), here)   # the child's answer, bit for bit
-    assert job.reply is not None and not _detect._PREFETCHES
+    assert job.reply is not None and job not in _detect._PREFETCHES
     assert _detect.prefetch_landmarks(np.full((256, 256, 3), 128, np.uint8))
     with pytest.raises(NoFaceError, match="no face found in the 256x256 photo"):
         detect_landmarks(np.full((256, 256, 3), 128, np.uint8))

@@ -338,8 +338,8 @@ def _prefetch_child() -> None:
 
 
 @atexit.register
-def _end_prefetches() -> None:
-    """Prefetches nobody claimed (the fit failed before its landmarks) end with this process."""
+def discard_prefetches() -> None:
+    """End the prefetches nobody claimed (the fit failed before its landmarks); also at exit."""
     with _PREFETCH_LOCK:
         jobs, _PREFETCHES[:] = list(_PREFETCHES), []
     for job in jobs:

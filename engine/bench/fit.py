@@ -237,8 +237,13 @@ def run_speed(args, model, results):
     rows, rec = [], []
     import numba
 
-    for threads in (1, 2):
+    from engine.objective._objective import set_population_threads
+
+    # "2": BLAS and numba on two threads each; "1+1": one each, the population halved between this
+    # thread and a helper (set_population_threads(2), what `facefit fit` uses on a free machine)
+    for label, threads, halves in (("1", 1, 1), ("1+1", 1, 2), ("2", 2, 1)):
         numba.set_num_threads(threads)
+        set_population_threads(halves)
         with threadpool_limits(threads):
             A = rng.standard_normal((100, 99)).astype(np.float32)
             for _ in range(3):
@@ -255,6 +260,8 @@ def run_speed(args, model, results):
             for P in (50, 100, 200):
                 X = np.clip(x0 + 0.05 * rng.standard_normal((P, len(lo))) * (hi - lo), lo, hi)
                 for kernel in (True, False):
+                    if halves > 1 and not kernel:
+                        continue                  # the halves need the numba kernel
                     obj.use_kernel = kernel
                     obj(X)
                     best = best_cpu = 0.0
@@ -265,12 +272,13 @@ def run_speed(args, model, results):
                             n += P
                         best = max(best, n / (time.perf_counter() - t))
                         best_cpu = max(best_cpu, n / max(time.process_time() - c, 1e-9))
-                    rows.append([threads, P, "numba" if kernel else "numpy", f"{best:,.0f}", f"{best_cpu:,.0f}",
+                    rows.append([label, P, "numba" if kernel else "numpy", f"{best:,.0f}", f"{best_cpu:,.0f}",
                                  f"{bound:,.0f}", f"{best / bound:.0%}", f"{best / EVALS_BEFORE_NORMALS:.0%}",
                                  f"{best / EVALS_WITH_NORMALS:.0%}"])
-                    rec.append(dict(threads=threads, population=P, kernel=kernel, evals_per_s=best,
+                    rec.append(dict(threads=label, population=P, kernel=kernel, evals_per_s=best,
                                     evals_per_cpu_s=best_cpu, gemm_bound=bound))
     obj.use_kernel = True
+    set_population_threads(1)
     # the gradient path (SGD): 100 points
     pts = np.arange(100)
     t = time.perf_counter()

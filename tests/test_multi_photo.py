@@ -169,3 +169,38 @@ def test_the_quadratic_identity_check_agrees_with_minimisation(tiny_model, monke
     assert np.argmax(quad["nats"]) == np.argmax(sgd["nats"]) == 2
     assert quad["nats"][2] > 3 * quad["nats"][:2].max()
     assert np.all(quad["expected"] > 0) and np.all(quad["null_cut"] * quad["k"] > quad["expected"])
+
+
+def test_new_photo_noise_moves_the_weights_and_keeps_the_priors_in_nats(two_photo_objective):
+    """set_noise: c_p = λ/λ_p with λ the harmonic mean of the λ_p, the shared priors in the new unit
+    (so their nats do not change), and the objective's nats the same function of the data terms."""
+    multi, x = two_photo_objective
+    prior_nats = multi.shared_prior_nats(x[None])[0]
+    lams = np.array([3e-4, 1e-4])
+    for obj, lo, ln in zip(multi.objectives, multi.unit / multi.photo_weights, lams):
+        obj.rescale_priors(ln / lo)          # what update_photo_noise does to each photo's objective
+    multi.set_noise(lams)
+    assert multi.unit == pytest.approx(2 / (1 / 3e-4 + 1 / 1e-4))
+    np.testing.assert_allclose(multi.photo_weights, multi.unit / lams)
+    assert multi.shared_prior_nats(x[None])[0] == pytest.approx(prior_nats, rel=1e-12)
+    total = multi.nats(multi.energy_full(x[None])[0])
+    parts = sum(multi.photo_nats(x[None], p)[0] for p in range(2)) + prior_nats
+    assert total == pytest.approx(parts, rel=1e-9)
+    with pytest.raises(ValueError, match="2 positive noise factors"):
+        multi.set_noise([1e-4])
+
+
+def test_each_photo_is_compared_at_the_model_resolution_and_its_noise_re_measured(tiny_model):
+    """Two photos of one face at different sizes: each gets the blur of the model's resolution in it
+    (the larger photo more), and its noise is re-measured before the last stage, the photo weight
+    in the report following it (as one photo's fit does)."""
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(7))
+    small, big = _shot(m, 0.8 * a, 0.6 * b, 0.3, 1), _shot(m, 0.8 * a, 0.6 * b, -0.3, 2, size=512)
+    res = fit([small[0], big[0]], m, landmarks=[small[1], big[1]], options={**FAST, "identity_check": False}, rng=0)
+    blur = [pf.result.options["blur"] for pf in res.photos]
+    assert blur[1][-1] > blur[0][-1] > 0
+    lams = np.array([pf.result.noise["lambda"] for pf in res.photos])
+    assert all(len(pf.result.noise["updates"]) == 1 for pf in res.photos)
+    unit = 2 / np.sum(1 / lams)
+    np.testing.assert_allclose([pf.energy_parts["photo_weight"] for pf in res.photos], unit / lams, rtol=1e-9)

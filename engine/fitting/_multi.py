@@ -3,16 +3,21 @@
 ::
 
     photos ─► find_landmarks (each: detected, given or none) ─► initial_pose (each, its own landmarks)
-           ─► joint_landmark_shape (one linear MAP shape from all photos' landmarks; poses refined)
+           ─► joint_landmark_shape (one linear MAP identity from all photos' landmarks, an expression
+              per photo; poses refined) ─► model_resolution (each photo's blur at the model's resolution)
            ─► build_objective + initial_light + photo_noise (each) ─► MultiPhotoObjective (shared α, β;
               ρ, e per photo; each colour term divided by its own noise factor, the priors once)
-           ─► run_stages (the same GA / SGD runners on the combined vector)
-           ─► identity_check (leave-one-out, nats) ─► a photo of somebody else: the fit re-run without it
+           ─► run_stages (the same GA / SGD runners on the combined vector; before every later stage
+              each photo's noise re-measured at the current best, the weights with it)
+           ─► identity_check (leave-one-out in the photos' local quadratic models, nats)
+              ─► a photo of somebody else: the fit re-run without it
            ─► one FitResult: the shared coefficients, FitResult.photos (camera, light, expression,
               landmarks, residuals per photo), FitResult.warnings (a photo of somebody else)
 
-Photos beyond ``FitOptions.multi_pixels`` in all are fitted at one smaller scale, the result given
-in each photo's own pixels.
+The model is the fit's view of it (identity + expression, ``engine.fitting._expression``) as for one
+photo: the identity is shared, every photo has its own expression. Photos beyond
+``FitOptions.multi_pixels`` in all are fitted at one smaller scale, the result given in each photo's
+own pixels.
 
 The GA's genome is the combined free vector (shared block, then one block per photo) with the
 paper's operators unchanged; SGD draws ``sgd_points`` sample points in every photo per iteration.
@@ -171,7 +176,7 @@ def _in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
 def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, found=None) -> FitResult:
     """The fit of ``photos``; ``found``: their landmark step's output, when already done."""
     from ._expression import fit_view
-    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose, photo_noise
+    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose, model_resolution, photo_noise
 
     n = len(photos)
     n_identity = _identity_count(model, opts)
@@ -194,18 +199,20 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         ne = starts[0].alpha.shape[0] - n_identity
         if opts.shape_from_landmarks and any(m.points is not None for m in marks) and n_identity > 0:
             starts = joint_landmark_shape(view, marks, starts, n_identity, ne)
+    # each photo compared at the model's resolution in it (its own blur per stage, as one photo's fit)
+    photo_opts = [model_resolution(view, s, opts) for s in starts]
     with timer("objective"):
         objectives = []
         for p, photo in enumerate(photos):
-            obj = build_objective(view, photo, marks[p], starts[p], opts, photo_rngs[p].spawn(1)[0])
+            obj = build_objective(view, photo, marks[p], starts[p], photo_opts[p], photo_rngs[p].spawn(1)[0])
             objectives.append(obj)
     with timer("light"):
         for obj in objectives:
             obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
         layout = MultiLayout.from_layouts([o.layout for o in objectives], n_identity)
     with timer("noise"):
-        noises = [photo_noise(obj, obj.layout.x_init, opts, photo_only=m.points is None)
-                  for obj, m in zip(objectives, marks)]
+        noises = [photo_noise(obj, obj.layout.x_init, o, photo_only=m.points is None)
+                  for obj, m, o in zip(objectives, marks, photo_opts)]
         lams = np.array([nz["lambda"] for nz in noises])
         unit = len(lams) / float(np.sum(1.0 / lams))         # harmonic mean: the weights c_p average 1
         multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
@@ -214,7 +221,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         ga_settings = opts.ga_settings(with_marks)
         stages = plan_stages(method, opts, opts.total_units(method, with_marks), ga_settings)
         runners = {**STAGE_RUNNERS, "sgd": _MultiSGDRunner}
-        refresh = _multi_refresh(view, marks)
+        refresh = _multi_refresh(view, marks, noises, photo_opts)
         outcome = run_stages(method, multi, stages, opts, ga_settings, optimiser_rng, callback=callback,
                              fit_start=timer.start, refresh=refresh, runners=runners)
     if n > 1 and opts.identity_check:
@@ -230,10 +237,10 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
                 multi.objectives[p] = None
             inner = _run([photos[p] for p in keep], model, method, [marks_in[p] for p in keep], opts, rng,
                          callback, [names[p] for p in keep], timer, found=[marks[p] for p in keep])
-            return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, opts, timer,
-                                  names, check, optimiser_rng.spawn(1)[0])
-        return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names, noises, check)
-    return _make_result(method, model, multi, marks, starts, outcome, opts, timer, names, noises, None)
+            return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, photo_opts, opts,
+                                  timer, names, check, optimiser_rng.spawn(1)[0])
+        return _make_result(method, model, multi, marks, starts, outcome, photo_opts, timer, names, noises, check)
+    return _make_result(method, model, multi, marks, starts, outcome, photo_opts, timer, names, noises, None)
 
 
 # --------------------------------------------------------------------------- a photo of somebody else
@@ -401,8 +408,8 @@ def odd_photo(check: dict) -> int | None:
     return photos[int(np.argmax(per / cut))]
 
 
-def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises, opts,
-                   timer, names, check: dict, rng) -> FitResult:
+def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises,
+                   photo_opts, opts, timer, names, check: dict, rng) -> FitResult:
     """The fit of the photos ``keep`` (``inner``) with photo ``odd`` added back: its camera, light
     and expression fitted for the shared identity and colour, which it no longer moves; the
     photos in their order, each with its score of ``check``; a warning naming it."""
@@ -413,7 +420,7 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     xp, _ = _continue(multi, [odd], x, opts, rng, shared=x[:head])
     _, index = multi.subset([odd])
     x[index] = xp
-    left = _photo_fit(method, model, multi, x, odd, marks, starts, noises, opts, timer, names)
+    left = _photo_fit(method, model, multi, x, odd, marks, starts, noises, photo_opts[odd], timer, names)
     fits = list(inner.photos)
     fits.insert(odd, left)
     score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
@@ -599,15 +606,18 @@ def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):
 
 
 # --------------------------------------------------------------------------- the stages
-def _multi_refresh(model, marks):
-    """Each photo's own stage refresh (blur, points on its visible surface, its jaw contour)."""
+def _multi_refresh(model, marks, noises, photo_opts):
+    """Each photo's own stage refresh (its blur at the model's resolution, points on its visible
+    surface, its photo noise re-measured at the current best, its jaw contour), then the photo
+    weights and the unit for the photos' new noise (:meth:`MultiPhotoObjective.set_noise`)."""
     from ._pipeline import stage_refresh
 
-    hooks = [stage_refresh(model, m) for m in marks]
+    hooks = [stage_refresh(model, m, nz) for m, nz in zip(marks, noises)]
 
     def refresh(multi: MultiPhotoObjective, stage, x_full: np.ndarray) -> None:
         for p, (obj, hook) in enumerate(zip(multi.objectives, hooks)):
-            hook(obj, stage, multi.layout.photo_vector(x_full, p))
+            hook(obj, replace(stage, blur=photo_opts[p].blur[stage.index]), multi.layout.photo_vector(x_full, p))
+        multi.set_noise([nz["lambda"] for nz in noises])
     return refresh
 
 
@@ -646,11 +656,11 @@ def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int,
     return PhotoFit(p, names[p], view, expression, parts)
 
 
-def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, opts,
+def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, photo_opts,
                  timer, names, noises, check: dict | None) -> FitResult:
     layout = multi.layout
     x = layout.to_full(outcome.x_free)
-    fits = [_photo_fit(method, model, multi, x, p, marks, starts, noises, opts, timer, names)
+    fits = [_photo_fit(method, model, multi, x, p, marks, starts, noises, photo_opts[p], timer, names)
             for p in range(layout.n_photos)]
     total = float(multi.energy_full(x[None])[0])
     if check is not None:       # each photo's excess (nats per shared coefficient) for the report

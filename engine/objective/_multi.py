@@ -188,6 +188,19 @@ class MultiPhotoObjective:
         out.colour_prior, out.nfev, out.model = self.colour_prior, 0, self.model
         return out, index
 
+    def set_noise(self, lambdas) -> None:
+        """The photos' noise factors ``λ_p`` changed (each photo's objective already rescaled to its
+        own, ``E_I + λ_p (…)``): the weights ``c_p = λ/λ_p`` and the unit ``λ`` (their harmonic mean)
+        follow, and the shared priors, counted in ``λ``, with them."""
+        lams = np.asarray(lambdas, np.float64)
+        if lams.shape != (self.n_photos,) or not np.all(lams > 0):
+            raise ValueError(f"set_noise: {self.n_photos} positive noise factors expected, got {lambdas!r}")
+        unit = len(lams) / float(np.sum(1.0 / lams))
+        f = unit / self.unit
+        self.shape_prior, self.colour_prior = self.shape_prior * f, self.colour_prior * f
+        self.expression_prior = self.expression_prior * f
+        self.unit, self.photo_weights = unit, unit / lams
+
     def nats(self, energy):
         """An energy of this objective as a negative log-posterior (nats, up to a constant)."""
         return np.asarray(energy, np.float64) / self.unit

@@ -10,8 +10,9 @@
    client from each request's scheduled time. Each open-loop run sends ``--requests`` (3000)
    requests after ``--warmup`` seconds of the same load, and reports p50/p90/p95/p99 with a 95 %
    confidence interval of the p99, the API process's own CPU time per request (from ``/proc``,
-   which hardly depends on what else loads the machine) and the machine's load average before and
-   after. ``--api-keys`` runs the same with API keys on (every request authenticated, per-key
+   which hardly depends on what else loads the machine), how long per request the API waited for
+   a CPU (runnable but not running: ``/proc/<pid>/task/*/schedstat``) and the machine's load
+   average before and after. ``--api-keys`` runs the same with API keys on (every request authenticated, per-key
    limit raised); ``--ab N`` instead runs only ``POST`` at 50 req/s with keys off and on, N times.
 2. **Worker scaling.** Submits the same N fits to 1, then 2, ``facefit worker`` processes and
    reports jobs per minute from the jobs' own start/end times.
@@ -194,13 +195,26 @@ def _cpu_seconds(pid: int) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
+def _run_queue_seconds(pid: int) -> float:
+    """Time the threads of ``pid`` and its children spent runnable but waiting for a CPU (schedstat)."""
+    total = 0
+    for p in (pid, *child_pids(pid)):
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                total += int((task / "schedstat").read_text().split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    return total / 1e9
+
+
 def _measured(pid: int, label: str, run) -> dict:
     # the API's own CPU per request hardly depends on other load, unlike the latencies; the machine's
-    # 1-minute load average before and after says how much other load there was
-    load0, c0 = os.getloadavg()[0], _cpu_seconds(pid)
+    # 1-minute load average and the API's wait for a CPU say how much the other load delayed it
+    load0, c0, w0 = os.getloadavg()[0], _cpu_seconds(pid), _run_queue_seconds(pid)
     r = run()
-    return {"label": label, **r, "api_cpu_ms": (_cpu_seconds(pid) - c0) * 1e3 / max(r["requests"], 1),
-            "load": [load0, os.getloadavg()[0]]}
+    n = max(r["requests"], 1)
+    return {"label": label, **r, "api_cpu_ms": (_cpu_seconds(pid) - c0) * 1e3 / n,
+            "api_cpu_wait_ms": (_run_queue_seconds(pid) - w0) * 1e3 / n, "load": [load0, os.getloadavg()[0]]}
 
 
 def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, float]:
@@ -215,8 +229,8 @@ def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, f
 
 def _print_runs(runs: list[dict]) -> None:
     print("| run | requests | req/s | p50 ms | p90 ms | p95 ms | p99 ms (95 % CI) | max ms | errors "
-          "| API CPU ms / request | load average before → after |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| API CPU ms / request | API wait for a CPU ms / request | load average before → after |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
         ci = r.get("p99_ci_ms")
         ci = f" ({ci[0]:.1f}–{ci[1]:.1f})" if ci else ""
@@ -225,7 +239,7 @@ def _print_runs(runs: list[dict]) -> None:
         load = f"{load[0]:.1f} → {load[1]:.1f}" if load else "–"
         print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {p95} | "
               f"**{r['p99_ms']:.1f}**{ci} | {r.get('max_ms') or float('nan'):.1f} | {r['errors']} | "
-              f"{r.get('api_cpu_ms', float('nan')):.2f} | {load} |")
+              f"{r.get('api_cpu_ms', float('nan')):.2f} | {r.get('api_cpu_wait_ms', float('nan')):.2f} | {load} |")
 
 
 def _print_report(args, results: dict) -> None:

@@ -101,18 +101,20 @@ def test_free_vector_round_trip(scene):
     np.testing.assert_allclose(obj(xf[None]), obj.energy_full(x[None]))
 
 
-def test_population_threads_give_the_same_energies(scene):
-    from engine.objective import _objective
+def test_population_threads_give_the_same_energies(scene, monkeypatch):
+    from engine.objective import _kernel, _objective
 
     obj, x = scene
     lay = obj.layout
     X = np.clip(x + 0.02 * np.random.default_rng(4).standard_normal((40, lay.size)) * (lay.upper - lay.lower),
                 lay.lower, lay.upper)
     one = obj.energy_full(X)
+    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", 100)      # the scene has 400 points
     previous = _objective.set_population_threads(2)
     try:
         two, again = obj.energy_full(X), obj.energy_full(X)     # the split checked, then used
     finally:
         _objective.set_population_threads(previous)
     assert np.array_equal(one, two) and np.array_equal(one, again)
-    assert obj.energy_full(X[:1])[0] == obj.energy_full(X[:1])[0]
+    if _kernel.concurrent_kernels():
+        assert any(key[0] == (40, obj.ns + obj.nc + 2) and key[3] == obj.K for key in _objective._SPLIT_VERDICTS)

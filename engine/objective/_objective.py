@@ -39,8 +39,10 @@ _BUFFER_ROWS = 256
 
 #: Threads that evaluate a population (:func:`set_population_threads`); 1: the caller's alone.
 _POPULATION_THREADS = 1
-#: Fewest rows in each half of a split product (BLAS treats a few rows as a matrix-vector product).
+#: Fewest members in each half, and fewest sample points, of a population worth splitting
+#: (below, handing over costs what the helper saves; measured: K = 500 gained nothing).
 _MIN_SPLIT_ROWS = 16
+_MIN_SPLIT_POINTS = 1000
 _SPLIT_VERDICTS: dict = {}
 _HELPER = None
 _HELPER_LOCK = threading.Lock()
@@ -49,12 +51,13 @@ _HELPER_LOCK = threading.Lock()
 def set_population_threads(n: int) -> int:
     """Evaluate each population on up to ``n`` threads (1 or 2; returns the previous setting).
 
-    With 2, :meth:`Objective.energy_full` hands the second half of the population to a helper
-    thread: its rows of the three GEMMs and its members' colour kernel (BLAS and numba stay on one
-    thread each; both release the interpreter lock), while this thread does the first half and
-    the landmark and prior terms. Every member's energy is computed exactly as on one thread
-    (each is its own rows and its own kernel iteration; a split BLAS shape is first checked to
-    give the same bits), so only the wall time changes. Per process.
+    With 2, :meth:`Objective.energy_full` shares a population with a helper thread: each makes
+    half of the columns (sample points) of the three GEMMs, then the colour kernel of half of the
+    members (BLAS and numba on one thread each; both release the interpreter lock), and this
+    thread also the landmark and prior terms. Every energy is computed exactly as on one thread
+    (an element of a product or a member's kernel iteration does not depend on the others; a
+    split BLAS shape is first checked to give the same bits), so only the wall time changes.
+    Per process.
     """
     global _POPULATION_THREADS
     previous, _POPULATION_THREADS = _POPULATION_THREADS, max(1, min(int(n), 2))
@@ -71,17 +74,17 @@ def _helper():
         return _HELPER
 
 
-def _split_agrees(objective, A: np.ndarray, S, C, Nrm) -> bool:
-    """Whether the GEMMs of this shape split in two halves give the single call's bits (compared
-    once per shape and process on the objective's own operands; the products are left in ``S, C, Nrm``
-    either way, the next call makes them again)."""
-    key = (A.shape, objective.ns, objective.nc, objective.K)
+def _split_agrees(objective, A: np.ndarray, S, C, Nrm, cut: int) -> bool:
+    """Whether the GEMMs of this shape made in two column ranges give the single call's bits
+    (compared once per shape and process on the objective's own operands; the products are left
+    in ``S, C, Nrm`` either way, the caller makes them again)."""
+    key = (A.shape, objective.ns, objective.nc, objective.K, cut)
     verdict = _SPLIT_VERDICTS.get(key)
     if verdict is None:
         whole = [np.empty_like(S), np.empty_like(C), np.empty_like(Nrm)]
-        objective._products(A, *whole, 0, len(A))
-        objective._products(A, S, C, Nrm, 0, len(A) // 2)
-        objective._products(A, S, C, Nrm, len(A) // 2, len(A))
+        objective._products(A, *whole, 0, S.shape[1])
+        objective._products(A, S, C, Nrm, 0, cut)
+        objective._products(A, S, C, Nrm, cut, S.shape[1])
         verdict = _SPLIT_VERDICTS[key] = all(np.array_equal(a, b) for a, b in zip(whole, (S, C, Nrm)))
     return verdict
 
@@ -403,9 +406,10 @@ class Objective:
         A[:, ns] = 1.0
         A[:, ns + 1 + nc] = 1.0
         S, C, Nrm = self._synthesis_buffers(P)
-        half = self._split_rows(A, S, C, Nrm)          # 0: every row here; else rows half: on the helper
-        made = _helper().submit(self._products, A, S, C, Nrm, half, P) if half else None
-        self._products(A, S, C, Nrm, 0, half or P)
+        cut = self._split_columns(A, S, C, Nrm)        # 0: all here; else the helper makes columns cut:
+        half = P // 2 if cut else 0                    # ... and the colour kernel of members half:
+        made = _helper().submit(self._products, A, S, C, Nrm, cut, 3 * K) if cut else None
+        self._products(A, S, C, Nrm, 0, cut or 3 * K)
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
@@ -416,7 +420,7 @@ class Objective:
                                   else np.ascontiguousarray(r32[:, _R[name]])
                                   for name, n in (("ambient_r", 3), ("diffuse_r", 3), ("specular", 1),
                                                   ("shininess", 1), ("gain_r", 3), ("offset_r", 3), ("contrast", 1))]
-        # the helper's half of the colour term starts when its products are made (jobs run in order)
+        # the helper's members of the colour term, once it has made its columns (its jobs run in order)
         later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P) if half else None
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
@@ -432,9 +436,10 @@ class Objective:
             if e_lm is None:
                 e_lm = self._landmark_energy(X, Q64, T64, f64[:, None])
             e_lm = self.landmark_weight * e_lm
+        if made is not None:
+            made.result()                              # the helper's columns (raises what they raised)
         fused = self._colour_rows(S, C, Nrm, members, 0, half or P)
         if later is not None:
-            made.result()                              # (raises what the helper's products raised)
             rest = later.result()
             fused = None if fused is None or rest is None else tuple(map(np.concatenate, zip(fused, rest)))
         if fused is not None:
@@ -450,24 +455,26 @@ class Objective:
         return total
 
     def _products(self, A: np.ndarray, S, C, Nrm, lo: int, hi: int) -> None:
-        """Rows ``lo:hi`` of the shape, colour and normal GEMMs."""
+        """Columns ``lo:hi`` (of the planar ``3K``) of the shape, colour and normal GEMMs, every member."""
         ns = self.ns
-        np.matmul(A[lo:hi, :ns + 1], self._s_aug32, out=S[lo:hi])
-        np.matmul(A[lo:hi, ns + 1:], self._c_aug32, out=C[lo:hi])
-        np.matmul(A[lo:hi, :ns + 1], self._n_aug32, out=Nrm[lo:hi])
+        np.matmul(A[:, :ns + 1], self._s_aug32[:, lo:hi], out=S[:, lo:hi])
+        np.matmul(A[:, ns + 1:], self._c_aug32[:, lo:hi], out=C[:, lo:hi])
+        np.matmul(A[:, :ns + 1], self._n_aug32[:, lo:hi], out=Nrm[:, lo:hi])
 
-    def _split_rows(self, A: np.ndarray, S, C, Nrm) -> int:
-        """Where the population splits between this thread and the helper (0: no split).
+    def _split_columns(self, A: np.ndarray, S, C, Nrm) -> int:
+        """Where the products' columns split between this thread and the helper (0: no split).
 
-        A member's rows of the products and its iteration of the colour kernel do not depend on
-        the other members, but BLAS picks its kernel by shape; so a split is used only where, for
-        this shape, it gave the single call's bits (checked once per shape and process,
+        An element of a product does not depend on the other columns, nor a member's colour term
+        on the other members; but BLAS picks its kernel by shape, so a split is used only where,
+        for this shape, it gave the single call's bits (checked once per shape and process,
         :func:`_split_agrees`), and only where numba's threads may be entered from two threads.
+        (Columns, not rows: each thread then packs half of the bases instead of all of them.)
         """
-        half = len(A) // 2
-        if _POPULATION_THREADS < 2 or half < _MIN_SPLIT_ROWS or not (self.use_kernel and concurrent_kernels()):
+        cut = (3 * self.K // 2) // 16 * 16                # 64-byte aligned
+        if (_POPULATION_THREADS < 2 or len(A) < 2 * _MIN_SPLIT_ROWS or self.K < _MIN_SPLIT_POINTS
+                or not (self.use_kernel and concurrent_kernels())):
             return 0
-        return half if _split_agrees(self, A, S, C, Nrm) else 0
+        return cut if _split_agrees(self, A, S, C, Nrm, cut) else 0
 
     def _colour_rows(self, S, C, Nrm, members: list, lo: int, hi: int):
         """The fused colour kernel on members ``lo:hi`` (None: no kernel; the numpy path is used)."""

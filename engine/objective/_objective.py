@@ -280,24 +280,40 @@ class Objective:
         k = self.n_points if n_points is None else int(n_points)
         x_full = np.asarray(x_full, np.float64)
         alpha = x_full[:self.ns]
-        shape = self.model.shape_mean.astype(np.float64) + np.tensordot(alpha, self._shape_basis, 1)
-        cam = self.camera_for(x_full)
-        xc = cam.to_camera(shape)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = cam.focal * xc[:, :2] / xc[:, 2:3] + np.array([cam.cx, cam.cy])
-        ras = rasterise(uv, xc[:, 2], self.model.triangles, self.width, self.height)
-        covered = np.flatnonzero(ras.triangle_ids.ravel() >= 0)
+        shape, covered, covered_ids, covered_bary = self._visible_surface(x_full)
         self.covered_px = int(len(covered))
         if len(covered) < 10:
             raise ValueError("the face is not visible in the image for the initial pose "
                              f"({len(covered)} pixels covered); check the landmarks or the pose")
         pick = self.rng.choice(covered, size=k, replace=len(covered) < k)
         pick.sort()  # raster order: the photo lookups of neighbouring points share cache lines
-        tri_ids = ras.triangle_ids.ravel()[pick]
-        bary = ras.barycentric.reshape(-1, 3)[pick].astype(np.float64)
+        at = np.searchsorted(covered, pick)                            # pick's places among the covered
+        tri_ids = covered_ids[at]
+        bary = covered_bary[at].astype(np.float64)
         corners = self.model.triangles[tri_ids]                       # (K, 3)
         self._set_points(corners, bary, shape, alpha)
         return k
+
+    def _visible_surface(self, x_full: np.ndarray):
+        """The reference shape of ``x_full`` and its z-buffer render's covered pixels (flat indices,
+        their triangles and barycentric coordinates), kept for the last shape and pose: the first
+        stage redraws its points on exactly the render the objective was built on."""
+        rho = x_full[self.layout.rho0:]
+        key = (x_full[:self.ns].tobytes(), rho[0:6].tobytes(), float(rho[_R["log_focal"]]))
+        memo = getattr(self, "_surface", None)
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        shape = self.model.shape_mean.astype(np.float64) + np.tensordot(x_full[:self.ns], self._shape_basis, 1)
+        cam = self.camera_for(x_full)
+        xc = cam.to_camera(shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = cam.focal * xc[:, :2] / xc[:, 2:3] + np.array([cam.cx, cam.cy])
+        ras = rasterise(uv, xc[:, 2], self.model.triangles, self.width, self.height)
+        ids = ras.triangle_ids.ravel()
+        covered = np.flatnonzero(ids >= 0)
+        surface = (shape, covered, ids[covered], ras.barycentric.reshape(-1, 3)[covered])
+        self._surface = (key, surface)
+        return surface
 
     def _set_points(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray,
                     alpha_ref: np.ndarray | None = None) -> None:

@@ -51,6 +51,10 @@ def test_each_photo_gets_its_own_expression(expressive):
     for pf in res.photos:         # each photo's mesh: the shared identity with its own expression
         np.testing.assert_allclose(pf.result.vertices, m.shape(res.alpha, pf.expression), atol=1e-3)
     np.testing.assert_allclose(res.vertices, res.photos[0].result.vertices)
+    for pf in res.photos:         # the identity check's figures in the report, nats
+        parts = pf.energy_parts
+        assert parts["identity_nats"] == pytest.approx(pf.score * (m.n_shape + m.n_colour), rel=1e-9)
+        assert 0 < parts["identity_expected_nats"] < parts["identity_null_cut_nats"]
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +105,8 @@ def test_the_colour_jacobian_is_the_objectives_derivative(two_photo_objective):
         xa, xb = xp.copy(), xp.copy()
         xa[j] += h
         xb[j] -= h
-        fd = (obj.energy_and_gradient(xa, _residuals=True)[2] - obj.energy_and_gradient(xb, _residuals=True)[2]) / (2 * h)
+        r = [obj.energy_and_gradient(v, _residuals=True)[2] for v in (xa, xb)]
+        fd = (r[0] - r[1]) / (2 * h)
         err = np.abs(fd - J[:, :, j])[:, valid]
         # a step that crosses a pixel edge of the bilinear photo has another slope: most points agree
         assert np.mean(err < 1e-4 * (np.abs(J[:, :, j]).max() + 1e-9)) > 0.98, name

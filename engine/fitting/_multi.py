@@ -245,8 +245,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
 
 # --------------------------------------------------------------------------- a photo of somebody else
 #: False-alarm rate of the identity check: a photo of the same person, its likelihood calibrated,
-#: is left out with this probability (the cut is the 1 − IDENTITY_ALPHA quantile of its excess's
-#: distribution for the same person, :func:`identity_check`).
+#: is left out with this probability (Wilks: twice the nats its own identity gains is χ² with one
+#: degree of freedom per shared coefficient; the cut is that χ²'s 1 − IDENTITY_ALPHA quantile).
 IDENTITY_ALPHA = 1e-3
 
 
@@ -273,9 +273,8 @@ class _PhotoModel:
     there (as a bounded fit keeps it); one the photo does not constrain (no specular highlight)
     adds nothing (pseudo-inverse)."""
 
-    def __init__(self, multi: MultiPhotoObjective, x_full: np.ndarray, p: int, shared: np.ndarray,
-                 colour_scale: float = 1.0) -> None:
-        index, g, H = multi.photo_quadratic(x_full, p, colour_scale)
+    def __init__(self, multi: MultiPhotoObjective, x_full: np.ndarray, p: int, shared: np.ndarray) -> None:
+        index, g, H = multi.photo_quadratic(x_full, p)
         lay = multi.layout
         theta = np.isin(index, shared)
         x = x_full[index]
@@ -292,7 +291,7 @@ class _PhotoModel:
 
 
 def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions | None = None,
-                   rng=None, alpha: float = IDENTITY_ALPHA, colour_scales=None) -> dict:
+                   rng=None, alpha: float = IDENTITY_ALPHA) -> dict:
     """Leave-one-out in the joint fit's local quadratic models: for each photo ``p`` of ``photos``,
     how many nats worse the identity and colour fitted to the OTHER photos explain it than an
     identity of its own does, its own pose, light and expression refitted in both —
@@ -321,8 +320,7 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     k = len(shared)
     P = multi.prior_precision()[shared]
     b0 = P * x_full[shared]                       # the priors' gradient at the joint fit
-    scales = np.ones(len(photos)) if colour_scales is None else np.asarray(colour_scales, np.float64)
-    models = {p: _PhotoModel(multi, x_full, p, shared, c) for p, c in zip(photos, scales)}
+    models = {p: _PhotoModel(multi, x_full, p, shared) for p in photos}
     nats, cuts, expected = [], [], []
     for p in photos:
         others = [q for q in photos if q != p]
@@ -397,8 +395,9 @@ class _CheckStage:
 
 def odd_photo(check: dict) -> int | None:
     """The photo the identity check leaves out, or None: of the photos whose ``D_p`` is above their
-    cut, the one furthest above it (relative to its cut). Of two photos that disagree neither can be told apart as the
-    stranger: the first photo (the one the mesh shows) is the reference, the other is left out."""
+    cut, the one furthest above it (relative to its cut). Of two photos that disagree neither can be
+    told apart as the stranger: the first photo (the one the mesh shows) is the reference, the other
+    is left out."""
     per, cut = np.asarray(check["per_coefficient"]), np.asarray(check["cut"])
     if not np.any(per > cut):
         return None
@@ -406,6 +405,12 @@ def odd_photo(check: dict) -> int | None:
     if len(photos) == 2:
         return photos[1]
     return photos[int(np.argmax(per / cut))]
+
+
+def _identity_parts(check: dict, i: int) -> dict:
+    """The ``i``-th photo's figures of the identity check for its ``energy_parts`` (nats)."""
+    return {"identity_nats": float(check["nats"][i]), "identity_expected_nats": float(check["expected"][i]),
+            "identity_null_cut_nats": float(check["null_cut"][i] * check["k"])}
 
 
 def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises,
@@ -425,8 +430,10 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     fits.insert(odd, left)
     score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
     cut = dict(zip(check["photos"], np.broadcast_to(np.asarray(check["cut"], np.float64), (len(check["photos"]),))))
-    fits = [replace(pf, index=p, name=names[p], score=float(score.get(p, np.nan)),
-                    outlier=pf.outlier or p == odd) for p, pf in enumerate(fits)]
+    where = {p: i for i, p in enumerate(check["photos"])}
+    fits = [replace(pf, index=p, name=names[p], score=float(score.get(p, np.nan)), outlier=pf.outlier or p == odd,
+                    energy_parts={**pf.energy_parts, **(_identity_parts(check, where[p]) if p in where else {})})
+            for p, pf in enumerate(fits)]
     d = score[odd]
     others = ", ".join(names[p] for p in keep)
     warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it {d:.2f} nats per "
@@ -664,7 +671,8 @@ def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outco
             for p in range(layout.n_photos)]
     total = float(multi.energy_full(x[None])[0])
     if check is not None:       # each photo's excess (nats per shared coefficient) for the report
-        fits = [replace(pf, score=float(d)) for pf, d in zip(fits, check["per_coefficient"])]
+        fits = [replace(pf, score=float(d), energy_parts={**pf.energy_parts, **_identity_parts(check, i)})
+                for i, (pf, d) in enumerate(zip(fits, check["per_coefficient"]))]
     # the single-photo fields are the first photo's; its energy history is the optimiser's
     first = replace(fits[0].result, energy_history=outcome.energy_history(), history=outcome.history(),
                     stopped=outcome.stopped, optimizer_result=outcome.results[-1] if outcome.results

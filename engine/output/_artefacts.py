@@ -108,7 +108,20 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
     memo: dict = {}                           # work the exporters share (the photo texture)
     with _one_blas_thread():
-        return {name: table[name](result, model, image, texture=texture, memo=memo) for name in names}
+        # the overlay on a second thread while the meshes bake (both mostly in numpy and OpenCV,
+        # which release the interpreter lock); each artefact's bytes are made as on one thread
+        aside = None
+        if "overlay.png" in names and len(names) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-overlay")
+            aside = pool.submit(table["overlay.png"], result, model, image, texture=texture, memo=memo)
+            pool.shutdown(wait=False)
+        try:
+            return {name: aside.result() if aside is not None and name == "overlay.png"
+                    else table[name](result, model, image, texture=texture, memo=memo) for name in names}
+        finally:
+            if aside is not None:
+                aside.cancel() or aside.exception()     # never leave it running past the BLAS limit
 
 
 def _one_blas_thread():

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import gc
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -101,6 +102,9 @@ def run_bench(args: argparse.Namespace) -> int:
 
 
 def run_fit(args: argparse.Namespace) -> int:
+    # The fit and the outputs use BLAS on one thread (FitOptions.threads, export_artefacts); said
+    # before numpy loads OpenBLAS, its idle second thread does not spin against the detection child.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     gc.disable()     # the imports make many objects and little garbage: no collections until the fit
     try:
         return _run_fit(args)
@@ -226,8 +230,6 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 def _free_cpus() -> int:
     """2 when this process may use two CPUs that others are not keeping busy, else 1."""
-    import os
-
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux

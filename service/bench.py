@@ -121,8 +121,10 @@ async def _paced(host: str, port: int, request: bytes, clients: int, rate: float
             await reader.readexactly(length)
         return status
 
+    reconnects = 0
+
     async def client(i: int):
-        nonlocal errors
+        nonlocal errors, reconnects
         reader, writer = await asyncio.open_connection(host, port)
         local = random.Random(rng.random())
         t_start = time.perf_counter()
@@ -137,6 +139,7 @@ async def _paced(host: str, port: int, request: bytes, clients: int, rate: float
                 except (ConnectionResetError, asyncio.IncompleteReadError):
                     # the server closed an idle keep-alive connection (uvicorn: after 5 s), as a
                     # browser would see it: reconnect and send again, the wait counts as latency
+                    reconnects += 1
                     writer.close()
                     reader, writer = await asyncio.open_connection(host, port)
                     writer.write(request)
@@ -157,7 +160,7 @@ async def _paced(host: str, port: int, request: bytes, clients: int, rate: float
     await asyncio.gather(*(client(i) for i in range(clients)))
     elapsed = time.perf_counter() - t0
     return {"clients": clients, "target_rps": rate, "rps": len(latencies) / elapsed, **quantiles(latencies),
-            "errors": errors, "error_kinds": kinds}
+            "errors": errors, "error_kinds": kinds, "reconnects": reconnects}
 
 
 def quantiles(latencies: list[float]) -> dict:
@@ -228,17 +231,18 @@ def jobs_per_minute(conn, queue_name: str, job_ids: list[str]) -> tuple[float, f
 
 
 def _print_runs(runs: list[dict]) -> None:
-    print("| run | requests | req/s | p50 ms | p90 ms | p95 ms | p99 ms (95 % CI) | max ms | errors "
+    print("| run | requests | req/s | p50 ms | p90 ms | p95 ms | p99 ms (95 % CI) | max ms | errors (reconnects) "
           "| API CPU ms / request | API wait for a CPU ms / request | load average before → after |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
         ci = r.get("p99_ci_ms")
         ci = f" ({ci[0]:.1f}–{ci[1]:.1f})" if ci else ""
         p95 = f"{r['p95_ms']:.1f}" if r.get("p95_ms") is not None else "–"
+        reconnects = f" ({r['reconnects']})" if "reconnects" in r else ""
         load = r.get("load")
         load = f"{load[0]:.1f} → {load[1]:.1f}" if load else "–"
         print(f"| {r['label']} | {r['requests']} | {r['rps']:.0f} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {p95} | "
-              f"**{r['p99_ms']:.1f}**{ci} | {r.get('max_ms') or float('nan'):.1f} | {r['errors']} | "
+              f"**{r['p99_ms']:.1f}**{ci} | {r.get('max_ms') or float('nan'):.1f} | {r['errors']}{reconnects} | "
               f"{r.get('api_cpu_ms', float('nan')):.2f} | {r.get('api_cpu_wait_ms', float('nan')):.2f} | {load} |")
 
 

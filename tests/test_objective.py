@@ -112,9 +112,9 @@ def test_population_threads_give_the_same_energies(scene, monkeypatch):
     monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", 100)      # the scene has 400 points
     previous = _objective.set_population_threads(2)
     try:
-        two, again = obj.energy_full(X), obj.energy_full(X)     # the split checked, then used
+        two, again, third = obj.energy_full(X), obj.energy_full(X), obj.energy_full(X)   # seen, checked, used
     finally:
         _objective.set_population_threads(previous)
-    assert np.array_equal(one, two) and np.array_equal(one, again)
+    assert np.array_equal(one, two) and np.array_equal(one, again) and np.array_equal(one, third)
     if _kernel.concurrent_kernels():
         assert any(key[0] == (40, obj.ns + obj.nc + 2) and key[3] == obj.K for key in _objective._SPLIT_VERDICTS)

@@ -44,6 +44,7 @@ _POPULATION_THREADS = 1
 _MIN_SPLIT_ROWS = 16
 _MIN_SPLIT_POINTS = 1000
 _SPLIT_VERDICTS: dict = {}
+_SPLIT_SEEN: set = set()
 _HELPER = None
 _HELPER_LOCK = threading.Lock()
 
@@ -76,10 +77,13 @@ def _helper():
 
 def _split_agrees(objective, A: np.ndarray, S, C, Nrm, cut: int) -> bool:
     """Whether the GEMMs of this shape made in two column ranges give the single call's bits
-    (compared once per shape and process on the objective's own operands; the products are left
-    in ``S, C, Nrm`` either way, the caller makes them again)."""
+    (compared once per shape and process, at the shape's second call, on the objective's own
+    operands; the products are left in ``S, C, Nrm`` either way, the caller makes them again)."""
     key = (A.shape, objective.ns, objective.nc, objective.K, cut)
     verdict = _SPLIT_VERDICTS.get(key)
+    if verdict is None and key not in _SPLIT_SEEN:
+        _SPLIT_SEEN.add(key)          # a shape met once (the curvature probes) is not worth the check
+        return False
     if verdict is None:
         whole = [np.empty_like(S), np.empty_like(C), np.empty_like(Nrm)]
         objective._products(A, *whole, 0, S.shape[1])

@@ -349,8 +349,8 @@ class MultiPhotoObjective:
         lam_p = self.unit / self.photo_weights[p]
         res, valid, J = colour_jacobian(obj, xp, cols)
         scale = 2.0 * colour_scale / (lam_p * obj.K)    # d²/dx² of Σ|r|² / (K λ_p), Gauss–Newton
-        g = scale * np.einsum("ak,aki->i", res * valid, J)
         Jf = J.reshape(-1, len(cols))
+        g = scale * ((res * valid).reshape(-1) @ Jf)
         H = scale * (Jf.T @ Jf)
         if obj.landmarks2d is not None and obj.landmark_weight > 0:
             d, Jl = landmark_jacobian(obj, xp, cols)
@@ -358,8 +358,9 @@ class MultiPhotoObjective:
             nu = obj.lm_nu
             # dρ/dq of ρ(q) = q/2 (Gaussian) or (ν+2)/2 log(1 + q/ν), times dq/d(d²), in nats
             w = 2.0 * obj.lm_inv_s2 * (0.5 * (nu + 2) / (nu + q) if nu > 0 else 0.5) * obj.landmark_weight / lam_p
-            g += np.einsum("l,la,lai->i", w, d, Jl)
-            H += np.einsum("l,lai,laj->ij", w, Jl, Jl)
+            Jw = (Jl * np.sqrt(w)[:, None, None]).reshape(-1, len(cols))
+            g += (d * w[:, None]).reshape(-1) @ Jl.reshape(-1, len(cols))
+            H += Jw.T @ Jw
         j = obj.layout.rho0 + RHO["log_focal"]
         if obj.focal_prior is not None and lay.free[idx[j]]:
             mu, sd, wf = obj.focal_prior
@@ -393,9 +394,10 @@ class MultiPhotoObjective:
 def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None = None):
     """The colour residuals ``r = I_photo − I_model`` of one photo's objective at ``x_full`` and their
     Jacobian: ``(r (3, K), valid (K,), J (3, K, len(cols)))`` over the single-photo vector's entries
-    ``cols`` (default all). The derivatives of :meth:`Objective.energy_and_gradient`'s model, per
-    point (bilinear photo gradient, the linearised normals): its colour gradient is ``Σ 2 r·J / K``
-    over the visible points. An invisible point's rows are 0 (its cost is the constant penalty).
+    ``cols`` (default all). The model of :meth:`Objective.energy_and_gradient` (its residuals, the
+    bilinear photo gradient, the linearised normals) differentiated per point: its colour gradient is
+    ``Σ 2 r·J / K`` over the visible points (a test holds the two together). An invisible point's
+    rows are 0 (its cost is the constant penalty).
     """
     from ..render import LUMINANCE
     from ._objective import _euler_derivatives, euler_matrices
@@ -404,7 +406,6 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     x = np.asarray(x_full, np.float64)
     ns, nc, r0 = obj.ns, obj.nc, obj.layout.rho0
     cols = np.arange(len(x)) if cols is None else np.asarray(cols, np.int64)
-    u, v, res, valid = obj.energy_and_gradient(x, _residuals=True)
     rho = x[r0:]
     g = lambda name, n=1: rho[RHO[name]:RHO[name] + n]  # noqa: E731
     S = obj.s_mean + np.tensordot(x[:ns], obj.s_basis, 1)
@@ -414,6 +415,7 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     Xc = Q @ S + (obj.T0 + rho[3:6])[:, None]
     f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
     z = Xc[2]
+    u, v = f * Xc[0] / z + cx, f * Xc[1] / z + cy
     m_raw = obj.n_ref + np.tensordot(x[:ns] - obj.alpha_ref, obj.n_basis, 1)
     m_len = np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3))
     n0 = m_raw / m_len
@@ -444,6 +446,10 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     I00, I01, I10, I11 = (img[i].astype(float) for i in (i00, i00 + 1, i00 + W, i00 + W + 1))
     Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T                            # (3, K)
     Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
+    sample = ((1 - fx) * (1 - fy) * I00 + fx * (1 - fy) * I01 + (1 - fx) * fy * I10 + fx * fy * I11).T
+    res = sample - (-Mg @ L + g("offset_r", 3)[:, None])
+    valid = ((u >= 0) & (u <= obj.width - 1) & (v >= 0) & (v <= obj.height - 1) & (z > 1e-3)
+             & (np.sum(N * Xc, 0) < 0))                  # inside the photo, in front, facing the camera
     # per point: d r / d Xc, d r / d N, d r / d d (3 x 3 each, channel x coordinate)
     refl = 2 * ndl * N - d[:, None]
     drv_dX = -(refl - np.sum(refl * w, 0) * w) / xlen
@@ -459,14 +465,16 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     dm = np.einsum("adk,de->aek", dN, Q)
     dm = (dm - np.einsum("aek,ek,fk->afk", dm, n0, n0)) / m_len
     J = np.zeros((3, len(res[0]), len(cols)))
-    sel = cols < ns
-    if np.any(sel):
-        J[:, :, sel] = (np.einsum("adk,idk->aki", dS, obj.s_basis[cols[sel]])
-                        + np.einsum("adk,idk->aki", dm, obj.n_basis[cols[sel]]))
-    sel = (cols >= ns) & (cols < ns + nc)
-    if np.any(sel):
+    sel = np.flatnonzero(cols < ns)
+    if len(sel):            # d r_a / d α_i = Σ_d (dS_ad s_i,d + dm_ad n_i,d): a product per channel
+        rows = np.concatenate([obj.s_basis[cols[sel]], obj.n_basis[cols[sel]]], 1)       # (i, 6, K)
+        J[:, :, sel] = np.matmul(np.concatenate([dS, dm], 1).transpose(0, 2, 1)[:, :, None, :],
+                                 rows.transpose(2, 1, 0)[None])[:, :, 0, :]
+    sel = np.flatnonzero((cols >= ns) & (cols < ns + nc))
+    if len(sel):
         dC = Mg[:, :, None] * (amb[:, None] + dif[:, None] * lam)[None]            # (3, 3, K)
-        J[:, :, sel] = np.einsum("adk,idk->aki", dC, obj.c_basis[cols[sel] - ns])
+        J[:, :, sel] = np.matmul(dC.transpose(0, 2, 1)[:, :, None, :],
+                                 obj.c_basis[cols[sel] - ns].transpose(2, 1, 0)[None])[:, :, 0, :]
     dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
     dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
     G = gain[:, None] * L

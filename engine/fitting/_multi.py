@@ -255,7 +255,7 @@ def identity_cut(weights, alpha: float = IDENTITY_ALPHA) -> float:
     nats; an int ``k`` is k weights of 1, i.e. ``χ²_k(1 − alpha) / (2k)`` (Wilks). Pearson's
     approximation: the shifted, scaled χ² with the same first three cumulants (exact for equal
     weights; within 1.5 % of Imhof's inversion at 10⁻³ on the identity check's weights)."""
-    from scipy.stats import chi2
+    from scipy.special import chdtri      # χ²'s inverse survival function (scipy.stats costs 0.3 s to import)
 
     w = np.ones(int(weights)) if np.ndim(weights) == 0 else np.asarray(weights, np.float64)
     k = len(w)
@@ -263,7 +263,7 @@ def identity_cut(weights, alpha: float = IDENTITY_ALPHA) -> float:
         return math.inf
     k1, k2, k3 = float(np.sum(w)), 2.0 * float(np.sum(w ** 2)), 8.0 * float(np.sum(w ** 3))
     dof, scale = 8.0 * k2 ** 3 / k3 ** 2, k3 / (4.0 * k2)
-    return (k1 - scale * dof + scale * float(chi2.isf(alpha, dof))) / (2.0 * k)
+    return (k1 - scale * dof + scale * float(chdtri(dof, alpha))) / (2.0 * k)
 
 
 class _PhotoModel:

@@ -398,7 +398,7 @@ def _load_kernel(integer: bool) -> None:
 
 def preload() -> None:
     """Load the colour kernel a fit calls first (integer specular exponent) and the landmark
-    kernel now, and start numba's threads, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
+    kernel now, and load numba's threading layer, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
     numba's type registries, the cached machine code). A caller with other work in flight
     (``facefit fit`` while its landmarks are detected) overlaps them; nothing changes in what
     the kernels compute: the same cached code is loaded either way."""
@@ -408,10 +408,11 @@ def preload() -> None:
     one = np.ones((1, 3), f32)
     try:
         _load_kernel(True)
-        _colour_kernel_int(one, one, np.eye(3, dtype=f32)[None], one, np.ones(1, f32), one, one, one,
-                           np.zeros(1, f32), np.ones(1, f32), one, one, np.ones(1, f32), one,
-                           np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
-                           np.empty(1, f64), np.empty(1, f64))
+        with _numba_threads(1):   # a fit runs the kernel on one thread per caller: no idle team spinning
+            _colour_kernel_int(one, one, np.eye(3, dtype=f32)[None], one, np.ones(1, f32), one, one, one,
+                               np.zeros(1, f32), np.ones(1, f32), one, one, np.ones(1, f32), one,
+                               np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
+                               np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem: the numpy path, as on first use

@@ -51,7 +51,8 @@ def test_options_validation():
 @pytest.mark.parametrize("method", ["ga", "sgd"])
 def test_fit_recovers_rendered_face(tiny_model, photo, method):
     img, lm, a, b, cam = photo
-    res = fit(img, tiny_model, method=method, landmarks=lm, options=FAST, rng=0)
+    # 120 generations: the weights are re-estimated between the stages (EM), and 60 left one seed short
+    res = fit(img, tiny_model, method=method, landmarks=lm, options={**FAST, "generations": 120}, rng=0)
     assert isinstance(res, FitResult)
     mean_err = _shape_rms(tiny_model, tiny_model.shape_mean, a)
     err = _shape_rms(tiny_model, res.vertices, a)
@@ -61,7 +62,14 @@ def test_fit_recovers_rendered_face(tiny_model, photo, method):
     # the pose: the model's landmark vertices land where the camera put them
     assert np.abs(res.camera.project(tiny_model.landmark_positions(a)) - lm).mean() < 2.0
     assert res.energy_history.ndim == 1 and len(res.energy_history) > 10
-    assert res.energy_history[-1] <= res.energy_history[0]
+    h = {k: np.asarray(v) for k, v in res.history.items()}
+    if method == "ga":       # elitism: within a stage (blur and weights change between them) E never rises
+        for s in np.unique(h["stage"]):
+            e = h["best"][h["stage"] == s]
+            assert len(e) > 1 and np.all(np.diff(e) <= 0), s
+    else:                    # SGD's monitored energy (window means of the stochastic E) ends below its start
+        e = h["monitored"][np.isfinite(h["monitored"])]
+        assert len(e) > 2 and e[-1] < e[0], (e[0], e[-1])
     assert res.evaluations > 0 and res.seconds > 0 and "optimise" in res.timings
     assert res.vertices.shape == (tiny_model.n_vertices, 3)
     assert res.colours.min() >= 0 and res.colours.max() <= 1

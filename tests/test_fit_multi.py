@@ -173,7 +173,9 @@ def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
     clean, lm = _shot(m, face, 0.3, 1)
     import cv2
     # blotchy noise (a shading/skin misfit the model cannot explain): larger σ², longer correlation
-    blotches = cv2.GaussianBlur(np.random.default_rng(5).normal(0, 1, clean.shape).astype(np.float32), (0, 0), 4)
+    # the same in every channel, as a shading misfit is (independent channels would count three times)
+    blotches = cv2.GaussianBlur(np.random.default_rng(5).normal(0, 1, clean.shape[:2]).astype(np.float32), (0, 0), 4)
+    blotches = np.repeat(blotches[..., None], 3, axis=2)
     noisy = np.clip(clean + 25 * blotches / blotches.std(), 0, 255).astype(np.uint8)
     objs, lams, data = [], [], []
     for img in (clean, noisy):

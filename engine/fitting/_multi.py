@@ -624,8 +624,18 @@ def _multi_refresh(model, marks, noises, photo_opts):
     def refresh(multi: MultiPhotoObjective, stage, x_full: np.ndarray) -> None:
         for p, (obj, hook) in enumerate(zip(multi.objectives, hooks)):
             hook(obj, replace(stage, blur=photo_opts[p].blur[stage.index]), multi.layout.photo_vector(x_full, p))
+            _drop_other_blurs(obj)
         multi.set_noise([nz["lambda"] for nz in noises])
     return refresh
+
+
+def _drop_other_blurs(obj) -> None:
+    """Forget a photo's blurred copies but the current stage's: the stages run coarse to fine and
+    never go back, and with several photos each copy is a float32 photo (24 MB per 2 MP)."""
+    cache = getattr(obj, "_blurred", None)
+    if isinstance(cache, dict):
+        for sigma in [s for s in cache if s != obj.blur_sigma]:
+            del cache[sigma]
 
 
 class _MultiSGDRunner(_SGDRunner):

@@ -115,7 +115,7 @@ def _multi_job(args):
 
 
 def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed):
-    """One multi-photo fit; ``kind``: ``pair`` (score the identity against photo 1's ground truth),
+    """One multi-photo fit; ``kind``: ``pair`` (photo 1's mesh, with its expression, against its ground truth),
     ``all`` (each photo's mesh, with its expression, against its own ground truth) or ``stranger``
     (the last photo is somebody else: also fit without it, compare the identities)."""
     from engine.fitting import fit
@@ -145,13 +145,15 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
         rec["fit_mm"], rec["mean_face_mm"] = float(np.mean(errs)), float(np.mean(means))
         rec["worst_photo_ratio"] = float(max(e / m for e, m in zip(errs, means)))
     else:
+        # photo 1's mesh, with its fitted expression, as a single photo's fit is scored
         neutral = model.shape(res.alpha).astype(np.float64)
-        rec["fit_mm"] = gt.error(model, neutral, photos[0]).mean
+        rec["fit_mm"] = gt.error(model, res.vertices, photos[0]).mean
+        rec["neutral_mm"] = gt.error(model, neutral, photos[0]).mean
         rec["mean_face_mm"] = gt.error(model, mean, photos[0]).mean
     if kind == "stranger":
         alone = fit(images[:-1], model, method=method, landmarks=lms[:-1], options=options, rng=seed)
         base = model.shape(alone.alpha).astype(np.float64)
-        rec["without_mm"] = gt.error(model, base, photos[0]).mean
+        rec["without_mm"] = gt.error(model, alone.vertices, photos[0]).mean
         rec["error_change"] = rec["fit_mm"] / rec["without_mm"] - 1.0
         # identity change relative to how far the fit without it moved from the mean face
         rec["identity_change"] = float(np.linalg.norm(neutral - base) / np.linalg.norm(base - mean))

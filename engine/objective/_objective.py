@@ -43,6 +43,8 @@ _POPULATION_THREADS = 1
 #: (below, handing over costs what the helper saves; measured: K = 500 gained nothing).
 _MIN_SPLIT_ROWS = 16
 _MIN_SPLIT_POINTS = 1000
+#: This thread's share of the products' columns (measured in a fit: 0.5 and 0.6 alike, 0.7 slower).
+_MAIN_SHARE = 0.5
 _SPLIT_VERDICTS: dict = {}
 _SPLIT_SEEN: set = set()
 _HELPER = None
@@ -425,11 +427,6 @@ class Objective:
         A[:, ns + 1:ns + 1 + nc] = X[:, ns:ns + nc]
         A[:, ns] = 1.0
         A[:, ns + 1 + nc] = 1.0
-        S, C, Nrm = self._synthesis_buffers(P)
-        cut = self._split_columns(A, S, C, Nrm)        # 0: all here; else the helper makes columns cut:
-        half = P // 2 if cut else 0                    # ... and the colour kernel of members half:
-        made = _helper().submit(self._products, A, S, C, Nrm, cut, 3 * K) if cut else None
-        self._products(A, S, C, Nrm, 0, cut or 3 * K)
         Q64 = euler_matrices(rho[:, 0:3]) @ self.R0                    # (P, 3, 3)
         T64 = self.T0 + rho[:, 3:6]
         f64 = self.f0 * np.exp(rho[:, _R["log_focal"]])
@@ -440,8 +437,19 @@ class Objective:
                                   else np.ascontiguousarray(r32[:, _R[name]])
                                   for name, n in (("ambient_r", 3), ("diffuse_r", 3), ("specular", 1),
                                                   ("shininess", 1), ("gain_r", 3), ("offset_r", 3), ("contrast", 1))]
-        # the helper's members of the colour term, once it has made its columns (its jobs run in order)
-        later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P) if half else None
+        S, C, Nrm = self._synthesis_buffers(P)
+        cut = self._split_columns(A, S, C, Nrm)        # 0: all here; else the helper makes columns cut:
+        half = P // 2 if cut else 0                    # ... and the colour kernel of members half:
+        made = later = None
+        if cut:   # the helper's jobs run in order; its kernel waits for this thread's columns too
+            mine_made = threading.Event()
+            made = _helper().submit(self._products, A, S, C, Nrm, cut, 3 * K)
+            later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P, mine_made)
+        try:
+            self._products(A, S, C, Nrm, 0, cut or 3 * K)
+        finally:
+            if cut:
+                mine_made.set()
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
             mu, sd, wf = self.focal_prior
@@ -490,14 +498,17 @@ class Objective:
         :func:`_split_agrees`), and only where numba's threads may be entered from two threads.
         (Columns, not rows: each thread then packs half of the bases instead of all of them.)
         """
-        cut = (3 * self.K // 2) // 16 * 16                # 64-byte aligned
+        cut = int(3 * self.K * _MAIN_SHARE) // 16 * 16      # 64-byte aligned
         if (_POPULATION_THREADS < 2 or len(A) < 2 * _MIN_SPLIT_ROWS or self.K < _MIN_SPLIT_POINTS
                 or not (self.use_kernel and concurrent_kernels())):
             return 0
         return cut if _split_agrees(self, A, S, C, Nrm, cut) else 0
 
-    def _colour_rows(self, S, C, Nrm, members: list, lo: int, hi: int):
-        """The fused colour kernel on members ``lo:hi`` (None: no kernel; the numpy path is used)."""
+    def _colour_rows(self, S, C, Nrm, members: list, lo: int, hi: int, ready=None):
+        """The fused colour kernel on members ``lo:hi`` (None: no kernel; the numpy path is used),
+        once ``ready`` (an event) is set."""
+        if ready is not None:
+            ready.wait()
         if not self.use_kernel:
             return None
         rows = [a[lo:hi] for a in members]

@@ -197,9 +197,12 @@ def _run_fit(args: argparse.Namespace) -> int:
         fit_options.validate()
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    # the model's texture layout is rasterised on the other core once the optimiser runs (the
-    # landmark child has finished by then), under the fit's BLAS thread limit
-    layout = _Background(_prepare_bake(model) if args.texture == "photo" else None)
+    # the model's texture layout: now if the landmark child is still detecting (this process would
+    # wait for it anyway), else on the other core once the optimiser runs, under the fit's BLAS limit
+    prepare = _prepare_bake(model) if args.texture == "photo" else None
+    if prepare is not None and _detecting():
+        prepare, _ = None, prepare()
+    layout = _Background(prepare)
     progress = _Progress(enabled=not args.quiet, method=args.method, on_first=layout.start)
     try:
         if several:
@@ -257,10 +260,18 @@ def _start_detection(args: argparse.Namespace, images: list) -> None:
             prefetch_landmarks(image)
 
 
+def _detecting() -> bool:
+    detect = sys.modules.get("engine.landmarks._detect")
+    return detect is not None and detect.prefetch_pending()
+
+
 def _prepare_bake(model):
     def prepare() -> None:
+        from engine.output._artefacts import _one_blas_thread
         from engine.output._texture import prepare_bake
-        prepare_bake(model)
+
+        with _one_blas_thread():   # as the outputs would make it
+            prepare_bake(model)
     return prepare
 
 

@@ -313,6 +313,12 @@ class _Prefetch:
             self.proc.wait()
 
 
+def prefetch_pending() -> bool:
+    """Whether a prefetch has not answered yet (its child is still detecting)."""
+    with _PREFETCH_LOCK:
+        return any(job.thread.is_alive() for job in _PREFETCHES)
+
+
 def _claim_prefetch(image: np.ndarray, cnn_fallback: bool) -> np.ndarray | None:
     """The landmarks a prefetch of an equal image found (it is then used up), or None."""
     with _PREFETCH_LOCK:

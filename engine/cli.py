@@ -132,11 +132,16 @@ def _load_model(path: Path):
 
 
 def _run_fit(args: argparse.Namespace) -> int:
+    children = _start_detection(args)     # before anything heavy is imported here
     import numpy as np
 
     from engine._paths import default_model_path
     from engine.io import ImageError, load_image
     from engine.landmarks import NoFaceError, parse_landmarks
+    from engine.landmarks._detect import adopt_prefetch
+
+    for child in children:
+        adopt_prefetch(child)
 
     photos = list(args.photo)
     images = []
@@ -146,7 +151,6 @@ def _run_fit(args: argparse.Namespace) -> int:
         except ImageError as exc:
             message = str(exc)
             raise CommandError(message if str(photo) in message else f"{photo}: {message}") from None
-    _start_detection(args, images)
     model = _load_model(args.model or default_model_path())
     if args.landmarks is not None:
         if len(args.landmarks) != len(photos):
@@ -244,20 +248,32 @@ def _free_cpus() -> int:
     return 2 if cpus >= 2 and busy < cpus - 0.5 else 1
 
 
-def _start_detection(args: argparse.Namespace, images: list) -> None:
-    """Detect the landmarks of the photos that need them in another process while this one loads
-    the model and the fitting code; the fit then takes the child's landmarks
-    (:func:`engine.landmarks._detect.prefetch_landmarks`: the same detector on the same pixels)."""
-    if args.no_landmarks:
-        return
-    wanted = [str(p) == "detect" for p in args.landmarks] if args.landmarks is not None else [True] * len(images)
-    if not any(wanted):
-        return
-    from engine.landmarks._detect import prefetch_landmarks
+def _start_detection(args: argparse.Namespace) -> list:
+    """Start detecting the landmarks of the photos that need them, one child process per photo
+    that reads the photo itself, while this one imports the fitting code and loads the model; the
+    fit then takes a child's landmarks for the image with its pixels (digest), so they are the ones
+    ``detect_landmarks`` finds here (:func:`engine.landmarks._detect.adopt_prefetch`). Uses no
+    numpy: the children start before this process has imported anything heavy."""
+    import subprocess
 
-    for image, detect in zip(images, wanted):
+    if args.no_landmarks:
+        return []
+    wanted = ([str(p) == "detect" for p in args.landmarks] if args.landmarks is not None
+              else [True] * len(args.photo))
+    env = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    code = "from engine.landmarks._detect import _prefetch_file_child; _prefetch_file_child()"  # child_command()
+    children = []
+    for photo, detect in zip(args.photo, wanted):
         if detect:
-            prefetch_landmarks(image)
+            try:
+                children.append(subprocess.Popen(
+                    [sys.executable, "-c", code, str(photo), str(args.max_pixels or "none")],
+                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env))
+            except OSError:  # then the fit detects it itself
+                pass
+    return children
 
 
 def _detecting() -> bool:

@@ -179,3 +179,21 @@ def test_prefetched_landmarks_are_the_ones_found_here(real_photo):
     assert _detect.prefetch_landmarks(np.full((256, 256, 3), 128, np.uint8))
     with pytest.raises(NoFaceError, match="no face found in the 256x256 photo"):
         detect_landmarks(np.full((256, 256, 3), 128, np.uint8))
+
+
+def test_a_child_that_reads_the_photo_itself_is_taken_for_that_photo_only(shared):
+    import subprocess
+
+    from engine.landmarks import _detect
+
+    path = shared / "data" / "photos" / "superviseddescent_lfpw" / "image_0001.png"
+    image = load_image(path)
+    here = _detect._detect_here(image, True)
+    _detect.discard_prefetches()
+    child = subprocess.Popen(_detect.child_command("_prefetch_file_child") + [str(path), "none"],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_detect.child_environment())
+    _detect.adopt_prefetch(child)
+    flipped = np.ascontiguousarray(image[:, ::-1])
+    assert _detect._claim_prefetch(flipped, True) is None          # other pixels: the digest differs
+    assert np.array_equal(detect_landmarks(image.copy()), here)
+    assert not _detect._PREFETCHES

@@ -21,6 +21,7 @@ a 3D fit of a turned face (see docs/landmarks.md).
 from __future__ import annotations
 
 import atexit
+import hashlib
 import importlib.util
 import json
 import os
@@ -258,42 +259,78 @@ def prefetch_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> bool:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         return False
     try:
-        job = _Prefetch(image, cnn_fallback)
+        proc = subprocess.Popen(child_command("_prefetch_child"), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, env=child_environment())
     except OSError:
         return False
-    with _PREFETCH_LOCK:
-        _PREFETCHES.append(job)
+    _adopt(_Prefetch(proc, cnn_fallback, image=image))
     return True
 
 
-class _Prefetch:
-    """One child process detecting one photo; its reply is read by a thread (``communicate``)."""
+def adopt_prefetch(proc: subprocess.Popen, *, cnn_fallback: bool = True) -> None:
+    """Take over a child started by the caller on ``child_command("_prefetch_file_child") + [path,
+    max_pixels or "none"]`` (``facefit fit`` starts it before it imports numpy): the child decodes
+    the photo itself with :func:`engine.io.load_image` and answers with a digest of its pixels,
+    which a later ``detect_landmarks`` compares with the image it is given."""
+    _adopt(_Prefetch(proc, cnn_fallback))
 
-    def __init__(self, image: np.ndarray, cnn_fallback: bool) -> None:
-        self.shape, self.cnn_fallback = image.shape, bool(cnn_fallback)
-        self.pixels = np.ascontiguousarray(image).tobytes()      # also the copy the claim compares with
-        package_root = str(Path(__file__).resolve().parents[2])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-        code = "from engine.landmarks._detect import _prefetch_child; _prefetch_child()"
-        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, env=env)
+
+def child_command(entry: str) -> list:
+    """The command of a prefetch child running this module's ``entry``."""
+    return [sys.executable, "-c", f"from engine.landmarks._detect import {entry}; {entry}()"]
+
+
+def child_environment() -> dict:
+    """The environment of a prefetch child: this one, with this package importable."""
+    package_root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _adopt(job: "_Prefetch") -> None:
+    with _PREFETCH_LOCK:
+        _PREFETCHES.append(job)
+
+
+def _digest(image: np.ndarray) -> str:
+    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=20).hexdigest()
+
+
+class _Prefetch:
+    """One child process detecting one photo, given its pixels (``image``) or reading the photo
+    itself (then it names a digest of the pixels it read); its reply is read by a thread."""
+
+    def __init__(self, proc: subprocess.Popen, cnn_fallback: bool, image: np.ndarray | None = None) -> None:
+        self.proc, self.cnn_fallback = proc, bool(cnn_fallback)
+        self.shape = None if image is None else image.shape
+        self.pixels = None if image is None else np.ascontiguousarray(image).tobytes()   # the claim compares them
         self.reply: dict | None = None
         self.thread = threading.Thread(target=self._talk, name="landmark-prefetch", daemon=True)
         self.thread.start()
 
     def _talk(self) -> None:
-        header = json.dumps({"shape": list(self.shape), "cnn_fallback": self.cnn_fallback}).encode() + b"\n"
+        message = None
+        if self.pixels is not None:
+            header = {"shape": list(self.shape), "cnn_fallback": self.cnn_fallback}
+            message = json.dumps(header).encode() + b"\n" + self.pixels
         try:
-            out, _ = self.proc.communicate(header + self.pixels, timeout=PREFETCH_TIMEOUT)
+            out, _ = self.proc.communicate(message, timeout=PREFETCH_TIMEOUT)
             if self.proc.returncode == 0:
                 self.reply = json.loads(out.decode("utf-8"))
         except Exception:  # timeout, a broken pipe, garbage: detected in this process instead
             self.kill()
 
     def matches(self, image: np.ndarray, cnn_fallback: bool) -> bool:
-        return (image.shape == self.shape and bool(cnn_fallback) == self.cnn_fallback
-                and np.array_equal(np.frombuffer(self.pixels, np.uint8).reshape(self.shape), image))
+        """Whether this prefetch is of ``image`` (a child that read the photo itself: waits for it)."""
+        if bool(cnn_fallback) != self.cnn_fallback:
+            return False
+        if self.pixels is not None:
+            return image.shape == self.shape and np.array_equal(
+                np.frombuffer(self.pixels, np.uint8).reshape(self.shape), image)
+        self.thread.join()
+        reply = self.reply or {}
+        return reply.get("shape") == list(image.shape) and reply.get("digest") == _digest(image)
 
     def result(self) -> np.ndarray | None:
         """The child's landmarks, None if it failed; raises its :class:`NoFaceError`."""
@@ -322,10 +359,15 @@ def prefetch_pending() -> bool:
 def _claim_prefetch(image: np.ndarray, cnn_fallback: bool) -> np.ndarray | None:
     """The landmarks a prefetch of an equal image found (it is then used up), or None."""
     with _PREFETCH_LOCK:
-        job = next((j for j in _PREFETCHES if j.matches(image, cnn_fallback)), None)
-        if job is not None:
-            _PREFETCHES.remove(job)
-    return None if job is None else job.result()
+        jobs = list(_PREFETCHES)
+    for job in jobs:
+        if job.matches(image, cnn_fallback):
+            with _PREFETCH_LOCK:
+                if job not in _PREFETCHES:     # another thread claimed it meanwhile
+                    continue
+                _PREFETCHES.remove(job)
+            return job.result()
+    return None
 
 
 def _prefetch_child() -> None:
@@ -334,11 +376,28 @@ def _prefetch_child() -> None:
     header = json.loads(stdin.readline())
     shape = tuple(int(n) for n in header["shape"])
     pixels = stdin.read(int(np.prod(shape)))
-    image = np.frombuffer(pixels, np.uint8).reshape(shape).copy()
+    _reply(np.frombuffer(pixels, np.uint8).reshape(shape).copy(), bool(header["cnn_fallback"]), {})
+
+
+def _prefetch_file_child() -> None:
+    """The child of :func:`adopt_prefetch`: ``argv`` = photo path, max pixels (or "none"); it reads the
+    photo as the parent does and names the digest of its pixels in the reply."""
+    from engine.io import load_image
+
+    path, max_pixels = sys.argv[1], sys.argv[2]
     try:
-        reply = {"points": _detect_here(image, bool(header["cnn_fallback"])).tolist()}
+        image = load_image(path, max_pixels=None if max_pixels == "none" else int(max_pixels))
+    except Exception as exc:  # the parent reports it when it reads the photo
+        sys.stdout.write(json.dumps({"error": type(exc).__name__}))
+        return
+    _reply(image, True, {"shape": list(image.shape), "digest": _digest(image)})
+
+
+def _reply(image: np.ndarray, cnn_fallback: bool, reply: dict) -> None:
+    try:
+        reply["points"] = _detect_here(image, cnn_fallback).tolist()
     except NoFaceError as exc:
-        reply = {"error": "NoFaceError", "message": str(exc)}
+        reply.update(error="NoFaceError", message=str(exc))
     sys.stdout.write(json.dumps(reply))
     sys.stdout.flush()
 

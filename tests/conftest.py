@@ -22,3 +22,11 @@ def shared() -> Path:
     if not (path / "data").is_dir():
         pytest.fail(f"shared data folder not found at {path}; set FACEFIT_SHARED")
     return path
+
+
+@pytest.fixture(scope="session")
+def small_model_dir(tmp_path_factory):
+    """A model folder holding a small synthetic ``default.npz`` (5 + 5 components): the service's tests."""
+    folder = tmp_path_factory.mktemp("models")
+    synthetic_model(n_shape=5, n_colour=5, resolution=24).save(folder / "default.npz")
+    return folder

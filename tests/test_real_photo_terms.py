@@ -204,6 +204,17 @@ def test_exif_absent_or_not_a_jpeg():
     assert read_exif_focal(b"\xff\xd8\xff\xe1\x00\x10Exif\x00\x00MM\x00*", (32, 32)) is None
 
 
+def _front_render(m, seed: int, scale: float):
+    """A frontal render of a random face at ``scale`` σ, its camera and the plain light used (no specular)."""
+    rng = np.random.default_rng(seed)
+    a, b = m.sample(rng)
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
+    clean = render(m.shape(scale * a), np.clip(m.colour(scale * b), 0, 1), m.triangles, cam, light,
+                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    return clean, cam, light, scale * a, scale * b, rng
+
+
 @pytest.mark.parametrize("blur", [0.0, 3.0])
 def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
     """White noise counts one observation per pixel; noise blurred by a Gaussian of σ_b px is
@@ -211,18 +222,13 @@ def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
     import cv2
 
     m = tiny_model
-    rng = np.random.default_rng(11)
-    a, b = m.sample(rng)
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
-    clean = render(m.shape(0.3 * a), np.clip(m.colour(0.3 * b), 0, 1), m.triangles, cam, light,
-                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    clean, cam, light, a, b, rng = _front_render(m, 11, 0.3)
     noise = rng.normal(0, 1, clean.shape).astype(np.float32)
     if blur:
         noise = cv2.GaussianBlur(noise, (0, 0), blur)
     noise *= 0.05 / noise.std()
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    lay.x_init = x = lay.vector(0.3 * a, 0.3 * b, light)     # the light's specular is 0
+    lay.x_init = x = lay.vector(a, b, light)     # the light's specular is 0
     obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
     est = obj.residual_noise(x)
     assert np.sqrt(est["sigma2"]) == pytest.approx(0.05, rel=0.15)
@@ -237,15 +243,10 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
     from engine.fitting._pipeline import photo_noise, update_photo_noise
 
     m = tiny_model
-    rng = np.random.default_rng(5)
-    a, b = m.sample(rng)
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
-    clean = render(m.shape(0.5 * a), np.clip(m.colour(0.5 * b), 0, 1), m.triangles, cam, light,
-                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    clean, cam, light, a, b, rng = _front_render(m, 5, 0.5)
     img = clean + rng.normal(0, 0.02, clean.shape).astype(np.float32)
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    truth = lay.vector(0.5 * a, 0.5 * b, light)
+    truth = lay.vector(a, b, light)
     lay.x_init = start = lay.vector(0 * a, 0 * b, light)       # the mean face and mean colour
     obj = Objective(m, img, lay, cam, np.zeros((len(m.landmarks), 2)), n_points=4000, rng=0,
                     shape_prior=5e-5, colour_prior=5e-5, landmark_sigma=5.0)
@@ -273,15 +274,10 @@ def test_photo_noise_counts_correlated_channels_once(tiny_model, shared):
     from engine.fitting._pipeline import measure_photo_noise
 
     m = tiny_model
-    rng = np.random.default_rng(3)
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-    light = Light(direction=[0.0, 0.0, -1.0], ambient=[0.6, 0.6, 0.6], diffuse=[0.3, 0.3, 0.3])
-    a, b = m.sample(rng)
-    clean = render(m.shape(0.3 * a), np.clip(m.colour(0.3 * b), 0, 1), m.triangles, cam, light,
-                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    clean, cam, light, a, b, rng = _front_render(m, 3, 0.3)
     noise = rng.normal(0, 0.03, clean.shape[:2] + ((1,) if shared else (3,))).astype(np.float32)
     lay = ParameterLayout(m.n_shape, m.n_colour)
-    lay.x_init = x = lay.vector(0.3 * a, 0.3 * b, light)
+    lay.x_init = x = lay.vector(a, b, light)
     obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
     est = measure_photo_noise(obj, x, 0.0)
     assert est["channels"] == pytest.approx(1.0 if shared else 3.0, rel=0.1)

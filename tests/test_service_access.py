@@ -25,29 +25,22 @@ KEY_A, KEY_B, KEY_C = "key-alpha-0123456789", "key-bravo-9876543210", "key-charl
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    synthetic_model(n_shape=5, n_colour=5, resolution=24).save(folder / "default.npz")
-    return folder
-
-
-@pytest.fixture(scope="module")
 def photo(shared):
     dev = shared / "data" / "benchmark" / "dev"
     return (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
 
 
-def _settings(model_dir, **kw) -> Settings:
+def _settings(small_model_dir, **kw) -> Settings:
     name = unique_name("access")
-    return Settings(redis_url="redis://127.0.0.1:6379/0", model_dir=model_dir, queue_name=name, key_prefix=name, **kw)
+    return Settings(redis_url="redis://127.0.0.1:6379/0", model_dir=small_model_dir, queue_name=name, key_prefix=name, **kw)
 
 
 @pytest.fixture()
-def make_client(model_dir):
+def make_client(small_model_dir):
     made = []
 
     def make(**kw):
-        s = _settings(model_dir, **kw)
+        s = _settings(small_model_dir, **kw)
         c = TestClient(create_app(s), raise_server_exceptions=False)
         made.append((c, s))
         return c, s
@@ -148,9 +141,9 @@ def _ids(client, settings) -> list[str]:
     return Queue(settings.queue_name, connection=redis.Redis.from_url(settings.redis_url)).job_ids
 
 
-def test_unreadable_key_file_is_a_clear_start_up_error(model_dir, tmp_path):
+def test_unreadable_key_file_is_a_clear_start_up_error(small_model_dir, tmp_path):
     with pytest.raises(ValueError, match="FACEFIT_API_KEYS_FILE cannot be read"):
-        create_app(_settings(model_dir, api_keys_file=tmp_path / "missing.txt"))
+        create_app(_settings(small_model_dir, api_keys_file=tmp_path / "missing.txt"))
 
 
 def test_openapi_declares_the_bearer_scheme(make_client):

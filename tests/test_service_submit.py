@@ -16,7 +16,6 @@ import redis
 from fastapi.testclient import TestClient
 from rq import Queue
 
-from engine.model import synthetic_model
 from service import jobs as jobs_module
 from service.app import create_app
 from service.settings import Settings
@@ -34,21 +33,14 @@ def server():
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    synthetic_model(n_shape=5, n_colour=5, resolution=24).save(folder / "default.npz")
-    return folder
-
-
-@pytest.fixture(scope="module")
 def photo(shared):
     dev = shared / "data" / "benchmark" / "dev"
     return (dev / "face_00_frontal.jpg").read_bytes(), (dev / "face_00_frontal.pts").read_bytes()
 
 
-def _settings(server, model_dir, **kw) -> Settings:
+def _settings(server, small_model_dir, **kw) -> Settings:
     name = unique_name("submit")
-    return Settings(redis_url=server.url, model_dir=model_dir, queue_name=name, key_prefix=name, **kw)
+    return Settings(redis_url=server.url, model_dir=small_model_dir, queue_name=name, key_prefix=name, **kw)
 
 
 def _post(client, photo, key=None, photos=1):
@@ -87,8 +79,8 @@ def _commands_of(server, action) -> list[list[str]]:
 
 
 @pytest.mark.parametrize("keys", [False, True])
-def test_a_submission_is_one_round_trip(server, model_dir, photo, keys):
-    s = _settings(server, model_dir, **({"api_keys": KEY} if keys else {}))
+def test_a_submission_is_one_round_trip(server, small_model_dir, photo, keys):
+    s = _settings(server, small_model_dir, **({"api_keys": KEY} if keys else {}))
     with TestClient(create_app(s)) as c:
         assert _post(c, photo, KEY if keys else None).status_code == 202  # warm: the script is loaded
         for photos in (1, 3):
@@ -101,9 +93,9 @@ def test_a_submission_is_one_round_trip(server, model_dir, photo, keys):
         assert sorted(stored) == [b"input.image", b"input.image.2", b"input.image.3"]
 
 
-def test_limits_hold_under_concurrent_submissions(server, model_dir, photo):
+def test_limits_hold_under_concurrent_submissions(server, small_model_dir, photo):
     """The queue-full check used to be a separate LLEN before the enqueue: concurrent POSTs overshot it."""
-    s = _settings(server, model_dir, max_queued_jobs=5)
+    s = _settings(server, small_model_dir, max_queued_jobs=5)
     conn = redis.Redis.from_url(server.url)
     queue = jobs_module.JobQueue(s, conn, make_store(s, conn))
     request = {"method": "ga", "model": "default", "options": {}, "landmarks": "detect", "image_size": [512, 512],
@@ -122,7 +114,7 @@ def test_limits_hold_under_concurrent_submissions(server, model_dir, photo):
     # a refused submission leaves no photo behind
     assert len(list(conn.scan_iter(f"{s.key_prefix}:result:*"))) == 5
 
-    s2 = _settings(server, model_dir, max_active_fits_per_key=3)
+    s2 = _settings(server, small_model_dir, max_active_fits_per_key=3)
     queue2 = jobs_module.JobQueue(s2, conn, make_store(s2, conn))
     with ThreadPoolExecutor(16) as pool:
         outcomes = list(pool.map(lambda i: _submit(queue2, request, photo, "a" if i % 2 else "b"), range(40)))
@@ -141,8 +133,8 @@ def _submit(queue, request, photo, owner):
         return "TooManyActive"
 
 
-def test_429_with_retry_after_then_a_freed_slot(server, model_dir, photo):
-    s = _settings(server, model_dir, api_keys=KEY, max_active_fits_per_key=2)
+def test_429_with_retry_after_then_a_freed_slot(server, small_model_dir, photo):
+    s = _settings(server, small_model_dir, api_keys=KEY, max_active_fits_per_key=2)
     with TestClient(create_app(s), raise_server_exceptions=False) as c:
         first = _post(c, photo, KEY)
         assert first.status_code == 202 and _post(c, photo, KEY).status_code == 202
@@ -157,7 +149,7 @@ def test_429_with_retry_after_then_a_freed_slot(server, model_dir, photo):
         assert _post(c, photo, KEY).status_code == 202
 
 
-def test_the_served_app_freezes_its_start_up_heap(model_dir):
+def test_the_served_app_freezes_its_start_up_heap(small_model_dir):
     """A full collection walked the ~100k start-up objects with the GIL held: a 40-130 ms stall of every request."""
     import os
     import subprocess
@@ -166,6 +158,6 @@ def test_the_served_app_freezes_its_start_up_heap(model_dir):
     code = ("import gc, service.app as m; m.app; import cv2, engine.landmarks; "
             "assert gc.get_freeze_count() > 20000, gc.get_freeze_count(); "
             "assert len(gc.get_objects()) < gc.get_freeze_count() / 5, len(gc.get_objects())")
-    env = {**os.environ, "FACEFIT_MODEL_DIR": str(model_dir), "FACEFIT_QUEUE_NAME": unique_name("freeze")}
+    env = {**os.environ, "FACEFIT_MODEL_DIR": str(small_model_dir), "FACEFIT_QUEUE_NAME": unique_name("freeze")}
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -95,6 +95,14 @@ class FitOptions:
         correlation area, :meth:`engine.objective.Objective.residual_noise`) at the start and
         re-measured at the current best before every later stage (EM); ``"start"``: measured at
         the start only; ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
+    photo_likelihood : {"gaussian", "student"}
+        The photo residuals' noise model. ``"gaussian"`` (default): every point weighs the same.
+        ``"student"``: a multivariate Student-t whose scale and degrees of freedom are estimated
+        (ML) from the residuals at the current best before every stage after the first, its EM
+        weights down-weighting the points the model cannot explain (eyes, hair, teeth, background
+        mixed in at the silhouette; :func:`engine.fitting._robust.robust_photo_weights`). Measured
+        no better on ``xpop`` over three seeds (docs/fitting.md), so not the default. Only with an
+        estimated photo noise.
     antialias : bool
         Compare the photo at the model's resolution (default True): every stage's blur is
         combined with the anti-aliasing Gaussian for the projected vertex spacing at the start
@@ -162,6 +170,7 @@ class FitOptions:
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
+    photo_likelihood: str = "gaussian"
     antialias: bool = True
     identity_check: bool = True
     multi_pixels: int = 16_000_000
@@ -216,6 +225,9 @@ class FitOptions:
         if self.photo_noise not in ("estimated", "start", "fixed"):
             raise ValueError("option photo_noise: expected 'estimated', 'start' or 'fixed', "
                              f"got {self.photo_noise!r}")
+        if self.photo_likelihood not in ("student", "gaussian"):
+            raise ValueError("option photo_likelihood: expected 'student' or 'gaussian', "
+                             f"got {self.photo_likelihood!r}")
         if self.landmark_convention not in (None, "2d", "3d"):
             raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")
         if self.given_landmark_scale is not None and not (

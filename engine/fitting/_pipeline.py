@@ -355,7 +355,7 @@ def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, phot
     objective.rescale_priors(stats["lambda"] / unit)
     if opts.photo_noise == "start":
         return {**out, **stats}
-    return {**out, **stats, "lambda_start": stats["lambda"], "updates": []}
+    return {**out, **stats, "lambda_start": stats["lambda"], "updates": [], "likelihood": opts.photo_likelihood}
 
 
 def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
@@ -364,11 +364,19 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
     The start's residuals hold the initial estimate's misfit (mean colour, landmark-only shape)
     besides the photo's noise, so its ``σ²`` and correlation area overstate the noise at the
     optimum; the noise is a parameter of the posterior, re-estimated at the current fit before
-    every stage (the M-step of EM for a variance). ``noise`` is updated in place.
+    every stage (the M-step of EM for a variance). With the Student-t photo likelihood the points'
+    weights are its E-step at the same fit (:func:`engine.fitting._robust.robust_photo_weights`),
+    and the noise is the weighted residuals'. ``noise`` is updated in place.
     """
     if "lambda_start" not in noise:          # fixed noise, or a photo-only fit
         return
+    robust = None
+    if noise.get("likelihood") == "student":   # the E-step of the robust likelihood on this stage's points
+        from ._robust import robust_photo_weights
+        robust = robust_photo_weights(objective, x_full)
     stats = measure_photo_noise(objective, x_full, noise.get("blur", 0.0))
+    if robust is not None:
+        stats["robust"] = robust
     if "lambda" not in stats:
         return
     objective.rescale_priors(stats["lambda"] / noise["lambda"])

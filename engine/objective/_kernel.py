@@ -115,7 +115,7 @@ def _make_colour_kernel(integer_exponent: bool):
     numba's cache key) selects the power-by-squaring specular term instead of ``powf``."""
 
     @njit(parallel=True, fastmath=True, cache=_CACHE, nogil=True)
-    def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width,
+    def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img, width,
                umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
@@ -209,7 +209,7 @@ def _make_colour_kernel(integer_exponent: bool):
                       + w11 * img[i10 + _U4]) - g1 - o1
                 r2_ = (w00 * img[i00 + _U2] + w01 * img[i00 + _U5] + w10 * img[i10 + _U2]
                        + w11 * img[i10 + _U5]) - g2 - o2
-                sq = r0 * r0 + r1 * r1 + r2_ * r2_
+                sq = wts[k] * (r0 * r0 + r1 * r1 + r2_ * r2_)
                 acc += sq if ok else penalty
                 nvis += np.int32(1) if ok else np.int32(0)
             out_e[p] = acc / K
@@ -264,14 +264,15 @@ def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use 
     warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
 
 
-def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img, width, height,
+def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img, width, height,
                   cx, cy, penalty, lum, threads: int | None = None):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
 
     ``S``/``C`` are ``(P, 3K)`` planar float32 (x of all points, then y, then z) shape (pivot-
     centred) and albedo *including* their means; ``img`` is the ``(H·W, 3)`` float32 photo; the rest
     are per-member parameters (float32) and ``normals`` the ``(P, 3K)`` planar object-space normals
-    of every member (unnormalised; the kernel normalises them). ``threads``: numba threads for this
+    of every member (unnormalised; the kernel normalises them); ``wts`` the ``(K,)`` weights of the
+    points' squared residuals (the robust photo likelihood's, ones for a Gaussian). ``threads``: numba threads for this
     call (members are split between them; each member's loop is the same), default the caller's.
     """
     if not HAVE_NUMBA or _BROKEN:
@@ -283,7 +284,7 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, i
     integer = bool(np.all((nu == np.floor(nu)) & (nu >= 0) & (nu < _MAX_INT_EXPONENT)))
     kernel = _colour_kernel_int if integer else _colour_kernel_powf
     # the one compiled signature (see _SIGNATURE): C-contiguous, writable float32 inputs
-    arrays = [_c32(a) for a in (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, img.reshape(-1))]
+    arrays = [_c32(a) for a in (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img.reshape(-1))]
     args = (*arrays, int(width), f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty),
             _c32(lum), out_e, out_vis)
     try:
@@ -339,8 +340,8 @@ def _signature():
     from numba import types
     a1, a2, a3 = (types.Array(types.float32, n, "C") for n in (1, 2, 3))
     d1 = types.Array(types.float64, 1, "C")
-    #      S   C   Q   T   f   d   amb dif ks  nu  gain off con normals img
-    return (a2, a2, a3, a2, a1, a2, a2, a2, a1, a1, a2, a2, a1, a2, a1, types.int64,
+    #      S   C   Q   T   f   d   amb dif ks  nu  gain off con normals wts img
+    return (a2, a2, a3, a2, a1, a2, a2, a2, a1, a1, a2, a2, a1, a2, a1, a1, types.int64,
             # umax, vmax, cx, cy, penalty, lum, out_e, out_vis
             *(types.float32,) * 5, a1, d1, d1)
 
@@ -411,7 +412,7 @@ def preload() -> None:
         with _numba_threads(1):   # a fit runs the kernel on one thread per caller: no idle team spinning
             _colour_kernel_int(one, one, np.eye(3, dtype=f32)[None], one, np.ones(1, f32), one, one, one,
                                np.zeros(1, f32), np.ones(1, f32), one, one, np.ones(1, f32), one,
-                               np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
+                               np.ones(1, f32), np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
                                np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)

@@ -396,7 +396,8 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     Jacobian: ``(r (3, K), valid (K,), J (3, K, len(cols)))`` over the single-photo vector's entries
     ``cols`` (default all). The model of :meth:`Objective.energy_and_gradient` (its residuals, the
     bilinear photo gradient, the linearised normals) differentiated per point: its colour gradient is
-    ``Σ 2 r·J / K`` over the visible points (a test holds the two together). An invisible point's
+    ``Σ 2 r·J / K`` over the visible points (a test holds the two together); both carry the points' robust
+    weights (``√w r``, ``√w J``). An invisible point's
     rows are 0 (its cost is the constant penalty).
     """
     from ..render import LUMINANCE
@@ -483,7 +484,8 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
         J[:, :, jj] = _rho_column(name, dX, dN, dd, dRd, obj.R0, S, n0, Ju, Jv, u - cx, v - cy, Mg, M, C, L,
                                   G, lam, spec, logrv, ks, dif, dd_daz, dd_del)
     J[:, ~valid] = 0.0
-    return res, valid, J
+    sw = np.sqrt(obj.point_weights.astype(np.float64))     # the robust likelihood's weights, as the energy has them
+    return res * sw, valid, J * sw[None, :, None]
 
 
 def _rho_column(name, dX, dN, dd, dRd, R0, S, n0, Ju, Jv, du, dv, Mg, M, C, L, G, lam, spec, logrv, ks, dif,

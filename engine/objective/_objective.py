@@ -327,6 +327,7 @@ class Objective:
         k = len(corners)
         self.K = k
         self.corners, self.bary = corners, bary
+        self.point_weights = np.ones(k, np.float32)      # new points: no robust weights yet
         planar_shape, planar_colour = self._planar_bases()
         # each corner's basis rows, (n, 3, K): gathered once, for the shape and for its normals
         shape_rows = [planar_shape[:, :, corners[:, j]] for j in range(3)]
@@ -512,7 +513,8 @@ class Objective:
         if not self.use_kernel:
             return None
         rows = [a[lo:hi] for a in members]
-        return colour_energy(S[lo:hi], C[lo:hi], *rows, Nrm[lo:hi], self._img_flat, self.width, self.height,
+        return colour_energy(S[lo:hi], C[lo:hi], *rows, Nrm[lo:hi], self.point_weights, self._img_flat,
+                             self.width, self.height,
                              self.camera0.cx, self.camera0.cy, self.penalty, self._lum32,
                              threads=1 if _POPULATION_THREADS > 1 else None)
 
@@ -587,6 +589,7 @@ class Objective:
                  + w11 * plane.take(i00 + W + 1))
             r = J - G[c] - off[:, c:c + 1]
             sq += r * r
+        sq *= self.point_weights
         e_col = np.where(valid, sq, f32(self.penalty)).mean(1, dtype=np.float64)
         return e_col, valid.mean(1)
 
@@ -652,6 +655,14 @@ class Objective:
         length = float(np.sqrt(area_corr / (2 * np.pi)))
         n_eff = max(self.covered_px / area_corr, 1.0)
         return {"sigma2": var, "length_px": length, "n_eff": float(n_eff), "area_px": float(self.covered_px)}
+
+    def set_point_weights(self, weights: np.ndarray | None) -> None:
+        """Weigh each sample point's squared colour residual (``(K,)``, None: all 1): the robust photo
+        likelihood's EM weights for the current points (:func:`engine.fitting.robust_photo_weights`)."""
+        w = np.ones(self.K) if weights is None else np.asarray(weights, np.float64)
+        if w.shape != (self.K,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"point weights must be {self.K} finite values >= 0")
+        self.point_weights = w.astype(np.float32)
 
     def rescale_priors(self, factor: float) -> None:
         """Multiply every term but the colour term by ``factor`` (the MAP unit ``λ`` changed)."""
@@ -743,11 +754,12 @@ class Objective:
         Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T          # (3, K)
         Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
         res = J - I                                                   # (3, K)
-        if _residuals:
-            return u, v, res, valid
-        sq = np.sum(res * res, 0)
+        wk = self.point_weights[idx].astype(np.float64)
+        if _residuals:       # the residuals as the energy weighs them: √w r
+            return u, v, res * np.sqrt(wk), valid
+        sq = wk * np.sum(res * res, 0)
         e_col = float(np.mean(np.where(valid, sq, self.penalty)))
-        vm = valid.astype(float) * (2.0 / K)          # d mean / d point energy, masked, with the 2 of the square
+        vm = valid * wk * (2.0 / K)                   # d mean / d point energy, masked and weighted, with the 2 of the square
         # photo side: d/d(u, v)
         gu = np.sum(res * Ju, 0) * vm
         gv = np.sum(res * Jv, 0) * vm

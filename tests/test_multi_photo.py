@@ -209,3 +209,37 @@ def test_each_photo_is_compared_at_the_model_resolution_and_its_noise_re_measure
     assert all(len(pf.result.noise["updates"]) == 1 for pf in res.photos)
     unit = 2 / np.sum(1 / lams)
     np.testing.assert_allclose([pf.energy_parts["photo_weight"] for pf in res.photos], unit / lams, rtol=1e-9)
+
+
+def test_the_colour_jacobian_carries_the_robust_weights(two_photo_objective):
+    """With per-point weights (the Student-t photo likelihood's) the residuals and Jacobian are
+    √w-weighted, so Σ 2 r·J / K is still the objective's own colour gradient."""
+    from engine.objective._multi import colour_jacobian
+
+    multi, x = two_photo_objective
+    obj = multi.objectives[0]
+    xp = multi.layout.photo_vector(x, 0)
+    lw, fp = obj.landmark_weight, obj.focal_prior
+    obj.landmark_weight, obj.focal_prior = 0.0, None
+    obj.set_point_weights(np.random.default_rng(3).uniform(0.05, 2.0, obj.K))
+    try:
+        res, valid, J = colour_jacobian(obj, xp)
+        _, grad = obj.energy_and_gradient(xp)
+        np.testing.assert_allclose(2 * np.einsum("ak,aki->i", res * valid, J) / obj.K, grad, rtol=1e-8, atol=1e-12)
+    finally:
+        obj.landmark_weight, obj.focal_prior = lw, fp
+        obj.set_point_weights(None)
+
+
+def test_several_photos_with_the_student_t_photo_likelihood(tiny_model):
+    """Each photo's weights are its own E-step before the last stage; the identity check runs on them."""
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(7))
+    shots = [_shot(m, 0.8 * a, 0.6 * b, yaw, seed) for yaw, seed in ((0.3, 1), (-0.3, 2))]
+    res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots],
+              options={**FAST, "photo_likelihood": "student"}, rng=0)
+    for pf in res.photos:
+        robust = pf.result.noise["updates"][-1]["robust"]
+        assert robust["likelihood"] == "student" and robust["nu"] > 0
+        assert np.isfinite(pf.score) and not pf.outlier
+    assert np.isfinite(res.energy)

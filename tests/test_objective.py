@@ -6,21 +6,14 @@ import numpy as np
 import pytest
 
 from engine.objective import Objective, ParameterLayout, RHO
-from engine.render import Camera, Light, render
 
 
 @pytest.fixture(scope="module")
-def scene(tiny_model):
+def scene(tiny_model, render_face):
     """A photo rendered from the tiny model with known parameters, and the true parameter vector."""
     m = tiny_model
-    rng = np.random.default_rng(1)
-    a, b = m.sample(rng)
-    a, b = 0.5 * a, 0.5 * b
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
-                  specular=0.1, shininess=18)
-    img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
-                 background=np.array([0.2, 0.3, 0.4])).to_uint8()
+    result, cam, light, a, b, _ = render_face(1, 0.5)
+    img = result.to_uint8()
     lay = ParameterLayout(m.n_shape, m.n_colour)
     lay.x_init = x = lay.vector(a, b, light)
     lm = cam.project(m.landmark_positions(a))

@@ -7,7 +7,6 @@ import pytest
 
 from engine.fitting._robust import fit_student_t_scale, robust_photo_weights
 from engine.objective import Objective, ParameterLayout
-from engine.render import Camera, Light, render
 
 
 def _t_sample(rng, n, c, nu, sigma):
@@ -34,17 +33,11 @@ def test_gaussian_residuals_get_a_large_nu():
 
 
 @pytest.fixture(scope="module")
-def patched_scene(tiny_model):
+def patched_scene(tiny_model, render_face):
     """A clean render with a patch of the photo painted over (what the model cannot explain)."""
     m = tiny_model
-    rng = np.random.default_rng(2)
-    a, b = m.sample(rng)
-    a, b = 0.4 * a, 0.4 * b
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
-                  specular=0.1, shininess=18)
-    clean = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
-                   background=np.array([0.2, 0.3, 0.4])).image.astype(np.float32)
+    result, cam, light, a, b, rng = render_face(2, 0.4)
+    clean = result.image.astype(np.float32)
     img = clean + rng.normal(0, 0.02, clean.shape).astype(np.float32)
     img[110:130, 100:125] = [0.0, 0.9, 0.0]          # a green sticker on the face
     lay = ParameterLayout(m.n_shape, m.n_colour)

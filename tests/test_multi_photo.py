@@ -57,15 +57,16 @@ def test_each_photo_gets_its_own_expression(expressive):
         assert 0 < parts["identity_expected_nats"] < parts["identity_null_cut_nats"]
 
 
-@pytest.fixture(scope="module")
-def two_photo_objective(tiny_model):
-    """A MultiPhotoObjective of two renders of one face at a perturbed joint vector."""
+@pytest.fixture(scope="module", params=["none", "group"])
+def two_photo_objective(tiny_model, request):
+    """A MultiPhotoObjective of two renders of one face at a perturbed joint vector, with
+    independent landmarks and with correlated landmark groups."""
     from engine.fitting import FitOptions
     from engine.fitting._multi import _PhotoStreams
     from engine.fitting._pipeline import build_objective, find_landmarks, initial_light, initial_pose
     from engine.objective._multi import MultiLayout, MultiPhotoObjective
 
-    m, opts = tiny_model, FitOptions(n_points=600)
+    m, opts = tiny_model, FitOptions(n_points=600, landmark_correlation=request.param)
     a, b = m.sample(np.random.default_rng(7))
     objs = []
     for yaw, seed in ((0.3, 1), (-0.3, 2)):
@@ -76,6 +77,7 @@ def two_photo_objective(tiny_model):
         obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
         obj.layout.set("specular", 0.1)
         objs.append(obj)
+    assert all((o.lm_shift is not None) == (request.param == "group") for o in objs)
     layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
     multi = MultiPhotoObjective(objs, layout, photo_weights=np.array([0.8, 1.2]), unit=1e-4)
     x = layout.x_init + 0.02 * np.random.default_rng(0).standard_normal(layout.size) * layout.free
@@ -243,3 +245,34 @@ def test_several_photos_with_the_student_t_photo_likelihood(tiny_model):
         assert robust["likelihood"] == "student" and robust["nu"] > 0
         assert np.isfinite(pf.score) and not pf.outlier
     assert np.isfinite(res.energy)
+
+
+def test_the_joint_landmark_start_with_group_shifts(tiny_model):
+    """Two photos whose brows and mouth are each displaced as a whole (a detector's convention):
+    with landmark_correlation="group" the joint landmark identity is nearer the truth than with
+    independent landmarks, which bend the shape to follow the displaced groups."""
+    from engine.fitting import FitOptions
+    from engine.fitting._multi import _PhotoStreams, joint_landmark_shape
+    from engine.fitting._pipeline import find_landmarks, initial_pose
+    from engine.landmarks._noise import GROUPS
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(5))
+    truth = m.landmark_positions(0.8 * a)
+    errs = {}
+    for corr in ("none", "group"):
+        opts = FitOptions(landmark_correlation=corr)
+        marks, starts = [], []
+        for yaw, seed in ((0.3, 1), (-0.3, 2)):
+            img, lm = _shot(m, 0.8 * a, 0.6 * b, yaw, seed)
+            size = np.linalg.norm(lm[36] - lm[45])
+            lm[list(GROUPS["brows"])] += [0.0, 0.08 * size]
+            lm[list(GROUPS["mouth"])] += [0.0, -0.06 * size]
+            mk = find_landmarks(lm, img, opts)
+            assert (mk.shift_share is not None) == (corr == "group")
+            marks.append(mk)
+            starts.append(initial_pose(img, m, mk, opts, _PhotoStreams(np.random.default_rng(seed))))
+        out = joint_landmark_shape(m, marks, starts, m.n_shape)
+        shape = m.landmark_positions(out[0].alpha)
+        errs[corr] = float(np.sqrt(np.mean(np.sum((shape - shape.mean(0) - truth + truth.mean(0)) ** 2, 1))))
+    assert errs["group"] < 0.7 * errs["none"], errs

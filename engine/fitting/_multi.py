@@ -505,7 +505,8 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
     Gauss–Newton, its own focal kept) and the jaw contour re-found; ``rounds`` times.
     """
     from ..pose._contour import ContourRows
-    from ..pose._landmark_fit import _initial_pose, _refine_pose, _rho_slope
+    from ..landmarks._noise import GroupShift
+    from ..pose._landmark_fit import _initial_pose, _own_q, _refine_pose, _rho_slope
 
     k, ne, n = n_identity, n_expression, len(starts)
     with_marks = [p for p, m in enumerate(marks) if m.points is not None]
@@ -524,6 +525,11 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         m = marks[p]
         w = np.ones(len(m.points)) if m.weights is None else m.weights
         inv_s2[p] = np.where(w > 0, w / np.maximum(m.sigma, 1e-9) ** 2, 0.0)
+    shifts = {}                                          # landmark_correlation="group"
+    for p in with_marks:
+        if marks[p].shift_share is not None:
+            shifts[p] = GroupShift(inv_s2[p], marks[p].shift_share)
+            inv_s2[p] = shifts[p].own_inv_s2
 
     def positions(p, vids):
         pts = model.shape_mean[vids].astype(np.float64) + np.tensordot(alpha, id_basis[:, vids], 1)
@@ -539,9 +545,14 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         width = k + ne * n
         for p in with_marks:
             lm, cam, vids = marks[p].points, cams[p], ids[p]
-            q = np.sum((cam.project(positions(p, vids)) - lm) ** 2, 1) * inv_s2[p]
+            sh = shifts.get(p)
+            q = _own_q(cam, positions(p, vids), lm, inv_s2[p], marks[p].nu or 0.0, sh)
             weight = 2.0 * _rho_slope(q, marks[p].nu or 0.0) * inv_s2[p]
-            A_id, A_ex, b = _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight)
+            if sh is None:
+                A_id, A_ex, b = _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight)
+            else:
+                A_id, A_ex, b = _shifted(_linear_rows(model, cam, lm, vids, id_basis, ex_basis,
+                                                      np.ones(len(lm))), sh, weight)
             A = np.zeros((len(b), width))
             A[:, :k] = A_id
             if ne:
@@ -557,14 +568,14 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         for p in with_marks:
             if ne:
                 expr[p] = u[k + p * ne:k + (p + 1) * ne]
-            pts, nu = positions(p, ids[p]), marks[p].nu or 0.0
-            if not math.isfinite(_robust_cost(cams[p], pts, marks[p].points, inv_s2[p], nu)):
+            pts, nu, sh = positions(p, ids[p]), marks[p].nu or 0.0, shifts.get(p)
+            if not math.isfinite(_robust_cost(cams[p], pts, marks[p].points, inv_s2[p], nu, sh)):
                 c = cams[p]   # the photo's own estimate failed: solvePnP again with the shared shape
                 cams[p] = _initial_pose(pts, marks[p].points, c.focal, c.cx, c.cy, c.width, c.height, inv_s2[p] > 0)
-            refined = _refine_pose(cams[p], pts, marks[p].points, inv_s2[p], nu)
+            refined = _refine_pose(cams[p], pts, marks[p].points, inv_s2[p], nu, shift=sh)
             # keep a refined pose only when it is finite and explains the landmarks better
-            if _robust_cost(refined, pts, marks[p].points, inv_s2[p], nu) < _robust_cost(
-                    cams[p], pts, marks[p].points, inv_s2[p], nu):
+            if _robust_cost(refined, pts, marks[p].points, inv_s2[p], nu, sh) < _robust_cost(
+                    cams[p], pts, marks[p].points, inv_s2[p], nu, sh):
                 cams[p] = refined
             if contour is not None and marks[p].convention == "2d":
                 ids[p][:17] = contour.select_from(positions(p, contour.vertices), cams[p])
@@ -579,7 +590,7 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
     return out
 
 
-def _robust_cost(cam, pts, lm, inv_s2, nu) -> float:
+def _robust_cost(cam, pts, lm, inv_s2, nu, shift=None) -> float:
     from ..pose._landmark_fit import _rho
 
     if not (np.all(np.isfinite(cam.R)) and np.all(np.isfinite(cam.t))):
@@ -587,9 +598,30 @@ def _robust_cost(cam, pts, lm, inv_s2, nu) -> float:
     xc = cam.to_camera(pts)
     if np.any(xc[:, 2] <= 1e-3):
         return math.inf
-    q = np.sum((cam.project(pts) - lm) ** 2, 1) * inv_s2
-    cost = float(np.sum(_rho(q, nu)))
+    r = cam.project(pts) - lm
+    extra = 0.0
+    if shift is not None:
+        (ru, cu), (rv, cv) = shift.split(r[:, 0]), shift.split(r[:, 1])
+        r, extra = np.stack([ru, rv], 1), float(shift.shift_cost(cu, cv))
+    q = np.sum(r ** 2, 1) * inv_s2
+    cost = float(np.sum(_rho(q, nu))) + extra
     return cost if math.isfinite(cost) else math.inf
+
+
+def _shifted(rows, shift, weight):
+    """:func:`_linear_rows` (unweighted) under the equicorrelated likelihood: each coordinate's rows
+    split into the points' own parts (``√weight`` applied) and the groups' shifts (their prior)."""
+    A_id, A_ex, b = rows
+    n = len(b) // 2
+    parts = [A_id, b[:, None]] + ([] if A_ex is None else [A_ex])
+    Ab = np.concatenate(parts, 1)
+    blocks = []
+    for half in (Ab[:n], Ab[n:]):
+        own, shifts = shift.project_rows(half)
+        blocks += [own * np.sqrt(np.maximum(weight, 0.0))[:, None], shifts * np.sqrt(shift.shift_prec)[:, None]]
+    out = np.concatenate(blocks)
+    k = A_id.shape[1]
+    return out[:, :k], (None if A_ex is None else out[:, k + 1:]), out[:, k]
 
 
 def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):

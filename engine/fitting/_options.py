@@ -67,6 +67,13 @@ class FitOptions:
         group, scaled by the face size; detected and given landmarks have their own scales), in
         the same units as the priors, so its weight follows from the noise (MAP): no hand-set
         weight. ``"legacy"``: the earlier ``landmark_weight``/``landmark_sigma_px`` Gaussian form.
+    landmark_correlation : {"none", "group"}
+        ``"group"``: a landmark group's errors share a common shift (the equicorrelated
+        likelihood, :class:`engine.landmarks._noise.GroupShift`, with the measured share of each
+        group's variance): a group displaced as a whole — a detector's brows set low, an
+        annotation's jaw drawn wider — costs about 1/n of what independent points charge, and
+        bends the face less. ``"none"`` (default): independent landmarks. With
+        ``landmark_noise="measured"`` only.
     given_landmark_scale : float or None
         Noise scale of *given* landmarks, as a fraction of the outer-eye-corner distance, for all
         68; None (default): the measured difference between annotations and the model's landmark
@@ -163,6 +170,7 @@ class FitOptions:
     n_shape: int | None = None
     n_colour: int | None = None
     landmark_noise: str = "measured"
+    landmark_correlation: str = "none"
     given_landmark_scale: float | None = None
     landmark_convention: str | None = None
     focal: float | None = None
@@ -225,6 +233,9 @@ class FitOptions:
         if self.photo_noise not in ("estimated", "start", "fixed"):
             raise ValueError("option photo_noise: expected 'estimated', 'start' or 'fixed', "
                              f"got {self.photo_noise!r}")
+        if self.landmark_correlation not in ("none", "group"):
+            raise ValueError("option landmark_correlation: expected 'none' or 'group', "
+                             f"got {self.landmark_correlation!r}")
         if self.photo_likelihood not in ("student", "gaussian"):
             raise ValueError("option photo_likelihood: expected 'student' or 'gaussian', "
                              f"got {self.photo_likelihood!r}")

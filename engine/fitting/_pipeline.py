@@ -123,6 +123,8 @@ class Landmarks2D:
         Student-t degrees of freedom of that noise.
     convention : {"2d", "3d"} or None
         Whether the jaw points follow the outline in the photo (2d) or fixed 3D points (3d).
+    shift_share : (68,) ndarray or None
+        The share of each landmark's variance its group shares (``landmark_correlation="group"``).
     """
 
     points: np.ndarray | None
@@ -131,6 +133,7 @@ class Landmarks2D:
     sigma: np.ndarray | None = None
     nu: float | None = None
     convention: str | None = None
+    shift_share: np.ndarray | None = None
 
 
 def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions) -> Landmarks2D:
@@ -153,9 +156,11 @@ def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions) -> Landmarks2
     weights[:17] = opts.jaw_weight
     from ..landmarks._noise import LandmarkNoise
 
-    noise = LandmarkNoise.detected() if source == "detected" else LandmarkNoise.given(opts.given_landmark_scale)
+    shifts = opts.landmark_correlation == "group"
+    noise = (LandmarkNoise.detected(shifts) if source == "detected"
+             else LandmarkNoise.given(opts.given_landmark_scale, shifts=shifts))
     convention = opts.landmark_convention or ("2d" if source == "detected" else "3d")
-    return Landmarks2D(points, source, weights, noise.sigma_px(points), noise.nu, convention)
+    return Landmarks2D(points, source, weights, noise.sigma_px(points), noise.nu, convention, noise.shift_share)
 
 
 # --------------------------------------------------------------------------- step 2: initial pose
@@ -234,7 +239,7 @@ def _map_landmark_pose(model, marks: Landmarks2D, size, ns: int, opts: FitOption
     contour = ContourRows.from_model(model) if marks.convention == "2d" else None
     est = fit_landmarks(marks.points, model, size, sigma_px=sigma, nu=marks.nu, contour=contour,
                         focal=opts.focal, prior=_focal_prior(opts, size), n_shape=ns,
-                        shape=opts.shape_from_landmarks and ns > 0)
+                        shape=opts.shape_from_landmarks and ns > 0, shift_share=marks.shift_share)
     source = (opts.focal_source or "given") if opts.focal is not None else "prior"
     return InitialPose(est.camera, est.alpha, opts.rotation_bound or 0.15, opts.translation_bound or 10.0,
                        opts.depth_bound or 40.0, vertex_ids=est.vertex_ids, focal_source=source)
@@ -302,6 +307,7 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     objective = Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
                           shape_prior=opts.shape_prior, colour_prior=opts.colour_prior, landmark_weight=unit,
                           landmark_weights=marks.weights, landmark_sigma=marks.sigma, landmark_nu=marks.nu,
+                          landmark_shift_share=marks.shift_share,
                           focal_prior=None if prior is None else (*prior, unit), penalty=opts.penalty,
                           blur_sigma=opts.blur[0], rng=rng)
     if start.vertex_ids is not None:

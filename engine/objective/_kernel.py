@@ -210,9 +210,10 @@ def _make_colour_kernel(integer_exponent: bool):
                 r2_ = (w00 * img[i00 + _U2] + w01 * img[i00 + _U5] + w10 * img[i10 + _U2]
                        + w11 * img[i10 + _U5]) - g2 - o2
                 sq = wts[k] * (r0 * r0 + r1 * r1 + r2_ * r2_)
-                acc += sq if ok else penalty
+                acc += sq if ok else _ZERO
                 nvis += np.int32(1) if ok else np.int32(0)
-            out_e[p] = acc / K
+            # the hidden points' penalty once, not summed point by point in float32
+            out_e[p] = (acc + penalty * np.float32(K - nvis)) / K
             out_vis[p] = nvis / K
 
     return kernel

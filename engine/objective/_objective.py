@@ -169,6 +169,10 @@ class Objective:
         None) or the Student-t ``ρ(q) = (ν + 2)/2 · log(1 + q/ν)``.
     landmark_nu : float, optional
         Student-t degrees of freedom of the landmark noise (None: Gaussian).
+    landmark_shift_share : (68,) array, optional
+        With ``landmark_sigma``: the share of each landmark's variance that its whole group shares
+        (:class:`engine.landmarks._noise.GroupShift`, the equicorrelated likelihood); None:
+        independent landmarks.
     focal_prior : (mean, sigma, weight), optional
         Gaussian prior on ``log f`` (f in px): ``weight · ((log f − mean)/sigma)² / 2``.
     penalty : float
@@ -184,7 +188,7 @@ class Objective:
                  shape_prior: float = 1e-4, colour_prior: float = 1e-4, landmark_weight: float = 1.0,
                  landmark_weights: np.ndarray | None = None, penalty: float = 0.3,
                  blur_sigma: float = 0.0, rng=None, landmark_sigma: np.ndarray | None = None,
-                 landmark_nu: float | None = None,
+                 landmark_nu: float | None = None, landmark_shift_share: np.ndarray | None = None,
                  focal_prior: tuple[float, float, float] | None = None) -> None:
         self.model = model
         self.layout = layout
@@ -222,6 +226,7 @@ class Objective:
         lm = model.landmarks
         self.set_landmark_vertices(lm)
         self.lm_nu = 0.0                                     # 0: Gaussian
+        self.lm_shift = None                                 # GroupShift: correlated groups
         if self.landmarks2d is not None:
             if self.landmarks2d.shape != (len(lm), 2):
                 raise ValueError(f"landmarks2d must be ({len(lm)}, 2), got {self.landmarks2d.shape}")
@@ -238,6 +243,11 @@ class Objective:
                 w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
                 self.lm_inv_s2 = w / sig ** 2                  # weight 0 leaves a landmark out
                 self.lm_nu = 0.0 if landmark_nu is None or not np.isfinite(landmark_nu) else float(landmark_nu)
+                if landmark_shift_share is not None:
+                    from ..landmarks._noise import GroupShift
+
+                    self.lm_shift = GroupShift(self.lm_inv_s2, landmark_shift_share)
+                    self.lm_inv_s2 = self.lm_shift.own_inv_s2  # ρ applies to the points' own parts
         self._blurred: dict[float, np.ndarray] = {}
         self.set_blur(blur_sigma)
         self.resample(layout.x_init)
@@ -458,7 +468,7 @@ class Objective:
         e_lm = np.zeros(P)
         if self.landmarks2d is not None and self.landmark_weight > 0:
             e_lm = None
-            if self.use_kernel:
+            if self.use_kernel and self.lm_shift is None:
                 L = X[:, :ns] @ self._lm_basis_flat + self._lm_mean_flat       # (P, 3·68) float64
                 e_lm = landmark_energy(L, Q64, T64, f64, self.camera0.cx, self.camera0.cy,
                                        self.landmarks2d, self.lm_inv_s2, self.lm_nu)
@@ -602,7 +612,10 @@ class Objective:
         v = ff * Xc[:, 1] / z + self.camera0.cy
         du = u - self.landmarks2d[:, 0]
         dv = v - self.landmarks2d[:, 1]
-        return self._landmark_cost(du * du + dv * dv).sum(1)
+        if self.lm_shift is None:
+            return self._landmark_cost(du * du + dv * dv).sum(1)
+        (du, cu), (dv, cv) = self.lm_shift.split(du), self.lm_shift.split(dv)
+        return self._landmark_cost(du * du + dv * dv).sum(1) + self.lm_shift.shift_cost(cu, cv)
 
     def _landmark_cost(self, d2: np.ndarray) -> np.ndarray:
         """``ρ(d² / σ²)`` per landmark: Gaussian ``q / 2`` or Student-t ``(ν+2)/2 log(1 + q/ν)``."""
@@ -832,11 +845,18 @@ class Objective:
         vl = f * Xl[1] / zl + cy
         du = ul - self.landmarks2d[:, 0]
         dv = vl - self.landmarks2d[:, 1]
-        d2 = du * du + dv * dv
         c = self.landmark_weight
+        if self.lm_shift is not None:
+            (du, cu), (dv, cv) = self.lm_shift.split(du), self.lm_shift.split(dv)
+        d2 = du * du + dv * dv
         slope = c * self._landmark_cost_slope(d2)
         gu_l = 2 * slope * du
         gv_l = 2 * slope * dv
+        e_shift = 0.0
+        if self.lm_shift is not None:
+            gu_l = self.lm_shift.backward(gu_l, c * cu)
+            gv_l = self.lm_shift.backward(gv_l, c * cv)
+            e_shift = float(self.lm_shift.shift_cost(cu, cv))
         gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
         grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
         grad[r0 + 3:r0 + 6] += gXl.sum(1)
@@ -845,4 +865,4 @@ class Objective:
         for j in range(3):
             A = dRd[j] @ self.R0
             grad[r0 + j] += np.sum(gXl * (A @ Lm))
-        return c * float(np.sum(self._landmark_cost(d2)))
+        return c * (float(np.sum(self._landmark_cost(d2))) + e_shift)

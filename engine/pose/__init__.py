@@ -131,7 +131,7 @@ def estimate_pose(landmarks2d: np.ndarray, model, image_size, *, focal: float | 
 
 
 def fit_shape_to_landmarks(landmarks2d: np.ndarray, model, camera: Camera, *, n_shape: int | None = None,
-                           sigma_px: float = 2.0, weights: np.ndarray | None = None) -> np.ndarray:
+                           sigma_px: float = 2.0, weights: np.ndarray | None = None, shift=None) -> np.ndarray:
     """Linear MAP estimate of ``α`` (σ units) from 2D landmarks for a fixed camera.
 
     Minimises ``Σ_l w_l ‖e_l(α)‖² / σ_px² + ‖α‖²`` where ``e_l`` is the perspective constraint
@@ -141,6 +141,9 @@ def fit_shape_to_landmarks(landmarks2d: np.ndarray, model, camera: Camera, *, n_
     ----------
     sigma_px : float
         Assumed landmark error (px): smaller trusts the landmarks more than the prior.
+    shift : engine.landmarks._noise.GroupShift, optional
+        Correlated landmark groups: ``e_l`` is replaced by its own part (``weights`` weigh those)
+        and the groups' profiled shifts enter with their prior (the equicorrelated likelihood).
     """
     lm = np.asarray(landmarks2d, np.float64)
     k = model.n_shape if n_shape is None else min(int(n_shape), model.n_shape)
@@ -157,13 +160,30 @@ def fit_shape_to_landmarks(landmarks2d: np.ndarray, model, camera: Camera, *, n_
     b_u = f * t[0] - du * t[2]
     b_v = f * t[1] - dv * t[2]
     w = np.ones(len(lm)) if weights is None else np.asarray(weights, np.float64)
-    sw = np.sqrt(w) / z
-    A = np.concatenate([np.einsum("lc,klc->lk", a_u, basis) * sw[:, None],
-                        np.einsum("lc,klc->lk", a_v, basis) * sw[:, None]])
-    b = np.concatenate([(np.sum(a_u * mean, 1) + b_u) * sw, (np.sum(a_v * mean, 1) + b_v) * sw])
+    if shift is None:
+        sw = np.sqrt(w) / z
+        A = np.concatenate([np.einsum("lc,klc->lk", a_u, basis) * sw[:, None],
+                            np.einsum("lc,klc->lk", a_v, basis) * sw[:, None]])
+        b = np.concatenate([(np.sum(a_u * mean, 1) + b_u) * sw, (np.sum(a_v * mean, 1) + b_v) * sw])
+    else:
+        A, b = _shifted_rows(a_u, a_v, b_u, b_v, mean, basis, z, w, shift, sigma_px)
     lhs = A.T @ A / sigma_px ** 2 + np.eye(k)
     alpha = np.linalg.solve(lhs, -A.T @ b / sigma_px ** 2)
     return np.clip(alpha, -3.0, 3.0)
+
+
+def _shifted_rows(a_u, a_v, b_u, b_v, mean, basis, z, w, shift, sigma_px):
+    """The linear shape fit's rows under the equicorrelated landmark likelihood: each coordinate's
+    residual rows split into the points' own parts and the groups' profiled shifts."""
+    rows_u = np.c_[np.einsum("lc,klc->lk", a_u, basis), np.sum(a_u * mean, 1) + b_u] / z[:, None]   # [A | b], px
+    rows_v = np.c_[np.einsum("lc,klc->lk", a_v, basis), np.sum(a_v * mean, 1) + b_v] / z[:, None]
+    blocks = []
+    for rows in (rows_u, rows_v):
+        rows, shifts = shift.project_rows(rows)
+        blocks.append(shifts * np.sqrt(shift.shift_prec)[:, None] * sigma_px)
+        blocks.append(rows * np.sqrt(w)[:, None])
+    Ab = np.concatenate(blocks)
+    return Ab[:, :-1], Ab[:, -1]
 
 
 def estimate_pose_and_shape(landmarks2d: np.ndarray, model, image_size, *, focal: float | None = None,

@@ -72,8 +72,9 @@ class FitOptions:
         likelihood, :class:`engine.landmarks._noise.GroupShift`, with the measured share of each
         group's variance): a group displaced as a whole — a detector's brows set low, an
         annotation's jaw drawn wider — costs about 1/n of what independent points charge, and
-        bends the face less. ``"none"`` (default): independent landmarks. With
-        ``landmark_noise="measured"`` only.
+        bends the face less, but each group's inner shape counts ``1/(1 − ρ)`` times more;
+        measured worse on ``xpop`` and james (docs/fitting.md, "Round 5"), so ``"none"``
+        (independent landmarks) is the default. With ``landmark_noise="measured"`` only.
     given_landmark_scale : float or None
         Noise scale of *given* landmarks, as a fraction of the outer-eye-corner distance, for all
         68; None (default): the measured difference between annotations and the model's landmark

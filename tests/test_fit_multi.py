@@ -153,6 +153,11 @@ def test_the_odd_photo_rule():
     check = {"photos": [0, 1, 2], "per_coefficient": np.array([0.3, 0.1, 2.0]), "cut": 0.9}
     assert odd_photo(check) == 2
     assert odd_photo({**check, "per_coefficient": np.array([0.3, 0.1, 0.8])}) is None
+    # the quadratic check decides on D / E0 against its cut, whatever the per-coefficient nats say
+    ratio = {**check, "ratio": np.array([0.4, 0.3, 0.9]), "ratio_cut": np.array([1.0, 1.0, 1.0])}
+    assert odd_photo(ratio) is None
+    assert odd_photo({**ratio, "ratio": np.array([1.2, 0.3, 3.0])}) == 2       # the furthest above its cut
+    assert odd_photo({**ratio, "ratio": np.array([0.4, 0.3, 3.0]), "ratio_cut": np.array([1.0, 1.0, 4.0])}) is None
     # of two photos that disagree the first is the reference
     assert odd_photo({"photos": [0, 2], "per_coefficient": np.array([3.0, 2.0]), "cut": 0.9}) == 2
     # the cut is the chi-square quantile per coefficient: ~1/2 nat each for many coefficients
@@ -239,3 +244,23 @@ def test_large_photos_are_fitted_at_a_working_scale_and_reported_in_their_own_pi
         fitted = r.camera.project(m.shape(res.alpha)[r.landmark_vertices])
         assert np.allclose(fitted, r.landmarks2d_fitted, atol=0.05)
         assert np.median(np.linalg.norm(fitted - lm, axis=1)) < 2.5
+
+
+def test_the_same_persons_photos_stay_in(tiny_model):
+    """Pairs of renders of one face, four faces: none is left out; the check's ratio is D / E0 and
+    its cut at least 1 (and at least Wilks' one-coefficient excess in nats)."""
+    from engine.fitting._multi import IDENTITY_ALPHA, identity_cut
+
+    m = tiny_model
+    for seed in range(4):
+        a, b = m.sample(np.random.default_rng(100 + seed))
+        face = (0.8 * a, 0.6 * b)
+        shots = [_shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)]
+        res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots], options=FAST, rng=0)
+        assert res.warnings == [] and not any(pf.outlier for pf in res.photos)
+        for pf in res.photos:
+            e = pf.energy_parts
+            assert e["identity_ratio"] == pytest.approx(e["identity_nats"] / e["identity_expected_nats"])
+            assert e["identity_ratio_cut"] >= 1.0
+            assert e["identity_ratio_cut"] * e["identity_expected_nats"] >= identity_cut(1, IDENTITY_ALPHA) - 1e-9
+            assert e["identity_ratio"] < 1.0

@@ -244,9 +244,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
 
 
 # --------------------------------------------------------------------------- a photo of somebody else
-#: False-alarm rate of the identity check: a photo of the same person, its likelihood calibrated,
-#: is left out with this probability (Wilks: twice the nats its own identity gains is χ² with one
-#: degree of freedom per shared coefficient; the cut is that χ²'s 1 − IDENTITY_ALPHA quantile).
+#: The identity check's tail probability: Wilks' cuts (χ² with one degree of freedom per shared
+#: coefficient; for one coefficient, the smallest excess the check acts on) at 1 − IDENTITY_ALPHA.
 IDENTITY_ALPHA = 1e-3
 
 
@@ -303,16 +302,24 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     joint fit's gradients alone), at the cost of one Jacobian per photo; where the energy's kinks
     (bilinear sampling, visibility) stop a minimisation at the joint fit, the gradients still differ.
 
-    The cut is Wilks': twice the nats an identity of its own gains is χ² with at most k degrees of
-    freedom (k shared coefficients), cut at its ``1 − alpha`` quantile (:func:`identity_cut`).
-    Beside it, the same person's distribution in the quadratic model (every photo's likelihood
-    calibrated, one θ drawn from the prior): ``Δ = θ₋ₚ − θ_p`` is Gaussian with covariance
+    The same person's distribution in the quadratic model (every photo's likelihood calibrated,
+    one θ drawn from the prior): ``Δ = θ₋ₚ − θ_p`` is Gaussian with covariance
     ``A_p⁻¹ + A₋ₚ⁻¹ − A_p⁻¹PA₋ₚ⁻¹ − A₋ₚ⁻¹PA_p⁻¹`` (``A`` the posterior precisions, ``P`` the
-    prior's), so ``2D_p = ΔᵀA_pΔ`` is a weighted sum of χ²₁: its mean (``expected``) and its
-    ``1 − alpha`` quantile (``null_cut``).
+    prior's), so ``2D_p = ΔᵀA_pΔ`` is a weighted sum of χ²₁: its mean ``E₀`` (``expected``) and its
+    ``1 − alpha`` quantile (``null_cut``). The photo noise λ those precisions come from is measured
+    on the residuals at the fit, which hold the model's misfit as well as the photo's noise, so it
+    overstates the noise, the precisions are too small and ``E₀`` too large: measured, the same
+    person's ``D_p / E₀`` is 0.1–0.6 on every set (dev, xpop, james, synthetic renders; 0.9
+    beside a stranger), a stranger's 1.05–6.4 (docs/fitting.md). The decision statistic is
+    therefore ``ratio = D_p / E₀``, cut at 1 — more disagreement than the model expects of the same
+    person on average — and at least Wilks' one-coefficient excess ``½ χ²₁(1 − alpha)`` nats
+    (``ratio_cut``), so that a photo that says almost nothing about the identity is not left out
+    for a ratio of two small numbers. Wilks' cut for all k coefficients (:func:`identity_cut`),
+    which the same person passes far below, is reported beside it (``cut``).
 
-    Returns ``{"photos", "nats" (D_p), "per_coefficient" (D_p / k), "cut" (nats per coefficient),
-    "expected" (E[D_p] for the same person, nats), "null_cut" (per photo, nats per coefficient), "k"}``.
+    Returns ``{"photos", "nats" (D_p), "per_coefficient" (D_p / k), "cut" (Wilks, nats per
+    coefficient), "expected" (E₀, nats), "null_cut" (per photo, nats per coefficient), "ratio",
+    "ratio_cut", "k"}``.
     """
     lay = multi.layout
     head = lay.n_shape + lay.n_colour
@@ -335,9 +342,13 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
         w = np.clip(np.linalg.eigvalsh(L.T @ cov @ L), 0.0, None)     # 2D_p = Σ w_i Z_i² for the same person
         cuts.append(identity_cut(w, alpha))
         expected.append(0.5 * float(w.sum()))
-    nats = np.array(nats)
+    nats, expected = np.array(nats), np.array(expected)
+    floor = identity_cut(1, alpha)                      # nats: ½ χ²₁(1 − alpha)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(expected > 0, nats / expected, np.where(nats > 0, np.inf, 0.0))
+        ratio_cut = np.maximum(1.0, np.where(expected > 0, floor / expected, np.inf))
     return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k),
-            "null_cut": np.array(cuts), "expected": np.array(expected), "k": k}
+            "null_cut": np.array(cuts), "expected": expected, "ratio": ratio, "ratio_cut": ratio_cut, "k": k}
 
 
 def sgd_identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions,
@@ -394,11 +405,15 @@ class _CheckStage:
 
 
 def odd_photo(check: dict) -> int | None:
-    """The photo the identity check leaves out, or None: of the photos whose ``D_p`` is above their
-    cut, the one furthest above it (relative to its cut). Of two photos that disagree neither can be
-    told apart as the stranger: the first photo (the one the mesh shows) is the reference, the other
-    is left out."""
-    per, cut = np.asarray(check["per_coefficient"]), np.asarray(check["cut"])
+    """The photo the identity check leaves out, or None: of the photos whose statistic is above
+    their cut (``ratio`` against ``ratio_cut`` from :func:`identity_check`; ``per_coefficient``
+    against Wilks' ``cut`` from :func:`sgd_identity_check`), the one furthest above it (relative to
+    its cut). Of two photos that disagree neither can be told apart as the stranger: the first
+    photo (the one the mesh shows) is the reference, the other is left out."""
+    if "ratio" in check:
+        per, cut = np.asarray(check["ratio"]), np.asarray(check["ratio_cut"])
+    else:
+        per, cut = np.asarray(check["per_coefficient"]), np.asarray(check["cut"])
     if not np.any(per > cut):
         return None
     photos = check["photos"]
@@ -410,7 +425,8 @@ def odd_photo(check: dict) -> int | None:
 def _identity_parts(check: dict, i: int) -> dict:
     """The ``i``-th photo's figures of the identity check for its ``energy_parts`` (nats)."""
     return {"identity_nats": float(check["nats"][i]), "identity_expected_nats": float(check["expected"][i]),
-            "identity_null_cut_nats": float(check["null_cut"][i] * check["k"])}
+            "identity_null_cut_nats": float(check["null_cut"][i] * check["k"]),
+            "identity_ratio": float(check["ratio"][i]), "identity_ratio_cut": float(check["ratio_cut"][i])}
 
 
 def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises,
@@ -429,16 +445,16 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     fits = list(inner.photos)
     fits.insert(odd, left)
     score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
-    cut = dict(zip(check["photos"], np.broadcast_to(np.asarray(check["cut"], np.float64), (len(check["photos"]),))))
     where = {p: i for i, p in enumerate(check["photos"])}
     fits = [replace(pf, index=p, name=names[p], score=float(score.get(p, np.nan)), outlier=pf.outlier or p == odd,
                     energy_parts={**pf.energy_parts, **(_identity_parts(check, where[p]) if p in where else {})})
             for p, pf in enumerate(fits)]
-    d = score[odd]
     others = ", ".join(names[p] for p in keep)
-    warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it {d:.2f} nats per "
-               f"coefficient worse than its own (cut {cut[odd]:.2f}); it was left out of the shared identity "
-               "and colour")
+    i = where[odd]
+    warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it "
+               f"{check['nats'][i]:.1f} nats worse than its own, {check['ratio'][i]:.2f} × what the model expects of "
+               f"a photo of the same person (cut {check['ratio_cut'][i]:.2f}); it was left out of the shared "
+               "identity and colour")
     first = fits[0].result
     timings = timer.finish()
     single = {k: getattr(first, k) for k in ("camera", "light", "landmarks2d_input", "landmarks2d_fitted",

@@ -137,6 +137,7 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
     rec["warnings"] = res.warnings
     rec["flagged"] = [pf.outlier for pf in res.photos]
     rec["z"] = [pf.score for pf in res.photos]
+    rec["identity_ratio"] = [pf.energy_parts.get("identity_ratio", float("nan")) for pf in res.photos]
     if kind == "all":
         errs = [gt.error(model, pf.result.vertices, ph).mean for pf, ph in zip(res.photos, photos)]
         means = [gt.error(model, mean, ph).mean for ph in photos]
@@ -323,8 +324,12 @@ def main(argv=None) -> int:
     for r in records:
         if r.get("condition") == "stranger" and "fit_mm" in r:
             print(f"stranger {r['photo']} ({r['source']}): flagged {r['stranger_flagged']}, others flagged "
-                  f"{r['others_flagged']}, z {[round(z, 2) for z in r['z']]}; identity change "
+                  f"{r['others_flagged']}, D/E0 {[round(z, 2) for z in r['identity_ratio']]}; identity change "
                   f"{r['identity_change']:.3f}, error {r['without_mm']:.3f} -> {r['fit_mm']:.3f} mm")
+    same = [z for r in records if r.get("condition") in ("pair", "all") for z in r.get("identity_ratio", [])]
+    if same:
+        flagged = sum(sum(r.get("flagged", [])) for r in records if r.get("condition") in ("pair", "all"))
+        print(f"same-person photos: {len(same)}, D/E0 {np.nanmin(same):.2f}-{np.nanmax(same):.2f}, left out {flagged}")
     failed = [r for r in records if "error" in r]
     for r in failed:
         print(f"FAILED {r['set']} {r['photo']} {r['source']} {r['method']}: {r['error']}")

@@ -309,8 +309,9 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     ``1 − alpha`` quantile (``null_cut``). The photo noise λ those precisions come from is measured
     on the residuals at the fit, which hold the model's misfit as well as the photo's noise, so it
     overstates the noise, the precisions are too small and ``E₀`` too large: measured, the same
-    person's ``D_p / E₀`` is 0.1–0.6 on every set (dev, xpop, james, synthetic renders; 0.9
-    beside a stranger), a stranger's 1.05–6.4 (docs/fitting.md). The decision statistic is
+    person's ``D_p / E₀`` is 0.1–0.6 on every set (dev, xpop, james, synthetic renders; up to 1.07
+    beside a stranger), a stranger's 0.85–1.7 (real; 10 of 12 above 1) and 4–6 (synthetic;
+    docs/fitting.md). The decision statistic is
     therefore ``ratio = D_p / E₀``, cut at 1 — more disagreement than the model expects of the same
     person on average — and at least Wilks' one-coefficient excess ``½ χ²₁(1 − alpha)`` nats
     (``ratio_cut``), so that a photo that says almost nothing about the identity is not left out

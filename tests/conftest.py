@@ -40,6 +40,31 @@ def render_face(tiny_model):
 
 
 @pytest.fixture(scope="session")
+def landmark_paths_agree():
+    """``check(obj, xp, x, lay)``: at ``xp`` (a perturbed vector) the analytic gradient of ``obj`` =
+    central finite differences and its energy = the batched energy; at ``xp`` and ``x`` the
+    kernel's landmark term = the numpy path's (``rtol``; 0 asks for equality)."""
+    def check(obj, xp, x, lay, rtol: float = 1e-9):
+        e, g = obj.energy_and_gradient(xp)
+        assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
+        h = 1e-6
+        fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0]) / (2 * h)
+                       for ei in np.eye(len(xp))])
+        np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
+        use = obj.use_kernel
+        try:
+            X = np.stack([xp, x])
+            obj.use_kernel = True
+            e1 = obj.energy_full(X, parts=True)[1]["landmarks"]
+            obj.use_kernel = False
+            e2 = obj.energy_full(X, parts=True)[1]["landmarks"]
+        finally:
+            obj.use_kernel = use
+        np.testing.assert_allclose(e1, e2, rtol=rtol, atol=0)
+    return check
+
+
+@pytest.fixture(scope="session")
 def shared() -> Path:
     path = shared_dir()
     if not (path / "data").is_dir():

@@ -71,33 +71,17 @@ def scene(render_face, tiny_model):
     return m, result.to_uint8(), lay, cam, x, lm, a
 
 
-def test_shifted_landmark_term_gradient_and_paths_agree(scene):
+def test_shifted_landmark_term_gradient_and_paths_agree(scene, landmark_paths_agree):
     """With group shifts: analytic gradient = finite differences, the batched energy = the
-    gradient path's, and the kernel is not used for it."""
+    gradient path's, and the kernel is not used for it (the two paths agree exactly)."""
     m, img, lay, cam, x, lm, _ = scene
     noisy = lm + np.random.default_rng(2).normal(0, 2.0, lm.shape)
     noisy[list(GROUPS["brows"])] += [3.0, 6.0]
     noise = LandmarkNoise.detected()
     obj = Objective(m, img, lay, cam, noisy, n_points=300, rng=0, landmark_weight=1e-3,
                     landmark_sigma=noise.sigma_px(noisy), landmark_nu=2.0, landmark_shift_share=SHARE)
-    rng = np.random.default_rng(3)
-    xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
-    e, g = obj.energy_and_gradient(xp)
-    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
-    h = 1e-6
-    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0]) / (2 * h)
-                   for ei in np.eye(len(xp))])
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
-    use = obj.use_kernel
-    try:
-        X = np.stack([xp, x])
-        obj.use_kernel = True
-        e1 = obj.energy_full(X, parts=True)[1]["landmarks"]
-        obj.use_kernel = False
-        e2 = obj.energy_full(X, parts=True)[1]["landmarks"]
-    finally:
-        obj.use_kernel = use
-    np.testing.assert_array_equal(e1, e2)
+    xp = x + np.random.default_rng(3).normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
+    landmark_paths_agree(obj, xp, x, lay, rtol=0.0)
 
 
 def test_a_displaced_group_bends_the_landmark_shape_less(scene):

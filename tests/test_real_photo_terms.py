@@ -37,33 +37,17 @@ def scene(tiny_model):
     return m, img, lay, cam, x, cam.project(m.landmark_positions(a)), a
 
 
-def test_student_t_landmark_term_and_focal_prior_gradient(scene):
-    """The robust landmark likelihood and the focal prior: analytic gradient = finite differences."""
+def test_student_t_landmark_term_and_focal_prior_gradient(scene, landmark_paths_agree):
+    """The robust landmark likelihood and the focal prior: analytic gradient = finite differences;
+    the kernel's landmark term is the same Student-t as the numpy path."""
     m, img, lay, cam, x, lm, _ = scene
     noisy = lm + np.random.default_rng(2).normal(0, 3.0, lm.shape)
     noisy[5] += [40.0, -25.0]                                     # an outlier
     sigma = LandmarkNoise.detected().sigma_px(noisy)
     obj = Objective(m, img, lay, cam, noisy, n_points=300, rng=0, landmark_weight=1e-3,
                     landmark_sigma=sigma, landmark_nu=2.0, focal_prior=(np.log(1000.0), 0.5, 1e-3))
-    rng = np.random.default_rng(3)
-    xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
-    e, g = obj.energy_and_gradient(xp)
-    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
-    h = 1e-6
-    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0]) / (2 * h)
-                   for ei in np.eye(len(xp))])
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
-    # the kernel's landmark term is the same Student-t as the numpy path
-    use = obj.use_kernel
-    try:
-        X = np.stack([xp, x])
-        obj.use_kernel = True
-        e1 = obj.energy_full(X, parts=True)[1]["landmarks"]
-        obj.use_kernel = False
-        e2 = obj.energy_full(X, parts=True)[1]["landmarks"]
-    finally:
-        obj.use_kernel = use
-    np.testing.assert_allclose(e1, e2, rtol=1e-9)
+    xp = x + np.random.default_rng(3).normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
+    landmark_paths_agree(obj, xp, x, lay)
 
 
 def test_student_t_bounds_an_outlier(scene):

@@ -8,8 +8,8 @@ falls back to ``None`` when numba is missing, and the caller then uses its numpy
 formulas, tested to agree). :func:`landmark_energy` does the same for the 68 landmarks (float64,
 like the numpy path and the gradient).
 
-Integer-power specular, means folded into the GEMMs, unsigned flat-image indices, forced 16 × 2
-vector lanes and ``parallel=True`` are each there because they measured faster with
+Integer-power specular, means folded into the GEMMs, unsigned flat-image indices, a forced vector
+shape per instruction set and ``parallel=True`` are each there because they measured faster with
 ``python -m engine.bench.fit --experiments none --speed`` (figures: ``docs/fitting.md``, "Batched objective speed").
 ``nogil`` lets two threads run halves of a population at once (``set_population_threads``).
 
@@ -53,35 +53,41 @@ _EDGE = np.float32(1e-3)
 _MAX_INT_EXPONENT = 64          # 6 bits: r, r², r⁴, …, r³²
 _U1, _U2, _U3, _U4, _U5 = (np.uint32(i) for i in range(1, 6))
 
-# LLVM's cost model picks 4 lanes for the kernel's loop (its 64-bit index arithmetic and gathers
-# look expensive); forcing 16 float32 lanes x 2 interleaved on an AVX-512 CPU nearly halves the
-# kernel's time (P = 100, K = 2000, 1 thread: 1.8 → 1.0 ms CPU; 16 x 1, 16 x 4 and 32 x 2 were
-# 1.2–1.3 ms). These are process-wide LLVM options, so
-# they are set only around the first call of each colour kernel (which compiles it, or loads it
-# from numba's cache — the cached machine code keeps the width) and reset to LLVM's defaults
-# ("0" = let the cost model choose) straight after. Without AVX-512 the defaults are kept.
-_WIDE_VECTOR_OPTIONS = (("-force-vector-width=16", "-force-vector-width=0"),
-                        ("-force-vector-interleave=2", "-force-vector-interleave=0"))
+# LLVM's cost model under-vectorises the kernel's loop (its 64-bit index arithmetic and gathers look
+# expensive). Forcing the vector shape that measured fastest for the instruction set (docs/speed.md,
+# "Round 6") nearly halves the kernel's time: 16 float32 lanes × 2 interleaved with AVX-512, 8 × 1
+# with AVX2 (where 16-lane or interleaved loops spill registers). These are process-wide LLVM
+# options, so they are set only around the first call of each colour kernel (which compiles it, or
+# loads it from numba's cache — the cached machine code keeps the width) and reset to LLVM's
+# defaults ("0" = let the cost model choose) straight after. Other CPUs keep the defaults.
+_VECTOR_SHAPES = (("+avx512f", 16, 2), ("+avx2", 8, 1))   # (CPU feature, width, interleave), first match
+
+
+def _vector_shape() -> tuple[int, int] | None:
+    """The forced (width, interleave) for this CPU, or None for LLVM's own choice."""
+    try:
+        import llvmlite.binding as llvm
+        features = set(llvm.get_host_cpu_features().flatten().split(","))
+    except Exception:  # pragma: no cover - no llvmlite features query: keep the defaults
+        return None
+    return next(((w, i) for flag, w, i in _VECTOR_SHAPES if flag in features), None)
 
 
 @contextmanager
 def _wide_vectors():
-    try:
-        import llvmlite.binding as llvm
-        wide = "+avx512f" in llvm.get_host_cpu_features().flatten().split(",")
-    except Exception:  # pragma: no cover - no llvmlite features query: keep the defaults
-        wide = False
-    if not wide:
+    shape = _vector_shape()
+    if shape is None:
         yield
         return
-    for on, _ in _WIDE_VECTOR_OPTIONS:
-        llvm.set_option("", on)
+    import llvmlite.binding as llvm
+    llvm.set_option("", f"-force-vector-width={shape[0]}")
+    llvm.set_option("", f"-force-vector-interleave={shape[1]}")
     try:
         with _without_llvm_remarks():
             yield
     finally:
-        for _, off in _WIDE_VECTOR_OPTIONS:
-            llvm.set_option("", off)
+        llvm.set_option("", "-force-vector-width=0")
+        llvm.set_option("", "-force-vector-interleave=0")
 
 
 @contextmanager

@@ -145,11 +145,18 @@ def fit_shape_to_landmarks(landmarks2d: np.ndarray, model, camera: Camera, *, n_
         Correlated landmark groups: ``e_l`` is replaced by its own part (``weights`` weigh those)
         and the groups' profiled shifts enter with their prior (the equicorrelated likelihood).
     """
-    lm = np.asarray(landmarks2d, np.float64)
     k = model.n_shape if n_shape is None else min(int(n_shape), model.n_shape)
     ids = model.landmarks
     mean = model.shape_mean[ids].astype(np.float64)                                  # (68, 3)
     basis = (model.shape_basis[:k, ids, :] * model.shape_std[:k, None, None]).astype(np.float64)  # (k, 68, 3)
+    return _linear_shape(landmarks2d, mean, basis, camera, sigma_px, weights, shift)
+
+
+def _linear_shape(landmarks2d, mean, basis, camera: Camera, sigma_px: float, weights, shift) -> np.ndarray:
+    """:func:`fit_shape_to_landmarks` given the landmark vertices' mean ``(68, 3)`` and scaled basis
+    rows ``(k, 68, 3)`` (a caller that fits many times gathers them once)."""
+    lm = np.asarray(landmarks2d, np.float64)
+    k = basis.shape[0]
     R, t, f = camera.R, camera.t, camera.focal
     du = lm[:, 0] - camera.cx
     dv = lm[:, 1] - camera.cy

@@ -189,7 +189,7 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         The share of each landmark's variance its group shares (the equicorrelated likelihood,
         :class:`engine.landmarks._noise.GroupShift`); None: independent landmarks.
     """
-    from . import fit_shape_to_landmarks
+    from . import _linear_shape
 
     lm = np.asarray(landmarks2d, np.float64)
     h, w = int(image_size[0]), int(image_size[1])
@@ -221,6 +221,8 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         cand_flat = np.ascontiguousarray(pool_basis[:, at].reshape(k, -1))
 
     def candidates(alpha):
+        if not alpha.any():          # each focal's first round: the mean, without the large GEMV
+            return cand_mean
         return cand_mean + (alpha @ cand_flat).reshape(-1, 3)
 
     def at_focal(f):
@@ -233,8 +235,8 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
             if shape and k:
                 q = _own_q(cam, positions(alpha, ids), lm, inv_s2, nu, shift)
                 weights = 2.0 * _rho_slope(q, nu) * inv_s2      # Σ w e² + |α|² is 2 × the IRLS MAP
-                new = fit_shape_to_landmarks(lm, _IdsView(model, ids), cam, n_shape=k, sigma_px=1.0,
-                                             weights=weights, shift=shift)
+                at = np.searchsorted(pool, ids)
+                new = _linear_shape(lm, pool_mean[at], pool_basis[:, at], cam, 1.0, weights, shift)
                 if not np.all(np.isfinite(new)):
                     break
                 alpha = new
@@ -264,12 +266,3 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         rng = (0.6, 8.0)
     return _focal_search(at_focal, w, h, focal_range=rng)[1]
 
-
-class _IdsView:
-    """A model seen through other landmark vertex ids (for the linear shape fit)."""
-
-    def __init__(self, model, ids):
-        self._m, self.landmarks = model, ids
-
-    def __getattr__(self, name):
-        return getattr(self._m, name)

@@ -16,7 +16,7 @@ from .. import jobs as jobs_module
 from ..auth import Principal
 from ..deps import get_catalogue, get_decode_slots, get_jobs, get_principal, get_settings
 from ..errors import Problem
-from ..inputs import ImageError, check_image, parse_landmarks, read_image_header
+from ..inputs import check_image, parse_landmarks
 from ..jobs import JobQueue, JobView
 from ..limits import FORM_OVERHEAD_BYTES
 from ..models import ModelCatalogue
@@ -26,8 +26,6 @@ from ._openapi import multipart_schema, problem_responses
 
 MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
 FILE_FIELDS = ("image", "landmarks")
-#: JPEG photos up to these sizes in all are checked on the event loop, larger ones (or PNG, WebP) in a thread.
-INLINE_CHECK_BYTES, INLINE_CHECK_PIXELS = 128 * 1024, 2_000_000
 
 
 # ---------------------------------------------------------------------- submit
@@ -93,7 +91,7 @@ def _landmarks(raw: bytes | str | None, width: int, height: int) -> list | str |
 
 
 def _checked_request(params: FitParametersBase, datas: list[bytes], landmarks_raw: list, *, settings: Settings,
-                     catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore | None) -> dict[str, Any]:
+                     catalogue: ModelCatalogue, decode_slots: threading.BoundedSemaphore) -> dict[str, Any]:
     """The job's request document once the model, every photo and its landmarks pass their checks."""
     if catalogue.get(params.model) is None:
         known = sorted(catalogue.entries())
@@ -107,11 +105,8 @@ def _checked_request(params: FitParametersBase, datas: list[bytes], landmarks_ra
     sizes, marks = [], []
     for k, (data, raw) in enumerate(zip(datas, landmarks_raw), start=1):
         try:
-            if decode_slots is None:
+            with decode_slots:  # bounds the API's memory: a PNG or WebP decode holds a full-size RGB copy
                 width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
-            else:
-                with decode_slots:  # bounds the API's memory: a PNG or WebP decode holds a full-size RGB copy
-                    width, height = check_image(data, settings.max_pixels, settings.max_upload_bytes)
             marks.append(_landmarks(raw, width, height))
         except Problem as exc:
             if len(datas) > 1:     # name the photo of several that failed
@@ -125,23 +120,6 @@ def _checked_request(params: FitParametersBase, datas: list[bytes], landmarks_ra
             "texture": params.texture}   # read by worker.tasks (engine.output.export_artefacts)
 
 
-def _check_inline(datas: list[bytes], catalogue: ModelCatalogue, model: str) -> bool:
-    """Whether the checks are cheap enough to run on the event loop: small JPEGs (decoded at 1/8
-    scale, about a millisecond for a web photo) and a model the catalogue knows without rescanning."""
-    if sum(map(len, datas)) > INLINE_CHECK_BYTES or catalogue.cached(model) is None:
-        return False
-    pixels = 0
-    for data in datas:
-        try:
-            header = read_image_header(data)
-        except ImageError:
-            return False  # the thread path's check says what is wrong with it
-        if header.format != "jpeg":
-            return False
-        pixels += header.pixels
-    return pixels <= INLINE_CHECK_PIXELS
-
-
 async def submit_fit(request: Request, settings: Settings = Depends(get_settings), jobs: JobQueue = Depends(get_jobs),
                      catalogue: ModelCatalogue = Depends(get_catalogue),
                      decode_slots: threading.BoundedSemaphore = Depends(get_decode_slots),
@@ -149,10 +127,9 @@ async def submit_fit(request: Request, settings: Settings = Depends(get_settings
     datas, landmarks_raw, fields = await _read_form(request, settings)
     params = _parameters(request.app.state.fit_parameters, fields)
     check = functools.partial(_checked_request, params, datas, landmarks_raw, settings=settings, catalogue=catalogue)
-    if _check_inline(datas, catalogue, params.model):
-        request_doc = check(decode_slots=None)   # a thread hop would cost more than the check
-    else:                                        # large photos, PNG, WebP, a model rescan: off the event loop
-        request_doc = await run_in_threadpool(check, decode_slots=decode_slots)
+    # in a thread: the decode releases the interpreter lock, so the event loop serves the next
+    # requests on the other core meanwhile (shorter tails than on the loop: docs/service.md, round 6)
+    request_doc = await run_in_threadpool(check, decode_slots=decode_slots)
     try:
         job_id = await jobs.submit_async(request_doc, datas[0], owner=principal.owner, more_images=datas[1:])
     except jobs_module.QueueFull:

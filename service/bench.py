@@ -281,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
                          "a re-run reproduces (its 95 %% confidence interval is printed)")
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds of the same load before each open-loop run, "
                                                              "not counted")
-    ap.add_argument("--uvicorn-workers", type=int, default=1)
+    ap.add_argument("--uvicorn-workers", type=int, default=2,
+                    help="API processes (default 2: what docker-compose.yml deploys; facefit serve's own default is 1)")
     ap.add_argument("--rates", type=lambda t: [float(x) for x in t.split(",") if x], default=[50.0, 100.0],
                     help="total request rates of the paced runs, comma-separated (empty: none)")
     ap.add_argument("--skip-latency", action="store_true", help="only the worker-scaling runs")

@@ -18,6 +18,8 @@ Experiments (each printed as a markdown table; all figures also written to
   median wall and CPU time (the process and its children: the landmark detection runs in one)
   over ``--e2e-photos`` photos of each of ``--e2e-sets``, the fit's step timings from
   ``report.json``, and the load average around every run (wall times count on a quiet machine).
+* ``--multi`` / ``--multi-cost`` — several photos of one person per fit (issue 8): the accuracy
+  bench's ``python -m engine.bench.accuracy --multi`` / ``--multi-cost``, with its arguments.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -323,7 +326,6 @@ def _e2e_run(photo, out_dir: Path, seed: int, model: str | None) -> dict:
     """One ``facefit fit`` in a fresh interpreter: wall, CPU (with children), load, step timings."""
     import os
     import subprocess
-    import sys
 
     cmd = [sys.executable, "-m", "facefit.cli", "fit", str(photo.image), "--out", str(out_dir), "--quiet",
            "--seed", str(seed)] + (["--model", model] if model else [])
@@ -373,7 +375,17 @@ def run_e2e(args, results):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--multi" in argv or "--multi-cost" in argv:
+        # issue 8's several-photo bench runs on the accuracy bench's sets (xpop, james, strangers)
+        from .accuracy import main as accuracy_main
+        return accuracy_main(argv)
     p = argparse.ArgumentParser(prog="python -m engine.bench.fit", description=__doc__.split("\n")[0])
+    p.add_argument("--multi", action="store_true",
+                   help="several photos of one person per fit: `python -m engine.bench.accuracy --multi`, "
+                        "which takes the rest of the arguments (--sets, --landmarks, --strangers, ...)")
+    p.add_argument("--multi-cost", action="store_true",
+                   help="time and memory of several photos: `python -m engine.bench.accuracy --multi-cost`")
     p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd", "ga-paper", "init", "ga-no-linear"],
                    help="ga-paper: the paper's GA exactly; init: the initial estimate only; "
                         "ga-no-linear: GA without the linear landmark shape start")

@@ -63,3 +63,31 @@ def test_energies_equal_in_the_compiling_and_the_cache_loading_process(tmp_path)
     assert first["broken"] == [] and second["broken"] == []     # the numba kernel, not numpy
     assert second["hits"] == 1 and second["misses"] == 0
     assert first["energies"] == second["energies"]
+
+
+@pytest.mark.parametrize("features, shape", [
+    ("+sse4.2,+avx,+avx2,+fma,-avx512f", (8, 1)),
+    ("+sse4.2,+avx,+avx2,+fma,+avx512f,+avx512bw", (16, 2)),
+    ("+sse4.2,-avx2,-avx512f", None),
+    ("+neon", None),
+])
+def test_the_kernel_forces_the_vector_shape_of_its_instruction_set(monkeypatch, features, shape):
+    import llvmlite.binding as llvm
+
+    from engine.objective import _kernel
+
+    class Features:
+        def flatten(self):
+            return features
+
+    monkeypatch.setattr(llvm, "get_host_cpu_features", lambda: Features())
+    assert _kernel._vector_shape() == shape
+    seen = []
+    monkeypatch.setattr(llvm, "set_option", lambda _name, option: seen.append(option))
+    with _kernel._wide_vectors():
+        inside = list(seen)
+    if shape is None:
+        assert seen == []
+    else:   # forced around the compile, and LLVM's own choice restored straight after
+        assert inside == [f"-force-vector-width={shape[0]}", f"-force-vector-interleave={shape[1]}"]
+        assert seen[2:] == ["-force-vector-width=0", "-force-vector-interleave=0"]

@@ -136,14 +136,12 @@ def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
     key = driver.find_element("id", "apikey")
     key.clear()
     key.send_keys(KEY)
-    # two photos but one landmarks file: the service wants one per photo, and the page shows its answer
-    photos = "\n".join(str(dev / n) for n in ("face_00_frontal.jpg", "face_00_turned.jpg"))
-    driver.find_element("id", "photo").send_keys(photos)
-    driver.find_element("id", "landmarks").send_keys(str(dev / "face_00_frontal.pts"))
-    assert len(driver.find_elements("css selector", "#chosen li")) == 2
+    # a photo that is not an image (a .pts file chosen as the photo): the service's 422, shown by the page
+    driver.find_element("id", "photo").send_keys(str(dev / "face_00_frontal.pts"))
+    assert len(driver.find_elements("css selector", "#chosen li")) == 1
     driver.find_element("id", "submit").click()
     assert wait_over(driver, 30).endswith("failed")
-    assert "1 'landmarks' parts for 2 photos" in driver.find_element("id", "problem-detail").text
+    assert "not a JPEG, PNG or WebP image" in driver.find_element("id", "problem-detail").text
     # the key is remembered for this tab: a reload offers it again
     driver.refresh()
     wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start again")
@@ -157,6 +155,54 @@ def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
     wait_for(lambda: "401" in status_text(driver), 30, what="the 401 to show")
     assert "API key" in driver.find_element("id", "problem").text
     assert driver.find_element("id", "key-box").is_displayed()
+
+
+def test_several_photos_with_their_landmarks_through_the_page(driver, stack, dev, tmp_path):
+    driver.get(stack.url + "/")
+    driver.execute_script("sessionStorage.clear()")    # an earlier test left a wrong key there on purpose
+    driver.get(stack.url + "/")
+    driver.get_log("browser")                          # ... and its 401s in the log
+    wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
+    key = driver.find_element("id", "apikey")
+    key.clear()
+    key.send_keys(KEY)
+    names = ("face_00_frontal", "face_00_turned")
+    driver.find_element("id", "photo").send_keys("\n".join(str(dev / f"{n}.jpg") for n in names))
+    # more landmark files than photos, not named like them: the page refuses before uploading
+    strays = []
+    for k in range(3):
+        strays.append(tmp_path / f"other_{k}.pts")
+        strays[-1].write_bytes((dev / f"{names[0]}.pts").read_bytes())
+    driver.find_element("id", "landmarks").send_keys("\n".join(map(str, strays)))
+    driver.find_element("id", "submit").click()
+    wait_for(lambda: driver.find_element("id", "problem").is_displayed(), 10, what="the page's own problem")
+    assert "3 landmark files for 2 photo(s)" in driver.find_element("id", "problem-detail").text
+    assert status_text(driver) == "ready to fit"        # nothing was sent
+
+    # chosen in the other order: each photo gets the file named like it, not the one at its place
+    driver.find_element("id", "landmarks").clear()
+    driver.find_element("id", "landmarks").send_keys("\n".join(str(dev / f"{n}.pts") for n in reversed(names)))
+    items = [li.text for li in driver.find_elements("css selector", "#chosen li")]
+    assert [i.split(" (")[0] for i in items] == [f"{n}.jpg" for n in names], items
+    assert [f"landmarks {n}.pts" in i for n, i in zip(names, items)] == [True, True], items
+    driver.execute_script("document.querySelector('details').open = true")
+    for name, value in (("population", "16"), ("generations", "4")):
+        driver.find_element("id", name).clear()
+        driver.find_element("id", name).send_keys(value)
+    driver.find_element("id", "submit").click()
+    final = wait_over(driver, 180)
+    assert final == "succeeded", f"{final}: {driver.find_element('id', 'problem').text}\n{stack.logs()}"
+    assert len(driver.find_elements("css selector", "#more-overlays img")) == 1     # photo 2's overlay
+    job_id = driver.find_elements("css selector", "#downloads a")[0].get_attribute("download").split("-", 1)[0]
+    auth = {"Authorization": f"Bearer {KEY}"}
+    doc = httpx.get(f"{stack.url}/v1/fits/{job_id}/report.json", headers=auth, timeout=10).json()
+    from engine.io import read_pts
+
+    for n, photo in zip(names, doc["photos"]):     # the fit used each photo's own landmarks
+        assert photo["landmarks2d"]["source"] == "given"
+        np.testing.assert_allclose(photo["landmarks2d"]["input"], read_pts(dev / f"{n}.pts"), atol=1e-6)
+    assert not severe(driver.get_log("browser"))
+    httpx.delete(f"{stack.url}/v1/fits/{job_id}", headers=auth, timeout=10)
 
 
 def test_a_failed_fit_shows_its_reason(driver, stack, tmp_path):

@@ -228,8 +228,15 @@ async function submit(event) {
   resetResult();
   const form = new FormData();
   for (const photo of photos) form.append('image', photo, photo.name);  // several photos: several 'image' parts
-  const landmarks = $('landmarks').files[0];
-  if (landmarks) form.append('landmarks', landmarks, landmarks.name);
+  const paired = pairLandmarks([...photos], [...$('landmarks').files]);
+  if (paired.error) {
+    showProblem({ title: 'Landmarks do not match the photos', detail: paired.error });
+    return;
+  }
+  for (const part of paired.parts) {  // one 'landmarks' part per photo, in the photos' order
+    if (part === 'detect') form.append('landmarks', 'detect');
+    else form.append('landmarks', part, part.name);
+  }
   form.append('method', $('method').value);
   form.append('texture', $('texture').value);
   const ga = $('method').value === 'ga';
@@ -271,11 +278,32 @@ async function erase() {
 }
 
 // ------------------------------------------------------------------ choosing photos
+const stem = (file) => file.name.replace(/\.[^.]*$/, '');
+
+// The landmark files of the photos, one entry per photo ('detect' where there is none): matched by
+// name when every file names a photo (face.jpg <- face.pts), else in the order chosen. No files: none.
+function pairLandmarks(photos, files) {
+  if (!files.length) return { parts: [] };
+  if (files.every((f) => photos.some((p) => stem(p) === stem(f)))) {
+    const byName = new Map(files.map((f) => [stem(f), f]));
+    return { parts: photos.map((p) => byName.get(stem(p)) || 'detect') };
+  }
+  if (files.length > photos.length) {
+    return { error: `${files.length} landmark files for ${photos.length} photo(s): choose at most one per photo, ` +
+                    'named like its photo (face.jpg, face.pts) or in the same order' };
+  }
+  return { parts: photos.map((p, i) => files[i] || 'detect') };
+}
+
 function listChosen() {
   const list = $('chosen');
-  list.replaceChildren(...[...$('photo').files].map((f) => {
+  const photos = [...$('photo').files];
+  const paired = pairLandmarks(photos, [...$('landmarks').files]);
+  list.replaceChildren(...photos.map((f, i) => {
     const li = document.createElement('li');
-    li.textContent = `${f.name} (${Math.round(f.size / 1024)} kB)`;
+    const part = paired.parts ? paired.parts[i] : undefined;
+    const marks = part === undefined ? '' : part === 'detect' ? ', landmarks detected' : `, landmarks ${part.name}`;
+    li.textContent = `${f.name} (${Math.round(f.size / 1024)} kB${marks})`;
     return li;
   }));
   setStatus($('photo').files.length ? 'ready to fit' : 'choose a photo');
@@ -291,6 +319,7 @@ drop.addEventListener('drop', (e) => {
   listChosen();
 });
 $('photo').addEventListener('change', listChosen);
+$('landmarks').addEventListener('change', listChosen);
 $('fit-form').addEventListener('submit', submit);
 $('erase').addEventListener('click', erase);
 

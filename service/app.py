@@ -41,7 +41,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     app = FastAPI(
         title="facefit", version=API_VERSION, docs_url=None, redoc_url=None,
-        description="One photo of a face in, a textured 3D face mesh out. POST a photo to /v1/fits, poll "
+        description="Photos of a face in, a textured 3D face mesh out. POST one photo, or several of one "
+                    "person, to /v1/fits, poll "
                     "the returned status URL, download mesh.glb / report.json / overlay.png, DELETE the fit "
                     "to erase it. Errors are RFC 9457 problem details (application/problem+json). When the "
                     "deployment has API keys, every /v1/ request needs 'Authorization: Bearer KEY'.",

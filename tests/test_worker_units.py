@@ -37,6 +37,21 @@ def test_model_cache_loads_once_and_reloads_changed_files(tmp_path):
     assert b is not a and b.n_shape == 4 and b.name == "default"
 
 
+def test_preload_prepares_the_texture_layout_of_every_loaded_model(tmp_path):
+    from engine.output import _texture
+
+    synthetic_model().save(tmp_path / "default.npz")
+    assert models.preload(tmp_path)["default"].startswith("ok")
+    model = models.get_model(tmp_path, "default")
+    _texture._MEMO.clear()
+    seconds = models.preload_engine()
+    assert "texture layouts" in seconds
+    made = len(_texture._MEMO)
+    assert made >= 1                       # the texel rasterisation (and the disc UVs, without model.uv)
+    _texture.prepare_bake(model)           # what a job's bake asks for is there already
+    assert len(_texture._MEMO) == made
+
+
 def test_unknown_and_broken_models(tmp_path):
     synthetic_model().save(tmp_path / "good.npz")
     (tmp_path / "broken.npz").write_bytes(b"garbage")

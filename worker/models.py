@@ -68,8 +68,10 @@ def preload_engine() -> dict[str, float]:
 
     RQ forks a fresh work-horse for every job, so whatever a job imports or loads is thrown away
     when it ends: without this every fit would pay about a second of imports (numba, scipy,
-    trimesh, the dlib models). Only imports and file loads happen here, no computation, so no
-    thread pool is started before the fork.
+    trimesh, the dlib models), and every photo-textured mesh its model's texture layout (the disc
+    UVs and texel rasterisation, :func:`engine.output.prepare_bake`), made here once for the models
+    loaded. Besides imports and file loads that layout is the only work; it is numpy and scipy's
+    serial sparse solver, and starts no thread pool of its own before the fork.
     """
     import importlib
     import time
@@ -90,6 +92,15 @@ def preload_engine() -> dict[str, float]:
     except Exception as exc:  # detection is optional (a request may bring its landmarks)
         log.warning("landmark detector not preloaded: %s", exc)
     seconds["landmark detector"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        from engine.output import prepare_bake
+
+        for _, model in list(_CACHE.values()):
+            prepare_bake(model)
+    except Exception as exc:  # a job still makes its layout itself
+        log.warning("texture layouts not prepared: %s", exc)
+    seconds["texture layouts"] = time.perf_counter() - t0
     return seconds
 
 

@@ -116,6 +116,10 @@ class FitOptions:
         combined with the anti-aliasing Gaussian for the projected vertex spacing at the start
         pose (:func:`engine.fitting._pipeline.model_resolution`); the photo noise is measured at
         the finest stage's blur.
+    mouth_cavity : bool
+        Render the mouth's opening as an unlit cavity (default True): the model's mesh ends at the
+        inner lips, so without it an open model mouth over a closed one in the photo costs the
+        photo term nothing (:func:`engine.model.mouth_cavity`). No effect for a mesh without one.
     identity_check : bool
         Several photos: leave out of the shared identity a photo the others' identity explains far
         worse than its own, with a warning (default True; ``engine.fitting._multi.identity_check``).
@@ -181,6 +185,7 @@ class FitOptions:
     photo_noise: str = "estimated"
     photo_likelihood: str = "gaussian"
     antialias: bool = True
+    mouth_cavity: bool = True
     identity_check: bool = True
     multi_pixels: int = 16_000_000
     expressions: bool = True

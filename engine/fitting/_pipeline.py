@@ -21,7 +21,7 @@ import numpy as np
 from scipy.optimize import OptimizeResult
 
 from ..objective import RHO, Objective, ParameterLayout, light_direction
-from ..render import Camera, Light
+from ..render import Camera, Light, mouth_cavity
 from ._options import METHODS, FitError, FitOptions
 from ._result import FitProgress, FitResult
 from ._stages import StagesOutcome, plan_stages, run_stages
@@ -296,11 +296,13 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     """The batched energy at ``start`` (sample points drawn on the surface visible there, photo
     blurred as the first stage wants); the one place an :class:`Objective` is made."""
     layout = parameter_layout(*_n_components(model, opts), start, opts)
+    cavity = mouth_cavity(model) if opts.mouth_cavity else None
     if marks.points is None or opts.landmark_noise == "legacy":
         return Objective(model, photo, layout, start.camera, marks.points, n_points=opts.n_points,
                          shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
                          landmark_weight=opts.landmark_weight if marks.points is not None else 0.0,
-                         landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng)
+                         landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng,
+                         cavity=cavity)
     # MAP: the priors are w·|α|² with w = λ/2, so λ = 2w is the unit of every negative log-likelihood
     unit = 2.0 * opts.shape_prior
     prior = _focal_prior(opts, photo.shape[:2])
@@ -309,7 +311,7 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
                           landmark_weights=marks.weights, landmark_sigma=marks.sigma, landmark_nu=marks.nu,
                           landmark_shift_share=marks.shift_share,
                           focal_prior=None if prior is None else (*prior, unit), penalty=opts.penalty,
-                          blur_sigma=opts.blur[0], rng=rng)
+                          blur_sigma=opts.blur[0], rng=rng, cavity=cavity)
     if start.vertex_ids is not None:
         objective.set_landmark_vertices(start.vertex_ids)
     return objective

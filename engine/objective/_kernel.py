@@ -121,7 +121,7 @@ def _make_colour_kernel(integer_exponent: bool):
     numba's cache key) selects the power-by-squaring specular term instead of ``powf``."""
 
     @njit(parallel=True, fastmath=True, cache=_CACHE, nogil=True)
-    def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img, width,
+    def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, lit, img, width,
                umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
         P = S.shape[0]
@@ -169,7 +169,8 @@ def _make_colour_kernel(integer_exponent: bool):
                 nX = nx * X + ny * Y + nz * Z
                 ok = (Z > _ZMIN) & (u >= _ZERO) & (u <= umax) & (v >= _ZERO) & (v <= vmax) & (nX < _ZERO)
                 ndl = nx * dx + ny * dy + nz * dz
-                lam = max(ndl, _ZERO)
+                lk = lit[k]
+                lam = lk * max(ndl, _ZERO)
                 spec = _ZERO
                 if use_spec:
                     il = _ONE / np.sqrt(X * X + Y * Y + Z * Z)
@@ -183,9 +184,9 @@ def _make_colour_kernel(integer_exponent: bool):
                         pw = (((rv if b0 else _ONE) * (r2 if b1 else _ONE))
                               * ((r4 if b2 else _ONE) * (r8 if b3 else _ONE))
                               * ((r16 if b4 else _ONE) * (r32 if b5 else _ONE)))
-                        spec = kp * pw
+                        spec = lk * kp * pw
                     else:
-                        spec = kp * rv ** nup
+                        spec = lk * kp * rv ** nup
                 uc = min(max(u, _ZERO), umax - _EDGE)
                 vc = min(max(v, _ZERO), vmax - _EDGE)
                 x0 = np.int32(uc)
@@ -271,7 +272,7 @@ def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use 
     warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
 
 
-def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img, width, height,
+def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, lit, img, width, height,
                   cx, cy, penalty, lum, threads: int | None = None):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
 
@@ -279,7 +280,8 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, w
     centred) and albedo *including* their means; ``img`` is the ``(H·W, 3)`` float32 photo; the rest
     are per-member parameters (float32) and ``normals`` the ``(P, 3K)`` planar object-space normals
     of every member (unnormalised; the kernel normalises them); ``wts`` the ``(K,)`` weights of the
-    points' squared residuals (the robust photo likelihood's, ones for a Gaussian). ``threads``: numba threads for this
+    points' squared residuals (the robust photo likelihood's, ones for a Gaussian); ``lit`` the
+    ``(K,)`` share of the light source each point receives (0 in the mouth's cavity, else 1). ``threads``: numba threads for this
     call (members are split between them; each member's loop is the same), default the caller's.
     """
     if not HAVE_NUMBA or _BROKEN:
@@ -291,7 +293,8 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, w
     integer = bool(np.all((nu == np.floor(nu)) & (nu >= 0) & (nu < _MAX_INT_EXPONENT)))
     kernel = _colour_kernel_int if integer else _colour_kernel_powf
     # the one compiled signature (see _SIGNATURE): C-contiguous, writable float32 inputs
-    arrays = [_c32(a) for a in (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, img.reshape(-1))]
+    arrays = [_c32(a) for a in (S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, lit,
+                                img.reshape(-1))]
     args = (*arrays, int(width), f32(width - 1), f32(height - 1), f32(cx), f32(cy), f32(penalty),
             _c32(lum), out_e, out_vis)
     try:
@@ -347,8 +350,8 @@ def _signature():
     from numba import types
     a1, a2, a3 = (types.Array(types.float32, n, "C") for n in (1, 2, 3))
     d1 = types.Array(types.float64, 1, "C")
-    #      S   C   Q   T   f   d   amb dif ks  nu  gain off con normals wts img
-    return (a2, a2, a3, a2, a1, a2, a2, a2, a1, a1, a2, a2, a1, a2, a1, a1, types.int64,
+    #      S   C   Q   T   f   d   amb dif ks  nu  gain off con normals wts lit img
+    return (a2, a2, a3, a2, a1, a2, a2, a2, a1, a1, a2, a2, a1, a2, a1, a1, a1, types.int64,
             # umax, vmax, cx, cy, penalty, lum, out_e, out_vis
             *(types.float32,) * 5, a1, d1, d1)
 
@@ -419,7 +422,7 @@ def preload() -> None:
         with _numba_threads(1):   # a fit runs the kernel on one thread per caller: no idle team spinning
             _colour_kernel_int(one, one, np.eye(3, dtype=f32)[None], one, np.ones(1, f32), one, one, one,
                                np.zeros(1, f32), np.ones(1, f32), one, one, np.ones(1, f32), one,
-                               np.ones(1, f32), np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
+                               np.ones(1, f32), np.ones(1, f32), np.zeros(12, f32), 2, f32(1), f32(1), f32(0), f32(0), f32(0), np.ones(3, f32),
                                np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)

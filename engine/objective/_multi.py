@@ -431,7 +431,8 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     az, el = rho[RHO["light_azimuth"]], rho[RHO["light_elevation"]]
     d = light_direction(az, el)
     ndl = d @ N
-    lam, lam_on = np.maximum(ndl, 0), (ndl > 0).astype(float)
+    lit = obj.lit.astype(np.float64)              # 0 in the mouth's cavity
+    lam, lam_on = lit * np.maximum(ndl, 0), lit * (ndl > 0)
     amb, dif, gain = g("ambient_r", 3), g("diffuse_r", 3), g("gain_r", 3)
     ks, nu, con = rho[RHO["specular"]], rho[RHO["shininess"]], rho[RHO["contrast"]]
     xlen = np.linalg.norm(Xc, axis=0)
@@ -439,8 +440,8 @@ def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None 
     nw, dw = np.sum(N * w, 0), d @ w
     rv = np.maximum(2 * ndl * nw - dw, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        spec = np.where(rv > 0, rv ** nu, 0.0)
-        dspec = np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
+        spec = lit * np.where(rv > 0, rv ** nu, 0.0)
+        dspec = lit * np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
         logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
     L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec        # (3, K)
     M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)

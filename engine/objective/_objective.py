@@ -189,7 +189,8 @@ class Objective:
                  landmark_weights: np.ndarray | None = None, penalty: float = 0.3,
                  blur_sigma: float = 0.0, rng=None, landmark_sigma: np.ndarray | None = None,
                  landmark_nu: float | None = None, landmark_shift_share: np.ndarray | None = None,
-                 focal_prior: tuple[float, float, float] | None = None) -> None:
+                 focal_prior: tuple[float, float, float] | None = None,
+                 cavity: np.ndarray | None = None) -> None:
         self.model = model
         self.layout = layout
         self.ns, self.nc = layout.n_shape, layout.n_colour
@@ -210,6 +211,10 @@ class Objective:
         self.landmark_weight = float(landmark_weight)
         self.penalty = float(penalty)
         self.rng = np.random.default_rng(rng)
+        # the rendered surface: the face, then the triangles spanning its mouth (an unlit cavity)
+        cav = np.zeros((0, 3), np.int64) if cavity is None else np.asarray(cavity, np.int64).reshape(-1, 3)
+        self.n_face_triangles = len(model.triangles)
+        self.surface_triangles = np.concatenate([np.asarray(model.triangles, np.int64), cav])
         self.nfev = 0
         self.use_kernel = HAVE_NUMBA
         self._lum32 = LUMINANCE.astype(np.float32)
@@ -306,8 +311,8 @@ class Objective:
         at = np.searchsorted(covered, pick)                            # pick's places among the covered
         tri_ids = covered_ids[at]
         bary = covered_bary[at].astype(np.float64)
-        corners = self.model.triangles[tri_ids]                       # (K, 3)
-        self._set_points(corners, bary, shape, alpha)
+        corners = self.surface_triangles[tri_ids]                     # (K, 3)
+        self._set_points(corners, bary, shape, alpha, cavity=tri_ids >= self.n_face_triangles)
         return k
 
     def _visible_surface(self, x_full: np.ndarray):
@@ -324,7 +329,7 @@ class Objective:
         xc = cam.to_camera(shape)
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = cam.focal * xc[:, :2] / xc[:, 2:3] + np.array([cam.cx, cam.cy])
-        ras = rasterise(uv, xc[:, 2], self.model.triangles, self.width, self.height)
+        ras = rasterise(uv, xc[:, 2], self.surface_triangles, self.width, self.height)
         ids = ras.triangle_ids.ravel()
         covered = np.flatnonzero(ids >= 0)
         surface = (shape, covered, ids[covered], ras.barycentric.reshape(-1, 3)[covered])
@@ -332,18 +337,24 @@ class Objective:
         return surface
 
     def _set_points(self, corners: np.ndarray, bary: np.ndarray, ref_shape: np.ndarray,
-                    alpha_ref: np.ndarray | None = None) -> None:
+                    alpha_ref: np.ndarray | None = None, cavity: np.ndarray | None = None) -> None:
         m = self.model
         k = len(corners)
         self.K = k
         self.corners, self.bary = corners, bary
         self.point_weights = np.ones(k, np.float32)      # new points: no robust weights yet
+        # points in the mouth's cavity reflect no light and have no albedo of the colour model
+        self.cavity = np.zeros(k, bool) if cavity is None else np.asarray(cavity, bool)
+        self.lit = np.where(self.cavity, 0.0, 1.0).astype(np.float32)
         planar_shape, planar_colour = self._planar_bases()
         # each corner's basis rows, (n, 3, K): gathered once, for the shape and for its normals
         shape_rows = [planar_shape[:, :, corners[:, j]] for j in range(3)]
         smu, sb = _blend(m.shape_mean, shape_rows, corners, bary)
         self.alpha_ref = np.zeros(self.ns) if alpha_ref is None else np.asarray(alpha_ref, np.float64)[:self.ns]
         cmu, cb = _blend(m.colour_mean, [planar_colour[:, :, corners[:, j]] for j in range(3)], corners, bary)
+        if self.cavity.any():
+            cmu[:, self.cavity] = 0.0
+            cb[:, :, self.cavity] = 0.0
         self.s_mean = smu - self.pivot[:, None]           # centred at the pivot, (3, K)
         self.s_basis = sb                                 # (ns, 3, K) float64 (gradient path)
         self.c_mean, self.c_basis = cmu, cb
@@ -393,6 +404,9 @@ class Objective:
         fn = np.cross(e1, e2)                                               # (K, 3)
         length = np.maximum(np.linalg.norm(fn, axis=1), 1e-12)
         unit = np.ascontiguousarray((fn / length[:, None]).T)              # (3, K)
+        cavity = getattr(self, "cavity", None)
+        if cavity is not None and cavity.any():   # the cavity's corners' vertex normals are the lips'
+            n_ref[:, cavity] = unit[:, cavity]
         if shape_rows is None:
             shape_rows = [self._planar_bases()[0][:, :, corners[:, j]] for j in range(3)]
         d1 = shape_rows[1] - shape_rows[0]                                  # (ns, 3, K), basis dtype
@@ -523,7 +537,7 @@ class Objective:
         if not self.use_kernel:
             return None
         rows = [a[lo:hi] for a in members]
-        return colour_energy(S[lo:hi], C[lo:hi], *rows, Nrm[lo:hi], self.point_weights, self._img_flat,
+        return colour_energy(S[lo:hi], C[lo:hi], *rows, Nrm[lo:hi], self.point_weights, self.lit, self._img_flat,
                              self.width, self.height,
                              self.camera0.cx, self.camera0.cy, self.penalty, self._lum32,
                              threads=1 if _POPULATION_THREADS > 1 else None)
@@ -556,7 +570,7 @@ class Objective:
         Ny = q[:, 1, 0] * n0[0] + q[:, 1, 1] * n0[1] + q[:, 1, 2] * n0[2]
         Nz = q[:, 2, 0] * n0[0] + q[:, 2, 1] * n0[1] + q[:, 2, 2] * n0[2]
         ndl = Nx * d[:, 0:1] + Ny * d[:, 1:2] + Nz * d[:, 2:3]
-        lam = np.maximum(ndl, 0)
+        lam = self.lit * np.maximum(ndl, 0)
         spec = None
         if np.any(ks != 0):
             nu = nu[:, None]
@@ -565,7 +579,7 @@ class Objective:
             nw = -(Nx * Xx + Ny * Xy + Nz * Xz) * inv_len
             dw = -(d[:, 0:1] * Xx + d[:, 1:2] * Xy + d[:, 2:3] * Xz) * inv_len
             rv = np.maximum(2 * ndl * nw - dw, 0)
-            spec = ks[:, None] * rv ** nu
+            spec = self.lit * (ks[:, None] * rv ** nu)
         con = con[:, None]
         G = []
         for c in range(3):
@@ -728,8 +742,9 @@ class Objective:
         dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
         dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
         ndl = d @ N
-        lam = np.maximum(ndl, 0)
-        lam_on = (ndl > 0).astype(float)
+        lit = self.lit[idx].astype(np.float64)
+        lam = lit * np.maximum(ndl, 0)
+        lam_on = lit * (ndl > 0)
         amb = rho[_R["ambient_r"]:_R["ambient_r"] + 3]
         dif = rho[_R["diffuse_r"]:_R["diffuse_r"] + 3]
         ks, nu = rho[_R["specular"]], rho[_R["shininess"]]
@@ -744,8 +759,8 @@ class Objective:
         rv_raw = 2 * ndl * nw - dw
         rv = np.maximum(rv_raw, 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            spec = np.where(rv > 0, rv ** nu, 0.0)
-            dspec = np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
+            spec = lit * np.where(rv > 0, rv ** nu, 0.0)
+            dspec = lit * np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
             logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
         L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec     # (3, K)
         G = gain[:, None] * L

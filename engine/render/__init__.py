@@ -1,7 +1,8 @@
 """Image formation: perspective camera, Phong shading, z-buffer rasteriser.
 
 ``render`` makes output pictures (overlays, synthetic test photos) and the visibility buffers the
-objective samples from; ``project`` maps object points to pixels. The fast batched objective that
+objective samples from; ``project`` maps object points to pixels; ``mouth_cavity`` closes a face
+mesh's mouth opening with the triangles the objective renders as an unlit cavity. The fast batched objective that
 the optimisers call lives in :mod:`engine.objective` and uses the same camera and light model.
 """
 
@@ -12,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._camera import LUMINANCE, Camera, Light, colour_transform, project, shade
+from ._mouth import boundary_loops, mouth_cavity
 from ._raster import Raster, rasterise
 
 
@@ -138,4 +140,4 @@ def render(vertices: np.ndarray, colours: np.ndarray | None, triangles: np.ndarr
 
 
 __all__ = ["Camera", "Light", "RenderResult", "Raster", "render", "project", "rasterise", "shade",
-           "colour_transform", "vertex_normals", "face_normals", "LUMINANCE"]
+           "colour_transform", "vertex_normals", "face_normals", "LUMINANCE", "mouth_cavity", "boundary_loops"]

@@ -1,0 +1,115 @@
+"""The mouth's opening, closed by a surface of its own: the cavity a renderer shows between the lips.
+
+A face mesh ends at the inner lips: its mouth is a hole, so an image of the model has nothing
+between the lips and a fit cannot see an open model mouth over a closed one in the photo (the
+model's mean face has its mouth open: most scans do). :func:`mouth_cavity` finds that hole and
+spans it with triangles between its upper and lower edges, which the photo term renders as an
+unlit cavity (``docs/fitting.md``, "The mouth cavity").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# 0-based iBUG ids: the inner lip (61-68 1-based) and its corners (61, 65)
+_INNER_LIP = np.arange(60, 68)
+_INNER_CORNERS = (60, 64)
+
+
+def boundary_loops(triangles: np.ndarray) -> list[np.ndarray]:
+    """The mesh's boundary loops as ordered vertex ids, following each boundary edge's direction.
+
+    A boundary edge is a directed triangle edge whose reverse belongs to no triangle (the mesh is
+    consistently oriented); each vertex on a simple boundary starts exactly one such edge.
+    """
+    t = np.asarray(triangles, np.int64)
+    if len(t) == 0:
+        return []
+    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    n = int(t.max()) + 1
+    key = edges[:, 0] * n + edges[:, 1]
+    rev = edges[:, 1] * n + edges[:, 0]
+    border = edges[~np.isin(key, rev)]
+    nxt = dict(zip(border[:, 0].tolist(), border[:, 1].tolist()))
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if v == start and len(loop) >= 3:       # a closed, simple loop
+            loops.append(np.asarray(loop, np.int64))
+    return loops
+
+
+def _stitch(upper: np.ndarray, lower: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Triangles zipping two chains that run the same way (both left to right, from one shared
+    end vertex to the other), advancing along whichever chain is behind in relative arc length."""
+    def arclength(chain):
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points[chain], axis=0), axis=1))])
+        return s / max(s[-1], 1e-12)
+
+    su, sl = arclength(upper), arclength(lower)
+    i = j = 0
+    tris = []
+    while i < len(upper) - 1 or j < len(lower) - 1:
+        if j == len(lower) - 1 or (i < len(upper) - 1 and su[i + 1] <= sl[j + 1]):
+            tris.append((upper[i], upper[i + 1], lower[j]))
+            i += 1
+        else:
+            tris.append((upper[i], lower[j + 1], lower[j]))
+            j += 1
+    tris = np.asarray(tris, np.int64).reshape(-1, 3)
+    # the chains share their end vertices: the first and last steps there make no triangle
+    keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])
+    return tris[keep]
+
+
+def mouth_cavity(model) -> np.ndarray:
+    """Triangles ``(M, 3)`` (int32, the model's vertex ids) spanning the mesh's mouth opening, or
+    ``(0, 3)`` when the mesh has none.
+
+    The opening is the boundary loop around the inner lip's landmarks (its centre within half the
+    inner mouth's width of theirs, on the mean shape); it is split at its leftmost and rightmost
+    vertices into an upper and a lower edge, which are zipped together. The triangles face out of the face as its own
+    triangles do, so they are seen (and back-face culled) with the face. Made once per model.
+    """
+    cached = model.__dict__.get("_mouth_cavity")
+    if cached is not None:
+        return cached
+    out = np.zeros((0, 3), np.int32)
+    mean = np.asarray(model.shape_mean, np.float64)
+    lm = np.asarray(model.landmarks, np.int64)
+    if len(lm) == 68:
+        centre = mean[lm[_INNER_LIP]].mean(0)
+        width = float(np.linalg.norm(mean[lm[_INNER_CORNERS[0]]] - mean[lm[_INNER_CORNERS[1]]]))
+        loops = boundary_loops(model.triangles)
+        if loops and width > 0:
+            dist = [float(np.linalg.norm(mean[loop].mean(0) - centre)) for loop in loops]
+            loop = loops[int(np.argmin(dist))]
+            if min(dist) < 0.5 * width:
+                out = _close(loop, mean, np.asarray(model.triangles, np.int64))
+    model.__dict__["_mouth_cavity"] = out
+    return out
+
+
+def _close(loop: np.ndarray, mean: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    x = mean[loop, 0]
+    a, b = int(np.argmin(x)), int(np.argmax(x))
+    rolled = np.roll(loop, -a)                       # starts at the leftmost vertex
+    b = (b - a) % len(loop)
+    one = rolled[:b + 1]                             # leftmost → rightmost one way round
+    other = np.concatenate([rolled[b:], rolled[:1]])[::-1]   # ... and the other way, also left → right
+    if mean[one, 1].mean() < mean[other, 1].mean():  # model y is up: the upper edge has the larger y
+        one, other = other, one
+    tris = _stitch(one, other, mean)
+    # face the way the face does (the sum of its triangles' area vectors points out of the face)
+    def normal_sum(t):
+        p = mean[t]
+        return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).sum(0)
+    if np.dot(normal_sum(tris), normal_sum(triangles)) < 0:
+        tris = tris[:, ::-1]
+    return np.ascontiguousarray(tris, np.int32)

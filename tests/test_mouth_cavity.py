@@ -1,0 +1,101 @@
+"""The mouth's opening closed by an unlit cavity: found on the mesh, rendered black by the objective."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from engine.model import synthetic_model
+from engine.objective import RHO, Objective, ParameterLayout
+from engine.render import Camera, Light, boundary_loops, mouth_cavity, render
+
+
+@pytest.fixture(scope="module")
+def mouthed():
+    """The synthetic model with a slit cut between its inner lips (as a scanned face mesh has)."""
+    m = synthetic_model(resolution=64)
+    v = m.shape_mean[m.triangles].mean(1)
+    lips = m.shape_mean[m.landmarks[60:68]]
+    cy = lips[:, 1].mean()
+    inside = (v[:, 0] / 19.0) ** 2 + ((v[:, 1] - cy) / 4.0) ** 2 < 1.0
+    return replace(m, triangles=m.triangles[~inside])
+
+
+def test_cavity_spans_the_mouth_opening(mouthed):
+    loops = boundary_loops(mouthed.triangles)
+    assert len(loops) == 2                                  # the face's outline and the mouth
+    cav = mouth_cavity(mouthed)
+    assert len(cav) > 0 and cav.dtype == np.int32
+    mouth = min(loops, key=len)
+    assert set(np.unique(cav)) == set(mouth.tolist())       # made of the opening's own vertices
+    closed = np.concatenate([mouthed.triangles, cav])
+    assert len(boundary_loops(closed)) == 1                 # the opening is gone ...
+    directed = np.concatenate([closed[:, [0, 1]], closed[:, [1, 2]], closed[:, [2, 0]]])
+    assert len(np.unique(directed, axis=0)) == len(directed)   # ... and the orientation is the face's
+    p = mouthed.shape_mean[cav].astype(np.float64)
+    area = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(area[:, 2] >= -1e-9)                      # facing out of the face (+z), none folded
+    assert area[:, 2].sum() > 0.9 * np.linalg.norm(area, axis=1).sum()
+    assert mouth_cavity(mouthed) is cav                     # made once per model
+
+
+def test_a_mesh_without_an_opening_has_no_cavity(tiny_model):
+    assert mouth_cavity(tiny_model).shape == (0, 3)
+
+
+@pytest.fixture(scope="module")
+def cavity_scene(mouthed):
+    """A photo of the mouthed face (its opening shows the background) and an objective with the cavity."""
+    rng = np.random.default_rng(4)
+    a, b = mouthed.sample(rng)
+    a, b = 0.5 * a, 0.5 * b
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 700], 1400, 128, 128, 256, 256)
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
+                  specular=0.1, shininess=18)
+    photo = render(mouthed.shape(a), np.clip(mouthed.colour(b), 0, 1), mouthed.triangles, cam, light,
+                   background=np.array([0.6, 0.5, 0.4])).to_uint8()
+    lay = ParameterLayout(mouthed.n_shape, mouthed.n_colour)
+    lay.x_init = x = lay.vector(a, b, light)
+    obj = Objective(mouthed, photo, lay, cam, cam.project(mouthed.landmark_positions(a)), n_points=3000,
+                    rng=0, cavity=mouth_cavity(mouthed))
+    return obj, x, photo
+
+
+def test_cavity_points_are_drawn_and_rendered_black(cavity_scene):
+    obj, x, photo = cavity_scene
+    assert 5 <= obj.cavity.sum() < 0.1 * obj.K              # area-weighted: a few percent of the face
+    assert np.all(obj.lit[obj.cavity] == 0) and np.all(obj.lit[~obj.cavity] == 1)
+    u, v, res, valid = obj.energy_and_gradient(x, _residuals=True)
+    img = photo.astype(np.float64) / 255.0
+    cav = obj.cavity & valid
+    at = np.stack([map_coordinates(img[..., c], [v[cav], u[cav]], order=1) for c in range(3)])
+    np.testing.assert_allclose(res[:, cav], at, atol=1e-6)  # the model's colour there is 0: r = photo
+    # and the rest of the face is explained by the true parameters as before
+    assert np.median(np.abs(res[:, ~obj.cavity & valid])) < 0.02
+
+
+def test_cavity_gradient_and_kernel_agree(cavity_scene):
+    obj, x, _ = cavity_scene
+    lay = obj.layout
+    rng = np.random.default_rng(3)
+    xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
+    xp[lay.rho0 + RHO["specular"]] = 0.2
+    e, g = obj.energy_and_gradient(xp)
+    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
+    h = 1e-6
+    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0])
+                   / (2 * h) for ei in np.eye(len(xp))])
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
+    X = np.clip(xp + 0.05 * rng.standard_normal((16, lay.size)) * (lay.upper - lay.lower), lay.lower, lay.upper)
+    use = obj.use_kernel
+    try:
+        obj.use_kernel = True
+        e1 = obj.energy_full(X)
+        obj.use_kernel = False
+        e2 = obj.energy_full(X)
+    finally:
+        obj.use_kernel = use
+    np.testing.assert_allclose(e1, e2, rtol=1e-4, atol=1e-6)

@@ -99,3 +99,47 @@ def test_cavity_gradient_and_kernel_agree(cavity_scene):
     finally:
         obj.use_kernel = use
     np.testing.assert_allclose(e1, e2, rtol=1e-4, atol=1e-6)
+
+
+def _cut_mouth(m):
+    v = m.shape_mean[m.triangles].mean(1)
+    cy = m.shape_mean[m.landmarks[60:68], 1].mean()
+    return replace(m, triangles=m.triangles[(v[:, 0] / 19.0) ** 2 + ((v[:, 1] - cy) / 4.0) ** 2 >= 1.0])
+
+
+def test_neutral_expression_closes_the_mean_mouth():
+    m = _cut_mouth(synthetic_model(resolution=64, n_expression=3))
+    up, low = m.landmarks[[61, 62, 63]], m.landmarks[[67, 66, 65]]
+
+    def gap(v):
+        return np.abs(v[up, 1] - v[low, 1]).mean()
+
+    e = m.neutral_expression()
+    assert e.shape == (3,) and np.linalg.norm(e) > 0
+    assert gap(m.shape(None, e)) < 0.5 * gap(m.shape_mean)          # the lips brought together ...
+
+    def cost(c):                                                     # ... by the MAP expression
+        v = m.shape(None, c).astype(np.float64)
+        return 0.5 * c @ c + 0.5 * np.sum((v[up, 1] - v[low, 1]) ** 2)
+
+    rng = np.random.default_rng(0)
+    assert all(cost(e) < cost(e + 0.05 * d) for d in rng.standard_normal((20, 3)))
+    assert np.array_equal(m.neutral_expression(), e)
+    # no opening in the mesh, or no expression space: nothing to close
+    assert not np.any(synthetic_model(n_expression=3).neutral_expression())
+    assert m.truncated(n_expression=0).neutral_expression().shape == (0,)
+
+
+def test_the_fit_sees_the_expression_relative_to_its_prior_centre():
+    from engine.fitting._expression import fit_view
+
+    m = _cut_mouth(synthetic_model(resolution=64, n_expression=3))
+    e = m.neutral_expression()
+    view = fit_view(m, m.n_shape, True, "neutral")
+    zero = np.zeros(view.n_shape)
+    np.testing.assert_allclose(view.shape(zero), m.shape(None, e), atol=1e-4)
+    np.testing.assert_allclose(view.shape_mean, m.shape(None, e), atol=1e-4)   # the view's mean: at the centre
+    alpha, expression = view.split(zero)
+    assert not np.any(alpha) and np.allclose(expression, e)                    # the model's coefficients
+    mean = fit_view(m, m.n_shape, True, "mean")
+    assert np.array_equal(mean.shape_mean, m.shape_mean) and not np.any(mean.split(zero)[1])

@@ -3,7 +3,9 @@
 On every photo of the chosen sets (``xpop``, ``james``, ``dev`` of ``../shared/data``) and for every
 landmark source (``detected`` by the dlib detector, ``given`` = the set's ``.pts``) and method, the
 fit's 3D error (the shared metric, ``engine.metrics.scan_to_mesh_error``) is printed beside the
-error of the model's unfitted mean face on the same photo, as a ratio. Per set × condition: the mean
+error of the model's unfitted mean face on the same photo, as a ratio (and beside the face the fit's
+prior is centred on, when that differs: the mean face with the mouth closed by the model's neutral
+expression, ``FitOptions.expression_prior``). Per set × condition: the mean
 errors, the ratio of the means, and the worst photo's ratio (the robustness rule: no photo more than
 5 % worse than its mean face). All figures also go to ``bench/results/accuracy.json``.
 
@@ -99,6 +101,10 @@ def _fit_and_score(photo, source, method, model_path, options, seed):
     rec["fit_mm"] = gt.error(model, res.vertices, photo).mean
     rec["mean_face_mm"] = gt.error(model, model.shape(np.zeros(model.n_shape)).astype(np.float64), photo).mean
     rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
+    # the face the fit's prior is centred on, when that is not the mean face (the mouth closed)
+    centre = model.neutral_expression() if res.options.get("expression_prior") == "neutral" else np.zeros(0)
+    rec["prior_face_mm"] = (gt.error(model, model.shape(None, centre).astype(np.float64), photo).mean
+                            if np.any(centre) else rec["mean_face_mm"])
     rec["focal_px"] = float(res.camera.focal)
     rec["lm_residual_px"] = float(np.nanmedian(res.landmark_residuals_px))
     rec["focal_source"] = getattr(res, "focal_source", None)
@@ -247,9 +253,11 @@ def summarise(records: list[dict]) -> list[dict]:
     for (s, c, src, m), rs in sorted(groups.items()):
         fit_mm = float(np.mean([r["fit_mm"] for r in rs]))
         mean_mm = float(np.mean([r["mean_face_mm"] for r in rs]))
+        prior_mm = float(np.mean([r.get("prior_face_mm", r["mean_face_mm"]) for r in rs]))
         worst = max(rs, key=lambda r: r.get("worst_photo_ratio", r["ratio"]))   # "all": its worst photo
         rows.append({"set": s, "condition": c, "landmarks": src, "method": m, "n": len(rs),
                      "mean_face_mm": mean_mm, "fit_mm": fit_mm, "ratio": fit_mm / mean_mm,
+                     "prior_face_mm": prior_mm, "prior_ratio": fit_mm / prior_mm,
                      "worst_ratio": worst.get("worst_photo_ratio", worst["ratio"]), "worst_photo": worst["photo"],
                      "seconds": float(np.median([r["seconds"] for r in rs]))})
     return rows
@@ -257,12 +265,14 @@ def summarise(records: list[dict]) -> list[dict]:
 
 def markdown(rows: list[dict]) -> str:
     head = ("| set | condition | landmarks | method | n | mean face (mm) | fit (mm) | ratio | worst photo "
-            "(ratio) | s / fit |\n|---|---|---|---|---|---|---|---|---|---|")
+            "(ratio) | prior's face (mm) | fit / it | s / fit |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
+        prior = r.get("prior_face_mm", r["mean_face_mm"])
         lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['n']} | "
                      f"{r['mean_face_mm']:.3f} | {r['fit_mm']:.3f} | {r['ratio']:.3f} | "
-                     f"{r['worst_photo']} ({r['worst_ratio']:.3f}) | {r['seconds']:.1f} |")
+                     f"{r['worst_photo']} ({r['worst_ratio']:.3f}) | {prior:.3f} | {r['fit_mm'] / prior:.3f} | "
+                     f"{r['seconds']:.1f} |")
     return "\n".join(lines)
 
 

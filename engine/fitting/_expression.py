@@ -4,6 +4,9 @@ The fit's shape block is ``[α (identity, n_shape), e (expression, n_expression)
 units with their N(0, 1) priors, so every step written for identity alone — the landmark MAP fit,
 the batched objective's GEMMs and gradient, the GA's bounds — handles the expression too, through
 a view of the model whose shape basis is the two bases stacked. The result splits them again.
+The expression's N(0, 1) prior is centred on the model's neutral expression (the mouth closed):
+the view's mean is the model's mean with it, and the fit's expression coefficients are relative
+to it (``split`` adds it back).
 """
 
 from __future__ import annotations
@@ -20,14 +23,21 @@ class ShapeWithExpression:
     model's own.
     """
 
-    def __init__(self, model, n_identity: int, n_expression: int) -> None:
+    def __init__(self, model, n_identity: int, n_expression: int, centre: np.ndarray | None = None) -> None:
         self._model = model
         self.n_identity = int(n_identity)
-        self.n_expression_fitted = int(n_expression)
+        self.n_expression_fitted = ne = int(n_expression)
         self.shape_basis = np.concatenate([model.shape_basis[:self.n_identity],
-                                           model.expression_basis[:self.n_expression_fitted]])
+                                           model.expression_basis[:ne]])
         self.shape_std = np.concatenate([model.shape_std[:self.n_identity],
-                                         model.expression_std[:self.n_expression_fitted]]).astype(np.float32)
+                                         model.expression_std[:ne]]).astype(np.float32)
+        # the fit's expression coefficients are relative to ``centre`` (its prior's mean): the view's
+        # mean is the model's mean with that expression, and split() gives the model's coefficients
+        self.expression_centre = np.zeros(ne) if centre is None else np.asarray(centre, np.float64)[:ne].copy()
+        self.shape_mean = model.shape_mean
+        if np.any(self.expression_centre):
+            self.shape_mean = (model.shape_mean + model.expression_displacement(self.expression_centre)
+                               ).astype(np.float32)
 
     @property
     def n_shape(self) -> int:
@@ -36,7 +46,7 @@ class ShapeWithExpression:
     def split(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(α, e)`` from the stacked shape block."""
         c = np.asarray(coefficients, np.float64)
-        return c[:self.n_identity].copy(), c[self.n_identity:self.n_shape].copy()
+        return c[:self.n_identity].copy(), c[self.n_identity:self.n_shape] + self.expression_centre
 
     def shape(self, coefficients: np.ndarray | None = None, expression=None) -> np.ndarray:
         """Vertices for the stacked coefficients (identity + expression)."""
@@ -52,9 +62,12 @@ class ShapeWithExpression:
         return getattr(self._model, name)
 
 
-def fit_view(model, n_shape: int, use_expressions: bool):
-    """The model as the fit sees it: ``model`` itself, or identity + expression stacked."""
+def fit_view(model, n_shape: int, use_expressions: bool, prior: str):
+    """The model as the fit sees it: ``model`` itself, or identity + expression stacked, the
+    expression's prior centred on the model's neutral expression (``prior="neutral"``:
+    :meth:`~engine.model.MorphableModel.neutral_expression`, the mouth closed) or on its mean
+    (``"mean"``: ``e = 0``, the scans' own)."""
     ne = model.n_expression if use_expressions and getattr(model, "n_expression", 0) else 0
     if ne == 0:
         return model
-    return ShapeWithExpression(model, n_shape, ne)
+    return ShapeWithExpression(model, n_shape, ne, model.neutral_expression() if prior == "neutral" else None)

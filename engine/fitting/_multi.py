@@ -181,7 +181,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
     n = len(photos)
     n_identity = _identity_count(model, opts)
     # the model as the fit sees it: the identity, and per photo its expression (as one photo's fit)
-    view = fit_view(model, n_identity, opts.expressions)
+    view = fit_view(model, n_identity, opts.expressions, opts.expression_prior)
     root = np.random.default_rng(opts.seed if rng is None else rng)
     optimiser_rng, *photo_rngs = root.spawn(1 + n)
     marks, starts = [], []
@@ -718,7 +718,9 @@ def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int,
     parts = {"colour": float(terms["colour"][0]), "landmarks": float(terms["landmarks"][0]),
              "visible_fraction": float(np.asarray(terms["visible_fraction"])[0]),
              "photo_weight": float(multi.photo_weights[p])}
-    expression = x[layout.expression_slice(p)].copy() if layout.n_expression else None
+    # in the model's coefficients (the fit's are relative to its prior's centre, as one photo's are)
+    expression = (x[layout.expression_slice(p)] + getattr(obj.model, "expression_centre", 0.0)
+                  if layout.n_expression else None)
     return PhotoFit(p, names[p], view, expression, parts)
 
 

@@ -96,7 +96,13 @@ class FitOptions:
     expressions : bool
         Fit the model's expression space with the identity, each with its N(0, 1) prior (default
         True; no effect for a model without one). ``mesh.glb`` is then the face with the fitted
-        expression and ``neutral.glb`` the identity alone.
+        expression and ``neutral.glb`` the identity alone (at the prior's centre, below).
+    expression_prior : {"neutral", "mean"}
+        Where the expression prior is centred. ``"neutral"`` (default): on the model's neutral
+        expression, the least one that closes the mean face's mouth
+        (:meth:`engine.model.MorphableModel.neutral_expression`; the scans' mean has the mouth
+        open because most scans do, a face at rest has its lips together). ``"mean"``: on
+        ``e = 0``, the scans' mean expression.
     photo_noise : {"estimated", "start", "fixed"}
         ``"estimated"`` (default): the weight of every prior and landmark term relative to the
         photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals (variance and
@@ -189,6 +195,7 @@ class FitOptions:
     identity_check: bool = True
     multi_pixels: int = 16_000_000
     expressions: bool = True
+    expression_prior: str = "neutral"
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
     shape_prior: float = 5e-5
@@ -242,6 +249,8 @@ class FitOptions:
         if self.landmark_correlation not in ("none", "group"):
             raise ValueError("option landmark_correlation: expected 'none' or 'group', "
                              f"got {self.landmark_correlation!r}")
+        if self.expression_prior not in ("neutral", "mean"):
+            raise ValueError(f"option expression_prior: expected 'neutral' or 'mean', got {self.expression_prior!r}")
         if self.photo_likelihood not in ("student", "gaussian"):
             raise ValueError("option photo_likelihood: expected 'student' or 'gaussian', "
                              f"got {self.photo_likelihood!r}")

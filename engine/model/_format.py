@@ -203,6 +203,32 @@ class MorphableModel:
         """The expression part alone: ``(N, 3)`` or ``(P, N, 3)`` float32 displacements (mm)."""
         return _displacement(self.expression_basis, self.expression_std, expression, "expression")
 
+    def neutral_expression(self) -> np.ndarray:
+        """The expression ``(E,)`` (σ units) that closes the mean face's mouth: the MAP expression,
+        under its N(0, 1) prior, given that the inner lips' landmark pairs (iBUG 62/68, 63/67,
+        64/66, 1-based) are at the same height to within 1 mm (lips at rest touch; the ground
+        truths of ``xpop``'s neutral faces and of james have 0.3-2.7 mm between those points).
+
+        ``e = 0`` is the mean of the scans, and most of them were scanned with the mouth open; a
+        photo's face at rest has its lips together, so this is the expression a fit's prior is
+        centred on (``FitOptions.expression_prior``). Zeros without an expression space or when the
+        mesh has no mouth opening (:func:`engine.render.mouth_cavity`). Made once.
+        """
+        from ..render._mouth import mouth_cavity
+
+        cached = self.__dict__.get("_neutral_expression")
+        if cached is not None:
+            return cached.copy()
+        e = np.zeros(self.n_expression)
+        if self.n_expression and len(self.landmarks) == 68 and len(mouth_cavity(self)):
+            up, low = self.landmarks[[61, 62, 63]], self.landmarks[[67, 66, 65]]
+            X = self.expression_basis.astype(np.float64) * self.expression_std[:, None, None]
+            gap = self.shape_mean[up, 1].astype(np.float64) - self.shape_mean[low, 1]      # (3,) mm, y up
+            A = (X[:, up, 1] - X[:, low, 1]).T                                            # (3, E) mm per σ
+            e = -np.linalg.solve(A.T @ A + np.eye(len(X)), A.T @ gap)    # (AᵀA/1 mm² + I) e = −Aᵀ gap
+        self.__dict__["_neutral_expression"] = e
+        return e.copy()
+
     def colour(self, beta: np.ndarray | None = None) -> np.ndarray:
         """Per-vertex RGB for colour coefficients ``beta`` (σ units), like :meth:`shape`.
 

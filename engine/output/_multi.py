@@ -61,11 +61,20 @@ def extra_exporters(result) -> dict:
     return table
 
 
+def identity_vertices(result, model) -> np.ndarray:
+    """The fitted identity without the photo's expression: at the expression the fit's prior was
+    centred on (the model's neutral one, the mouth closed, or its mean)."""
+    centre = None
+    if getattr(model, "n_expression", 0) and (result.options or {}).get("expression_prior", "mean") == "neutral":
+        centre = model.neutral_expression()
+    return np.asarray(model.shape(result.alpha, centre), np.float64)
+
+
 def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
-    """The shared identity without expression (the model's mean expression)."""
+    """The shared identity without a photo's expression (:func:`identity_vertices`)."""
     from ._glb import export_glb
 
-    neutral = replace(result, vertices=np.asarray(model.shape(result.alpha), np.float64))
+    neutral = replace(result, vertices=identity_vertices(result, model))
     if texture == "model":
         return export_glb(neutral, model)
     return export_glb(neutral, model, photos=photo_views(result, image))
@@ -78,7 +87,7 @@ def _neutral_glb_single(result, model, image=None, *, texture: str = "photo", **
 
     from ._artefacts import single_photo_texture
 
-    neutral = replace(result, vertices=np.asarray(model.shape(result.alpha), np.float64))
+    neutral = replace(result, vertices=identity_vertices(result, model))
     if texture == "model" or image is None:
         return export_glb(neutral, model)
     photos = [PhotoView(image, result.camera, result.light, result.vertices)]

@@ -40,6 +40,22 @@ def render_face(tiny_model):
 
 
 @pytest.fixture(scope="session")
+def both_paths():
+    """``energies(obj, X)``: the batched energies of ``X`` by the fused kernel and by the numpy path."""
+    def energies(obj, X):
+        use = obj.use_kernel
+        try:
+            obj.use_kernel = True
+            e1 = obj.energy_full(X)
+            obj.use_kernel = False
+            e2 = obj.energy_full(X)
+        finally:
+            obj.use_kernel = use
+        return e1, e2
+    return energies
+
+
+@pytest.fixture(scope="session")
 def landmark_paths_agree():
     """``check(obj, xp, x, lay)``: at ``xp`` (a perturbed vector) the analytic gradient of ``obj`` =
     central finite differences and its energy = the batched energy; at ``xp`` and ``x`` the

@@ -77,28 +77,15 @@ def test_cavity_points_are_drawn_and_rendered_black(cavity_scene):
     assert np.median(np.abs(res[:, ~obj.cavity & valid])) < 0.02
 
 
-def test_cavity_gradient_and_kernel_agree(cavity_scene):
+def test_cavity_gradient_and_kernel_agree(cavity_scene, landmark_paths_agree, both_paths):
     obj, x, _ = cavity_scene
     lay = obj.layout
     rng = np.random.default_rng(3)
     xp = x + rng.normal(0, 0.002, x.shape) * (lay.upper - lay.lower)
-    xp[lay.rho0 + RHO["specular"]] = 0.2
-    e, g = obj.energy_and_gradient(xp)
-    assert e == pytest.approx(obj.energy_full(xp[None])[0], rel=1e-5)
-    h = 1e-6
-    fd = np.array([(obj.energy_and_gradient(xp + h * ei)[0] - obj.energy_and_gradient(xp - h * ei)[0])
-                   / (2 * h) for ei in np.eye(len(xp))])
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
+    xp[lay.rho0 + RHO["specular"]] = 0.2          # the cavity's points must not reflect it either
+    landmark_paths_agree(obj, xp, x, lay)           # the gradient = finite differences, E = the batched E
     X = np.clip(xp + 0.05 * rng.standard_normal((16, lay.size)) * (lay.upper - lay.lower), lay.lower, lay.upper)
-    use = obj.use_kernel
-    try:
-        obj.use_kernel = True
-        e1 = obj.energy_full(X)
-        obj.use_kernel = False
-        e2 = obj.energy_full(X)
-    finally:
-        obj.use_kernel = use
-    np.testing.assert_allclose(e1, e2, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(*both_paths(obj, X), rtol=1e-4, atol=1e-6)
 
 
 def _cut_mouth(m):

@@ -62,7 +62,7 @@ def test_em_weights_single_out_what_the_model_cannot_explain(patched_scene):
     assert obj.energy_full(x[None])[0] > 3 * e_weighted              # the sticker dominated the Gaussian energy
 
 
-def test_weighted_energy_paths_agree(patched_scene):
+def test_weighted_energy_paths_agree(patched_scene, both_paths):
     """The fused kernel, its numpy twin and the gradient path weigh the points the same, and the
     weighted gradient is the weighted energy's (on the smooth photo: the sticker's edges are kinks
     of the bilinear photo that finite differences straddle)."""
@@ -73,14 +73,7 @@ def test_weighted_energy_paths_agree(patched_scene):
     lay = obj.layout
     try:
         X = np.clip(x + 0.03 * rng.standard_normal((16, lay.size)) * (lay.upper - lay.lower), lay.lower, lay.upper)
-        use = obj.use_kernel
-        try:
-            obj.use_kernel = True
-            e1 = obj.energy_full(X)
-            obj.use_kernel = False
-            e2 = obj.energy_full(X)
-        finally:
-            obj.use_kernel = use
+        e1, e2 = both_paths(obj, X)
         np.testing.assert_allclose(e1, e2, rtol=1e-4, atol=1e-6)
         xp = X[0]
         e, g = obj.energy_and_gradient(xp)

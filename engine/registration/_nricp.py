@@ -44,6 +44,7 @@ from scipy.sparse.linalg import splu
 from engine._paths import shared_dir
 from engine.io import Scan
 from engine.metrics import SurfaceQuery, umeyama
+from engine.render._mouth import boundary_loops
 
 from ._base import RegisteredFace
 
@@ -87,26 +88,6 @@ def ict_template(folder: str | Path | None = None, area: str = "full") -> tuple[
         landmarks = data["landmarks68"].astype(np.int64)
     vertices, triangles = _fill_eye_holes(vertices, triangles, vertices[landmarks])
     return vertices, triangles, landmarks
-
-
-def boundary_loops(triangles: np.ndarray, n_vertices: int) -> list[np.ndarray]:
-    """Ordered vertex loops of a mesh's boundary (each loop follows the triangles' winding)."""
-    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    key = np.sort(edges, 1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    boundary = edges[counts[inverse.ravel()] == 1]  # directed as in their triangle
-    nxt = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
-    loops, seen = [], set()
-    for start in nxt:
-        if start in seen:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        loops.append(np.array(loop, np.int64))
-    return loops
 
 
 def _zip_rings(outer_ids, outer_t, inner_ids, inner_t):

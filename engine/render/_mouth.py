@@ -16,21 +16,15 @@ _INNER_LIP = np.arange(60, 68)
 _INNER_CORNERS = (60, 64)
 
 
-def boundary_loops(triangles: np.ndarray) -> list[np.ndarray]:
-    """The mesh's boundary loops as ordered vertex ids, following each boundary edge's direction.
-
-    A boundary edge is a directed triangle edge whose reverse belongs to no triangle (the mesh is
-    consistently oriented); each vertex on a simple boundary starts exactly one such edge.
-    """
-    t = np.asarray(triangles, np.int64)
-    if len(t) == 0:
-        return []
-    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-    n = int(t.max()) + 1
-    key = edges[:, 0] * n + edges[:, 1]
-    rev = edges[:, 1] * n + edges[:, 0]
-    border = edges[~np.isin(key, rev)]
-    nxt = dict(zip(border[:, 0].tolist(), border[:, 1].tolist()))
+def boundary_loops(triangles: np.ndarray, n_vertices: int | None = None) -> list[np.ndarray]:
+    """Ordered vertex loops of a mesh's boundary, each following its triangles' winding (an edge of
+    one triangle only is a boundary edge; ``n_vertices`` is accepted for the registration's callers)."""
+    triangles = np.asarray(triangles, np.int64)
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    key = np.sort(edges, 1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = edges[counts[inverse.ravel()] == 1]  # directed as in their triangle
+    nxt = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
     loops, seen = [], set()
     for start in nxt:
         if start in seen:
@@ -40,8 +34,7 @@ def boundary_loops(triangles: np.ndarray) -> list[np.ndarray]:
             seen.add(v)
             loop.append(v)
             v = nxt[v]
-        if v == start and len(loop) >= 3:       # a closed, simple loop
-            loops.append(np.asarray(loop, np.int64))
+        loops.append(np.array(loop, np.int64))
     return loops
 
 
@@ -86,7 +79,7 @@ def mouth_cavity(model) -> np.ndarray:
     if len(lm) == 68:
         centre = mean[lm[_INNER_LIP]].mean(0)
         width = float(np.linalg.norm(mean[lm[_INNER_CORNERS[0]]] - mean[lm[_INNER_CORNERS[1]]]))
-        loops = boundary_loops(model.triangles)
+        loops = [lp for lp in boundary_loops(model.triangles) if len(lp) >= 3]
         if loops and width > 0:
             dist = [float(np.linalg.norm(mean[loop].mean(0) - centre)) for loop in loops]
             loop = loops[int(np.argmin(dist))]

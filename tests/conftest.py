@@ -17,26 +17,27 @@ def tiny_model():
     return synthetic_model()
 
 
-@pytest.fixture(scope="session")
-def render_face(tiny_model):
-    """``render_face(seed, scale)``: a frontal photo of a face drawn from the tiny model at ``scale`` σ
-    (shape and colour) under a specular light, as ``(RenderResult, camera, light, α, β, rng)``; ``rng``
-    is the seeded generator after the draw, for noise that goes with this photo."""
+def photo_of(model, seed: int, scale: float, camera=None, background=(0.2, 0.3, 0.4)):
+    """A photo of a face drawn from ``model`` at ``scale`` σ (shape and colour) under a specular light,
+    seen by ``camera`` (default: frontal, 900 mm, 256²), as ``(RenderResult, camera, light, α, β, rng)``;
+    ``rng`` is the seeded generator after the draw, for noise that goes with this photo."""
     from engine.render import Camera, Light, render
 
-    m = tiny_model
+    rng = np.random.default_rng(seed)
+    a, b = model.sample(rng)
+    a, b = scale * a, scale * b
+    cam = camera if camera is not None else Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
+                  specular=0.1, shininess=18)
+    result = render(model.shape(a), np.clip(model.colour(b), 0, 1), model.triangles, cam, light,
+                    background=np.asarray(background, np.float64))
+    return result, cam, light, a, b, rng
 
-    def make(seed: int, scale: float):
-        rng = np.random.default_rng(seed)
-        a, b = m.sample(rng)
-        a, b = scale * a, scale * b
-        cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 900], 1200, 128, 128, 256, 256)
-        light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
-                      specular=0.1, shininess=18)
-        result = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
-                        background=np.array([0.2, 0.3, 0.4]))
-        return result, cam, light, a, b, rng
-    return make
+
+@pytest.fixture(scope="session")
+def render_face(tiny_model):
+    """``render_face(seed, scale)``: :func:`photo_of` the tiny model, frontal."""
+    return lambda seed, scale: photo_of(tiny_model, seed, scale)
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,9 @@ from scipy.ndimage import map_coordinates
 
 from engine.model import synthetic_model
 from engine.objective import RHO, Objective, ParameterLayout
-from engine.render import Camera, Light, boundary_loops, mouth_cavity, render
+from engine.render import Camera, boundary_loops, mouth_cavity
+
+from conftest import photo_of
 
 
 @pytest.fixture(scope="module")
@@ -49,14 +51,9 @@ def test_a_mesh_without_an_opening_has_no_cavity(tiny_model):
 @pytest.fixture(scope="module")
 def cavity_scene(mouthed):
     """A photo of the mouthed face (its opening shows the background) and an objective with the cavity."""
-    rng = np.random.default_rng(4)
-    a, b = mouthed.sample(rng)
-    a, b = 0.5 * a, 0.5 * b
-    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 700], 1400, 128, 128, 256, 256)
-    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
-                  specular=0.1, shininess=18)
-    photo = render(mouthed.shape(a), np.clip(mouthed.colour(b), 0, 1), mouthed.triangles, cam, light,
-                   background=np.array([0.6, 0.5, 0.4])).to_uint8()
+    result, cam, light, a, b, _ = photo_of(mouthed, 4, 0.5, Camera(np.diag([1.0, -1, -1]), [0, 0, 700], 1400,
+                                                                   128, 128, 256, 256), background=(0.6, 0.5, 0.4))
+    photo = result.to_uint8()
     lay = ParameterLayout(mouthed.n_shape, mouthed.n_colour)
     lay.x_init = x = lay.vector(a, b, light)
     obj = Objective(mouthed, photo, lay, cam, cam.project(mouthed.landmark_positions(a)), n_points=3000,

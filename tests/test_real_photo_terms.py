@@ -13,6 +13,8 @@ from engine.pose._contour import ContourRows
 from engine.pose._landmark_fit import fit_landmarks, focal_prior
 from engine.render import Camera, Light, render
 
+from conftest import photo_of
+
 
 def _yaw_camera(yaw_deg: float, dist: float = 700.0, focal: float = 1400.0, size: int = 256) -> Camera:
     a = np.deg2rad(yaw_deg)
@@ -24,14 +26,8 @@ def _yaw_camera(yaw_deg: float, dist: float = 700.0, focal: float = 1400.0, size
 def scene(tiny_model):
     """A photo of a known face, the true parameters, and its exact 2D landmarks."""
     m = tiny_model
-    rng = np.random.default_rng(7)
-    a, b = m.sample(rng)
-    a, b = 0.5 * a, 0.5 * b
-    cam = _yaw_camera(15.0, dist=900.0, focal=1200.0)
-    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4],
-                  specular=0.1, shininess=18)
-    img = render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
-                 background=np.array([0.2, 0.3, 0.4])).to_uint8()
+    result, cam, light, a, b, _ = photo_of(m, 7, 0.5, _yaw_camera(15.0, dist=900.0, focal=1200.0))
+    img = result.to_uint8()
     lay = ParameterLayout(m.n_shape, m.n_colour)
     lay.x_init = x = lay.vector(a, b, light)
     return m, img, lay, cam, x, cam.project(m.landmark_positions(a)), a

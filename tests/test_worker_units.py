@@ -50,6 +50,8 @@ def test_preload_prepares_the_texture_layout_of_every_loaded_model(tmp_path):
     assert made >= 1                       # the texel rasterisation (and the disc UVs, without model.uv)
     _texture.prepare_bake(model)           # what a job's bake asks for is there already
     assert len(_texture._MEMO) == made
+    assert "mouth cavities" in seconds     # and the mouth's cavity and neutral expression, on the model
+    assert "_mouth_cavity" in model.__dict__ and "_neutral_expression" in model.__dict__
 
 
 def test_unknown_and_broken_models(tmp_path):

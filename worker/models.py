@@ -69,8 +69,8 @@ def preload_engine() -> dict[str, float]:
     RQ forks a fresh work-horse for every job, so whatever a job imports or loads is thrown away
     when it ends: without this every fit would pay about a second of imports (numba, scipy,
     trimesh, the dlib models), and every photo-textured mesh its model's texture layout (the disc
-    UVs and texel rasterisation, :func:`engine.output.prepare_bake`), made here once for the models
-    loaded. Besides imports and file loads that layout is the only work; it is numpy and scipy's
+    UVs and texel rasterisation, :func:`engine.output.prepare_bake`) and its mouth's cavity and neutral
+    expression (:func:`engine.render.mouth_cavity`), made here once for the models loaded. Besides imports and file loads that layout is the only work; it is numpy and scipy's
     serial sparse solver, and starts no thread pool of its own before the fork.
     """
     import importlib
@@ -101,6 +101,16 @@ def preload_engine() -> dict[str, float]:
     except Exception as exc:  # a job still makes its layout itself
         log.warning("texture layouts not prepared: %s", exc)
     seconds["texture layouts"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        from engine.render import mouth_cavity
+
+        for _, model in list(_CACHE.values()):
+            mouth_cavity(model)             # both are kept on the model object, which the fork inherits
+            model.neutral_expression()
+    except Exception as exc:  # a job still finds them itself
+        log.warning("mouth cavities not prepared: %s", exc)
+    seconds["mouth cavities"] = time.perf_counter() - t0
     return seconds
 
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
+from engine.fitting._expression import fit_view
 from engine.model import synthetic_model
 from engine.objective import RHO, Objective, ParameterLayout
-from engine.render import Camera, boundary_loops, mouth_cavity
+from engine.render import Camera, Light, boundary_loops, mouth_cavity, render
 
 from conftest import photo_of
 
@@ -115,8 +116,6 @@ def test_neutral_expression_closes_the_mean_mouth():
 
 
 def test_the_fit_sees_the_expression_relative_to_its_prior_centre():
-    from engine.fitting._expression import fit_view
-
     m = _cut_mouth(synthetic_model(resolution=64, n_expression=3))
     e = m.neutral_expression()
     view = fit_view(m, m.n_shape, True, "neutral")
@@ -127,3 +126,40 @@ def test_the_fit_sees_the_expression_relative_to_its_prior_centre():
     assert not np.any(alpha) and np.allclose(expression, e)                    # the model's coefficients
     mean = fit_view(m, m.n_shape, True, "mean")
     assert np.array_equal(mean.shape_mean, m.shape_mean) and not np.any(mean.split(zero)[1])
+
+
+def test_the_cavity_makes_an_open_mouth_over_a_closed_one_cost():
+    """The photo of a (nearly) closed mouth: opening the model's costs the photo term far more with the
+    cavity than without it, where the opening is simply not sampled."""
+    m = _cut_mouth(synthetic_model(resolution=64))
+    v = m.shape_mean.astype(np.float64)
+    up, low = m.landmarks[[61, 62, 63]], m.landmarks[[67, 66, 65]]
+    cy = v[m.landmarks[60:68], 1].mean()
+    # one expression that lifts the lower lip (a smooth bump below the mouth), 1 σ = the whole opening
+    lift = np.where(v[:, 1] < cy, np.exp(-((v[:, 1] - cy) / 12.0) ** 2 - (v[:, 0] / 30.0) ** 2), 0.0)
+    basis = np.zeros((1, len(v), 3))
+    basis[0, :, 1] = lift / np.linalg.norm(lift)
+    opening = float(np.mean(v[up, 1] - v[low, 1]))
+    std = np.array([opening / float(np.mean(basis[0, low, 1]))])
+    m = m.with_expressions(basis, std, ["lift"])
+    closed = np.array([0.85])                                  # lips 1 mm apart: a dark line between them
+    assert np.mean(m.shape(None, closed)[up, 1] - m.shape(None, closed)[low, 1]) == pytest.approx(
+        0.15 * opening, rel=0.05)
+    cam = Camera(np.diag([1.0, -1, -1]), [0, 0, 700], 1400, 128, 128, 256, 256)
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4])
+    photo = render(m.shape(None, closed), np.clip(m.colour(), 0, 1), m.triangles, cam, light,
+                   background=np.array([0.0, 0.0, 0.0])).to_uint8()     # the mouth's interior is dark
+    view = fit_view(m, m.n_shape, True, "mean")                # coefficients [α, e]
+    lay = ParameterLayout(view.n_shape, m.n_colour)
+    x_open = lay.vector(np.zeros(view.n_shape), np.zeros(m.n_colour), light)
+    x_closed = x_open.copy()
+    x_closed[m.n_shape] = closed[0]
+    lay.x_init = x_open                                        # points drawn on the open mouth
+    gap = {}
+    for with_cavity in (False, True):
+        obj = Objective(view, photo, lay, cam, None, n_points=4000, rng=0,
+                        cavity=mouth_cavity(m) if with_cavity else None)
+        assert obj.cavity.any() == with_cavity
+        e_open, e_closed = obj.energy_full(np.stack([x_open, x_closed]))
+        gap[with_cavity] = e_open - e_closed
+    assert gap[True] > 0 and gap[True] > 3 * abs(gap[False])

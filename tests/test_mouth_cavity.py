@@ -163,3 +163,22 @@ def test_the_cavity_makes_an_open_mouth_over_a_closed_one_cost():
         e_open, e_closed = obj.energy_full(np.stack([x_open, x_closed]))
         gap[with_cavity] = e_open - e_closed
     assert gap[True] > 0 and gap[True] > 3 * abs(gap[False])
+
+
+def test_a_resampled_models_own_mouth_patches_are_its_cavity(tiny_model):
+    """The resampled model spans its opening with interpolated patches: they are the cavity, and the
+    objective renders them as that and not as face."""
+    m = replace(tiny_model, provenance={**tiny_model.provenance, "method": "resample"})
+    cav = mouth_cavity(m)
+    assert len(cav) > 0
+    own = {tuple(t) for t in m.triangles.tolist()}
+    assert all(tuple(t) in own for t in cav.tolist())                 # the mesh's own triangles ...
+    centres = m.shape_mean[cav].mean(1)
+    lips = m.shape_mean[m.landmarks[60:68]]
+    assert np.all((centres[:, :2] >= lips[:, :2].min(0)) & (centres[:, :2] <= lips[:, :2].max(0)))  # ... between the lips
+    result, cam, light, a, b, _ = photo_of(m, 1, 0.5)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    obj = Objective(m, result.to_uint8(), lay, cam, None, n_points=500, rng=0, cavity=cav)
+    assert obj.n_face_triangles == len(m.triangles) - len(cav)
+    assert len(obj.surface_triangles) == len(m.triangles)             # each triangle once: face or cavity
+    assert mouth_cavity(tiny_model).shape == (0, 3)                  # the same surface built otherwise is skin

@@ -213,8 +213,13 @@ class Objective:
         self.rng = np.random.default_rng(rng)
         # the rendered surface: the face, then the triangles spanning its mouth (an unlit cavity)
         cav = np.zeros((0, 3), np.int64) if cavity is None else np.asarray(cavity, np.int64).reshape(-1, 3)
-        self.n_face_triangles = len(model.triangles)
-        self.surface_triangles = np.concatenate([np.asarray(model.triangles, np.int64), cav])
+        face = np.asarray(model.triangles, np.int64)
+        if len(cav):          # the mesh's own triangles taken as the cavity (a resampled model's) are not face
+            n = int(max(face.max(), cav.max())) + 1
+            code = lambda t: (t[:, 0] * n + t[:, 1]) * n + t[:, 2]        # noqa: E731
+            face = face[~np.isin(code(face), code(cav))]
+        self.n_face_triangles = len(face)
+        self.surface_triangles = np.concatenate([face, cav])
         self.nfev = 0
         self.use_kernel = HAVE_NUMBA
         self._lum32 = LUMINANCE.astype(np.float32)

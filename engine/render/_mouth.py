@@ -4,7 +4,9 @@ A face mesh ends at the inner lips: its mouth is a hole, so an image of the mode
 between the lips and a fit cannot see an open model mouth over a closed one in the photo (the
 model's mean face has its mouth open: most scans do). :func:`mouth_cavity` finds that hole and
 spans it with triangles between its upper and lower edges, which the photo term renders as an
-unlit cavity (``docs/fitting.md``, "The mouth cavity").
+unlit cavity (``docs/fitting.md``, "Round 7"). A mesh that spans the opening itself (the resampled
+model's "membrane" between the inner lips, ``docs/resample.md``) has its own triangles there taken
+as the cavity instead.
 """
 
 from __future__ import annotations
@@ -67,7 +69,11 @@ def mouth_cavity(model) -> np.ndarray:
 
     The opening is the boundary loop around the inner lip's landmarks (its centre within half the
     inner mouth's width of theirs, on the mean shape); it is split at its leftmost and rightmost
-    vertices into an upper and a lower edge, which are zipped together. The triangles face out of the face as its own
+    vertices into an upper and a lower edge, which are zipped together. A resampled model (built by
+    ``method="resample"``) has no such loop: its four mouth patches span the opening, interpolated
+    between the lips, so its own triangles whose centres lie inside the inner lip's landmark polygon
+    (seen from the front, on the mean shape) are the cavity. Any other mesh without an opening has
+    none (a continuous surface there is skin). The triangles face out of the face as its own
     triangles do, so they are seen (and back-face culled) with the face. Made once per model.
     """
     cached = model.__dict__.get("_mouth_cavity")
@@ -85,8 +91,24 @@ def mouth_cavity(model) -> np.ndarray:
             loop = loops[int(np.argmin(dist))]
             if min(dist) < 0.5 * width:
                 out = _close(loop, mean, np.asarray(model.triangles, np.int64))
+        # a resampled model spans the opening by construction (its four mouth patches, interpolated)
+        if len(out) == 0 and width > 0 and (getattr(model, "provenance", None) or {}).get("method") == "resample":
+            out = _spanned(mean, np.asarray(model.triangles, np.int64), mean[lm[_INNER_LIP], :2])
     model.__dict__["_mouth_cavity"] = out
     return out
+
+
+def _spanned(mean: np.ndarray, triangles: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """The triangles whose centres (x, y) lie inside ``polygon`` (even-odd rule, vectorised)."""
+    c = mean[triangles, :2].mean(1)
+    inside = np.zeros(len(c), bool)
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    for (ax, ay), (bx, by) in zip(a, b):
+        crosses = (ay > c[:, 1]) != (by > c[:, 1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = ax + (c[:, 1] - ay) * (bx - ax) / (by - ay)
+        inside ^= crosses & (c[:, 0] < x_at)
+    return np.ascontiguousarray(triangles[inside], np.int32)
 
 
 def _close(loop: np.ndarray, mean: np.ndarray, triangles: np.ndarray) -> np.ndarray:

@@ -119,6 +119,24 @@ def test_map_landmark_fit_recovers_the_camera(scene):
     assert angle < 2.0
 
 
+def test_focal_search_steps_over_focals_without_a_pose():
+    """A focal whose pose solve fails (the mirrored solution behind the camera) is ruled out, not the
+    whole search; only when every focal fails is its error raised."""
+    from engine.pose import _focal_search
+
+    def make(f):
+        if f < 900:
+            raise ValueError("pose estimate puts the face behind the camera; check the landmark order")
+        return (np.log(f) - np.log(1500.0)) ** 2, f
+    err, f = _focal_search(make, 512, 512)
+    assert f == pytest.approx(1500.0, rel=0.02) and err < 1e-3
+
+    def never(f):
+        raise ValueError("pose estimate puts the face behind the camera; check the landmark order")
+    with pytest.raises(ValueError, match="behind the camera"):
+        _focal_search(never, 512, 512)
+
+
 def test_student_t_fit_recovers_scale_and_tail():
     rng = np.random.default_rng(0)
     n, nu, s = 20000, 3.0, 0.02

@@ -67,7 +67,22 @@ def _solve_pnp(points3d, landmarks2d, focal, cx, cy, w, h, guess: Camera | None 
 
 
 def _focal_search(make, w, h, focal_range=(0.6, 8.0), n_scan=12, n_golden=10):
-    """Minimise ``make(f) -> (error, result)`` over focal lengths ``f = s·max(w, h)``."""
+    """Minimise ``make(f) -> (error, result)`` over focal lengths ``f = s·max(w, h)``.
+
+    A focal at which ``make`` raises ``ValueError`` (no pose there: solvePnP failed, or its
+    solution is the mirrored one behind the camera) counts as infinitely bad; only when every focal
+    tried fails is the last of those errors raised.
+    """
+    failures: list[ValueError] = []
+    given = make
+
+    def make(f):
+        try:
+            return given(f)
+        except ValueError as exc:
+            failures.append(exc)
+            return np.inf, None
+
     lo, hi = np.log(focal_range[0] * max(w, h)), np.log(focal_range[1] * max(w, h))
     grid = np.linspace(lo, hi, n_scan)
     results = [make(np.exp(g)) for g in grid]
@@ -90,6 +105,8 @@ def _focal_search(make, w, h, focal_range=(0.6, 8.0), n_scan=12, n_golden=10):
     for r in (rc, rd):
         if r[0] < best[0]:
             best = r
+    if best[1] is None and failures:
+        raise failures[-1]
     return best
 
 

@@ -16,9 +16,9 @@ right; each xpop face's frontal + turned (scored against the frontal ground trut
 photos (each scored against its own ground truth with that photo's expression); and james + another
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
 
-``--multi-cost`` measures what several photos cost (issue 8's targets), each case in a fresh
+``--multi-cost`` measures what several photos cost (issue 8's targets), each fit in a fresh
 process: wall and CPU seconds of one 512² dev photo against two (with and without the identity
-check), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
+check; ``--repeats`` interleaved runs of each, medians), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
 ``.pts`` scaled; ``--cost-options`` may shorten that fit: memory does not depend on the budget).
 """
 
@@ -227,8 +227,13 @@ def _cost_job(args):
             "timings": {k: round(float(v), 2) for k, v in res.timings.items()}}
 
 
-def multi_cost(model_path, options, seed, cost_options) -> list[dict]:
-    """Time (one vs two 512² photos) and memory (8 photos of 12 MP), one fresh process per case."""
+def multi_cost(model_path, options, seed, cost_options, repeats: int = 3) -> list[dict]:
+    """Time (one vs two 512² photos) and memory (8 photos of 12 MP), one fresh process per fit.
+
+    The three timed cases run ``repeats`` times, interleaved (one, two, two without the check, one,
+    …), so that a machine whose speed drifts affects them alike; each row gives the medians (wall
+    and CPU seconds) and every run's figures. The 12 MP case, for its memory, runs once.
+    """
     pair = ["face_00_frontal", "face_00_turned"]
     off = {**(options or {}), "identity_check": False}
     eight = pair * 4                            # 8 photos of one person (each its own upscaled copy)
@@ -236,10 +241,23 @@ def multi_cost(model_path, options, seed, cost_options) -> list[dict]:
     cases = [(pair[:1], 1.0, model_path, options, seed), (pair, 1.0, model_path, options, seed),
              (pair, 1.0, model_path, off, seed),
              (eight, twelve, model_path, {**(options or {}), **(cost_options or {})}, seed)]
-    out = []
-    for case in cases:                          # one at a time: the timings do not share the cores
+    def run(case):                              # one at a time: the timings do not share the cores
         with ProcessPoolExecutor(1, max_tasks_per_child=1) as pool:
-            out.append(pool.submit(_cost_job, case).result())
+            return pool.submit(_cost_job, case).result()
+
+    runs = [[] for _ in cases]
+    for _ in range(max(1, int(repeats))):
+        for i, case in enumerate(cases[:3]):
+            runs[i].append(run(case))
+    runs[3].append(run(cases[3]))
+    out = []
+    for rs in runs:
+        row = dict(rs[-1])
+        row["seconds"] = float(np.median([r["seconds"] for r in rs]))
+        row["cpu_seconds"] = float(np.median([r["cpu_seconds"] for r in rs]))
+        row["peak_rss_mb"] = max(r["peak_rss_mb"] for r in rs)
+        row["runs"] = [{"seconds": r["seconds"], "cpu_seconds": r["cpu_seconds"]} for r in rs]
+        out.append(row)
     return out
 
 
@@ -295,17 +313,20 @@ def main(argv=None) -> int:
     p.add_argument("--strangers", type=int, default=1, help="--multi: xpop faces mixed into james, one per fit")
     p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos (issue 8)")
     p.add_argument("--cost-options", type=json.loads, default=None, help="FitOptions of the 8 x 12 MP fit")
+    p.add_argument("--repeats", type=int, default=3, help="--multi-cost: runs of each timed case, interleaved")
     args = p.parse_args(argv)
     model_path = args.model or str(default_model_path())
     if args.multi_cost:
-        rows = multi_cost(model_path, args.options, args.seed, args.cost_options)
+        rows = multi_cost(model_path, args.options, args.seed, args.cost_options, args.repeats)
         one = rows[0]
-        print("| photos | pixels | options | s | CPU s | ratio to one photo (wall / CPU) | peak RSS (MB) |")
-        print("|---|---|---|---|---|---|---|")
+        print("| photos | pixels | options | runs | s (median) | CPU s (median) | ratio to one photo (wall / CPU) "
+              "| CPU s of each run | peak RSS (MB) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {len(r['photos'])} | {r['pixels'] / 1e6:.2f} MP | {r['options']} | {r['seconds']:.1f} | "
-                  f"{r['cpu_seconds']:.1f} | {r['seconds'] / one['seconds']:.2f} / "
-                  f"{r['cpu_seconds'] / one['cpu_seconds']:.2f} | {r['peak_rss_mb']:.0f} "
+            each = " ".join(f"{x['cpu_seconds']:.2f}" for x in r["runs"])
+            print(f"| {len(r['photos'])} | {r['pixels'] / 1e6:.2f} MP | {r['options']} | {len(r['runs'])} | "
+                  f"{r['seconds']:.1f} | {r['cpu_seconds']:.1f} | {r['seconds'] / one['seconds']:.2f} / "
+                  f"{r['cpu_seconds'] / one['cpu_seconds']:.2f} | {each} | {r['peak_rss_mb']:.0f} "
                   f"(before the fit {r['peak_rss_mb_before']:.0f}) |")
         for r in rows:
             print(len(r["photos"]), "photos:", r["timings"])

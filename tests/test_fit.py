@@ -107,6 +107,18 @@ def test_photo_only_setting_runs(tiny_model, photo):
     assert res.landmarks2d_fitted.shape == (68, 2)
 
 
+@pytest.mark.parametrize("method", ["ga", "sgd"])
+def test_no_shape_components_fits_the_mean_shape(tiny_model, photo, method):
+    """``n_shape=0``: pose, light and colour only, on the model's mean shape (a fixed-shape fit)."""
+    img, lm, *_ = photo
+    assert tiny_model.shape(np.zeros(0)).shape == tiny_model.shape_mean.shape
+    res = fit(img, tiny_model, method=method, landmarks=lm, options=dict(FAST, n_shape=0, generations=10,
+                                                                        iterations=50), rng=0)
+    assert res.alpha.shape == (0,)
+    np.testing.assert_allclose(res.vertices, tiny_model.shape_mean, atol=1e-5)
+    assert np.isfinite(res.energy) and np.nanmedian(res.landmark_residuals_px) < 10
+
+
 def test_random_initialisation_does_not_diverge(tiny_model, photo):
     img, lm, a, *_ = photo
     res = fit(img, tiny_model, method="sgd", landmarks=lm, options=dict(FAST, init="random"), rng=1)

@@ -479,7 +479,7 @@ def _displacement(basis: np.ndarray, std: np.ndarray, coeffs, what: str) -> np.n
     k = c.shape[-1]
     if k > basis.shape[0]:
         raise ValueError(f"{k} {what} coefficients given but the model has {basis.shape[0]} {what} components")
-    flat = basis[:k].reshape(k, -1)
+    flat = basis[:k].reshape(k, -1 if k else int(np.prod(basis.shape[1:])))   # k = 0: no components
     out = (c.reshape(-1, k) * std[:k]) @ flat
     return out.reshape(c.shape[:-1] + basis.shape[1:])
 
@@ -493,7 +493,7 @@ def _synthesise(mean: np.ndarray, basis: np.ndarray, std: np.ndarray,
     if k > basis.shape[0]:
         raise ValueError(f"{k} coefficients given but the model has {basis.shape[0]} components")
     scaled = c * std[:k]
-    flat = basis[:k].reshape(k, -1)
+    flat = basis[:k].reshape(k, mean.size)          # k may be 0 (no components fitted)
     out = scaled @ flat if c.ndim == 1 else scaled.reshape(-1, k) @ flat
     out = out.reshape(c.shape[:-1] + mean.shape) + mean
     return out

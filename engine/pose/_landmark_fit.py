@@ -218,7 +218,7 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
     if contour is not None:          # the candidates' rows in their order, flat: one GEMV per round
         at = np.searchsorted(pool, contour.vertices)
         cand_mean = pool_mean[at]
-        cand_flat = np.ascontiguousarray(pool_basis[:, at].reshape(k, -1))
+        cand_flat = np.ascontiguousarray(pool_basis[:, at].reshape(k, 3 * len(at)))   # k may be 0
 
     def candidates(alpha):
         if not alpha.any():          # each focal's first round: the mean, without the large GEMV

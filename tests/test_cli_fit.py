@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 
 import cv2
 import numpy as np
@@ -134,3 +138,24 @@ def test_bad_option(case, capsys, tmp_path):
                  "--population", "2", "--out", str(tmp_path / "o")])
     assert code == 2
     assert _error_line(capsys).startswith("facefit fit: error: option population")
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="needs Linux's CPU affinity and /proc")
+def test_threads_follow_the_cpus_others_keep_busy_now(monkeypatch):
+    """The second population thread is taken only when no other task is runnable on a 2-CPU share:
+    a busy process counts at once (the 1-minute load average would still hold the past)."""
+    from engine.cli import _free_cpus, _runnable_others
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        deadline = time.monotonic() + 10
+        while _runnable_others(1) < 1 and time.monotonic() < deadline:   # until the child runs
+            time.sleep(0.01)
+        assert _runnable_others(1) >= 1
+        assert _free_cpus(1) == 1
+    finally:
+        busy.kill()
+        busy.wait()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert _free_cpus(1) == 1

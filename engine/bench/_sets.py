@@ -73,6 +73,20 @@ def load_set(name: str, shared: Path | None = None, conditions=None, limit: int 
     return photos
 
 
+def true_focal(photo: Photo) -> float | None:
+    """The photo's true focal length (px) from its camera file (``dev``/``xpop``: ``NAME.camera.json``;
+    james: ``cameras.json``), or None where there is none."""
+    if photo.set == "james":
+        path, key = photo.image.parent / "cameras.json", photo.condition
+    else:
+        path, key = photo.image.with_name(photo.image.stem + ".camera.json"), None
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    data = data.get(key, {}) if key else data
+    return float(data["K"][0][0]) if "K" in data else None
+
+
 class GroundTruth:
     """Ground-truth meshes (cropped where the set says) with a cache."""
 

@@ -9,7 +9,9 @@ expression, ``FitOptions.expression_prior``). Per set × condition: the mean
 errors, the ratio of the means, and the worst photo's ratio (the robustness rule: no photo more than
 5 % worse than its mean face). All figures also go to ``bench/results/accuracy.json``.
 
-Detected landmarks are cached in ``bench/results/detected/`` (they do not depend on the fit).
+Detected landmarks are cached in ``bench/results/detected/`` (they do not depend on the fit). The
+``focal / true`` column is the median of the fitted focal length over the photo's true one (its camera
+file); ``--oracle-focal`` gives every fit that true focal, a diagnostic of what the camera costs.
 
 ``--multi`` fits several photos of one person at once (issue 8, ``engine.fit([...])``): james left +
 right; each xpop face's frontal + turned (scored against the frontal ground truth) and all three
@@ -32,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._sets import SETS, GroundTruth, load_set
+from ._sets import SETS, GroundTruth, load_set, true_focal
 
 RESULTS = Path("bench/results")
 
@@ -74,8 +76,9 @@ def _job(args):
                 "method": method, "error": f"{type(exc).__name__}: {exc}"}
 
 
-def _fit_and_score(photo, source, method, model_path, options, seed):
-    """Fit one photo and score it and the mean face with the shared metric."""
+def _fit_and_score(photo, source, method, model_path, options, seed, oracle_focal=False):
+    """Fit one photo and score it and the mean face with the shared metric (``oracle_focal``: with the
+    photo's true focal length given, a diagnostic of what the camera costs)."""
     from engine.fitting import fit
     from engine.io import load_image, read_pts
 
@@ -91,6 +94,12 @@ def _fit_and_score(photo, source, method, model_path, options, seed):
         rec["error"] = "no face detected"
         return rec
     opts = dict(options or {})
+    focal_true = true_focal(photo)
+    if oracle_focal:
+        if focal_true is None:
+            rec["error"] = "no true focal length for this photo"
+            return rec
+        opts.update(focal=focal_true, focal_source="given")
     if method == "ga-paper":
         opts["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **opts.get("ga", {})}
         method = "ga"
@@ -106,6 +115,7 @@ def _fit_and_score(photo, source, method, model_path, options, seed):
     rec["prior_face_mm"] = (gt.error(model, model.shape(None, centre).astype(np.float64), photo).mean
                             if np.any(centre) else rec["mean_face_mm"])
     rec["focal_px"] = float(res.camera.focal)
+    rec["true_focal_px"] = focal_true
     rec["lm_residual_px"] = float(np.nanmedian(res.landmark_residuals_px))
     rec["focal_source"] = getattr(res, "focal_source", None)
     return rec
@@ -278,19 +288,24 @@ def summarise(records: list[dict]) -> list[dict]:
                      "prior_face_mm": prior_mm, "prior_ratio": fit_mm / prior_mm,
                      "worst_ratio": worst.get("worst_photo_ratio", worst["ratio"]), "worst_photo": worst["photo"],
                      "seconds": float(np.median([r["seconds"] for r in rs]))})
+        focal = [r["focal_px"] / r["true_focal_px"] for r in rs if r.get("true_focal_px") and r.get("focal_px")]
+        if focal:      # the fitted camera against the true one
+            rows[-1]["focal_ratio_median"] = float(np.median(focal))
     return rows
 
 
 def markdown(rows: list[dict]) -> str:
     head = ("| set | condition | landmarks | method | n | mean face (mm) | fit (mm) | ratio | worst photo "
-            "(ratio) | prior's face (mm) | fit / it | s / fit |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+            "(ratio) | prior's face (mm) | fit / it | focal / true | s / fit |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         prior = r.get("prior_face_mm", r["mean_face_mm"])
+        focal = f"{r['focal_ratio_median']:.2f}" if "focal_ratio_median" in r else "–"
         lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['n']} | "
                      f"{r['mean_face_mm']:.3f} | {r['fit_mm']:.3f} | {r['ratio']:.3f} | "
                      f"{r['worst_photo']} ({r['worst_ratio']:.3f}) | {prior:.3f} | {r['fit_mm'] / prior:.3f} | "
-                     f"{r['seconds']:.1f} |")
+                     f"{focal} | {r['seconds']:.1f} |")
     return "\n".join(lines)
 
 
@@ -314,7 +329,11 @@ def main(argv=None) -> int:
     p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos (issue 8)")
     p.add_argument("--cost-options", type=json.loads, default=None, help="FitOptions of the 8 x 12 MP fit")
     p.add_argument("--repeats", type=int, default=3, help="--multi-cost: runs of each timed case, interleaved")
+    p.add_argument("--oracle-focal", action="store_true",
+                   help="give every fit its photo's true focal length (a diagnostic: what the camera costs)")
     args = p.parse_args(argv)
+    if args.oracle_focal and (args.multi or args.multi_cost):
+        p.error("--oracle-focal is for single-photo fits (not with --multi or --multi-cost)")
     model_path = args.model or str(default_model_path())
     if args.multi_cost:
         rows = multi_cost(model_path, args.options, args.seed, args.cost_options, args.repeats)
@@ -338,7 +357,7 @@ def main(argv=None) -> int:
         job, jobs = _multi_job, multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,
                                            args.seed, args.limit, args.strangers)
     else:
-        job, jobs = _job, [(ph, src, m, model_path, args.options, args.seed)
+        job, jobs = _job, [(ph, src, m, model_path, args.options, args.seed, args.oracle_focal)
                            for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)
                            for src in args.landmarks for m in args.methods]
     t0 = time.perf_counter()
@@ -364,11 +383,12 @@ def main(argv=None) -> int:
     failed = [r for r in records if "error" in r]
     for r in failed:
         print(f"FAILED {r['set']} {r['photo']} {r['source']} {r['method']}: {r['error']}")
-    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; options {args.options}")
+    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; options {args.options}"
+          + ("; the true focal length given" if args.oracle_focal else ""))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"options": args.options, "model": model_path, "seed": args.seed,
-                               "rows": rows, "records": records}, indent=1))
+                               "oracle_focal": args.oracle_focal, "rows": rows, "records": records}, indent=1))
     return 0
 
 

@@ -11,7 +11,9 @@ surface (cropped like the ground truth) by :func:`engine.bench.model_quality.fit
 (landmark similarity, then 20 rounds of closest points + regularised least squares, 1 mm² per σ²;
 6 rounds, the model_quality default, stop about 0.1 mm short on james) with identity alone and with identity +
 expression, and scored with the shared metric (:func:`engine.metrics.scan_to_mesh_error`). Also
-the mean face (no fit). Prints one markdown table per model (mean error per set/condition, mm) and
+the mean face (no fit); with ``--landmarks3d SD`` also the model fitted to each ground truth's exact 3D
+landmarks alone (all 68, and the 51 without the jaw; noise s.d. ``SD`` mm against the prior): the best a
+landmark-only fit could do. Prints one markdown table per model (mean error per set/condition, mm) and
 writes the per-ground-truth figures as JSON.
 """
 
@@ -27,6 +29,7 @@ import numpy as np
 from engine._paths import PROJECT_DIR
 from engine.bench._sets import GroundTruth, load_set
 from engine.bench.model_quality import fit_to_surface
+from engine.metrics import umeyama
 from engine.model import load_model
 
 
@@ -46,7 +49,30 @@ def ground_truths(sets, limit=None, conditions=None):
     return out
 
 
-def evaluate(model, entries, gt: GroundTruth, iterations: int = 20, regularisation: float = 1.0) -> list[dict]:
+def fit_to_landmarks(model, landmarks3d: np.ndarray, ids, sd_mm: float, rounds: int = 10) -> np.ndarray:
+    """The model fitted to 3D landmarks alone: alternately the similarity model → ground truth and the
+    regularised least-squares identity (+ expression) whose landmark vertices ``ids`` (indices into the
+    68) meet them, each with noise ``sd_mm`` against the N(0, 1) prior. Returns the face in model
+    coordinates: the best a fit that only knew the landmarks, exactly, could do."""
+    lm = np.asarray(model.landmarks)[list(ids)]
+    blocks = [(model.shape_basis[:, lm] * model.shape_std[:, None, None]).reshape(model.n_shape, -1).T]
+    if model.has_expressions:
+        blocks.append((model.expression_basis[:, lm] * model.expression_std[:, None, None])
+                      .reshape(model.n_expression, -1).T)
+    B = np.hstack(blocks).astype(np.float64)
+    mu = model.shape_mean[lm].astype(np.float64).ravel()
+    target = np.asarray(landmarks3d, np.float64)[list(ids)]
+    c = np.zeros(B.shape[1])
+    for _ in range(rounds):
+        s, r, t = umeyama(target, (mu + B @ c).reshape(-1, 3))      # ground truth → model frame
+        y = (s * target @ r.T + t).ravel()
+        c = np.linalg.solve(B.T @ B + (sd_mm * s) ** 2 * np.eye(B.shape[1]), B.T @ (y - mu))
+    expression = c[model.n_shape:] if model.has_expressions else None
+    return model.shape(c[:model.n_shape], expression).astype(np.float64)
+
+
+def evaluate(model, entries, gt: GroundTruth, iterations: int = 20, regularisation: float = 1.0,
+             landmark_sd: float | None = None) -> list[dict]:
     from engine.bench._sets import CROP_RADIUS_MM, NOSE_TIP
     from engine.io import load_scan
 
@@ -69,6 +95,9 @@ def evaluate(model, entries, gt: GroundTruth, iterations: int = 20, regularisati
                                iterations=iterations, regularisation=regularisation)
             row[f"{label}_seconds"] = round(time.perf_counter() - t, 2)
             row[label] = gt.error(model, x, photo).mean
+        if landmark_sd is not None:   # what exact 3D landmarks alone give (the jaw's are on the outline in 2D)
+            for label, ids in (("landmarks 3D (68)", range(68)), ("landmarks 3D (51, no jaw)", range(17, 68))):
+                row[label] = gt.error(model, fit_to_landmarks(model, lm, ids, landmark_sd), photo).mean
         rows.append(row)
         print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
     return rows
@@ -80,7 +109,8 @@ def markdown(name: str, rows: list[dict]) -> str:
         g = (r["set"], r["condition"])
         if g not in groups:
             groups.append(g)
-    cols = [c for c in ("mean_face", "identity", "identity+expression") if any(c in r for r in rows)]
+    cols = [c for c in ("mean_face", "identity", "identity+expression", "landmarks 3D (68)",
+                        "landmarks 3D (51, no jaw)") if any(c in r for r in rows)]
     lines = [f"| {name} | " + " | ".join(f"{s} {c}" if c != "all" else s for s, c in groups) + " |",
              "|---|" + "---|" * len(groups)]
     for c in cols:
@@ -100,6 +130,8 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=20, help="closest-point rounds per fit (default 20)")
     p.add_argument("--regularisation", type=float, default=1.0, help="mm² per σ² (default 1, as model_quality)")
     p.add_argument("--conditions", nargs="+", help="xpop conditions to keep (default all)")
+    p.add_argument("--landmarks3d", type=float, default=None, metavar="SD_MM",
+                   help="also fit each ground truth's exact 3D landmarks alone, with this noise s.d. (mm)")
     p.add_argument("--out", default=str(PROJECT_DIR / "bench" / "results" / "model_limit.json"))
     args = p.parse_args(argv)
     entries = ground_truths(args.sets, args.limit, args.conditions)
@@ -107,7 +139,7 @@ def main(argv=None) -> int:
     results = {}
     for path in args.models:
         model = load_model(path)
-        results[model.name] = evaluate(model, entries, gt, args.iterations, args.regularisation)
+        results[model.name] = evaluate(model, entries, gt, args.iterations, args.regularisation, args.landmarks3d)
         print(markdown(model.name, results[model.name]), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=1))

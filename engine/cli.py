@@ -63,6 +63,9 @@ def register(subparsers) -> None:
                      help="2d: jaw points on the face's outline (a detector, a person annotating the photo); "
                           "3d: projections of fixed 3D points (the benchmarks' .pts). Default: detected 2d, "
                           "given 3d")
+    fit.add_argument("--same-moment", action="store_true",
+                     help="several photos taken at one moment (a stereo pair, a camera rig): one expression "
+                          "for all of them (default: each photo its own)")
     fit.add_argument("--texture", choices=("photo", "model"), default="photo",
                      help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
     fit.add_argument("--threads", type=int, choices=(1, 2), default=None,
@@ -177,6 +180,8 @@ def _run_fit(args: argparse.Namespace) -> int:
                                             ("iterations", args.iterations), ("time_limit", args.time_limit),
                                             ("seed", args.seed), ("landmark_convention", args.landmark_convention))
                if value is not None}
+    if args.same_moment:
+        options["shared_expression"] = True
     if args.focal is not None:
         options.update(focal=args.focal, focal_source="given")
     else:

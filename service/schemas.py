@@ -31,7 +31,10 @@ class FitParametersBase(BaseModel):
     def engine_options(self) -> dict[str, Any]:
         """The options passed to ``engine.fit`` (only those the client set)."""
         names = ("population", "generations", "iterations", "seed", "time_limit")
-        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+        out = {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+        if self.same_moment:
+            out["shared_expression"] = True
+        return out
 
 
 def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
@@ -52,6 +55,9 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
         seed=(int | None, Field(None, ge=0, le=2**32 - 1, description="random seed, for reproducible fits")),
         time_limit=(float | None, Field(None, gt=0, le=settings.max_time_limit,
                                         description="stop the optimiser after this many seconds")),
+        same_moment=(bool, Field(False, description="several photos taken at one moment (a stereo pair, a camera "
+                                                     "rig): one expression for all of them; default: each photo "
+                                                     "its own")),
         # issue 9 item 3 (engine.output): which texture mesh.glb gets
         texture=(Literal["photo", "model"], Field("photo", description="mesh.glb's texture: the photo's own "
                                                   "(shading undone, the model colour where the face is hidden) "

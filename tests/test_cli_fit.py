@@ -124,6 +124,17 @@ def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
     assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
 
 
+def test_same_moment_reaches_the_fit(case, capsys, tmp_path):
+    """``--same-moment`` (several photos of one instant) asks the fit for one shared expression."""
+    out = tmp_path / "out"
+    code = main(["fit", str(case["photo"]), str(case["photo"]), "--landmarks", str(case["pts"]), str(case["pts"]),
+                 "--same-moment", "--model", str(case["model"]), "--population", "8", "--generations", "2",
+                 "--seed", "1", "--quiet", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["options"]["shared_expression"] is True and len(report["photos"]) == 2
+
+
 def test_fit_photo_only(case, capsys, tmp_path):
     out = tmp_path / "out"
     code = main(["fit", str(case["photo"]), "--no-landmarks", "--model", str(case["model"]), "--quiet",

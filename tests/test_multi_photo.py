@@ -57,6 +57,47 @@ def test_each_photo_gets_its_own_expression(expressive):
         assert 0 < parts["identity_expected_nats"] < parts["identity_null_cut_nats"]
 
 
+def test_photos_of_one_moment_share_one_expression(expressive):
+    """``shared_expression``: two views of one instant, the jaw open in both. The expression joins the
+    shared block (one set of coefficients, no per-photo ones), every photo reports it, and it is
+    recovered; the layout maps each photo's shape entries onto the same combined ones."""
+    m, a, b = expressive
+    e = np.array([1.5, 0.0, 0.0, 0.0])
+    shots = [_shot(m, a, b, 0.3, 1, e), _shot(m, a, b, -0.3, 2, e)]
+    opts = {**FAST, "generations": 120, "given_landmark_scale": 0.005, "shared_expression": True}
+    res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots], options=opts, rng=0)
+    assert res.alpha.shape == (m.n_shape,)
+    got = [pf.expression for pf in res.photos]
+    np.testing.assert_array_equal(got[0], got[1])
+    assert abs(got[0][0] - 1.5) < 0.5, got
+    for pf in res.photos:
+        np.testing.assert_allclose(pf.result.vertices, m.shape(res.alpha, got[0]), atol=1e-3)
+    assert res.options["shared_expression"] is True
+    for pf in res.photos:   # the identity check compares identity and colour; the expression is profiled out
+        assert pf.energy_parts["identity_nats"] == pytest.approx(pf.score * (m.n_shape + m.n_colour), rel=1e-9)
+
+
+def test_a_shared_expression_layout_has_one_expression_block(expressive):
+    from engine.objective import ParameterLayout
+    from engine.objective._multi import MultiLayout
+
+    m, _, _ = expressive
+    ns, ne, nc = m.n_shape, 4, m.n_colour
+    layouts = [ParameterLayout(ns + ne, nc) for _ in range(3)]
+    own = MultiLayout.from_layouts(layouts, ns)
+    shared = MultiLayout.from_layouts(layouts, ns, shared_expression=True)
+    assert (own.n_expression, own.shared_expression, own.n_identity) == (ne, 0, ns)
+    assert (shared.n_expression, shared.shared_expression, shared.n_identity) == (0, ne, ns)
+    assert shared.size == own.size - 2 * ne
+    x = np.arange(shared.size, dtype=float)
+    for p in range(3):       # every photo's [α, e] is the head of the combined vector
+        np.testing.assert_array_equal(shared.photo_vector(x, p)[:ns + ne], x[:ns + ne])
+        np.testing.assert_array_equal(shared.photo_expression(x, p), x[ns:ns + ne])
+    with pytest.raises(ValueError, match="shared_expression"):
+        from engine.fitting import FitOptions
+        FitOptions(shared_expression="yes").validate()
+
+
 @pytest.fixture(scope="module", params=["none", "group"])
 def two_photo_objective(tiny_model, request):
     """A MultiPhotoObjective of two renders of one face at a perturbed joint vector, with
@@ -276,3 +317,28 @@ def test_the_joint_landmark_start_with_group_shifts(tiny_model):
         shape = m.landmark_positions(out[0].alpha)
         errs[corr] = float(np.sqrt(np.mean(np.sum((shape - shape.mean(0) - truth + truth.mean(0)) ** 2, 1))))
     assert errs["group"] < 0.7 * errs["none"], errs
+
+
+def test_the_joint_landmark_start_with_one_expression(expressive):
+    """Photos of one moment: the linear start solves for one expression with the identity, so
+    both photos start from the same one (and near the rendered jaw opening)."""
+    from engine.fitting import FitOptions
+    from engine.fitting._expression import fit_view
+    from engine.fitting._multi import _PhotoStreams, joint_landmark_shape
+    from engine.fitting._pipeline import find_landmarks, initial_pose
+
+    m, a, b = expressive
+    opts = FitOptions(given_landmark_scale=0.005)
+    view = fit_view(m, m.n_shape, True, "mean")
+    e = np.array([1.5, 0.0, 0.0, 0.0])
+    marks, starts = [], []
+    for yaw, seed in ((0.3, 1), (-0.3, 2)):
+        img, lm = _shot(m, a, b, yaw, seed, e)
+        mk = find_landmarks(lm, img, opts)
+        marks.append(mk)
+        starts.append(initial_pose(img, view, mk, opts, _PhotoStreams(np.random.default_rng(seed))))
+    own = joint_landmark_shape(view, marks, starts, m.n_shape, 4)
+    one = joint_landmark_shape(view, marks, starts, m.n_shape, 4, shared_expression=True)
+    np.testing.assert_array_equal(one[0].alpha, one[1].alpha)
+    assert not np.array_equal(own[0].alpha[m.n_shape:], own[1].alpha[m.n_shape:])
+    assert abs(one[0].alpha[m.n_shape] - 1.5) < 0.6, one[0].alpha[m.n_shape:]

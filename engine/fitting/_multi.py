@@ -197,8 +197,9 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
             except ValueError as exc:
                 raise FitError(f"{_photo_name(names, p)}: {exc}") from None
         ne = starts[0].alpha.shape[0] - n_identity
+        shared = bool(opts.shared_expression and ne > 0)
         if opts.shape_from_landmarks and any(m.points is not None for m in marks) and n_identity > 0:
-            starts = joint_landmark_shape(view, marks, starts, n_identity, ne)
+            starts = joint_landmark_shape(view, marks, starts, n_identity, ne, shared_expression=shared)
     # each photo compared at the model's resolution in it (its own blur per stage, as one photo's fit)
     photo_opts = [model_resolution(view, s, opts) for s in starts]
     with timer("objective"):
@@ -209,7 +210,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
     with timer("light"):
         for obj in objectives:
             obj.layout.x_init = obj.layout.clip(initial_light(obj, obj.layout.x_init))
-        layout = MultiLayout.from_layouts([o.layout for o in objectives], n_identity)
+        layout = MultiLayout.from_layouts([o.layout for o in objectives], n_identity, shared_expression=shared)
     with timer("noise"):
         noises = [photo_noise(obj, obj.layout.x_init, o, photo_only=m.points is None)
                   for obj, m, o in zip(objectives, marks, photo_opts)]
@@ -323,8 +324,7 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     "ratio_cut", "k"}``.
     """
     lay = multi.layout
-    head = lay.n_shape + lay.n_colour
-    shared = np.flatnonzero(lay.free[:head])
+    shared = _identity_entries(lay)
     k = len(shared)
     P = multi.prior_precision()[shared]
     b0 = P * x_full[shared]                       # the priors' gradient at the joint fit
@@ -352,6 +352,17 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
             "null_cut": np.array(cuts), "expected": expected, "ratio": ratio, "ratio_cut": ratio_cut, "k": k}
 
 
+def _identity_entries(lay) -> np.ndarray:
+    """The free shared entries the identity check compares: identity and colour. A shared expression
+    (photos of one moment) is profiled out per photo, as each photo's own is: the check asks whether
+    a photo shows the same person, not the same expression (a detector's mouth on one photo would
+    otherwise read as somebody else)."""
+    head = lay.n_shape + lay.n_colour
+    mask = lay.free[:head].copy()
+    mask[lay.n_identity:lay.n_shape] = False
+    return np.flatnonzero(mask)
+
+
 def sgd_identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions,
                        rng) -> dict:
     """The identity check by minimisation (the reference :func:`identity_check` approximates): for
@@ -361,7 +372,7 @@ def sgd_identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: l
     for two photos."""
     lay = multi.layout
     head = lay.n_shape + lay.n_colour
-    k = int(np.count_nonzero(lay.free[:head]))
+    k = len(_identity_entries(lay))
     cache: dict[tuple, tuple] = {}
 
     def fitted(group):
@@ -391,7 +402,10 @@ def _continue(multi: MultiPhotoObjective, photos: list[int], x_full: np.ndarray,
     head = lay.n_shape + lay.n_colour
     if shared is not None:
         x0[:head] = shared
-        lay.free[:head] = False
+        fixed = np.zeros(lay.size, bool)
+        fixed[:head] = True
+        fixed[lay.n_identity:lay.n_shape] = False     # a shared expression stays the photo's to fit
+        lay.free[fixed] = False
     lay.x_init = x0
     runner = _MultiSGDRunner(sub, opts, {}, rng)
     res = runner.run(_CheckStage(opts.iterations), lay.to_free(x0), None, None)
@@ -438,7 +452,10 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     layout = multi.layout
     head = layout.n_shape + layout.n_colour
     x = layout.x_init.copy()
-    x[:head] = np.concatenate([inner.alpha, inner.beta])
+    x[:layout.n_identity], x[layout.n_shape:head] = inner.alpha, inner.beta
+    if layout.shared_expression:     # photos of one moment: the others' expression is this photo's too
+        centre = getattr(multi.objectives[odd].model, "expression_centre", 0.0)
+        x[layout.n_identity:layout.n_shape] = np.asarray(inner.photos[0].expression, np.float64) - centre
     xp, _ = _continue(multi, [odd], x, opts, rng, shared=x[:head])
     _, index = multi.subset([odd])
     x[index] = xp
@@ -510,7 +527,7 @@ def _expression_rows(model, ids, ne: int):
 
 
 def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_expression: int = 0,
-                         rounds: int = 3) -> list:
+                         rounds: int = 3, shared_expression: bool = False) -> list:
     """One linear MAP identity from every photo's landmarks (and each photo's expression), the
     photos' poses refined for it; returns the starts with the shared shape block ``[α, e_p]``.
 
@@ -520,6 +537,7 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
     under that photo's noise model (Student-t: a misplaced point weighs little), with the N(0, 1)
     prior of every coefficient. Then each photo's pose is refined for the new shape (robust
     Gauss–Newton, its own focal kept) and the jaw contour re-found; ``rounds`` times.
+    ``shared_expression``: one expression for all photos (taken at one moment): unknowns ``[α, e]``.
     """
     from ..pose._contour import ContourRows
     from ..landmarks._noise import GroupShift
@@ -559,7 +577,7 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
     alpha = np.mean(own, 0) if own else np.zeros(k)      # a failed per-photo shape (NaN) is left out
     for _ in range(rounds):
         rows, rhs = [], []
-        width = k + ne * n
+        width = k + ne * (1 if shared_expression else n)
         for p in with_marks:
             lm, cam, vids = marks[p].points, cams[p], ids[p]
             sh = shifts.get(p)
@@ -573,7 +591,8 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
             A = np.zeros((len(b), width))
             A[:, :k] = A_id
             if ne:
-                A[:, k + p * ne:k + (p + 1) * ne] = A_ex
+                at = k if shared_expression else k + p * ne
+                A[:, at:at + ne] = A_ex
             rows.append(A)
             rhs.append(b)
         A, b = np.concatenate(rows), np.concatenate(rhs)
@@ -584,7 +603,8 @@ def joint_landmark_shape(model, marks: list, starts: list, n_identity: int, n_ex
         alpha = u[:k]
         for p in with_marks:
             if ne:
-                expr[p] = u[k + p * ne:k + (p + 1) * ne]
+                at = k if shared_expression else k + p * ne
+                expr[p] = u[at:at + ne]
             pts, nu, sh = positions(p, ids[p]), marks[p].nu or 0.0, shifts.get(p)
             if not math.isfinite(_robust_cost(cams[p], pts, marks[p].points, inv_s2[p], nu, sh)):
                 c = cams[p]   # the photo's own estimate failed: solvePnP again with the shared shape
@@ -719,8 +739,8 @@ def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int,
              "visible_fraction": float(np.asarray(terms["visible_fraction"])[0]),
              "photo_weight": float(multi.photo_weights[p])}
     # in the model's coefficients (the fit's are relative to its prior's centre, as one photo's are)
-    expression = (x[layout.expression_slice(p)] + getattr(obj.model, "expression_centre", 0.0)
-                  if layout.n_expression else None)
+    own = layout.photo_expression(x, p)
+    expression = None if own is None else own + getattr(obj.model, "expression_centre", 0.0)
     return PhotoFit(p, names[p], view, expression, parts)
 
 
@@ -740,6 +760,6 @@ def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outco
                     else fits[0].result.optimizer_result)
     ns, nc = layout.n_shape, layout.n_colour
     timings = timer.finish()
-    return replace(first, alpha=x[:ns].copy(), beta=x[ns:ns + nc].copy(), energy=total,
+    return replace(first, alpha=x[:layout.n_identity].copy(), beta=x[ns:ns + nc].copy(), energy=total,
                    evaluations=int(multi.nfev), seconds=timings["total"], timings=timings, photos=fits,
                    warnings=[])

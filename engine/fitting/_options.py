@@ -129,6 +129,11 @@ class FitOptions:
     identity_check : bool
         Several photos: leave out of the shared identity a photo the others' identity explains far
         worse than its own, with a warning (default True; ``engine.fitting._multi.identity_check``).
+    shared_expression : bool
+        Several photos taken at one moment (a stereo pair, a multi-camera rig, frames of one
+        instant): one expression for all of them, fitted with the identity, instead of one per photo
+        (default False: photos of one person taken at different times, each with its own). No
+        effect for one photo or a model without an expression space.
     multi_pixels : int
         Several photos: the pixels all photos together are fitted at (default 16 MP); above it every
         photo is fitted at one smaller scale and the result given in its own pixels (the memory of
@@ -193,6 +198,7 @@ class FitOptions:
     antialias: bool = True
     mouth_cavity: bool = True
     identity_check: bool = True
+    shared_expression: bool = False
     multi_pixels: int = 16_000_000
     expressions: bool = True
     expression_prior: str = "neutral"
@@ -241,6 +247,8 @@ class FitOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
+        if not isinstance(self.shared_expression, (bool, np.bool_)):
+            raise ValueError(f"option shared_expression: expected true or false, got {self.shared_expression!r}")
         if self.landmark_noise not in ("measured", "legacy"):
             raise ValueError(f"option landmark_noise: expected 'measured' or 'legacy', got {self.landmark_noise!r}")
         if self.photo_noise not in ("estimated", "start", "fixed"):

@@ -7,7 +7,9 @@ The combined parameter vector is::
 with, per photo ``p``, its 24 rendering parameters ``ρ_p`` (camera, light, colour transform) and,
 when the model has an expression space, its expression coefficients ``e_p``. Photo ``p``'s own
 :class:`Objective` sees the single-photo vector ``[α, e_p, β, ρ_p]`` (the expression block is
-appended to the shape block, as in a single-photo fit), gathered by one index array.
+appended to the shape block, as in a single-photo fit), gathered by one index array. Photos taken
+at one moment (a stereo rig, a multi-camera capture; ``FitOptions.shared_expression``) share one
+expression: ``x = [α, e, β, ρ₁, ρ₂, …]``, the expression in the shared block.
 
 ``E(x) = Σ_p c_p E_p(x_p) + w_α‖α‖² + w_β‖β‖² + Σ_p w_e‖e_p‖²``
 
@@ -55,14 +57,20 @@ class MultiLayout(FreeVector):
     free: np.ndarray
     names: list
     photo_index: list         # per photo: (D_p,) indices of its single-photo vector in the combined one
+    shared_expression: int = 0  # trailing entries of the shared shape block that are one expression for all
 
     @classmethod
-    def from_layouts(cls, layouts: list[ParameterLayout], n_identity: int) -> "MultiLayout":
+    def from_layouts(cls, layouts: list[ParameterLayout], n_identity: int,
+                     shared_expression: bool = False) -> "MultiLayout":
+        """The combined layout; ``shared_expression``: the photos were taken at one moment, so the
+        expression entries join the shared block (``[α, e, β, ρ₁, ρ₂, …]``) instead of one per photo."""
         first = layouts[0]
         ns, nc = int(n_identity), first.n_colour
         ne = first.n_shape - ns
         if ne < 0:
             raise ValueError(f"the photos' layouts have {first.n_shape} shape entries, fewer than {ns} identity")
+        shared = ne if shared_expression else 0
+        ns, ne = ns + shared, ne - shared
         for i, lay in enumerate(layouts):
             if lay.n_shape != first.n_shape or lay.n_colour != nc:
                 raise ValueError(f"photo {i + 1}'s layout has {lay.n_shape}/{lay.n_colour} shape/colour "
@@ -84,7 +92,7 @@ class MultiLayout(FreeVector):
         cat = lambda k: np.concatenate([part[k] for part in parts])  # noqa: E731
         names = [n for part in parts for n in part[4]]
         return cls(ns, nc, ne, cat(0).astype(np.float64), cat(1).astype(np.float64), cat(2).astype(np.float64),
-                   cat(3).astype(bool), names, index)
+                   cat(3).astype(bool), names, index, shared)
 
     # the interface of ParameterLayout that the stage runners use
     @property
@@ -106,6 +114,19 @@ class MultiLayout(FreeVector):
     def expression_slice(self, p: int) -> slice:
         s = self.rho_start(p) + N_RHO
         return slice(s, s + self.n_expression)
+
+    @property
+    def n_identity(self) -> int:
+        """Identity coefficients at the head of the shared block (a shared expression follows them)."""
+        return self.n_shape - self.shared_expression
+
+    def photo_expression(self, x_full: np.ndarray, p: int) -> np.ndarray | None:
+        """Photo ``p``'s expression coefficients in ``x_full`` (the shared ones for photos taken at one
+        moment), or None without an expression space."""
+        x = np.asarray(x_full, np.float64)
+        if self.shared_expression:
+            return x[self.n_identity:self.n_shape].copy()
+        return x[self.expression_slice(p)].copy() if self.n_expression else None
 
     def sgd_groups(self) -> np.ndarray:
         """SGD step-size groups (free parameters only): shared shape, shared colour, then the
@@ -176,7 +197,7 @@ class MultiPhotoObjective:
         index = np.concatenate([head] + [lay.rho_start(p) + np.arange(block) for p in photos])
         sub = MultiLayout(lay.n_shape, lay.n_colour, lay.n_expression, lay.x_init[index].copy(),
                           lay.lower[index].copy(), lay.upper[index].copy(), lay.free[index].copy(),
-                          [lay.names[i] for i in index], [])
+                          [lay.names[i] for i in index], [], lay.shared_expression)
         for j, p in enumerate(photos):       # photo p's single-photo vector, re-pointed into the subset
             where = np.empty(self.layout.size, np.int64)
             where[index] = np.arange(len(index))
@@ -340,7 +361,8 @@ class MultiPhotoObjective:
         Gauss–Newton quadratic: ``(index, g, H)`` over the combined free entries it depends on
         (``index``), ``g`` the exact gradient, ``H`` the Gauss–Newton Hessian (the landmarks' with
         their IRLS weights). The shared identity and colour priors are not in it. ``colour_scale``
-        multiplies the colour term (another estimate of its noise: ``λ_p / λ'_p``).
+        multiplies the colour term (another estimate of its noise: ``λ_p / λ'_p``). A shared expression
+        (photos of one moment) is in it with its prior, as a photo's own is.
         """
         lay, obj = self.layout, self.objectives[p]
         idx = lay.photo_index[p]
@@ -374,9 +396,11 @@ class MultiPhotoObjective:
             i = int(np.searchsorted(cols, j))
             g[i] += wf / lam_p * (np.log(obj.f0) + xp[j] - mu) / sd ** 2
             H[i, i] += wf / lam_p / sd ** 2
-        if lay.n_expression:                            # this photo's own expression prior
+        if lay.n_expression or lay.shared_expression:   # this photo's (or the shared) expression prior
             prec = self.prior_precision()[idx[cols]]
-            own = np.isin(idx[cols], np.arange(lay.size)[lay.expression_slice(p)])
+            where = (lay.expression_slice(p) if lay.n_expression
+                     else slice(lay.n_identity, lay.n_shape))
+            own = np.isin(idx[cols], np.arange(lay.size)[where])
             g[own] += prec[own] * xp[cols[own]]
             H[own, own] += prec[own]
         return idx[cols], g, H

@@ -234,7 +234,8 @@ def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
     assert est["n_eff"] == pytest.approx(expected, rel=0.5)
 
 
-def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
+@pytest.mark.parametrize("estimator, drop", [("correlation", 0.5), ("score", 0.8)])
+def test_photo_noise_is_re_estimated_at_the_fit(tiny_model, estimator, drop):
     """The start's residuals hold the start's misfit: re-measured at the true parameters the noise
     (and so λ) drops to the noise put in, and every other term is rescaled by the same factor."""
     from engine.fitting import FitOptions
@@ -248,13 +249,13 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
     lay.x_init = start = lay.vector(0 * a, 0 * b, light)       # the mean face and mean colour
     obj = Objective(m, img, lay, cam, np.zeros((len(m.landmarks), 2)), n_points=4000, rng=0,
                     shape_prior=5e-5, colour_prior=5e-5, landmark_sigma=5.0)
-    opts = FitOptions()
+    opts = FitOptions(photo_noise_estimator=estimator)
     noise = photo_noise(obj, start, opts)
     prior0, lm0 = obj.shape_prior.copy(), obj.landmark_weight
     assert noise["lambda"] == noise["lambda_start"]
     update_photo_noise(obj, truth, noise)
     assert noise["sigma2"] == pytest.approx(0.02 ** 2, rel=0.3)
-    assert noise["lambda"] < 0.5 * noise["lambda_start"]
+    assert noise["lambda"] < drop * noise["lambda_start"]
     factor = noise["lambda"] / noise["lambda_start"]
     assert np.allclose(obj.shape_prior, prior0 * factor)
     assert obj.landmark_weight == pytest.approx(lm0 * factor)
@@ -277,6 +278,65 @@ def test_photo_noise_counts_correlated_channels_once(tiny_model, shared):
     lay = ParameterLayout(m.n_shape, m.n_colour)
     lay.x_init = x = lay.vector(a, b, light)
     obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
-    est = measure_photo_noise(obj, x, 0.0)
+    est = measure_photo_noise(obj, x, 0.0, estimator="correlation")
     assert est["channels"] == pytest.approx(1.0 if shared else 3.0, rel=0.1)
     assert est["lambda"] == pytest.approx(2 * est["sigma2"] / (est["n_eff"] * est["channels"] / 3), rel=1e-9)
+    score = measure_photo_noise(obj, x, 0.0)          # the default keeps the correlation-area value beside it
+    assert score["estimator"] == "score" and score["lambda_correlation"] == pytest.approx(est["lambda"], rel=1e-12)
+
+
+def test_block_scale_is_the_likelihoods_own_noise_scale():
+    """The information equality's λ = tr B / tr H: for residuals independent per point it is 2σ²/K,
+    the exact Gaussian likelihood of the K points; when points come in clusters of m sharing one
+    residual (and one Jacobian), they carry the evidence of one point each and λ is m times that."""
+    from engine.objective._information import block_scale
+
+    g = np.random.default_rng(4)
+    K, n, sigma = 6000, 5, 0.04
+    u, v = g.uniform(0, 300, K), g.uniform(0, 300, K)
+    J = g.normal(0, 1, (3, K, n))
+    r = g.normal(0, sigma, (3, K))
+    white = block_scale(u, v, r, J, K, 12.0)
+    assert white["blocks"] > 500
+    assert white["lambda"] == pytest.approx(2 * sigma ** 2 / K, rel=0.1)
+    m = 4                                       # clusters of m points at one place, one residual each
+    c = np.repeat(np.arange(K // m), m)
+    cu, cv = u[::m][c], v[::m][c]
+    clustered = block_scale(cu, cv, r[:, ::m][:, c], J[:, ::m][:, c], K, 12.0)
+    assert clustered["lambda"] == pytest.approx(m * 2 * sigma ** 2 / K, rel=0.15)
+    assert block_scale(u[:5], v[:5], r[:, :5], J[:, :5], K, 12.0)["lambda"] is None     # too few blocks
+
+
+def test_score_noise_follows_the_noise_variance(tiny_model):
+    """On a render at its true parameters: twice the noise, four times the λ (the residual is the
+    noise; the photo's own gradient in the Jacobian keeps λ a constant factor above 2σ²/K)."""
+    from engine.objective._information import score_noise
+
+    m = tiny_model
+    clean, cam, light, a, b, rng = _front_render(m, 11, 0.3)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    lay.x_init = x = lay.vector(a, b, light)
+    noise = np.random.default_rng(1).normal(0, 1, clean.shape).astype(np.float32)
+    lam = {}
+    for sigma in (0.05, 0.1):
+        obj = Objective(m, clean + sigma * noise, lay, cam, None, n_points=1500, rng=0)
+        lam[sigma] = score_noise(obj, x, obj.residual_noise(x)["length_px"])["lambda"]
+    assert 2.5 < lam[0.1] / lam[0.05] < 6.0, lam
+
+
+def test_score_noise_needs_blocks_and_a_shape(tiny_model):
+    """Too few blocks (a face a few correlation lengths wide) or no shape coefficient: no value, and
+    the photo noise keeps the correlation-area estimate."""
+    from engine.fitting._pipeline import measure_photo_noise
+    from engine.objective._information import score_noise
+
+    m = tiny_model
+    clean, cam, light, a, b, rng = _front_render(m, 2, 0.3)
+    img = clean + rng.normal(0, 0.03, clean.shape).astype(np.float32)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    lay.x_init = x = lay.vector(a, b, light)
+    obj = Objective(m, img, lay, cam, None, n_points=800, rng=0)
+    assert score_noise(obj, x, 200.0)["lambda"] is None                       # one or two blocks
+    assert score_noise(obj, x, 3.0, columns=np.zeros(0, np.int64))["lambda"] is None
+    est = measure_photo_noise(obj, x, 0.0)
+    assert est["estimator"] == "score" and est["lambda"] != est["lambda_correlation"]

@@ -109,6 +109,14 @@ class FitOptions:
         correlation area, :meth:`engine.objective.Objective.residual_noise`) at the start and
         re-measured at the current best before every later stage (EM); ``"start"``: measured at
         the start only; ``"fixed"``: ``λ = 2 · shape_prior``. Photo-only fits keep the fixed value.
+    photo_noise_estimator : {"score", "correlation"}
+        How the photo noise λ is measured (``photo_noise="estimated"`` or ``"start"``). ``"score"``
+        (default): from the information equality — ``λ = tr B / tr H``, the colour term's score
+        variance across blocks of the face (``B``, blocks two correlation lengths wide) over its
+        Gauss–Newton curvature (``H``), both along the shape coefficients
+        (:mod:`engine.objective._information`); a face of fewer than 8 blocks falls back to
+        ``"correlation"``. ``"correlation"`` (rounds 3–8): ``λ = 2σ²/(N_eff · c/3)``, the
+        residuals' variance over the independent observations their correlation area leaves.
     photo_likelihood : {"gaussian", "student"}
         The photo residuals' noise model. ``"gaussian"`` (default): every point weighs the same.
         ``"student"``: a multivariate Student-t whose scale and degrees of freedom are estimated
@@ -194,6 +202,7 @@ class FitOptions:
     focal_prior_mm: float = 50.0
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
+    photo_noise_estimator: str = "score"
     photo_likelihood: str = "gaussian"
     antialias: bool = True
     mouth_cavity: bool = True
@@ -254,6 +263,9 @@ class FitOptions:
         if self.photo_noise not in ("estimated", "start", "fixed"):
             raise ValueError("option photo_noise: expected 'estimated', 'start' or 'fixed', "
                              f"got {self.photo_noise!r}")
+        if self.photo_noise_estimator not in ("score", "correlation"):
+            raise ValueError("option photo_noise_estimator: expected 'score' or 'correlation', "
+                             f"got {self.photo_noise_estimator!r}")
         if self.landmark_correlation not in ("none", "group"):
             raise ValueError("option landmark_correlation: expected 'none' or 'group', "
                              f"got {self.landmark_correlation!r}")

@@ -318,39 +318,57 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
     return objective
 
 
-def measure_photo_noise(objective: Objective, x_full: np.ndarray, blur: float) -> dict:
+def measure_photo_noise(objective: Objective, x_full: np.ndarray, blur: float, estimator: str = "score") -> dict:
     """The photo residual's noise at ``x_full`` on the photo blurred by ``blur`` px, and its λ.
 
-    ``σ²``, the correlation length and ``N_eff`` come from :meth:`Objective.residual_noise`. The
-    colour term sums three channels per point as if independent, but a misfit of shading or albedo
-    moves them together (residual correlations 0.7–0.97): the point's evidence is that of
-    ``c = (tr Σ)² / tr(Σ²)`` independent channels (the participation ratio of the residuals'
-    3 × 3 covariance Σ; 1 when they move as one, 3 when independent), so
-    ``λ = 2σ² / (N_eff · c / 3)``.
+    ``σ²``, the correlation length and ``N_eff`` come from :meth:`Objective.residual_noise`.
+    ``estimator="score"`` (the default): ``λ = tr B / tr H``, the noise scale at which the colour
+    term's score variance across blocks of the face equals its curvature along the shape
+    coefficients (the information equality, :func:`engine.objective._information.score_noise`);
+    the correlation-area value is kept beside it (``lambda_correlation``) and used where the face
+    holds too few blocks. ``estimator="correlation"``: ``λ = 2σ² / (N_eff · c / 3)``: the colour term
+    sums three channels per point as if independent, but a misfit of shading or albedo moves them
+    together (residual correlations 0.7–0.97), so a point's evidence is that of
+    ``c = (tr Σ)² / tr(Σ²)`` independent channels (the participation ratio of the residuals' 3 × 3
+    covariance Σ; 1 when they move as one, 3 when independent), and the K points count as ``N_eff``.
     """
     before = objective.blur_sigma
     objective.set_blur(blur)
-    stats = objective.residual_noise(x_full)
-    _, _, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
-    objective.set_blur(before)
-    r = res[:, valid]
-    if r.shape[1] < 50 or not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
-        return {k: float(v) for k, v in stats.items()}
-    cov = np.cov(r)
-    channels = float(np.trace(cov) ** 2 / max(np.trace(cov @ cov), 1e-300))
-    lam = 2.0 * stats["sigma2"] / (stats["n_eff"] * channels / 3.0)
-    return {**{k: float(v) for k, v in stats.items()}, "channels": channels, "lambda": lam}
+    try:
+        stats = objective.residual_noise(x_full)
+        _, _, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
+        r = res[:, valid]
+        if r.shape[1] < 50 or not np.isfinite(stats["sigma2"]) or stats["sigma2"] <= 0:
+            return {k: float(v) for k, v in stats.items()}
+        cov = np.cov(r)
+        channels = float(np.trace(cov) ** 2 / max(np.trace(cov @ cov), 1e-300))
+        lam = 2.0 * stats["sigma2"] / (stats["n_eff"] * channels / 3.0)
+        out = {**{k: float(v) for k, v in stats.items()}, "channels": channels, "lambda": lam,
+               "estimator": estimator}
+        if estimator == "score":
+            from ..objective._information import score_noise
+
+            score = score_noise(objective, x_full, stats["length_px"])
+            out.update(lambda_correlation=lam, blocks=score["blocks"], block_px=score["block_px"])
+            if score["lambda"] is not None:
+                out["lambda"] = float(score["lambda"])
+            else:
+                out["estimator"] = "correlation"     # too few blocks to measure a score variance
+        return out
+    finally:
+        objective.set_blur(before)
 
 
 def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, photo_only: bool = False) -> dict:
     """Step 4b: the photo term's weight from its own residuals at the start (MAP).
 
     Every other term is a negative log-likelihood or log-prior; dividing the total by the colour
-    term's factor leaves ``E_I + λ (…)`` with ``λ = 2σ² / N_eff`` (per independent channel,
-    :func:`measure_photo_noise`), ``σ²`` the residuals' per-channel variance and ``N_eff`` the
-    independent observations they amount to. A photo the model explains badly (a real photo's
-    lighting and skin) thus counts for less, by its own measure. The noise is measured on the
-    photo at the finest stage's blur. ``photo_noise="fixed"`` keeps ``λ = 2 · shape_prior``
+    term's factor leaves ``E_I + λ (…)`` with ``λ`` the colour term's noise scale
+    (:func:`measure_photo_noise`: by default from the information equality, the score variance of
+    the colour term along the shape over its curvature; or ``2σ² / N_eff`` from the residuals'
+    correlation area). A photo the model explains badly (a real photo's lighting and skin) thus
+    counts for less, by its own measure. The noise is measured on the photo at the finest stage's
+    blur. ``photo_noise="fixed"`` keeps ``λ = 2 · shape_prior``
     (the earlier constant).
     """
     unit = 2.0 * opts.shape_prior
@@ -358,13 +376,14 @@ def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, phot
     if opts.photo_noise == "fixed" or photo_only:
         return out
     out["blur"] = float(opts.blur[-1])
-    stats = measure_photo_noise(objective, x_full, out["blur"])
+    stats = measure_photo_noise(objective, x_full, out["blur"], opts.photo_noise_estimator)
     if "lambda" not in stats:
         return {**out, **stats}
     objective.rescale_priors(stats["lambda"] / unit)
     if opts.photo_noise == "start":
         return {**out, **stats}
-    return {**out, **stats, "lambda_start": stats["lambda"], "updates": [], "likelihood": opts.photo_likelihood}
+    return {**out, **stats, "lambda_start": stats["lambda"], "updates": [], "likelihood": opts.photo_likelihood,
+            "requested": opts.photo_noise_estimator}
 
 
 def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
@@ -383,7 +402,7 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
     if noise.get("likelihood") == "student":   # the E-step of the robust likelihood on this stage's points
         from ._robust import robust_photo_weights
         robust = robust_photo_weights(objective, x_full)
-    stats = measure_photo_noise(objective, x_full, noise.get("blur", 0.0))
+    stats = measure_photo_noise(objective, x_full, noise.get("blur", 0.0), noise.get("requested", "correlation"))
     if robust is not None:
         stats["robust"] = robust
     if "lambda" not in stats:

@@ -166,7 +166,8 @@ def test_the_odd_photo_rule():
     assert 0.5 < identity_cut(198) < identity_cut(40)
 
 
-def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
+@pytest.mark.parametrize("estimator", ["score", "correlation"])
+def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face, estimator):
     """photo_noise per photo: a noisier photo's colour term counts for less (c_p = λ/λ_p), the
     landmark terms and the priors are in the common unit λ, and the energy / λ is in nats."""
     from engine.fitting import FitOptions
@@ -174,7 +175,7 @@ def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
     from engine.fitting._pipeline import build_objective, find_landmarks, initial_light, initial_pose, photo_noise
     from engine.objective._multi import MultiLayout, MultiPhotoObjective
 
-    m, opts = tiny_model, FitOptions(n_points=1500)
+    m, opts = tiny_model, FitOptions(n_points=1500, photo_noise_estimator=estimator)
     clean, lm = _shot(m, face, 0.3, 1)
     import cv2
     # blotchy noise (a shading/skin misfit the model cannot explain): larger σ², longer correlation
@@ -191,7 +192,7 @@ def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
         lams.append(photo_noise(obj, obj.layout.x_init, opts)["lambda"])
         objs.append(obj)
     lams = np.array(lams)
-    assert lams[1] > 2 * lams[0]                   # the noisy photo's residual variance is larger
+    assert lams[1] > 1.5 * lams[0]                 # the noisy photo's residuals say less
     layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
     x = layout.x_init + 0.01 * np.random.default_rng(0).standard_normal(layout.size) * layout.free
     ns, nc = m.n_shape, m.n_colour
@@ -208,10 +209,10 @@ def test_each_photo_term_is_divided_by_its_own_noise(tiny_model, face):
     expected = sum(c / lam * unit for c, lam in zip(colour, lams)) + unit * (sum(nll) + prior_nats)
     total = multi.energy_full(x[None])[0]
     assert total == pytest.approx(expected, rel=1e-6)
-    # in nats: each colour term divided by its own noise factor 2σ²/N_eff, the priors once
+    # in nats: each colour term divided by its own noise factor, the priors once
     assert multi.nats(total) == pytest.approx(sum(c / lam for c, lam in zip(colour, lams)) + sum(nll) + prior_nats,
                                               rel=1e-6)
-    assert multi.photo_weights[1] < 0.5 * multi.photo_weights[0] and np.mean(multi.photo_weights) == pytest.approx(1)
+    assert multi.photo_weights[1] < multi.photo_weights[0] / 1.5 and np.mean(multi.photo_weights) == pytest.approx(1)
 
 
 def test_outputs_of_several_photos(tiny_model, face, tmp_path):

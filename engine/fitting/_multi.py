@@ -228,7 +228,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
     if n > 1 and opts.identity_check:
         with timer("identity check"):
             check = identity_check(multi, layout.to_full(outcome.x_free), list(range(n)), opts,
-                                   optimiser_rng.spawn(1)[0])
+                                   optimiser_rng.spawn(1)[0], colour_scales=check_scales(noises))
             odd = odd_photo(check)
         if odd is not None:
             # the fit again without the odd photo (the same seed: the fit the photos would get without
@@ -273,8 +273,9 @@ class _PhotoModel:
     there (as a bounded fit keeps it); one the photo does not constrain (no specular highlight)
     adds nothing (pseudo-inverse)."""
 
-    def __init__(self, multi: MultiPhotoObjective, x_full: np.ndarray, p: int, shared: np.ndarray) -> None:
-        index, g, H = multi.photo_quadratic(x_full, p)
+    def __init__(self, multi: MultiPhotoObjective, x_full: np.ndarray, p: int, shared: np.ndarray,
+                 colour_scale: float = 1.0) -> None:
+        index, g, H = multi.photo_quadratic(x_full, p, colour_scale)
         lay = multi.layout
         theta = np.isin(index, shared)
         x = x_full[index]
@@ -291,7 +292,7 @@ class _PhotoModel:
 
 
 def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[int], opts: FitOptions | None = None,
-                   rng=None, alpha: float = IDENTITY_ALPHA) -> dict:
+                   rng=None, alpha: float = IDENTITY_ALPHA, colour_scales=None) -> dict:
     """Leave-one-out in the joint fit's local quadratic models: for each photo ``p`` of ``photos``,
     how many nats worse the identity and colour fitted to the OTHER photos explain it than an
     identity of its own does, its own pose, light and expression refitted in both —
@@ -328,7 +329,8 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     k = len(shared)
     P = multi.prior_precision()[shared]
     b0 = P * x_full[shared]                       # the priors' gradient at the joint fit
-    models = {p: _PhotoModel(multi, x_full, p, shared) for p in photos}
+    scales = np.ones(multi.n_photos) if colour_scales is None else np.asarray(colour_scales, np.float64)
+    models = {p: _PhotoModel(multi, x_full, p, shared, float(scales[p])) for p in photos}
     nats, cuts, expected = [], [], []
     for p in photos:
         others = [q for q in photos if q != p]
@@ -350,6 +352,14 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
         ratio_cut = np.maximum(1.0, np.where(expected > 0, floor / expected, np.inf))
     return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k),
             "null_cut": np.array(cuts), "expected": expected, "ratio": ratio, "ratio_cut": ratio_cut, "k": k}
+
+
+def check_scales(noises) -> np.ndarray:
+    """Per photo ``λ_p / λ'_p``: the identity check's colour terms at the correlation-area noise ``λ'_p``
+    (its decision rule, ``D_p / E₀`` cut at 1, was measured at that calibration on four kinds of photos,
+    docs/fitting.md), whatever noise estimate the fit itself used."""
+    return np.array([nz["lambda"] / nz["lambda_correlation"] if nz.get("lambda_correlation") else 1.0
+                     for nz in noises])
 
 
 def _identity_entries(lay) -> np.ndarray:

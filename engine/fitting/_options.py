@@ -50,7 +50,9 @@ class FitOptions:
         GA generations in total over all stages (default None: 300 with landmarks, where the
         default strategy ``paper+es`` makes one batched call per generation; 150 photo-only).
     iterations : int
-        SGD iterations in total over all stages (default 1000).
+        SGD iterations in total over all stages (default 3000: since round 9 the photo term's
+        noise comes from the information equality and the posterior is sharper; 1000 iterations, the
+        earlier default, stop short of its optimum on the real photo — docs/fitting.md, "Round 9").
     seed : int or None
         Seed used when :func:`fit` gets no ``rng``.
     time_limit : float or None
@@ -186,7 +188,7 @@ class FitOptions:
 
     population: int = 32
     generations: int | None = None
-    iterations: int = 1000
+    iterations: int = 3000
     seed: int | None = None
     time_limit: float | None = None
     n_points: int = 2000

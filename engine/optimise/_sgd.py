@@ -390,8 +390,7 @@ class StochasticGradientDescent:
                 else:
                     strikes = 0
             history.append(energy=energy, monitored=monitored,
-                           step_scale=float(np.exp(np.mean(np.log(steps / reference_steps))))
-                           if steps is not None else 1.0,
+                           step_scale=_geometric_mean_ratio(steps, reference_steps) if steps is not None else 1.0,
                            backtracked=1.0 if diverged else 0.0)
             if diverged:
                 backtracks += 1
@@ -444,3 +443,12 @@ def sgd_minimize(func_grad: Callable[..., tuple[float, np.ndarray]], x0: np.ndar
     ``full_func``, ``groups``, ``iterations``, ``step_sizes``, ``rng``, ``callback``, ``time_limit``, ...).
     """
     return StochasticGradientDescent(func_grad, x0, bounds, **options).solve()
+
+
+def _geometric_mean_ratio(steps: np.ndarray, reference: np.ndarray) -> float:
+    """The step sizes' geometric mean relative to their reference (history); a group stepped to 0 (a
+    bound it presses against) counts as 0, not as log 0."""
+    ratio = np.asarray(steps, np.float64) / np.asarray(reference, np.float64)
+    if np.any(ratio <= 0):
+        return 0.0
+    return float(np.exp(np.mean(np.log(ratio))))

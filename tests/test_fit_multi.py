@@ -43,12 +43,16 @@ def _rms(model, vertices, alpha):
 def test_two_renders_recover_the_face_better_than_either_alone(tiny_model, face):
     m, (a, _) = tiny_model, face
     (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
-    # enough generations for the joint genome (40 shared + 2 x 24): at 60 the GA's luck decides
+    # enough generations for the joint genome (40 shared + 2 x 24); at this budget one seed's GA
+    # luck still moves a fit by as much as the second photo helps, so three seeds are averaged
     opts = {**FAST, "generations": 120}
-    alone = [_rms(m, fit(i, m, landmarks=lm, options=opts, rng=0).vertices, a) for i, lm in ((i1, l1), (i2, l2))]
-    both = fit([i1, i2], m, landmarks=[l1, l2], options=opts, rng=0)
-    err = _rms(m, m.shape(both.alpha), a)
+    seeds = (0, 1, 2)
+    alone = [np.mean([_rms(m, fit(i, m, landmarks=lm, options=opts, rng=r).vertices, a) for r in seeds])
+             for i, lm in ((i1, l1), (i2, l2))]
+    fits = [fit([i1, i2], m, landmarks=[l1, l2], options=opts, rng=r) for r in seeds]
+    err = np.mean([_rms(m, m.shape(f.alpha), a) for f in fits])
     assert err < min(alone), (err, alone)
+    both = fits[0]
     assert len(both.photos) == 2 and both.warnings == []
     # every single-photo field is the first photo's; each photo has its own camera
     assert np.allclose(both.camera.R, both.photos[0].result.camera.R)

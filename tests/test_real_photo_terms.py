@@ -249,7 +249,7 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model, estimator, drop):
     lay.x_init = start = lay.vector(0 * a, 0 * b, light)       # the mean face and mean colour
     obj = Objective(m, img, lay, cam, np.zeros((len(m.landmarks), 2)), n_points=4000, rng=0,
                     shape_prior=5e-5, colour_prior=5e-5, landmark_sigma=5.0)
-    opts = FitOptions(photo_noise_estimator=estimator)
+    opts = FitOptions(photo_noise_estimator=estimator, photo_likelihood="gaussian")   # the noise put in: unweighted
     noise = photo_noise(obj, start, opts)
     prior0, lm0 = obj.shape_prior.copy(), obj.landmark_weight
     assert noise["lambda"] == noise["lambda_start"]

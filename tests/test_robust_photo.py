@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.fitting._robust import fit_student_t_scale, robust_photo_weights
+from engine.fitting._robust import HUBER_K, block_photo_weights, fit_student_t_scale, robust_photo_weights
 from engine.objective import Objective, ParameterLayout
 
 
@@ -128,6 +128,82 @@ def test_student_likelihood_in_the_noise_update(patched_scene):
         assert "robust" in out["student"] and "robust" not in out["gaussian"]
         assert out["student"]["robust"]["nu"] < 10
         assert out["student"]["sigma2"] < 0.5 * out["gaussian"]["sigma2"]
+    finally:
+        obj.shape_prior = prior0
+        obj.set_point_weights(None)
+
+
+@pytest.fixture(scope="module")
+def region_scene(tiny_model, render_face):
+    """A render with white noise and a dark region painted over a quarter of the face (a beard the
+    colour model has no component for), and the same render without it."""
+    m = tiny_model
+    result, cam, light, a, b, rng = render_face(3, 0.3)
+    clean = result.image.astype(np.float32) + rng.normal(0, 0.02, result.image.shape).astype(np.float32)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    lay.x_init = x = lay.vector(a, b, light)
+    plain = Objective(m, clean, lay, cam, None, n_points=3000, rng=0)
+    u, v, _, valid = plain.energy_and_gradient(x, _residuals=True)
+    v_cut = np.quantile(v[valid], 0.75)                       # the lowest quarter of the face in the photo
+    img = clean.copy()
+    img[int(np.ceil(v_cut)):] *= 0.35
+    beard = Objective(m, img, lay, cam, None, n_points=3000, rng=0)
+    return plain, beard, x, v_cut
+
+
+def test_block_weights_bound_a_region_the_model_cannot_explain(region_scene):
+    _, obj, x, v_cut = region_scene
+    try:
+        out = block_photo_weights(obj, x)
+        u, v, _, valid = obj.energy_and_gradient(x, _residuals=True)
+        w = obj.point_weights.astype(np.float64)
+        below = valid & (v > v_cut + 3)
+        above = valid & (v < v_cut - 40)
+        assert out["likelihood"] == "blocks" and out["blocks"] >= 8 and out["evidence_kept"] < 0.9
+        assert np.mean(w[valid]) == pytest.approx(1.0, rel=1e-5)
+        assert np.median(w[below]) < 0.5 * np.median(w[above])     # the region pulls less
+        # each block's pull is bounded: weight x RMS residual at most HUBER_K times the typical block's
+        _, _, res, _ = obj.energy_and_gradient(x, _residuals=True)
+        rms_below = np.sqrt(np.mean(np.sum(res[:, below] ** 2, 0)))
+        rms_above = np.sqrt(np.mean(np.sum(res[:, above] ** 2, 0)))
+        assert np.median(w[below]) / np.median(w[above]) * rms_below < 1.5 * HUBER_K * rms_above
+    finally:
+        obj.set_point_weights(None)
+
+
+def test_block_weights_leave_homoscedastic_noise_nearly_alone(region_scene):
+    obj, _, x, _ = region_scene
+    try:
+        out = block_photo_weights(obj, x)
+        # white noise has no correlation length: single-point blocks, Huber on each point's residual,
+        # which keeps most of the evidence (Huber: 95 % efficiency) and cuts no point below half
+        assert out["block_px"] == 2.0
+        assert out["evidence_kept"] > 0.9 and out["weight_min"] > 0.45
+    finally:
+        obj.set_point_weights(None)
+
+
+def test_block_likelihood_weights_every_stage(region_scene, tiny_model):
+    """``photo_likelihood="blocks"``: the E-step before the noise is measured at the start, and again on
+    every stage's new points (resampling resets the weights)."""
+    from engine.fitting import FitOptions
+    from engine.fitting._pipeline import Landmarks2D, photo_noise, stage_refresh
+    from engine.fitting._stages import Stage
+
+    _, obj, x, _ = region_scene
+    prior0 = obj.shape_prior.copy()
+    try:
+        gaussian = photo_noise(obj, x, FitOptions(photo_likelihood="gaussian"))
+        assert np.all(obj.point_weights == 1.0) and "robust" not in gaussian
+        obj.shape_prior = prior0.copy()
+        noise = photo_noise(obj, x, FitOptions(photo_likelihood="blocks"))
+        assert noise["robust"]["likelihood"] == "blocks" and obj.point_weights.min() < 0.5
+        assert noise["sigma2"] < gaussian["sigma2"]                   # the region no longer inflates it
+        hook = stage_refresh(tiny_model, Landmarks2D(None, None, None), noise)
+        for index in (0, 1):
+            hook(obj, Stage(index, 0.0, 10, 2000), x)
+            assert obj.K == 2000 and obj.point_weights.min() < 0.5
+        assert len(noise["updates"]) == 1
     finally:
         obj.shape_prior = prior0
         obj.set_point_weights(None)

@@ -119,14 +119,19 @@ class FitOptions:
         (:mod:`engine.objective._information`); a face of fewer than 8 blocks falls back to
         ``"correlation"``. ``"correlation"`` (rounds 3–8): ``λ = 2σ²/(N_eff · c/3)``, the
         residuals' variance over the independent observations their correlation area leaves.
-    photo_likelihood : {"gaussian", "student"}
-        The photo residuals' noise model. ``"gaussian"`` (default): every point weighs the same.
+    photo_likelihood : {"blocks", "gaussian", "student"}
+        The photo residuals' noise model. ``"blocks"`` (default, round 10): a Huber M-estimator over
+        the face's blocks (two correlation lengths wide): a block whose RMS residual is above
+        Huber's ``k = 1.345`` times the typical block's is weighted down to pull no harder than one
+        at that bound, so a region the colour model cannot explain (a beard, make-up, a cast
+        shadow) cannot bend the face (:func:`engine.fitting._robust.block_photo_weights`); the
+        weights are re-found on every stage's points, the first stage's included, and the photo
+        noise is the weighted residuals'. ``"gaussian"``: every point weighs the same.
         ``"student"``: a multivariate Student-t whose scale and degrees of freedom are estimated
         (ML) from the residuals at the current best before every stage after the first, its EM
-        weights down-weighting the points the model cannot explain (eyes, hair, teeth, background
-        mixed in at the silhouette; :func:`engine.fitting._robust.robust_photo_weights`). Measured
-        no better on ``xpop`` over three seeds (docs/fitting.md), so not the default. Only with an
-        estimated photo noise.
+        weights down-weighting single points the model cannot explain (eyes, hair, teeth,
+        background mixed in at the silhouette; :func:`engine.fitting._robust.robust_photo_weights`).
+        The robust likelihoods need an estimated photo noise (not ``photo_noise="fixed"``).
     antialias : bool
         Compare the photo at the model's resolution (default True): every stage's blur is
         combined with the anti-aliasing Gaussian for the projected vertex spacing at the start
@@ -205,7 +210,7 @@ class FitOptions:
     focal_prior_sd: float = 0.5
     photo_noise: str = "estimated"
     photo_noise_estimator: str = "score"
-    photo_likelihood: str = "gaussian"
+    photo_likelihood: str = "blocks"
     antialias: bool = True
     mouth_cavity: bool = True
     identity_check: bool = True
@@ -273,8 +278,8 @@ class FitOptions:
                              f"got {self.landmark_correlation!r}")
         if self.expression_prior not in ("neutral", "mean"):
             raise ValueError(f"option expression_prior: expected 'neutral' or 'mean', got {self.expression_prior!r}")
-        if self.photo_likelihood not in ("student", "gaussian"):
-            raise ValueError("option photo_likelihood: expected 'student' or 'gaussian', "
+        if self.photo_likelihood not in ("blocks", "student", "gaussian"):
+            raise ValueError("option photo_likelihood: expected 'blocks', 'student' or 'gaussian', "
                              f"got {self.photo_likelihood!r}")
         if self.landmark_convention not in (None, "2d", "3d"):
             raise ValueError(f"option landmark_convention: expected '2d', '3d' or None, got {self.landmark_convention!r}")

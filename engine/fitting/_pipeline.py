@@ -376,14 +376,29 @@ def photo_noise(objective: Objective, x_full: np.ndarray, opts: FitOptions, phot
     if opts.photo_noise == "fixed" or photo_only:
         return out
     out["blur"] = float(opts.blur[-1])
+    out["likelihood"] = opts.photo_likelihood
+    if opts.photo_likelihood == "blocks":      # the E-step at the start: the noise is the weighted residuals'
+        out["robust"] = photo_weights_estep(objective, x_full, out)
     stats = measure_photo_noise(objective, x_full, out["blur"], opts.photo_noise_estimator)
     if "lambda" not in stats:
         return {**out, **stats}
     objective.rescale_priors(stats["lambda"] / unit)
     if opts.photo_noise == "start":
         return {**out, **stats}
-    return {**out, **stats, "lambda_start": stats["lambda"], "updates": [], "likelihood": opts.photo_likelihood,
-            "requested": opts.photo_noise_estimator}
+    return {**out, **stats, "lambda_start": stats["lambda"], "updates": [], "requested": opts.photo_noise_estimator}
+
+
+def photo_weights_estep(objective: Objective, x_full: np.ndarray, noise: dict) -> dict | None:
+    """The robust photo likelihood's E-step at ``x_full`` on the objective's current points (the
+    point weights; :mod:`engine.fitting._robust`), or None for the Gaussian likelihood."""
+    from ._robust import block_photo_weights, robust_photo_weights
+
+    likelihood = noise.get("likelihood")
+    if likelihood == "blocks":
+        return block_photo_weights(objective, x_full)
+    if likelihood == "student":
+        return robust_photo_weights(objective, x_full)
+    return None
 
 
 def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
@@ -392,16 +407,17 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
     The start's residuals hold the initial estimate's misfit (mean colour, landmark-only shape)
     besides the photo's noise, so its ``σ²`` and correlation area overstate the noise at the
     optimum; the noise is a parameter of the posterior, re-estimated at the current fit before
-    every stage (the M-step of EM for a variance). With the Student-t photo likelihood the points'
-    weights are its E-step at the same fit (:func:`engine.fitting._robust.robust_photo_weights`),
-    and the noise is the weighted residuals'. ``noise`` is updated in place.
+    every stage (the M-step of EM for a variance). With a robust photo likelihood the points'
+    weights are its E-step at the same fit, on the stage's new points (:mod:`engine.fitting._robust`:
+    the block M-estimator's or the Student-t's), and the noise is the weighted residuals'; a noise
+    measured at the start only keeps its value, but the weights are still found. ``noise`` is
+    updated in place.
     """
-    if "lambda_start" not in noise:          # fixed noise, or a photo-only fit
+    robust = photo_weights_estep(objective, x_full, noise)   # the robust likelihood's E-step on these points
+    if "lambda_start" not in noise:          # fixed noise, measured at the start only, or a photo-only fit
+        if robust is not None:
+            noise["robust"] = robust
         return
-    robust = None
-    if noise.get("likelihood") == "student":   # the E-step of the robust likelihood on this stage's points
-        from ._robust import robust_photo_weights
-        robust = robust_photo_weights(objective, x_full)
     stats = measure_photo_noise(objective, x_full, noise.get("blur", 0.0), noise.get("requested", "correlation"))
     if robust is not None:
         stats["robust"] = robust
@@ -428,8 +444,12 @@ def stage_refresh(model, marks: Landmarks2D, noise: dict | None = None):
 
     def common(objective: Objective, stage, x_full: np.ndarray) -> None:
         refresh_stage(objective, stage, x_full)
-        if noise is not None and stage.index > 0:
+        if noise is None:
+            return
+        if stage.index > 0:
             update_photo_noise(objective, x_full, noise)
+        elif noise.get("likelihood") == "blocks":   # the first stage's new points (weights 1) get theirs too
+            noise["robust"] = photo_weights_estep(objective, x_full, noise)
 
     if marks.points is None or marks.convention != "2d" or marks.sigma is None:
         return common

@@ -14,13 +14,26 @@ The scale ``σ²`` and the degrees of freedom ``ν`` are both estimated here by 
 (ECME, Liu & Rubin 1995): nothing is set by hand; a photo whose residuals are Gaussian gets a
 large ``ν`` and weights near 1. The weights are the E-step at the current best fit; the
 optimiser's stage is the M-step, as for the photo noise itself.
+
+A real photo's misfit is not in single points but in *regions*: a beard or stubble, make-up, a
+cast shadow, skin the colour model has no component for, spanning tens of correlation lengths.
+The point-wise t cannot see it (each of the region's points is only moderately off). The block
+M-estimator (:func:`block_photo_weights`, ``photo_likelihood="blocks"``) bounds the pull of every
+block of the face (the score estimator's blocks, two correlation lengths wide, whose residuals are
+nearly independent): Huber's weight ``min(1, k s / ‖r_b‖)`` on the block's RMS residual ``‖r_b‖``,
+with ``s`` the median point's block RMS and Huber's ``k = 1.345``. No region can then move the
+face more than a block of typical misfit does, however badly the colour model explains it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fit_student_t_scale", "robust_photo_weights"]
+__all__ = ["fit_student_t_scale", "robust_photo_weights", "block_photo_weights"]
+
+#: Huber's tuning constant (95 % efficiency under Gaussian noise, Huber 1964): a block whose RMS
+#: residual is above ``HUBER_K`` times the typical block's pulls no harder than one at that bound.
+HUBER_K = 1.345
 
 #: the degrees of freedom searched (log-spaced); at the top end the t is a Gaussian for any sample here
 _NU_GRID = np.geomspace(0.5, 1000.0, 96)
@@ -90,3 +103,42 @@ def robust_photo_weights(objective, x_full: np.ndarray) -> dict:
     objective.set_point_weights(w)
     return {"likelihood": "student", "nu": nu, "scale2": sigma2, "channels": c,
             "weight_min": float(w_vis.min()), "below_half": float(np.mean(w_vis < 0.5))}
+
+
+def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | None = None) -> dict:
+    """Set the objective's point weights to the block M-estimator's (Huber) weights at ``x_full``.
+
+    The face's visible points are grouped into square blocks ``block_lengths`` correlation lengths
+    wide (default the score estimator's, :data:`engine.objective._information.BLOCK_LENGTHS`; the
+    correlation length from :meth:`Objective.residual_noise`); a block with RMS residual ``z``
+    times the median point's block RMS gets the weight ``min(1, HUBER_K / z)`` for all its points.
+    The residuals are taken unweighted on the objective's current points and blur; the weights are
+    scaled to mean 1 over the visible points (as :func:`robust_photo_weights`); invisible points
+    keep 1. Returns the E-step's figures.
+    """
+    from ..objective._information import BLOCK_LENGTHS
+
+    objective.set_point_weights(None)
+    stats = objective.residual_noise(x_full)
+    u, v, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
+    if int(valid.sum()) < 50 or not np.isfinite(stats["length_px"]):
+        return {"likelihood": "gaussian", "reason": "fewer than 50 visible points"}
+    side = max(float(BLOCK_LENGTHS if block_lengths is None else block_lengths) * stats["length_px"], 2.0)
+    d = np.sum(res[:, valid] ** 2, 0)
+    cells = np.stack([np.floor(u[valid] / side), np.floor(v[valid] / side)], 1).astype(np.int64)
+    _, block = np.unique(cells, axis=0, return_inverse=True)
+    block = block.ravel()
+    count = np.bincount(block).astype(np.float64)
+    rms = np.sqrt(np.bincount(block, d) / count)
+    typical = float(np.median(rms[block]))            # the median point's block: big blocks count more
+    if not typical > 0:
+        return {"likelihood": "gaussian", "reason": "no residual"}
+    w_block = np.minimum(1.0, HUBER_K * typical / np.maximum(rms, 1e-300))
+    w_vis = w_block[block]
+    w_vis = w_vis / w_vis.mean()
+    w = np.ones(objective.K)
+    w[valid] = w_vis
+    objective.set_point_weights(w)
+    return {"likelihood": "blocks", "blocks": int(len(count)), "block_px": side,
+            "downweighted": float(np.mean(w_block[block] < 1.0)), "weight_min": float(w_block.min()),
+            "evidence_kept": float(np.mean(w_block[block]))}

@@ -124,7 +124,7 @@ class FitOptions:
         the face's blocks (two correlation lengths wide): a block whose RMS residual is above
         Huber's ``k = 1.345`` times the typical block's is weighted down to pull no harder than one
         at that bound, so a region the colour model cannot explain (a beard, make-up, a cast
-        shadow) cannot bend the face (:func:`engine.fitting._robust.block_photo_weights`); the
+        shadow) pulls the face less (:func:`engine.fitting._robust.block_photo_weights`); the
         weights are re-found on every stage's points, the first stage's included, and the photo
         noise is the weighted residuals'. ``"gaussian"``: every point weighs the same.
         ``"student"``: a multivariate Student-t whose scale and degrees of freedom are estimated

@@ -17,12 +17,13 @@ optimiser's stage is the M-step, as for the photo noise itself.
 
 A real photo's misfit is not in single points but in *regions*: a beard or stubble, make-up, a
 cast shadow, skin the colour model has no component for, spanning tens of correlation lengths.
-The point-wise t cannot see it (each of the region's points is only moderately off). The block
+The point-wise t does not single it out (each of the region's points is only moderately off). The block
 M-estimator (:func:`block_photo_weights`, ``photo_likelihood="blocks"``) bounds the pull of every
 block of the face (the score estimator's blocks, two correlation lengths wide, whose residuals are
 nearly independent): Huber's weight ``min(1, k s / ‖r_b‖)`` on the block's RMS residual ``‖r_b‖``,
-with ``s`` the median point's block RMS and Huber's ``k = 1.345``. No region can then move the
-face more than a block of typical misfit does, however badly the colour model explains it.
+with ``s`` the median point's block RMS and Huber's ``k = 1.345``. No block then pulls harder than one
+at ``k`` times the typical misfit, however badly the colour model explains it (a region of many blocks
+still adds up: the bound is per block).
 """
 
 from __future__ import annotations

@@ -277,16 +277,23 @@ def test_the_colour_jacobian_carries_the_robust_weights(two_photo_objective):
         obj.set_point_weights(None)
 
 
-def test_several_photos_with_the_student_t_photo_likelihood(tiny_model):
-    """Each photo's weights are its own E-step before the last stage; the identity check runs on them."""
+@pytest.mark.parametrize("likelihood", ["student", "blocks"])
+def test_several_photos_with_a_robust_photo_likelihood(tiny_model, likelihood):
+    """Each photo's weights are its own E-step before the last stage (the block M-estimator's at every
+    stage, the default); the identity check runs on them."""
     m = tiny_model
     a, b = m.sample(np.random.default_rng(7))
     shots = [_shot(m, 0.8 * a, 0.6 * b, yaw, seed) for yaw, seed in ((0.3, 1), (-0.3, 2))]
     res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots],
-              options={**FAST, "photo_likelihood": "student"}, rng=0)
+              options={**FAST, "photo_likelihood": likelihood}, rng=0)
     for pf in res.photos:
         robust = pf.result.noise["updates"][-1]["robust"]
-        assert robust["likelihood"] == "student" and robust["nu"] > 0
+        assert robust["likelihood"] == likelihood
+        if likelihood == "student":
+            assert robust["nu"] > 0
+        else:
+            assert robust["blocks"] >= 8 and 0 < robust["evidence_kept"] <= 1
+            assert pf.result.noise["robust"] == robust          # the last E-step is the one reported
         assert np.isfinite(pf.score) and not pf.outlier
     assert np.isfinite(res.energy)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-STUBBED = ["engine", "engine.registration"]
-PLAIN = ["engine.model", "engine.registration.resample", "engine.io"]
+STUBBED = ["engine", "engine.registration", "engine.model"]
+PLAIN = ["engine.registration.resample", "engine.io"]
 
 
 def stub_names(package: str) -> tuple[dict[str, str], list[str]]:

@@ -61,6 +61,12 @@ class FitOptions:
         ``K``, sampled surface points of the batched energy (default 2000).
     sgd_points : int
         Points per SGD iteration (Blanz & Vetter's random subset; default 100).
+    point_sampling : {"stratified", "random"}
+        How the ``n_points`` are drawn from the face's pixels (each pixel with the same
+        probability either way). ``"stratified"`` (default, round 11): one point from each of
+        ``n_points`` equal runs of a Z-order curve through the pixels, so the points cover the face
+        evenly and a fit depends less on which points it drew; ``"random"``: uniformly (rounds
+        1–10). Measured: docs/fitting.md, "Round 11".
     n_shape, n_colour : int or None
         Model components fitted (None: all).
     landmark_noise : {"measured", "legacy"}
@@ -198,6 +204,7 @@ class FitOptions:
     time_limit: float | None = None
     n_points: int = 2000
     sgd_points: int = 100
+    point_sampling: str = "stratified"
     n_shape: int | None = None
     n_colour: int | None = None
     landmark_noise: str = "measured"
@@ -278,6 +285,9 @@ class FitOptions:
                              f"got {self.landmark_correlation!r}")
         if self.expression_prior not in ("neutral", "mean"):
             raise ValueError(f"option expression_prior: expected 'neutral' or 'mean', got {self.expression_prior!r}")
+        if self.point_sampling not in ("stratified", "random"):
+            raise ValueError("option point_sampling: expected 'stratified' or 'random', "
+                             f"got {self.point_sampling!r}")
         if self.photo_likelihood not in ("blocks", "student", "gaussian"):
             raise ValueError("option photo_likelihood: expected 'blocks', 'student' or 'gaussian', "
                              f"got {self.photo_likelihood!r}")

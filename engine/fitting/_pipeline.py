@@ -303,7 +303,7 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
                          shape_prior=opts.shape_prior, colour_prior=opts.colour_prior,
                          landmark_weight=opts.landmark_weight if marks.points is not None else 0.0,
                          landmark_weights=marks.weights, penalty=opts.penalty, blur_sigma=opts.blur[0], rng=rng,
-                         cavity=cavity)
+                         cavity=cavity, sampling=opts.point_sampling)
     # MAP: the priors are w·|α|² with w = λ/2, so λ = 2w is the unit of every negative log-likelihood
     unit = 2.0 * opts.shape_prior
     prior = _focal_prior(opts, photo.shape[:2])
@@ -312,7 +312,7 @@ def build_objective(model, photo: np.ndarray, marks: Landmarks2D, start: Initial
                           landmark_weights=marks.weights, landmark_sigma=marks.sigma, landmark_nu=marks.nu,
                           landmark_shift_share=marks.shift_share,
                           focal_prior=None if prior is None else (*prior, unit), penalty=opts.penalty,
-                          blur_sigma=opts.blur[0], rng=rng, cavity=cavity)
+                          blur_sigma=opts.blur[0], rng=rng, cavity=cavity, sampling=opts.point_sampling)
     if start.vertex_ids is not None:
         objective.set_landmark_vertices(start.vertex_ids)
     return objective

@@ -31,6 +31,9 @@ from ..render import LUMINANCE, Camera, rasterise, vertex_normals
 from ._kernel import HAVE_NUMBA, colour_energy, concurrent_kernels, landmark_energy
 from ._params import RHO, ParameterLayout, light_direction
 
+#: How an objective draws its sample points (:meth:`Objective.resample`).
+SAMPLINGS = ("stratified", "random")
+
 _R = RHO
 
 #: Populations up to this size reuse one set of GEMM output buffers (larger, rare calls such as
@@ -181,6 +184,11 @@ class Objective:
         Gaussian blur (px) of the photo the colour term samples (0 = sharp); see :meth:`set_blur`.
     rng : numpy.random.Generator or int
         For the sampling of points.
+    sampling : {"stratified", "random"}
+        How the ``K`` points are drawn from the covered pixels: one from each of ``K`` equal runs of
+        a Z-order curve through them (:func:`stratified_pixels`), or uniformly at random (Blanz &
+        Vetter's random subsets). Both draw every pixel with probability ``K / n``; stratified points
+        cover the face evenly, so the energy varies less from one draw to the next.
     """
 
     def __init__(self, model, image: np.ndarray, layout: ParameterLayout, camera0: Camera,
@@ -190,7 +198,7 @@ class Objective:
                  blur_sigma: float = 0.0, rng=None, landmark_sigma: np.ndarray | None = None,
                  landmark_nu: float | None = None, landmark_shift_share: np.ndarray | None = None,
                  focal_prior: tuple[float, float, float] | None = None,
-                 cavity: np.ndarray | None = None) -> None:
+                 cavity: np.ndarray | None = None, sampling: str = "stratified") -> None:
         self.model = model
         self.layout = layout
         self.ns, self.nc = layout.n_shape, layout.n_colour
@@ -205,6 +213,9 @@ class Objective:
         self.height, self.width = self.photo.shape[:2]
         self.camera0 = camera0
         self.n_points = int(n_points)
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
+        self.sampling = sampling
         self.shape_prior = np.broadcast_to(np.asarray(shape_prior, np.float64), (self.ns,)).copy()
         self.colour_prior = np.broadcast_to(np.asarray(colour_prior, np.float64), (self.nc,)).copy()
         self.focal_prior = None if focal_prior is None else tuple(float(v) for v in focal_prior)
@@ -299,9 +310,10 @@ class Objective:
     def resample(self, x_full: np.ndarray, n_points: int | None = None) -> int:
         """Draw new sample points on the surface visible for ``x_full``; returns how many were drawn.
 
-        The reference shape is rendered with a z-buffer; ``K`` covered pixels are drawn uniformly
-        (so points are area-weighted in the image and visible), and each contributes its
-        triangle and barycentric coordinates.
+        The reference shape is rendered with a z-buffer; ``K`` covered pixels are drawn, each with
+        probability ``K / n`` (so points are area-weighted in the image and visible; stratified
+        along a Z-order curve unless ``sampling="random"``), and each contributes its triangle and
+        barycentric coordinates.
         """
         k = self.n_points if n_points is None else int(n_points)
         x_full = np.asarray(x_full, np.float64)
@@ -311,7 +323,10 @@ class Objective:
         if len(covered) < 10:
             raise ValueError("the face is not visible in the image for the initial pose "
                              f"({len(covered)} pixels covered); check the landmarks or the pose")
-        pick = self.rng.choice(covered, size=k, replace=len(covered) < k)
+        if self.sampling == "stratified" and len(covered) > k:
+            pick = stratified_pixels(covered, self.width, k, self.rng)
+        else:
+            pick = self.rng.choice(covered, size=k, replace=len(covered) < k)
         pick.sort()  # raster order: the photo lookups of neighbouring points share cache lines
         at = np.searchsorted(covered, pick)                            # pick's places among the covered
         tri_ids = covered_ids[at]
@@ -886,3 +901,24 @@ class Objective:
             A = dRd[j] @ self.R0
             grad[r0 + j] += np.sum(gXl * (A @ Lm))
         return c * (float(np.sum(self._landmark_cost(d2))) + e_shift)
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """The bits of ``v`` (< 2**16) moved to the even positions: one half of a Morton code."""
+    v = v.astype(np.uint64) & np.uint64(0xFFFF)
+    for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333), (1, 0x55555555)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def stratified_pixels(covered: np.ndarray, width: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """``k`` of the ``covered`` flat pixel indices, one from each of ``k`` equal runs along a Z-order curve.
+
+    Every pixel is drawn with probability ``k / n``, as by a uniform draw, but the points cover the face
+    evenly: the energy they estimate varies less from draw to draw (stratified sampling).
+    """
+    rows, cols = np.divmod(np.asarray(covered, np.int64), int(width))
+    order = np.argsort(_spread_bits(cols) | (_spread_bits(rows) << np.uint64(1)), kind="stable")
+    n = len(covered)
+    at = np.floor((np.arange(k) + rng.random(k)) * (n / k)).astype(np.int64)
+    return covered[order[np.minimum(at, n - 1)]]

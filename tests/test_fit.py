@@ -43,6 +43,8 @@ def test_options_validation():
         FitOptions.from_dict({"generations": 0})
     with pytest.raises(ValueError, match="init"):
         FitOptions(init="sideways")
+    with pytest.raises(ValueError, match="point_sampling"):
+        FitOptions.from_dict({"point_sampling": "grid"})
     opts = FitOptions.from_dict({"population": 12, "blur": [1.0]})
     assert opts.population == 12 and opts.blur == (1.0,)
     assert FitOptions.from_dict(opts.to_dict()) == opts

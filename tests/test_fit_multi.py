@@ -44,9 +44,10 @@ def test_two_renders_recover_the_face_better_than_either_alone(tiny_model, face)
     m, (a, _) = tiny_model, face
     (i1, l1), (i2, l2) = _shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2)
     # enough generations for the joint genome (40 shared + 2 x 24); at this budget one seed's GA
-    # luck still moves a fit by as much as the second photo helps, so three seeds are averaged
+    # luck still moves a single-photo fit by more than the second photo helps (0.52-0.93 of the
+    # mean face's error over seeds 0-5), so six seeds are averaged
     opts = {**FAST, "generations": 120}
-    seeds = (0, 1, 2)
+    seeds = range(6)
     alone = [np.mean([_rms(m, fit(i, m, landmarks=lm, options=opts, rng=r).vertices, a) for r in seeds])
              for i, lm in ((i1, l1), (i2, l2))]
     fits = [fit([i1, i2], m, landmarks=[l1, l2], options=opts, rng=r) for r in seeds]

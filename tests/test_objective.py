@@ -29,7 +29,10 @@ def test_true_parameters_explain_the_photo(scene):
     assert parts["visible_fraction"][0] == 1.0
     worse = x.copy()
     worse[:obj.ns] = 0.0
-    assert obj.energy_full(worse[None])[0] > 3 * e[0]
+    e_worse, worse_parts = obj.energy_full(worse[None], parts=True)
+    # the mean shape does not explain the photo (at the truth E is mostly the prior's)
+    assert worse_parts["colour"][0] > 100 * parts["colour"][0]
+    assert e_worse[0] > e[0]
 
 
 def test_gradient_matches_finite_differences(scene):
@@ -111,3 +114,55 @@ def test_population_threads_give_the_same_energies(scene, monkeypatch):
     assert np.array_equal(one, two) and np.array_equal(one, again) and np.array_equal(one, third)
     if _kernel.concurrent_kernels():
         assert any(key[0] == (40, obj.ns + obj.nc + 2) and key[3] == obj.K for key in _objective._SPLIT_VERDICTS)
+
+
+def _disc_pixels(width=200, height=150):
+    yy, xx = np.mgrid[:height, :width]
+    inside = ((yy - 75) / 70.0) ** 2 + ((xx - 100) / 60.0) ** 2 < 1
+    return np.flatnonzero(inside.ravel()), xx.ravel(), yy.ravel()
+
+
+def test_stratified_points_draw_every_pixel_equally_often():
+    from engine.objective._objective import stratified_pixels
+
+    covered, _, _ = _disc_pixels()
+    rng = np.random.default_rng(0)
+    k, draws = 500, 2000
+    counts = np.zeros(covered.max() + 1)
+    for _ in range(draws):
+        pick = stratified_pixels(covered, 200, k, rng)
+        assert len(pick) == k and np.isin(pick, covered).all()
+        counts[pick] += 1
+    rate = counts[covered] / draws
+    p = k / len(covered)
+    assert abs(rate.mean() - p) < 1e-3                        # the same inclusion probability as a uniform draw ...
+    assert rate.std() < 1.2 * np.sqrt(p * (1 - p) / draws)     # ... for every pixel (binomial scatter only)
+
+
+def test_stratified_points_estimate_a_smooth_field_with_less_variance():
+    from engine.objective._objective import stratified_pixels
+
+    covered, xx, yy = _disc_pixels()
+    field = np.sin(xx / 9.0) + np.cos(yy / 7.0)                 # a residual correlated over ~10 px
+    rng = np.random.default_rng(1)
+    strat = [field[stratified_pixels(covered, 200, 300, rng)].mean() for _ in range(400)]
+    uniform = [field[rng.choice(covered, 300, replace=False)].mean() for _ in range(400)]
+    assert abs(np.mean(strat) - field[covered].mean()) < 3 * np.std(strat) / np.sqrt(400)   # unbiased
+    assert np.var(strat) < 0.3 * np.var(uniform)
+
+
+def test_objective_sampling_modes(tiny_model, render_face):
+    m = tiny_model
+    result, cam, light, a, b, _ = render_face(1, 0.5)
+    lay = ParameterLayout(m.n_shape, m.n_colour)
+    lay.x_init = x = lay.vector(a, b, light)
+    lm = cam.project(m.landmark_positions(a))
+    energies = {}
+    for mode in ("stratified", "random"):
+        obj = Objective(m, result.to_uint8(), lay, cam, lm, n_points=400, rng=0, sampling=mode)
+        assert obj.K == 400
+        energies[mode] = obj.energy_full(x[None])[0]
+    assert energies["stratified"] != energies["random"]        # different points, both near the true optimum
+    assert max(energies.values()) < 1e-3
+    with pytest.raises(ValueError, match="sampling must be one of"):
+        Objective(m, result.to_uint8(), lay, cam, lm, n_points=400, rng=0, sampling="grid")

@@ -254,7 +254,9 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model, estimator, drop):
     prior0, lm0 = obj.shape_prior.copy(), obj.landmark_weight
     assert noise["lambda"] == noise["lambda_start"]
     update_photo_noise(obj, truth, noise)
-    assert noise["sigma2"] == pytest.approx(0.02 ** 2, rel=0.3)
+    # the photo is sampled bilinearly between pixels: white noise of variance s² reads as
+    # s² ((1-f)² + f²)((1-g)² + g²) at sub-pixel offsets (f, g), between s²/4 and s² (+ 8-bit steps)
+    assert 0.25 * 0.02 ** 2 < noise["sigma2"] < 1.1 * 0.02 ** 2
     assert noise["lambda"] < drop * noise["lambda_start"]
     factor = noise["lambda"] / noise["lambda_start"]
     assert np.allclose(obj.shape_prior, prior0 * factor)

@@ -10,7 +10,9 @@
   landmarks (so it does not depend on the image resolution).
 
 The sample points are drawn (by :meth:`Objective.resample`) from the pixels covered by a z-buffer
-render of a reference estimate, so they are visible and area-weighted in the image. A point is a
+render of a reference estimate, so they are visible and area-weighted in the image; by default
+one from each of ``K`` equal runs of a Z-order curve through those pixels (stratified sampling: an
+even cover of the face, so the energy a draw estimates varies less between draws). A point is a
 barycentric combination of its triangle's 3 vertices, so its rows of the shape and colour bases
 are precombined once: synthesising ``P`` faces at ``K`` points is two ``(P, k) @ (k, 3K)`` GEMMs.
 Normals follow each member's shape: the area-weighted vertex normal is bilinear in the vertex

@@ -151,18 +151,15 @@ def test_stratified_points_estimate_a_smooth_field_with_less_variance():
     assert np.var(strat) < 0.3 * np.var(uniform)
 
 
-def test_objective_sampling_modes(tiny_model, render_face):
-    m = tiny_model
-    result, cam, light, a, b, _ = render_face(1, 0.5)
-    lay = ParameterLayout(m.n_shape, m.n_colour)
-    lay.x_init = x = lay.vector(a, b, light)
-    lm = cam.project(m.landmark_positions(a))
+def test_objective_sampling_modes(scene):
+    obj, x = scene
     energies = {}
     for mode in ("stratified", "random"):
-        obj = Objective(m, result.to_uint8(), lay, cam, lm, n_points=400, rng=0, sampling=mode)
-        assert obj.K == 400
-        energies[mode] = obj.energy_full(x[None])[0]
+        other = Objective(obj.model, obj.photo, obj.layout, obj.camera0, obj.landmarks2d, n_points=400, rng=0,
+                          sampling=mode)
+        assert other.K == 400
+        energies[mode] = other.energy_full(x[None])[0]
     assert energies["stratified"] != energies["random"]        # different points, both near the true optimum
     assert max(energies.values()) < 1e-3
     with pytest.raises(ValueError, match="sampling must be one of"):
-        Objective(m, result.to_uint8(), lay, cam, lm, n_points=400, rng=0, sampling="grid")
+        Objective(obj.model, obj.photo, obj.layout, obj.camera0, obj.landmarks2d, n_points=400, sampling="grid")

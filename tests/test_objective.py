@@ -98,22 +98,24 @@ def test_free_vector_round_trip(scene):
 
 
 def test_population_threads_give_the_same_energies(scene, monkeypatch):
-    from engine.objective import _kernel, _objective
+    from engine.objective import _objective
 
     obj, x = scene
     lay = obj.layout
     X = np.clip(x + 0.02 * np.random.default_rng(4).standard_normal((40, lay.size)) * (lay.upper - lay.lower),
                 lay.lower, lay.upper)
-    one = obj.energy_full(X)
-    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", 100)      # the scene has 400 points
+    whole = obj.energy_full(X)                                     # one column range: the scene's 400 points
+    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", 100)
+    assert obj._split_columns(len(X)) > 0 and obj._split_columns(2 * _objective._MIN_SPLIT_ROWS - 1) == 0
+    one = obj.energy_full(X)                                       # two ranges, one after the other
     previous = _objective.set_population_threads(2)
     try:
-        two, again, third = obj.energy_full(X), obj.energy_full(X), obj.energy_full(X)   # seen, checked, used
+        two, again = obj.energy_full(X), obj.energy_full(X)        # two ranges, the second on the helper
     finally:
         _objective.set_population_threads(previous)
-    assert np.array_equal(one, two) and np.array_equal(one, again) and np.array_equal(one, third)
-    if _kernel.concurrent_kernels():
-        assert any(key[0] == (40, obj.ns + obj.nc + 2) and key[3] == obj.K for key in _objective._SPLIT_VERDICTS)
+    assert _objective._HELPER is not None
+    assert np.array_equal(one, two) and np.array_equal(one, again)
+    np.testing.assert_allclose(one, whole, rtol=1e-5)              # a split moves the last bits at most
 
 
 def _disc_pixels(width=200, height=150):

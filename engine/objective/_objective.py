@@ -50,8 +50,6 @@ _MIN_SPLIT_ROWS = 16
 _MIN_SPLIT_POINTS = 1000
 #: This thread's share of the products' columns (measured in a fit: 0.5 and 0.6 alike, 0.7 slower).
 _MAIN_SHARE = 0.5
-_SPLIT_VERDICTS: dict = {}
-_SPLIT_SEEN: set = set()
 _HELPER = None
 _HELPER_LOCK = threading.Lock()
 
@@ -59,13 +57,13 @@ _HELPER_LOCK = threading.Lock()
 def set_population_threads(n: int) -> int:
     """Evaluate each population on up to ``n`` threads (1 or 2; returns the previous setting).
 
-    With 2, :meth:`Objective.energy_full` shares a population with a helper thread: each makes
-    half of the columns (sample points) of the three GEMMs, then the colour kernel of half of the
-    members (BLAS and numba on one thread each; both release the interpreter lock), and this
-    thread also the landmark and prior terms. Every energy is computed exactly as on one thread
-    (an element of a product or a member's kernel iteration does not depend on the others; a
-    split BLAS shape is first checked to give the same bits), so only the wall time changes.
-    Per process.
+    With 2, :meth:`Objective.energy_full` shares a population with a helper thread: it makes the
+    second of the two column ranges (sample points) of the three GEMMs, then the colour kernel of
+    half of the members (BLAS and numba on one thread each; both release the interpreter lock),
+    and this thread the first range and the landmark and prior terms. Every energy is computed
+    exactly as on one thread, which makes the same two column ranges one after the other (an
+    element of a product, or a member's kernel iteration, does not depend on the others), so only
+    the wall time changes. Per process.
     """
     global _POPULATION_THREADS
     previous, _POPULATION_THREADS = _POPULATION_THREADS, max(1, min(int(n), 2))
@@ -80,24 +78,6 @@ def _helper():
             from concurrent.futures import ThreadPoolExecutor
             _HELPER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-population")
         return _HELPER
-
-
-def _split_agrees(objective, A: np.ndarray, S, C, Nrm, cut: int) -> bool:
-    """Whether the GEMMs of this shape made in two column ranges give the single call's bits
-    (compared once per shape and process, at the shape's second call, on the objective's own
-    operands; the products are left in ``S, C, Nrm`` either way, the caller makes them again)."""
-    key = (A.shape, objective.ns, objective.nc, objective.K, cut)
-    verdict = _SPLIT_VERDICTS.get(key)
-    if verdict is None and key not in _SPLIT_SEEN:
-        _SPLIT_SEEN.add(key)          # a shape met once (the curvature probes) is not worth the check
-        return False
-    if verdict is None:
-        whole = [np.empty_like(S), np.empty_like(C), np.empty_like(Nrm)]
-        objective._products(A, *whole, 0, S.shape[1])
-        objective._products(A, S, C, Nrm, 0, cut)
-        objective._products(A, S, C, Nrm, cut, S.shape[1])
-        verdict = _SPLIT_VERDICTS[key] = all(np.array_equal(a, b) for a, b in zip(whole, (S, C, Nrm)))
-    return verdict
 
 
 def _blend(mean: np.ndarray, corner_rows: list, corners: np.ndarray, bary: np.ndarray):
@@ -485,17 +465,21 @@ class Objective:
                                   for name, n in (("ambient_r", 3), ("diffuse_r", 3), ("specular", 1),
                                                   ("shininess", 1), ("gain_r", 3), ("offset_r", 3), ("contrast", 1))]
         S, C, Nrm = self._synthesis_buffers(P)
-        cut = self._split_columns(A, S, C, Nrm)        # 0: all here; else the helper makes columns cut:
-        half = P // 2 if cut else 0                    # ... and the colour kernel of members half:
+        cut = self._split_columns(P)                   # 0: one range; else columns :cut, cut: (sample points)
+        helped = cut and _POPULATION_THREADS > 1
+        half = P // 2 if helped and self.use_kernel and concurrent_kernels() else 0   # the helper's kernel: members half:
         made = later = None
-        if cut:   # the helper's jobs run in order; its kernel waits for this thread's columns too
+        if helped:   # the helper's jobs run in order; its kernel waits for this thread's columns too
             mine_made = threading.Event()
             made = _helper().submit(self._products, A, S, C, Nrm, cut, 3 * K)
-            later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P, mine_made)
+            if half:
+                later = _helper().submit(self._colour_rows, S, C, Nrm, members, half, P, mine_made)
         try:
             self._products(A, S, C, Nrm, 0, cut or 3 * K)
+            if cut and not helped:
+                self._products(A, S, C, Nrm, cut, 3 * K)
         finally:
-            if cut:
+            if helped:
                 mine_made.set()
         e_prior = X[:, :ns] ** 2 @ self.shape_prior + X[:, ns:ns + nc] ** 2 @ self.colour_prior
         if self.focal_prior is not None:
@@ -536,20 +520,17 @@ class Objective:
         np.matmul(A[:, ns + 1:], self._c_aug32[:, lo:hi], out=C[:, lo:hi])
         np.matmul(A[:, :ns + 1], self._n_aug32[:, lo:hi], out=Nrm[:, lo:hi])
 
-    def _split_columns(self, A: np.ndarray, S, C, Nrm) -> int:
-        """Where the products' columns split between this thread and the helper (0: no split).
+    def _split_columns(self, P: int) -> int:
+        """Where the products' columns split in two ranges (0: one range), on one thread or two.
 
-        An element of a product does not depend on the other columns, nor a member's colour term
-        on the other members; but BLAS picks its kernel by shape, so a split is used only where,
-        for this shape, it gave the single call's bits (checked once per shape and process,
-        :func:`_split_agrees`), and only where numba's threads may be entered from two threads.
-        (Columns, not rows: each thread then packs half of the bases instead of all of them.)
+        BLAS picks its kernel by a product's shape, so one range and two ranges can differ in the
+        last bits; the split is therefore decided by the population's size and the points alone,
+        never by the threads, and a fit gives the same bits on one thread as on two. (Columns,
+        not rows: each thread then packs half of the bases instead of all of them.)
         """
-        cut = int(3 * self.K * _MAIN_SHARE) // 16 * 16      # 64-byte aligned
-        if (_POPULATION_THREADS < 2 or len(A) < 2 * _MIN_SPLIT_ROWS or self.K < _MIN_SPLIT_POINTS
-                or not (self.use_kernel and concurrent_kernels())):
+        if P < 2 * _MIN_SPLIT_ROWS or self.K < _MIN_SPLIT_POINTS:
             return 0
-        return cut if _split_agrees(self, A, S, C, Nrm, cut) else 0
+        return int(3 * self.K * _MAIN_SHARE) // 16 * 16      # 64-byte aligned
 
     def _colour_rows(self, S, C, Nrm, members: list, lo: int, hi: int, ready=None):
         """The fused colour kernel on members ``lo:hi`` (None: no kernel; the numpy path is used),

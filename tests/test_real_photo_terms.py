@@ -119,6 +119,36 @@ def test_map_landmark_fit_recovers_the_camera(scene):
     assert angle < 2.0
 
 
+@pytest.mark.parametrize("nu", [2.0, 0.0])
+def test_compiled_pose_step_is_the_numpy_loop(nu, monkeypatch):
+    """The compiled robust LM pose step (engine/pose/_refine_kernel.py) takes the numpy loop's steps:
+    the same pose from a perturbed start, outliers and left-out landmarks included."""
+    import cv2
+
+    pytest.importorskip("numba")
+    from engine.pose import _landmark_fit, _refine_kernel
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pts = rng.standard_normal((68, 3)) * 40
+        R = cv2.Rodrigues(rng.standard_normal(3))[0]
+        truth = Camera(R, [5.0, -3.0, 600.0], 1500.0, 256, 256, 512, 512)
+        lm = truth.project(pts) + rng.standard_normal((68, 2)) * 3
+        lm[rng.integers(0, 68, 5)] += 40                                  # gross outliers
+        start = Camera(cv2.Rodrigues(0.15 * rng.standard_normal(3))[0] @ R, truth.t + rng.standard_normal(3) * 10,
+                       1500.0, 256, 256, 512, 512)
+        inv_s2 = np.full(68, 1 / 9.0)
+        inv_s2[:3] = 0.0                                                  # left out
+        compiled = _landmark_fit._refine_pose(start, pts, lm, inv_s2, nu)
+        with monkeypatch.context() as mp:
+            mp.setattr(_refine_kernel, "HAVE_NUMBA", False)
+            assert _refine_kernel.refine_pose(start.R, start.t, 1500.0, 256, 256, pts, lm, inv_s2, nu, 8) is None
+            loop = _landmark_fit._refine_pose(start, pts, lm, inv_s2, nu)
+        np.testing.assert_allclose(compiled.R, loop.R, atol=1e-8)
+        np.testing.assert_allclose(compiled.t, loop.t, rtol=1e-8, atol=1e-6)
+        assert np.abs(compiled.R - R).max() < 0.05                        # and it converged
+
+
 def test_focal_search_steps_over_focals_without_a_pose():
     """A focal whose pose solve fails (the mirrored solution behind the camera) is ruled out, not the
     whole search; only when every focal fails is its error raised."""

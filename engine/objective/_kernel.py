@@ -408,8 +408,8 @@ def _load_kernel(integer: bool) -> None:
 
 
 def preload() -> None:
-    """Load the colour kernel a fit calls first (integer specular exponent) and the landmark
-    kernel now, and load numba's threading layer, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
+    """Load the colour kernel a fit calls first (integer specular exponent), the landmark
+    kernel and the MAP start's pose step now, and load numba's threading layer, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
     numba's type registries, the cached machine code). A caller with other work in flight
     (``facefit fit`` while its landmarks are detected) overlaps them; nothing changes in what
     the kernels compute: the same cached code is loaded either way."""
@@ -426,6 +426,9 @@ def preload() -> None:
                                np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)
+        from ..pose._refine_kernel import preload as pose_kernel
+
+        pose_kernel()                       # the MAP start's pose step
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem: the numpy path, as on first use
         _fail(exc)
 

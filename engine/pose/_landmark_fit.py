@@ -109,9 +109,16 @@ def _own_q(cam, pts, lm, inv_s2, nu, shift):
 def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarray, nu: float,
                  iterations: int = 8, shift=None) -> Camera:
     """Robust Levenberg–Marquardt on rotation (left-multiplied increments) and translation, fixed
-    focal; a step is taken only when it lowers the robust cost."""
+    focal; a step is taken only when it lowers the robust cost (compiled for independent landmarks:
+    :mod:`engine.pose._refine_kernel`; this loop is its reference)."""
     import cv2
 
+    if shift is None:
+        from ._refine_kernel import refine_pose
+
+        done = refine_pose(cam.R, cam.t, cam.focal, cam.cx, cam.cy, pts, lm, inv_s2, nu, iterations)
+        if done is not None:
+            return Camera(done[0], done[1], cam.focal, cam.cx, cam.cy, cam.width, cam.height)
     R, t, f = cam.R.copy(), cam.t.copy(), cam.focal
     cost, r, q, Xc, c = _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu, shift)
     damping = 1e-6

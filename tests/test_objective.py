@@ -104,8 +104,9 @@ def test_population_threads_give_the_same_energies(scene, monkeypatch):
     lay = obj.layout
     X = np.clip(x + 0.02 * np.random.default_rng(4).standard_normal((40, lay.size)) * (lay.upper - lay.lower),
                 lay.lower, lay.upper)
-    whole = obj.energy_full(X)                                     # one column range: the scene's 400 points
-    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", 100)
+    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", obj.K + 1)
+    whole = obj.energy_full(X)                                     # one column range
+    monkeypatch.setattr(_objective, "_MIN_SPLIT_POINTS", obj.K)
     assert obj._split_columns(len(X)) > 0 and obj._split_columns(2 * _objective._MIN_SPLIT_ROWS - 1) == 0
     one = obj.energy_full(X)                                       # two ranges, one after the other
     previous = _objective.set_population_threads(2)

@@ -45,9 +45,9 @@ _BUFFER_ROWS = 256
 #: Threads that evaluate a population (:func:`set_population_threads`); 1: the caller's alone.
 _POPULATION_THREADS = 1
 #: Fewest members in each half, and fewest sample points, of a population worth splitting
-#: (below, handing over costs what the helper saves; measured: K = 500 gained nothing).
+#: (below, handing over costs what the helper saves; the coarse stages' 500 points gain: docs/speed.md).
 _MIN_SPLIT_ROWS = 16
-_MIN_SPLIT_POINTS = 1000
+_MIN_SPLIT_POINTS = 400
 #: This thread's share of the products' columns (measured in a fit: 0.5 and 0.6 alike, 0.7 slower).
 _MAIN_SHARE = 0.5
 _HELPER = None

@@ -13,6 +13,7 @@ x-facefit-env: &facefit-env
   FACEFIT_MAX_PIXELS: "40000000"         # 40 megapixels
   FACEFIT_JOB_TIMEOUT: "900"
   FACEFIT_RESULT_TTL: "86400"
+  FACEFIT_FIT_THREADS: "0"               # a job takes two threads when two CPUs are free as it starts
 
 services:
   redis:

@@ -193,11 +193,12 @@ def _run_fit(args: argparse.Namespace) -> int:
 
     from engine.fitting import FitError, FitOptions, fit, fit_multi
     from engine.objective._kernel import preload
+    from engine._threads import free_cpus
     from engine.objective._objective import set_population_threads
     from engine.output import write_outputs
 
     preload()   # numba's kernels load while the landmarks are detected in the other process
-    threads_before = set_population_threads(args.threads or _free_cpus(1 + _detecting()))
+    threads_before = set_population_threads(args.threads or free_cpus(1 + _detecting()))
     gc.freeze()  # the collector need not re-scan the imported modules (numba's are large) ...
     gc.enable()
 
@@ -238,45 +239,6 @@ def _run_fit(args: argparse.Namespace) -> int:
         print(f"  {name:12s} {path}")
     gc.freeze()      # ... nor the fit's objects as the interpreter exits
     return 0
-
-
-def _free_cpus(own: int = 1) -> int:
-    """2 when this process may use two CPUs that others are not keeping busy, else 1.
-
-    ``own``: runnable tasks of this fit (this process, a landmark child still detecting). Others are
-    counted now (the kernel's runnable count), not by the 1-minute load average, which still holds
-    this user's previous fit for a minute after it ended; the load average is the fallback.
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cpus = os.cpu_count() or 1
-    if cpus < 2:
-        return 1
-    others = _runnable_others(own)
-    if others is None:
-        try:
-            others = os.getloadavg()[0]
-        except OSError:  # pragma: no cover - no load average on this platform
-            others = 0.0
-    return 2 if others < cpus - 1.5 else 1
-
-
-def _runnable_others(own: int, samples: int = 9) -> float | None:
-    """Runnable tasks besides ``own``: the median of a few readings of ``/proc/loadavg``'s running
-    count, 1 ms apart (one reading catches a shell's or a daemon's blip); None where it is missing."""
-    import time
-
-    counts = []
-    try:
-        for i in range(samples):
-            with open("/proc/loadavg") as fh:
-                counts.append(int(fh.read().split()[3].split("/")[0]))
-            if i + 1 < samples:
-                time.sleep(0.001)
-    except (OSError, ValueError, IndexError):
-        return None
-    return max(0.0, float(sorted(counts)[len(counts) // 2]) - own)
 
 
 def _start_detection(args: argparse.Namespace) -> list:

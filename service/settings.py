@@ -71,6 +71,9 @@ class Settings(BaseSettings):
                                                             "(abandoned jobs are failed or re-queued)")
     progress_interval: float = Field(0.5, gt=0, description="seconds between progress writes from a running fit")
     preload_models: bool = Field(True, description="worker loads every model at start-up, before forking jobs")
+    fit_threads: int = Field(0, ge=0, le=2, description="threads a worker's fit evaluates its population on (1 or "
+                                                        "2; the results are the same either way); 0: two when two "
+                                                        "CPUs are free as the job starts, else one")
 
     # --- access (no keys: every client may use the API, as for local use)
     api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; when set, every /v1/ request "

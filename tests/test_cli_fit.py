@@ -155,7 +155,7 @@ def test_bad_option(case, capsys, tmp_path):
 def test_threads_follow_the_cpus_others_keep_busy_now(monkeypatch):
     """The second population thread is taken only when no other task is runnable on a 2-CPU share:
     a busy process counts at once (the 1-minute load average would still hold the past)."""
-    from engine.cli import _free_cpus, _runnable_others
+    from engine._threads import free_cpus as _free_cpus, runnable_others as _runnable_others
 
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])

@@ -153,3 +153,20 @@ def test_worker_and_cli_store_the_same_artefacts(job_and_conn, tmp_path, capsys)
         report.pop("timings")
     assert worker_report == cli_report
     assert store.get(job.id, "mesh.glb") == (tmp_path / "cli" / "mesh.glb").read_bytes()
+
+
+@pytest.mark.parametrize("setting, expected", [(1, 1), (2, 2)])
+def test_a_job_fits_on_the_threads_its_setting_names(setting, expected):
+    from engine.objective import _objective
+    from service.settings import Settings
+    from worker.tasks import _population_threads
+
+    before = _objective.set_population_threads(1)
+    try:
+        with _population_threads(Settings(fit_threads=setting)):
+            assert _objective._POPULATION_THREADS == expected
+        assert _objective._POPULATION_THREADS == 1                  # restored after the job
+        with _population_threads(Settings(fit_threads=0)):          # auto: what the CPUs allow now
+            assert _objective._POPULATION_THREADS in (1, 2)
+    finally:
+        _objective.set_population_threads(before)

@@ -20,6 +20,7 @@ import importlib
 import logging
 import os
 import time
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,19 @@ from service.store import make_store
 from . import models
 
 log = logging.getLogger("facefit.worker")
+
+
+@contextmanager
+def _population_threads(settings):
+    """The fit's population threads (``FACEFIT_FIT_THREADS``; 0: two when two CPUs are free now)."""
+    from engine._threads import free_cpus
+    from engine.objective._objective import set_population_threads
+
+    before = set_population_threads(settings.fit_threads or free_cpus(1))
+    try:
+        yield
+    finally:
+        set_population_threads(before)
 
 
 def _engine():
@@ -155,8 +169,9 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
         from engine.io import exif_focal_options
 
         options = {**exif_focal_options(data, image.shape), **dict(request.get("options") or {})}
-        result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
-                     options=options, callback=reporter)
+        with _population_threads(settings):
+            result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
+                         options=options, callback=reporter)
         fit_seconds = time.perf_counter() - t0
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)
@@ -210,8 +225,9 @@ def _run_several(job, request, settings, store, reporter, data, image, model, n_
     focal = exif[0] if all(e == exif[0] for e in exif) else {}     # one camera's focal for all, else each searched
     options = {**focal, **dict(request.get("options") or {})}
     t0 = time.perf_counter()
-    result = fit_multi(images, model, method=request.get("method", "ga"), landmarks=landmarks, options=options,
-                       callback=reporter, names=[f"photo {k}" for k in range(1, n_photos + 1)])
+    with _population_threads(settings):
+        result = fit_multi(images, model, method=request.get("method", "ga"), landmarks=landmarks, options=options,
+                           callback=reporter, names=[f"photo {k}" for k in range(1, n_photos + 1)])
     fit_seconds = time.perf_counter() - t0
     if reporter.cancelled or reporter.check_cancel():
         return _cancelled(job, store)

@@ -467,7 +467,8 @@ class Objective:
         S, C, Nrm = self._synthesis_buffers(P)
         cut = self._split_columns(P)                   # 0: one range; else columns :cut, cut: (sample points)
         helped = cut and _POPULATION_THREADS > 1
-        half = P // 2 if helped and self.use_kernel and concurrent_kernels() else 0   # the helper's kernel: members half:
+        # ... and the helper's colour kernel, members half:
+        half = P // 2 if helped and self.use_kernel and concurrent_kernels() else 0
         made = later = None
         if helped:   # the helper's jobs run in order; its kernel waits for this thread's columns too
             mine_made = threading.Event()

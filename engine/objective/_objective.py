@@ -467,7 +467,7 @@ class Objective:
         S, C, Nrm = self._synthesis_buffers(P)
         cut = self._split_columns(P)                   # 0: one range; else columns :cut, cut: (sample points)
         helped = cut and _POPULATION_THREADS > 1
-        # ... and the helper's colour kernel, members half:
+        # the helper also runs the colour kernel of members half: (where numba may be entered from two threads)
         half = P // 2 if helped and self.use_kernel and concurrent_kernels() else 0
         made = later = None
         if helped:   # the helper's jobs run in order; its kernel waits for this thread's columns too

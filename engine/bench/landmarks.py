@@ -267,8 +267,9 @@ def definition_samples(shared: Path, model_path: Path) -> dict[str, list[dict]]:
     return out
 
 
-def noise_model(samples: dict[str, list[dict]]) -> dict:
-    """Maximum-likelihood Student-t ``(s, ν)`` per landmark group and source (and pooled)."""
+def noise_model(samples: dict[str, list[dict]], pool_without: tuple[str, ...] = ()) -> dict:
+    """Maximum-likelihood Student-t ``(s, ν)`` per landmark group and source, and pooled over the
+    sources not in ``pool_without`` (fitted and listed on their own only)."""
     from engine.landmarks._noise import GROUPS, face_size, fit_student_t
 
     table: dict = {}
@@ -288,7 +289,8 @@ def noise_model(samples: dict[str, list[dict]]) -> dict:
                 s, nu = fit_student_t(e)
                 table[source][g] = {"n": len(e), "scale": s, "nu": nu,
                                     "median": float(np.median(np.linalg.norm(e, axis=1)))}
-                pooled[g].append(e)
+                if source not in pool_without:
+                    pooled[g].append(e)
     table["pooled"] = {}
     all_e = []
     for g, chunks in pooled.items():
@@ -299,7 +301,7 @@ def noise_model(samples: dict[str, list[dict]]) -> dict:
     # one ν for all groups: the pooled errors, each divided by its group's scale
     z = np.concatenate([e / table["pooled"][g]["scale"] for g, e in zip(pooled, all_e)])
     table["nu_common"] = fit_student_t(z)[1]
-    table["shift_share"] = group_shift_share(samples)
+    table["shift_share"] = group_shift_share({k: v for k, v in samples.items() if k not in pool_without})
     return table
 
 
@@ -397,8 +399,10 @@ def main(argv: list[str] | None = None) -> int:
 
         table = noise_model(noise_samples(shared))
         print("Detection (detector against annotations):\n\n" + noise_markdown(table))
-        definition = noise_model(definition_samples(shared, args.model or default_model_path()))
-        print("\nDefinition (annotations against the model's landmark vertices):\n\n" + noise_markdown(definition))
+        # dev's annotation is the scans' own convention; a detector's or a user's is another one
+        definition = noise_model(definition_samples(shared, args.model or default_model_path()), pool_without=("dev",))
+        print("\nDefinition (annotations against the model's landmark vertices; pooled: the conventions other "
+              "than the scans' own, xpop and james):\n\n" + noise_markdown(definition))
         args.out.with_name("landmark_noise.json").write_text(json.dumps({"detection": table,
                                                                          "definition": definition}, indent=1))
         return 0

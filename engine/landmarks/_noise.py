@@ -12,7 +12,8 @@ engine.bench.landmarks --noise``, maximum likelihood per group, ``docs/landmarks
 
 * **definition**: even on the best-fitting face (each ground truth projected onto the model in 3D)
   the model's landmark vertices are not where another data set's annotation puts the landmarks
-  (``dev``, ``xpop``, james pooled) — the whole error of exact *given* landmarks;
+  (``xpop`` and james pooled: the conventions other than the scans' own, which ``dev`` shares) — the
+  whole error of exact *given* landmarks;
 * **detection**: the detector against the annotation (the annotated real photos and ``xpop``).
 
 Detected landmarks get both (their variances add), given ones the definition part alone — or one
@@ -31,16 +32,20 @@ GROUPS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36), "e
 
 #: Per-group Student-t scales (fraction of the outer-eye-corner distance) and ν, fitted by
 #: ``python -m engine.bench.landmarks --noise`` (figures and data in docs/landmarks.md):
-#: the detector against annotations, and annotations against the model's landmark vertices.
+#: the detector against annotations, and annotations against the model's landmark vertices —
+#: those of conventions other than the scans' own (``xpop``, james), since neither a detector nor
+#: a user annotates in the scans' convention.
 DETECTION_SCALE = {"jaw": 0.038, "brows": 0.045, "nose": 0.022, "eyes": 0.020, "mouth": 0.023}
-DEFINITION_SCALE = {"jaw": 0.066, "brows": 0.034, "nose": 0.018, "eyes": 0.027, "mouth": 0.029}
+DEFINITION_SCALE = {"jaw": 0.075, "brows": 0.045, "nose": 0.028, "eyes": 0.032, "mouth": 0.034}
 DETECTED_NU = 2.0
+#: Heavier-tailed than the two measured conventions (near-Gaussian), so that one slipped point of a
+#: user's annotation cannot bend the face.
 GIVEN_NU = 5.0
 
 #: The share of each group's error variance that is a shift of the whole group (the rest is each
 #: point's own), measured the same way (``group_shift_share`` in ``engine/bench/landmarks.py``).
 DETECTION_SHIFT_SHARE = {"jaw": 0.35, "brows": 0.80, "nose": 0.71, "eyes": 0.71, "mouth": 0.57}
-DEFINITION_SHIFT_SHARE = {"jaw": 0.44, "brows": 0.54, "nose": 0.31, "eyes": 0.42, "mouth": 0.31}
+DEFINITION_SHIFT_SHARE = {"jaw": 0.39, "brows": 0.45, "nose": 0.27, "eyes": 0.40, "mouth": 0.38}
 
 OUTER_EYE_CORNERS = (36, 45)
 

@@ -141,12 +141,13 @@ def test_a_photo_of_somebody_else_is_left_out_of_the_identity(tiny_model, face):
     a2, b2 = m.sample(np.random.default_rng(11))
     shots = [_shot(m, face, 0.35, 1), _shot(m, face, -0.35, 2), _shot(m, (0.8 * a2, 0.6 * b2), 0.1, 3)]
     images, marks = [s[0] for s in shots], [s[1] for s in shots]
-    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    exact = {**FAST, "given_landmark_scale": 0.005}     # the model's own landmark vertices, projected
+    res = fit(images, m, landmarks=marks, options=exact, rng=0)
     assert [pf.outlier for pf in res.photos] == [False, False, True]
     assert len(res.warnings) == 1 and res.warnings[0].startswith("photo 3 may show somebody else")
     assert res.photos[2].score > 1.5 * max(res.photos[0].score, res.photos[1].score)
     # the stranger no longer pulls the identity: it is the fit of the two photos without it
-    pair = fit(images[:2], m, landmarks=marks[:2], options=FAST, rng=0)
+    pair = fit(images[:2], m, landmarks=marks[:2], options=exact, rng=0)
     assert pair.warnings == []
     assert np.allclose(res.alpha, pair.alpha) and np.allclose(res.beta, pair.beta)
     assert _rms(m, m.shape(res.alpha), a) < 0.5 * _rms(m, m.shape_mean, a)

@@ -18,6 +18,13 @@ right; each xpop face's frontal + turned (scored against the frontal ground trut
 photos (each scored against its own ground truth with that photo's expression); and james + another
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
 
+``--seeds 1-6`` runs every fit once per seed (the GA's and the sample points' luck moves a real photo's
+error by 0.1 mm between seeds): each row then gives the mean over the seeds with the standard error of
+the per-seed means, and the worst photo over every seed (with that seed). ``--compare OLD.json`` pairs
+every fit with the same photo, landmark source, method and seed in an earlier run's output and prints,
+per row, the mean per-photo difference (each photo's mean over the seeds first), its standard error
+over the photos and how many photos got better: the figure that tells a change from the seeds' luck.
+
 ``--multi-cost`` measures what several photos cost (issue 8's targets), each fit in a fresh
 process: wall and CPU seconds of one 512² dev photo against two (with and without the identity
 check; ``--repeats`` interleaved runs of each, medians), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
@@ -272,7 +279,8 @@ def multi_cost(model_path, options, seed, cost_options, repeats: int = 3) -> lis
 
 
 def summarise(records: list[dict]) -> list[dict]:
-    """Per set × condition × source × method: mean errors, ratio of means, worst photo."""
+    """Per set × condition × source × method: mean errors, ratio of means, worst photo (over every
+    seed), and with several seeds the standard error of the per-seed mean errors."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
         if "fit_mm" in r:
@@ -283,10 +291,18 @@ def summarise(records: list[dict]) -> list[dict]:
         mean_mm = float(np.mean([r["mean_face_mm"] for r in rs]))
         prior_mm = float(np.mean([r.get("prior_face_mm", r["mean_face_mm"]) for r in rs]))
         worst = max(rs, key=lambda r: r.get("worst_photo_ratio", r["ratio"]))   # "all": its worst photo
+        per_seed: dict = {}
+        for r in rs:
+            per_seed.setdefault(r.get("seed"), []).append(r["fit_mm"])
+        seed_means = np.array([np.mean(v) for v in per_seed.values()])
         rows.append({"set": s, "condition": c, "landmarks": src, "method": m, "n": len(rs),
-                     "mean_face_mm": mean_mm, "fit_mm": fit_mm, "ratio": fit_mm / mean_mm,
+                     "seeds": len(per_seed), "mean_face_mm": mean_mm, "fit_mm": fit_mm,
+                     "fit_mm_se": (float(seed_means.std(ddof=1) / np.sqrt(len(seed_means)))
+                                   if len(seed_means) > 1 else None),
+                     "ratio": fit_mm / mean_mm,
                      "prior_face_mm": prior_mm, "prior_ratio": fit_mm / prior_mm,
                      "worst_ratio": worst.get("worst_photo_ratio", worst["ratio"]), "worst_photo": worst["photo"],
+                     "worst_seed": worst.get("seed"),
                      "seconds": float(np.median([r["seconds"] for r in rs]))})
         focal = [r["focal_px"] / r["true_focal_px"] for r in rs if r.get("true_focal_px") and r.get("focal_px")]
         if focal:      # the fitted camera against the true one
@@ -294,17 +310,74 @@ def summarise(records: list[dict]) -> list[dict]:
     return rows
 
 
+def compare(records: list[dict], before: list[dict]) -> list[dict]:
+    """Paired per-photo differences (mm) of ``records`` against ``before`` (an earlier run's records).
+
+    Fits are paired by set, photo, condition, landmark source, method and seed; each photo's
+    difference is its mean over the paired seeds, and a row gives the mean over the photos, its
+    standard error (over the photos; for a set of one photo, over its seeds) and how many photos
+    got better (a smaller error).
+    """
+    def key(r):
+        return r["set"], r["photo"], r["condition"], r["source"], r["method"], r.get("seed")
+
+    old = {key(r): r for r in before if "fit_mm" in r}
+    photos: dict[tuple, dict[str, list[float]]] = {}
+    for r in records:
+        o = old.get(key(r))
+        if "fit_mm" in r and o is not None:
+            group = photos.setdefault((r["set"], r["condition"], r["source"], r["method"]), {})
+            group.setdefault(r["photo"], []).append(r["fit_mm"] - o["fit_mm"])
+    rows = []
+    for (s, c, src, m), by_photo in sorted(photos.items()):
+        d = np.array([np.mean(v) for v in by_photo.values()])
+        # one photo (james): the spread is the seeds'
+        spread = d if len(d) > 1 else np.array(next(iter(by_photo.values())))
+        rows.append({"set": s, "condition": c, "landmarks": src, "method": m, "photos": len(d),
+                     "fits": sum(len(v) for v in by_photo.values()), "diff_mm": float(d.mean()),
+                     "diff_mm_se": float(spread.std(ddof=1) / np.sqrt(len(spread))) if len(spread) > 1 else None,
+                     "se_over": "photos" if len(d) > 1 else "seeds", "better": int(np.sum(d < 0))})
+    return rows
+
+
+def compare_markdown(rows: list[dict]) -> str:
+    lines = ["| set | condition | landmarks | method | photos (fits) | fit − before (mm, mean ± s.e.) "
+             "| photos better |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        se = f" ± {r['diff_mm_se']:.3f} (over {r['se_over']})" if r["diff_mm_se"] is not None else ""
+        lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['photos']} "
+                     f"({r['fits']}) | {r['diff_mm']:+.3f}{se} | {r['better']} of {r['photos']} |")
+    return "\n".join(lines)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-6"``, ``"1,3,5"`` or a mix (``"1-3,7"``) → the seeds, in order, each once."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            values = range(int(lo), int(hi) + 1) if sep else [int(part)]
+        except ValueError:
+            raise ValueError(f"bad seeds {text!r}: give e.g. 1-6 or 1,3,5") from None
+        if sep and int(hi) < int(lo):
+            raise ValueError(f"bad seeds {text!r}: {part} runs backwards")
+        seeds.extend(v for v in values if v not in seeds)
+    return seeds
+
+
 def markdown(rows: list[dict]) -> str:
-    head = ("| set | condition | landmarks | method | n | mean face (mm) | fit (mm) | ratio | worst photo "
-            "(ratio) | prior's face (mm) | fit / it | focal / true | s / fit |\n"
+    head = ("| set | condition | landmarks | method | n (seeds) | mean face (mm) | fit (mm) | ratio | worst photo "
+            "(ratio, seed) | prior's face (mm) | fit / it | focal / true | s / fit |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         prior = r.get("prior_face_mm", r["mean_face_mm"])
         focal = f"{r['focal_ratio_median']:.2f}" if "focal_ratio_median" in r else "–"
-        lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['n']} | "
-                     f"{r['mean_face_mm']:.3f} | {r['fit_mm']:.3f} | {r['ratio']:.3f} | "
-                     f"{r['worst_photo']} ({r['worst_ratio']:.3f}) | {prior:.3f} | {r['fit_mm'] / prior:.3f} | "
+        se = f" ± {r['fit_mm_se']:.3f}" if r.get("fit_mm_se") is not None else ""
+        lines.append(f"| {r['set']} | {r['condition']} | {r['landmarks']} | {r['method']} | {r['n']} ({r.get('seeds', 1)}) | "
+                     f"{r['mean_face_mm']:.3f} | {r['fit_mm']:.3f}{se} | {r['ratio']:.3f} | "
+                     f"{r['worst_photo']} ({r['worst_ratio']:.3f}, {r.get('worst_seed')}) | {prior:.3f} | {r['fit_mm'] / prior:.3f} | "
                      f"{focal} | {r['seconds']:.1f} |")
     return "\n".join(lines)
 
@@ -321,6 +394,9 @@ def main(argv=None) -> int:
     p.add_argument("--model", default=None)
     p.add_argument("--options", type=json.loads, default=None, help="FitOptions as JSON")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seeds", default=None, help="several seeds, e.g. 1-6 or 1,3,5 (instead of --seed)")
+    p.add_argument("--compare", default=None, metavar="OLD.json",
+                   help="pair every fit with the same one (photo, landmarks, method, seed) in an earlier output")
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--out", default=str(RESULTS / "accuracy.json"))
     p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
@@ -332,6 +408,16 @@ def main(argv=None) -> int:
     p.add_argument("--oracle-focal", action="store_true",
                    help="give every fit its photo's true focal length (a diagnostic: what the camera costs)")
     args = p.parse_args(argv)
+    try:
+        seeds = parse_seeds(args.seeds) if args.seeds is not None else [args.seed]
+    except ValueError as exc:
+        p.error(str(exc))
+    before = None
+    if args.compare is not None:
+        try:
+            before = json.loads(Path(args.compare).read_text())["records"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            p.error(f"--compare {args.compare}: not an output of this bench ({type(exc).__name__}: {exc})")
     if args.oracle_focal and (args.multi or args.multi_cost):
         p.error("--oracle-focal is for single-photo fits (not with --multi or --multi-cost)")
     model_path = args.model or str(default_model_path())
@@ -354,10 +440,11 @@ def main(argv=None) -> int:
         out.write_text(json.dumps({"cost": rows, "options": args.options}, indent=1))
         return 0
     if args.multi:
-        job, jobs = _multi_job, multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,
-                                           args.seed, args.limit, args.strangers)
+        job, jobs = _multi_job, [j for seed in seeds
+                                 for j in multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,
+                                                     seed, args.limit, args.strangers)]
     else:
-        job, jobs = _job, [(ph, src, m, model_path, args.options, args.seed, args.oracle_focal)
+        job, jobs = _job, [(ph, src, m, model_path, args.options, seed, args.oracle_focal) for seed in seeds
                            for s in args.sets for ph in load_set(s, conditions=args.conditions, limit=args.limit)
                            for src in args.landmarks for m in args.methods]
     t0 = time.perf_counter()
@@ -366,11 +453,17 @@ def main(argv=None) -> int:
             records = list(pool.map(job, jobs))
     else:
         records = [job(j) for j in jobs]
+    for j, r in zip(jobs, records):
+        r["seed"] = j[-2] if job is _job else j[-1]      # the jobs' tuples end (…, seed, oracle) / (…, seed)
     if args.verbose:
         for r in records:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
     rows = summarise(records)
     print(markdown(rows))
+    paired = compare(records, before) if before is not None else None
+    if paired is not None:
+        print(f"\nagainst {args.compare}:")
+        print(compare_markdown(paired) if paired else "no fit in common (same photos, landmarks, method and seeds?)")
     for r in records:
         if r.get("condition") == "stranger" and "fit_mm" in r:
             print(f"stranger {r['photo']} ({r['source']}): flagged {r['stranger_flagged']}, others flagged "
@@ -383,12 +476,13 @@ def main(argv=None) -> int:
     failed = [r for r in records if "error" in r]
     for r in failed:
         print(f"FAILED {r['set']} {r['photo']} {r['source']} {r['method']}: {r['error']}")
-    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; options {args.options}"
+    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; seeds {args.seeds or args.seed}; options {args.options}"
           + ("; the true focal length given" if args.oracle_focal else ""))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"options": args.options, "model": model_path, "seed": args.seed,
-                               "oracle_focal": args.oracle_focal, "rows": rows, "records": records}, indent=1))
+    out.write_text(json.dumps({"options": args.options, "model": model_path, "seeds": seeds,
+                               "oracle_focal": args.oracle_focal, "rows": rows, "records": records,
+                               "compared_with": args.compare, "paired": paired}, indent=1))
     return 0
 
 

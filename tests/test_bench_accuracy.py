@@ -1,0 +1,86 @@
+"""The accuracy bench's bookkeeping over seeds and against an earlier run (engine.bench.accuracy).
+
+The fits are the bench's business; these check the figures it derives from their records: the
+mean over seeds with its standard error, the worst photo over every seed, and the paired
+per-photo difference against an earlier run.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from engine.bench import accuracy
+
+
+def _record(photo, seed, fit_mm, mean_mm=2.0, condition="frontal", source="detected", method="ga", set_="xpop"):
+    return {"set": set_, "photo": photo, "condition": condition, "source": source, "method": method,
+            "seed": seed, "fit_mm": fit_mm, "mean_face_mm": mean_mm, "ratio": fit_mm / mean_mm, "seconds": 1.0}
+
+
+def test_seeds_parse_ranges_lists_and_mixes():
+    assert accuracy.parse_seeds("1-6") == [1, 2, 3, 4, 5, 6]
+    assert accuracy.parse_seeds("1,3,5") == [1, 3, 5]
+    assert accuracy.parse_seeds("2-3, 7, 3") == [2, 3, 7]          # each once, in order
+    for bad in ("a", "3-1", "1-", ""):
+        with pytest.raises(ValueError, match="bad seeds"):
+            accuracy.parse_seeds(bad)
+
+
+def test_summary_over_seeds_gives_the_seed_means_spread_and_the_worst_photo_with_its_seed():
+    fits = {("a", 1): 1.0, ("b", 1): 1.4, ("a", 2): 1.2, ("b", 2): 2.2, ("a", 3): 0.8, ("b", 3): 1.6}
+    records = [_record(p, s, v) for (p, s), v in fits.items()]
+    records.append({"set": "xpop", "photo": "c", "condition": "frontal", "source": "detected", "method": "ga",
+                    "seed": 1, "error": "no face detected"})                 # a failed fit is not averaged
+    (row,) = accuracy.summarise(records)
+    seed_means = np.array([1.2, 1.7, 1.2])
+    assert row["n"] == 6 and row["seeds"] == 3
+    assert row["fit_mm"] == pytest.approx(np.mean(list(fits.values())))
+    assert row["fit_mm_se"] == pytest.approx(seed_means.std(ddof=1) / np.sqrt(3))
+    assert row["ratio"] == pytest.approx(row["fit_mm"] / 2.0)
+    assert (row["worst_photo"], row["worst_seed"], row["worst_ratio"]) == ("b", 2, pytest.approx(1.1))
+    table = accuracy.markdown([row])
+    assert "6 (3)" in table and f"± {row['fit_mm_se']:.3f}" in table and "b (1.100, 2)" in table
+
+
+def test_one_seed_has_no_standard_error():
+    (row,) = accuracy.summarise([_record("a", 1, 1.0), _record("b", 1, 1.2)])
+    assert row["seeds"] == 1 and row["fit_mm_se"] is None
+    assert "±" not in accuracy.markdown([row])
+
+
+def test_comparison_pairs_photo_and_seed_and_averages_each_photo_over_its_seeds():
+    before = [_record(p, s, 1.0) for p in "abc" for s in (1, 2)]
+    after = [_record("a", 1, 0.8), _record("a", 2, 1.0),        # a: −0.1 on average
+             _record("b", 1, 1.3), _record("b", 2, 1.1),        # b: +0.2
+             _record("c", 1, 0.7), _record("c", 2, 0.9),        # c: −0.2
+             _record("a", 3, 5.0),                              # seed 3 has no partner
+             _record("a", 1, 9.0, source="given")]              # nor another landmark source
+    (row,) = accuracy.compare(after, before)
+    d = np.array([-0.1, 0.2, -0.2])
+    assert (row["photos"], row["fits"], row["better"], row["se_over"]) == (3, 6, 2, "photos")
+    assert row["diff_mm"] == pytest.approx(d.mean())
+    assert row["diff_mm_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert "2 of 3" in accuracy.compare_markdown([row])
+
+
+def test_comparison_of_one_photo_takes_its_spread_over_the_seeds():
+    before = [_record("james_left", s, 1.1, set_="james", condition="left") for s in (1, 2, 3)]
+    after = [_record("james_left", s, v, set_="james", condition="left") for s, v in ((1, 1.0), (2, 1.1), (3, 0.9))]
+    (row,) = accuracy.compare(after, before)
+    assert row["photos"] == 1 and row["se_over"] == "seeds"
+    assert row["diff_mm"] == pytest.approx(-0.1)
+    assert row["diff_mm_se"] == pytest.approx(np.std([-0.1, 0.0, -0.2], ddof=1) / np.sqrt(3))
+
+
+def test_command_line_rejects_bad_seeds_and_a_file_that_is_not_its_output(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        accuracy.main(["--seeds", "5-1"])
+    assert "runs backwards" in capsys.readouterr().err
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"rows": []}))
+    with pytest.raises(SystemExit):
+        accuracy.main(["--compare", str(other)])
+    assert "not an output of this bench" in capsys.readouterr().err

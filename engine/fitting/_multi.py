@@ -217,6 +217,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         lams = np.array([nz["lambda"] for nz in noises])
         unit = len(lams) / float(np.sum(1.0 / lams))         # harmonic mean: the weights c_p average 1
         multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
+        if opts.shared_expression and n > 1 and opts.photo_consistency:   # one moment: one surface, one light
+            add_consistency(multi, layout.x_init, noises, opts, photo_rngs)
     with timer("optimise"):
         with_marks = any(m.points is not None for m in marks)
         ga_settings = opts.ga_settings(with_marks)
@@ -692,6 +694,43 @@ def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):
 
 
 # --------------------------------------------------------------------------- the stages
+# --------------------------------------------------------------------------- photos of one moment
+def add_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises, opts: FitOptions, rngs) -> None:
+    """Compare every later photo with the first (:class:`engine.objective._consistency.PhotoConsistency`):
+    points of the first seen by both cameras at ``x_full``, each comparison weighted by its noise."""
+    from ..objective._consistency import PhotoConsistency
+
+    for p in range(1, multi.n_photos):
+        term = PhotoConsistency(multi.objectives[0], multi.objectives[p], opts.consistency_points,
+                                rng=rngs[p].spawn(1)[0])
+        multi.add_consistency(term, (0, p), None)
+    multi.resample_consistency(x_full)
+    measure_consistency(multi, x_full, noises)
+
+
+def measure_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises) -> list[dict]:
+    """Each comparison's noise scale ``λ_ab`` at ``x_full`` from the information equality, as a photo's
+    colour term's (blocks two of photo ``a``'s correlation lengths wide); stored in the objective and
+    returned for the report. Too few points or blocks: the comparison is left out (weight 0)."""
+    from ..objective._information import BLOCK_LENGTHS, block_scale
+
+    out = []
+    for entry in multi.consistency:
+        term, (a, b), _ = entry
+        xa, xb = multi.layout.photo_vector(x_full, a), multi.layout.photo_vector(x_full, b)
+        length = float(noises[a].get("length_px") or np.nan)
+        stats = {"lambda": None, "blocks": 0}
+        if term.M and np.isfinite(length):
+            u, v, r, valid, J = term.residuals_and_jacobian(xa, xb)
+            stats = block_scale(u[valid], v[valid], r[:, valid], J[:, valid], term.M,
+                                max(BLOCK_LENGTHS * length, 2.0))
+        entry[2] = stats["lambda"]
+        out.append({"photos": [a + 1, b + 1], "points": int(term.M), "lambda": stats["lambda"],
+                    "blocks": int(stats["blocks"]), "energy": float(term.energy_full(xa[None], xb[None])[0])})
+    multi.consistency_report = out
+    return out
+
+
 def _multi_refresh(model, marks, noises, photo_opts):
     """Each photo's own stage refresh (its blur at the model's resolution, points on its visible
     surface, its photo noise re-measured at the current best, its jaw contour), then the photo
@@ -705,6 +744,9 @@ def _multi_refresh(model, marks, noises, photo_opts):
             hook(obj, replace(stage, blur=photo_opts[p].blur[stage.index]), multi.layout.photo_vector(x_full, p))
             _drop_other_blurs(obj)
         multi.set_noise([nz["lambda"] for nz in noises])
+        if multi.consistency:        # their points among the stage's new ones, their noise at the current best
+            multi.resample_consistency(x_full)
+            measure_consistency(multi, x_full, noises)
     return refresh
 
 
@@ -768,6 +810,11 @@ def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outco
     first = replace(fits[0].result, energy_history=outcome.energy_history(), history=outcome.history(),
                     stopped=outcome.stopped, optimizer_result=outcome.results[-1] if outcome.results
                     else fits[0].result.optimizer_result)
+    if multi.consistency:        # photos of one moment compared with each other: at the fit
+        first = replace(first, noise={**first.noise, "consistency": [
+            {**rep, "energy_at_fit": float(term.energy_full(layout.photo_vector(x, a)[None],
+                                                             layout.photo_vector(x, b)[None])[0])}
+            for rep, (term, (a, b), _) in zip(getattr(multi, "consistency_report", []), multi.consistency)]})
     ns, nc = layout.n_shape, layout.n_colour
     timings = timer.finish()
     return replace(first, alpha=x[:layout.n_identity].copy(), beta=x[ns:ns + nc].copy(), energy=total,

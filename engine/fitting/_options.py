@@ -155,6 +155,14 @@ class FitOptions:
         instant): one expression for all of them, fitted with the identity, instead of one per photo
         (default False: photos of one person taken at different times, each with its own). No
         effect for one photo or a model without an expression space.
+    photo_consistency : bool
+        Photos taken at one moment (``shared_expression``): compare them with each other through
+        the shape as well — a surface point the cameras both see has one colour in both photos, up
+        to a gain per channel (default True; :mod:`engine.objective._consistency`). Each later
+        photo is compared with the first, at ``consistency_points`` points seen by both cameras,
+        weighted by the comparison's own noise scale. No effect for photos of different moments.
+    consistency_points : int
+        Points of each such comparison (default 500).
     multi_pixels : int
         Several photos: the pixels all photos together are fitted at (default 16 MP); above it every
         photo is fitted at one smaller scale and the result given in its own pixels (the memory of
@@ -222,6 +230,8 @@ class FitOptions:
     mouth_cavity: bool = True
     identity_check: bool = True
     shared_expression: bool = False
+    photo_consistency: bool = True
+    consistency_points: int = 500
     multi_pixels: int = 16_000_000
     expressions: bool = True
     expression_prior: str = "neutral"
@@ -270,8 +280,12 @@ class FitOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
-        if not isinstance(self.shared_expression, (bool, np.bool_)):
-            raise ValueError(f"option shared_expression: expected true or false, got {self.shared_expression!r}")
+        for name in ("shared_expression", "photo_consistency"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"option {name}: expected true or false, got {getattr(self, name)!r}")
+        v = self.consistency_points
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 20:
+            raise ValueError(f"option consistency_points: expected an integer >= 20, got {v!r}")
         if self.landmark_noise not in ("measured", "legacy"):
             raise ValueError(f"option landmark_noise: expected 'measured' or 'legacy', got {self.landmark_noise!r}")
         if self.photo_noise not in ("estimated", "start", "fixed"):

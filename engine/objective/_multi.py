@@ -187,6 +187,17 @@ class MultiPhotoObjective:
             obj.colour_prior = np.zeros_like(obj.colour_prior)
         self.nfev = 0
         self.model = first.model
+        self.consistency: list = []       # [term, (a, b), λ_ab]: photos of one moment (add_consistency)
+
+    def add_consistency(self, term, pair: tuple[int, int], lam: float | None) -> None:
+        """Add the photo-consistency ``E_ab`` of photos ``pair = (a, b)`` (taken at one moment;
+        :class:`engine.objective._consistency.PhotoConsistency`) with its noise scale ``λ_ab``: it enters
+        as ``(λ/λ_ab) E_ab``, like a photo's colour term (None: measured as unusable, weight 0)."""
+        self.consistency.append([term, tuple(pair), lam])
+
+    def consistency_weight(self, i: int) -> float:
+        lam = self.consistency[i][2]
+        return 0.0 if lam is None or not lam > 0 else self.unit / float(lam)
 
     def subset(self, photos: list[int]) -> tuple["MultiPhotoObjective", np.ndarray]:
         """The objective of some of the photos (same priors, weights and unit; the photos'
@@ -207,6 +218,8 @@ class MultiPhotoObjective:
         out.layout, out.photo_weights, out.unit = sub, self.photo_weights[list(photos)].copy(), self.unit
         out.shape_prior, out.expression_prior = self.shape_prior, self.expression_prior
         out.colour_prior, out.nfev, out.model = self.colour_prior, 0, self.model
+        out.consistency = [[term, (photos.index(a), photos.index(b)), lam]
+                           for term, (a, b), lam in self.consistency if a in photos and b in photos]
         return out, index
 
     def set_noise(self, lambdas) -> None:
@@ -249,9 +262,17 @@ class MultiPhotoObjective:
             obj.set_blur(sigma)
 
     def resample(self, x_full: np.ndarray, n_points: int | None = None) -> int:
-        """New sample points in every photo (``n_points`` per photo) on the surface visible at ``x_full``."""
-        return sum(obj.resample(self.layout.photo_vector(x_full, p), n_points=n_points)
-                   for p, obj in enumerate(self.objectives))
+        """New sample points in every photo (``n_points`` per photo) on the surface visible at ``x_full``
+        (and the photo-consistency terms' points among them)."""
+        n = sum(obj.resample(self.layout.photo_vector(x_full, p), n_points=n_points)
+                for p, obj in enumerate(self.objectives))
+        self.resample_consistency(x_full)
+        return n
+
+    def resample_consistency(self, x_full: np.ndarray) -> None:
+        """The photo-consistency terms' points, from their first photo's current sample points."""
+        for term, (a, b), _ in self.consistency:
+            term.resample(self.layout.photo_vector(x_full, a), self.layout.photo_vector(x_full, b))
 
     def camera_for(self, x_full: np.ndarray, p: int = 0):
         return self.objectives[p].camera_for(self.layout.photo_vector(x_full, p))
@@ -289,10 +310,17 @@ class MultiPhotoObjective:
             per_photo.append(e)
             colour.append(np.asarray(terms["colour"], np.float64))
             marks.append(np.asarray(terms["landmarks"], np.float64))
+        consistency = []
+        for i, (term, (a, b), _) in enumerate(self.consistency):
+            c = self.consistency_weight(i)
+            ec = term.energy_full(self.layout.photo_vector(X, a), self.layout.photo_vector(X, b)) if c else 0.0
+            consistency.append(np.broadcast_to(c * np.asarray(ec, np.float64), total.shape))
+            total = total + consistency[-1]
         total = np.where(np.isfinite(total), total, np.inf)
         if parts:
             return total, {"photos": np.array(per_photo), "prior": prior, "colour": np.array(colour),
-                           "landmarks": np.array(marks)}
+                           "landmarks": np.array(marks),
+                           "consistency": np.array(consistency).reshape(len(consistency), len(total))}
         return total
 
     def energy_and_gradient(self, x_full: np.ndarray, points=None):
@@ -314,6 +342,20 @@ class MultiPhotoObjective:
             ep, gp = obj.energy_and_gradient(lay.photo_vector(x, p), idx)
             e += self.photo_weights[p] * ep
             grad[lay.photo_index[p]] += self.photo_weights[p] * gp
+        for i, (term, (a, b), _) in enumerate(self.consistency):
+            c = self.consistency_weight(i)
+            if c == 0.0 or term.M == 0:
+                continue
+            pts = None
+            if points is not None and per_photo[a] is not None:   # a batch: as many of its points as photo a's
+                pts = term.rng.choice(term.M, size=min(term.M, len(per_photo[a])), replace=False)
+            ec, gs, ga, gb = term.energy_and_gradient(lay.photo_vector(x, a), lay.photo_vector(x, b), pts)
+            e += c * ec
+            ia, ib = lay.photo_index[a], lay.photo_index[b]
+            ra, rb = self.objectives[a].layout.rho0, self.objectives[b].layout.rho0
+            grad[ia[:term.ns]] += c * gs
+            grad[ia[ra:ra + N_RHO]] += c * ga
+            grad[ib[rb:rb + N_RHO]] += c * gb
         e += float(x[:ns] ** 2 @ self.shape_prior + x[ns:ns + nc] ** 2 @ self.colour_prior)
         grad[:ns] += 2 * self.shape_prior * x[:ns]
         grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]

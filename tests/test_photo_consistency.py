@@ -1,0 +1,223 @@
+"""Photos of one moment compared with each other through the shape (engine.objective._consistency)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine.objective import Objective, ParameterLayout, euler_matrices
+from engine.objective._consistency import PhotoConsistency
+from engine.render import Camera, Light, render
+
+YAWS = (0.35, -0.35)
+
+
+def _camera(yaw: float) -> Camera:
+    R = euler_matrices(np.array([0.04, yaw, 0.0])) @ np.diag([1.0, -1.0, -1.0])
+    return Camera(R, R @ np.array([0.0, 0.0, -30.0]) + [0.0, 0.0, 900.0], 1200.0, 127.5, 127.5, 256, 256)
+
+
+def _light(cam: Camera) -> Light:
+    """One light for both photos, fixed in the face's frame (so given in each camera's frame); matte,
+    so a point has the same colour from both cameras."""
+    d = np.array([0.3, 0.35, 1.0])
+    return Light(direction=cam.R @ (d / np.linalg.norm(d)), ambient=[0.5, 0.5, 0.5], diffuse=[0.5, 0.5, 0.5])
+
+
+def _moment(model, alpha, beta, paint=None):
+    """Two photos of one moment: ``(images, cameras, lights)``; ``paint``: per-vertex albedo factors
+    (a texture the colour model cannot explain, on the face in both photos)."""
+    colour = np.clip(model.colour(beta), 0, 1)
+    if paint is not None:
+        colour = colour * paint[:, None]
+    shape = model.shape(alpha)
+    images, cams, lights = [], [], []
+    for yaw in YAWS:
+        cam = _camera(yaw)
+        light = _light(cam)
+        images.append(render(shape, colour, model.triangles, cam, light, background=(0.3, 0.3, 0.35)).to_uint8())
+        cams.append(cam)
+        lights.append(light)
+    return images, cams, lights
+
+
+@pytest.fixture(scope="module")
+def true_pair(tiny_model):
+    """Both photos' objectives built on their true cameras, so the true vector has ρ offsets 0."""
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(3))
+    a, b = 0.8 * a, 0.6 * b
+    images, cams, lights = _moment(m, a, b)
+    objs = []
+    for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
+        lay = ParameterLayout(m.n_shape, m.n_colour)
+        lay.x_init = lay.vector(a, b, light)
+        obj = Objective(m, img, lay, cam, cam.project(m.landmark_positions(a)), n_points=800, rng=seed)
+        obj.set_blur(1.0)
+        objs.append(obj)
+    term = PhotoConsistency(objs[0], objs[1], n_points=400, rng=0)
+    assert term.resample(objs[0].layout.x_init, objs[1].layout.x_init) == 400
+    return term, objs
+
+
+def test_the_surface_looks_the_same_to_both_cameras_at_the_truth(true_pair, tiny_model):
+    """At the true shape and cameras the two photos agree (bilinear sampling of a render's pixels, and
+    the few points at photo b's silhouette, are all that differs); a wrong shape, or one camera
+    turned, puts the points on other pixels."""
+    term, (oa, ob) = true_pair
+    xa, xb = oa.layout.x_init, ob.layout.x_init
+    e_true = term.energy_full(xa[None], xb[None])[0]
+    wrong = xa.copy()
+    wrong[:4] += 1.0                       # a different face (1 σ on four identity components)
+    e_shape = term.energy_full(wrong[None], xb[None])[0]
+    moved = xb.copy()
+    moved[ob.layout.rho0 + 1] += 0.05      # photo b's camera turned by 2.9°
+    e_pose = term.energy_full(xa[None], moved[None])[0]
+    assert e_true < 0.25 * e_shape and e_true < 0.5 * e_pose, (e_true, e_shape, e_pose)
+    u, v, r, valid, _ = term.residuals_and_jacobian(xa, xb)
+    assert np.median(np.sum(r[:, valid] ** 2, 0)) < 1e-4          # most points: the same colour
+
+
+def test_the_points_are_seen_by_both_cameras(true_pair):
+    """Every point projects into photo b, facing it; none lies in the mouth's cavity."""
+    term, (oa, ob) = true_pair
+    xa, xb = oa.layout.x_init, ob.layout.x_init
+    cam = ob.camera_for(xb)
+    S = term.s_mean + np.tensordot(xa[:term.ns], term.s_basis, 1)        # about the pivot
+    world = S.T + oa.pivot
+    uv = cam.project(world)
+    assert np.all((uv >= 0) & (uv <= 255))
+    # a point behind another part of the face would be nearer the z-buffer's far side: none is
+    assert np.all(cam.to_camera(world)[:, 2] > 0)
+
+
+def test_the_gradient_is_the_energys_derivative(true_pair):
+    """Analytic gradient (shape block, both photos' pose and focal) against central differences, and
+    the Jacobian's Σ 2 r·J / M is the shape gradient."""
+    term, (oa, ob) = true_pair
+    rng = np.random.default_rng(5)
+    xa, xb = oa.layout.x_init.copy(), ob.layout.x_init.copy()
+    xa[:term.ns] += 0.1 * rng.standard_normal(term.ns)
+    xb[:term.ns] = xa[:term.ns]
+    xa[oa.layout.rho0:oa.layout.rho0 + 7] += 0.01 * rng.standard_normal(7)
+    xb[ob.layout.rho0:ob.layout.rho0 + 7] += 0.01 * rng.standard_normal(7)
+    term.use_kernel = False
+    try:
+        e, g_shape, g_a, g_b = term.energy_and_gradient(xa, xb)
+        assert e == pytest.approx(term.energy_full(xa[None], xb[None])[0], rel=1e-12)
+        h = 1e-6
+
+        def fd(which, j):
+            da, db = np.zeros_like(xa), np.zeros_like(xb)
+            if which in ("shape", "a"):
+                da[j] = h
+            if which in ("shape", "b"):
+                db[j] = h
+            hi = term.energy_full((xa + da)[None], (xb + db)[None])[0]
+            lo = term.energy_full((xa - da)[None], (xb - db)[None])[0]
+            return (hi - lo) / (2 * h)
+
+        for j in range(0, term.ns, 3):
+            assert fd("shape", j) == pytest.approx(g_shape[j], rel=1e-4, abs=1e-9), j
+        for j in range(7):                       # rotation, translation, focal of each photo
+            assert fd("a", oa.layout.rho0 + j) == pytest.approx(g_a[j], rel=1e-4, abs=1e-9), ("a", j)
+            assert fd("b", ob.layout.rho0 + j) == pytest.approx(g_b[j], rel=1e-4, abs=1e-9), ("b", j)
+        u, v, r, valid, J = term.residuals_and_jacobian(xa, xb)
+        np.testing.assert_allclose(2 * np.einsum("ck,ckn->n", r, J) / term.M, g_shape, rtol=1e-8, atol=1e-12)
+    finally:
+        term.use_kernel = True
+
+
+def test_the_compiled_loop_is_the_numpy_path(true_pair):
+    term, (oa, ob) = true_pair
+    rng = np.random.default_rng(2)
+    Xa = oa.layout.x_init + 0.05 * rng.standard_normal((40, oa.layout.size)) * oa.layout.free
+    Xb = ob.layout.x_init + 0.05 * rng.standard_normal((40, ob.layout.size)) * ob.layout.free
+    Xb[:, :term.ns] = Xa[:, :term.ns]
+    Xa[0, oa.layout.rho0 + 3] += 500.0            # one member off the image: the penalty
+    term.use_kernel = False
+    try:
+        numpy_path = term.energy_full(Xa, Xb)
+    finally:
+        term.use_kernel = True
+    compiled = term.energy_full(Xa, Xb)
+    np.testing.assert_allclose(compiled, numpy_path, rtol=1e-10)
+    assert compiled[0] == pytest.approx(term.penalty)
+
+
+def test_no_common_points_switches_the_comparison_off(true_pair):
+    """A camera that sees none of photo a's points (turned away): no points, energy 0."""
+    term, (oa, ob) = true_pair
+    other = PhotoConsistency(oa, ob, n_points=100, rng=0)
+    xb = ob.layout.x_init.copy()
+    xb[ob.layout.rho0 + 3] += 2000.0              # photo b's face far outside its image
+    assert other.resample(oa.layout.x_init, xb) == 0
+    assert other.energy_full(oa.layout.x_init[None], xb[None])[0] == 0.0
+    e, g, ga, gb = other.energy_and_gradient(oa.layout.x_init, xb)
+    assert e == 0.0 and not g.any() and not ga.any() and not gb.any()
+
+
+def test_options_are_validated():
+    from engine.fitting import FitOptions
+
+    with pytest.raises(ValueError, match="photo_consistency"):
+        FitOptions(photo_consistency="yes").validate()
+    with pytest.raises(ValueError, match="consistency_points"):
+        FitOptions(consistency_points=5).validate()
+
+
+FAST = {"population": 30, "generations": 60, "n_points": 1000, "given_landmark_scale": 0.005,
+        "shared_expression": True}
+
+
+def test_a_fit_of_one_moment_reports_its_comparison_and_an_option_turns_it_off(tiny_model):
+    from engine.fitting import fit
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(4))
+    images, cams, _ = _moment(m, 0.7 * a, 0.6 * b)
+    marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams]
+    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    (rep,) = res.noise["consistency"]
+    assert rep["photos"] == [1, 2] and rep["points"] == 500 and rep["lambda"] > 0 and rep["blocks"] >= 8
+    assert rep["energy_at_fit"] < rep["energy"]                   # the fit made the photos agree more
+    off = fit(images, m, landmarks=marks, options={**FAST, "photo_consistency": False}, rng=0)
+    assert "consistency" not in off.noise
+    alone = fit(images, m, landmarks=marks, options={**FAST, "shared_expression": False}, rng=0)
+    assert "consistency" not in alone.noise                       # photos of different moments
+
+
+def test_a_texture_the_colour_model_cannot_explain_leaves_the_photos_in_agreement(tiny_model):
+    """Both photos show a painted region (a dark, speckled albedo the colour model has no component
+    for, on the face in both). The colour term cannot explain it at the true shape — it is what
+    pulls a fit's shape to explain the paint by shading — but the two photos still agree with each
+    other there: the comparison's minimum stays at the truth."""
+    m = tiny_model
+    rng = np.random.default_rng(5)
+    a, b = m.sample(rng)
+    a, b = 0.8 * a, 0.5 * b
+    paint = np.where(m.shape_mean[:, 1] < -20, 0.35 + 0.5 * rng.random(m.n_vertices), 1.0)   # the lower face
+    objs = {}
+    for painted in (False, True):
+        images, cams, lights = _moment(m, a, b, paint if painted else None)
+        pair = []
+        for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
+            lay = ParameterLayout(m.n_shape, m.n_colour)
+            lay.x_init = lay.vector(a, b, light)
+            obj = Objective(m, img, lay, cam, None, n_points=800, rng=seed)
+            obj.set_blur(1.0)
+            pair.append(obj)
+        objs[painted] = pair
+    (oa, ob), (pa, pb) = objs[False], objs[True]
+    x = oa.layout.x_init
+    colour = {k: float(v[0].energy_full(x[None])[0]) for k, v in objs.items()}
+    assert colour[True] > 5 * colour[False]                      # the paint is far from the colour model
+    term = PhotoConsistency(pa, pb, n_points=400, rng=0)
+    term.resample(x, pb.layout.x_init)
+    direction = np.zeros_like(x)
+    direction[:4] = 1.0                                          # a different face along four components
+    steps = np.linspace(-0.6, 0.6, 13)
+    X = x + steps[:, None] * direction
+    e = term.energy_full(X, X)
+    assert steps[np.argmin(e)] == 0.0, e
+    assert e[0] > 3 * e[6] and e[-1] > 3 * e[6], e

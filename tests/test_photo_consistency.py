@@ -24,9 +24,10 @@ def _light(cam: Camera) -> Light:
     return Light(direction=cam.R @ (d / np.linalg.norm(d)), ambient=[0.5, 0.5, 0.5], diffuse=[0.5, 0.5, 0.5])
 
 
-def _moment(model, alpha, beta, paint=None):
+def _moment(model, alpha, beta, paint=None, noise=0.0):
     """Two photos of one moment: ``(images, cameras, lights)``; ``paint``: per-vertex albedo factors
-    (a texture the colour model cannot explain, on the face in both photos)."""
+    (a texture the colour model cannot explain, on the face in both photos); ``noise``: each photo's
+    own sensor noise (s.d., of [0, 1])."""
     colour = np.clip(model.colour(beta), 0, 1)
     if paint is not None:
         colour = colour * paint[:, None]
@@ -35,7 +36,9 @@ def _moment(model, alpha, beta, paint=None):
     for yaw in YAWS:
         cam = _camera(yaw)
         light = _light(cam)
-        images.append(render(shape, colour, model.triangles, cam, light, background=(0.3, 0.3, 0.35)).to_uint8())
+        img = render(shape, colour, model.triangles, cam, light, background=(0.3, 0.3, 0.35)).image
+        img = img + noise * np.random.default_rng(int(1000 * (yaw + 1))).standard_normal(img.shape)
+        images.append(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8))
         cams.append(cam)
         lights.append(light)
     return images, cams, lights
@@ -221,3 +224,53 @@ def test_a_texture_the_colour_model_cannot_explain_leaves_the_photos_in_agreemen
     e = term.energy_full(X, X)
     assert steps[np.argmin(e)] == 0.0, e
     assert e[0] > 3 * e[6] and e[-1] > 3 * e[6], e
+
+
+def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_less(tiny_model):
+    """The painted lower face: both photos' residuals there agree with each other (the colour model's
+    error, shared) while elsewhere they are each photo's own sensor noise. The painted blocks' points
+    lose most of their weight in both photos; the rest keep theirs."""
+    from engine.fitting._robust import shared_albedo_weights
+    from engine.objective._multi import MultiLayout, MultiPhotoObjective
+
+    m = tiny_model
+    rng = np.random.default_rng(5)
+    a, b = m.sample(rng)
+    a, b = 0.8 * a, 0.5 * b
+    painted_vertex = m.shape_mean[:, 1] < -20
+    paint = np.where(painted_vertex, 0.35 + 0.5 * rng.random(m.n_vertices), 1.0)
+    images, cams, lights = _moment(m, a, b, paint, noise=0.03)
+    objs = []
+    for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
+        lay = ParameterLayout(m.n_shape, m.n_colour)
+        lay.x_init = lay.vector(a, b, light)
+        obj = Objective(m, img, lay, cam, None, n_points=1500, rng=seed)
+        obj.set_blur(1.0)
+        objs.append(obj)
+    layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
+    multi = MultiPhotoObjective(objs, layout, unit=1e-4)
+    term = PhotoConsistency(objs[0], objs[1], n_points=800, rng=0)
+    multi.add_consistency(term, (0, 1), 1e-3)
+    x = layout.x_init
+    multi.resample_consistency(x)
+    (found,) = shared_albedo_weights(multi, x, length_px=12.0)
+    assert found["photos"] == [1, 2] and found["blocks"] >= 8 and 0 < found["weight_min"] < 0.2
+    for obj in objs:
+        painted = np.all(painted_vertex[obj.corners], 1)
+        clean = ~np.any(painted_vertex[obj.corners], 1)
+        w = obj.point_weights
+        assert np.median(w[painted]) < 0.3 and np.median(w[clean]) > 0.9, (np.median(w[painted]), np.median(w[clean]))
+
+
+def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(tiny_model):
+    from engine.fitting import fit
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(4))
+    images, cams, _ = _moment(m, 0.7 * a, 0.6 * b)
+    marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams]
+    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    (found,) = res.noise["shared_albedo"]
+    assert found["photos"] == [1, 2] and found["blocks"] > 0 and len(found["weight_mean"]) == 2
+    off = fit(images, m, landmarks=marks, options={**FAST, "shared_albedo": False}, rng=0)
+    assert "shared_albedo" not in off.noise and "consistency" in off.noise

@@ -219,6 +219,8 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
         if opts.shared_expression and n > 1 and opts.photo_consistency:   # one moment: one surface, one light
             add_consistency(multi, layout.x_init, noises, opts, photo_rngs)
+            if opts.shared_albedo:
+                apply_shared_albedo(multi, layout.x_init, noises)
     with timer("optimise"):
         with_marks = any(m.points is not None for m in marks)
         ga_settings = opts.ga_settings(with_marks)
@@ -708,6 +710,19 @@ def add_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises, opts
     measure_consistency(multi, x_full, noises)
 
 
+def apply_shared_albedo(multi: MultiPhotoObjective, x_full: np.ndarray, noises) -> list[dict]:
+    """Weigh down the colour terms where the photos of one moment share a residual the colour model
+    cannot explain (:func:`engine.fitting._robust.shared_albedo_weights`); kept for the report. The
+    photos' noise scales stay as measured on their own robust likelihoods: the weights say where the
+    colour model is wrong, not that the rest of the photo is less noisy."""
+    from ._robust import shared_albedo_weights
+
+    multi.shared_albedo = True
+    found = shared_albedo_weights(multi, x_full, float(noises[0].get("length_px") or np.nan))
+    multi.shared_albedo_report = found
+    return found
+
+
 def measure_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises) -> list[dict]:
     """Each comparison's noise scale ``λ_ab`` at ``x_full`` from the information equality, as a photo's
     colour term's (blocks two of photo ``a``'s correlation lengths wide); stored in the objective and
@@ -746,6 +761,8 @@ def _multi_refresh(model, marks, noises, photo_opts):
         multi.set_noise([nz["lambda"] for nz in noises])
         if multi.consistency:        # their points among the stage's new ones, their noise at the current best
             multi.resample_consistency(x_full)
+            if multi.shared_albedo:
+                apply_shared_albedo(multi, x_full, noises)
             measure_consistency(multi, x_full, noises)
     return refresh
 
@@ -814,7 +831,9 @@ def _make_result(method, model, multi: MultiPhotoObjective, marks, starts, outco
         first = replace(first, noise={**first.noise, "consistency": [
             {**rep, "energy_at_fit": float(term.energy_full(layout.photo_vector(x, a)[None],
                                                              layout.photo_vector(x, b)[None])[0])}
-            for rep, (term, (a, b), _) in zip(getattr(multi, "consistency_report", []), multi.consistency)]})
+            for rep, (term, (a, b), _) in zip(multi.consistency_report, multi.consistency)]})
+        if multi.shared_albedo_report is not None:
+            first = replace(first, noise={**first.noise, "shared_albedo": multi.shared_albedo_report})
     ns, nc = layout.n_shape, layout.n_colour
     timings = timer.finish()
     return replace(first, alpha=x[:layout.n_identity].copy(), beta=x[ns:ns + nc].copy(), energy=total,

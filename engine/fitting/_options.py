@@ -163,6 +163,11 @@ class FitOptions:
         weighted by the comparison's own noise scale. No effect for photos of different moments.
     consistency_points : int
         Points of each such comparison (default 500).
+    shared_albedo : bool
+        With ``photo_consistency``: where the photos' colour residuals agree with each other — the
+        colour model wrong about the skin (a beard, make-up) in the same way in every photo — the
+        colour terms weigh ``σ²/(σ² + τ²)``, ``τ²`` that shared part per block of the face and ``σ²``
+        the photos' own noise (default True; :func:`engine.fitting._robust.shared_albedo_weights`).
     multi_pixels : int
         Several photos: the pixels all photos together are fitted at (default 16 MP); above it every
         photo is fitted at one smaller scale and the result given in its own pixels (the memory of
@@ -232,6 +237,7 @@ class FitOptions:
     shared_expression: bool = False
     photo_consistency: bool = True
     consistency_points: int = 500
+    shared_albedo: bool = True
     multi_pixels: int = 16_000_000
     expressions: bool = True
     expression_prior: str = "neutral"
@@ -280,7 +286,7 @@ class FitOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
-        for name in ("shared_expression", "photo_consistency"):
+        for name in ("shared_expression", "photo_consistency", "shared_albedo"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"option {name}: expected true or false, got {getattr(self, name)!r}")
         v = self.consistency_points

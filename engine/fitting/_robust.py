@@ -24,13 +24,25 @@ nearly independent): Huber's weight ``min(1, k s / ‖r_b‖)`` on the block's R
 with ``s`` the median point's block RMS and Huber's ``k = 1.345``. No block then pulls harder than one
 at ``k`` times the typical misfit, however badly the colour model explains it (a region of many blocks
 still adds up: the bound is per block).
+
+Photos taken at one moment tell the two apart (:func:`shared_albedo_weights`): where the colour model is
+wrong about the skin, it is wrong in the same way in every photo, while the photos' noise is their own.
+At a surface point both cameras see, the two photos' residuals are ``r_q = δ + e_q`` (``δ`` the albedo
+the colour model misses, ``e_q`` each photo's noise), so over a block ``τ² = E[r_a·r_b]`` estimates
+``|δ|²`` and ``σ² = E[|r_a − r_b|²]/2`` the noise. A point's residual then has variance ``σ² + τ_b²``,
+and the block's colour terms weigh ``σ²/(σ² + τ_b²)`` of a point the model explains: a beard the
+model has no component for stops pulling the shape, and the photos' agreement with each other
+(:mod:`engine.objective._consistency`) is what the shape answers to there.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fit_student_t_scale", "robust_photo_weights", "block_photo_weights"]
+__all__ = ["fit_student_t_scale", "robust_photo_weights", "block_photo_weights", "shared_albedo_weights"]
+
+#: Fewest points of a block seen by both cameras for its albedo error to be estimated (else weight 1).
+MIN_SHARED_POINTS = 3
 
 #: Huber's tuning constant (95 % efficiency under Gaussian noise, Huber 1964): a block whose RMS
 #: residual is above ``HUBER_K`` times the typical block's pulls no harder than one at that bound.
@@ -143,3 +155,60 @@ def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | No
     return {"likelihood": "blocks", "blocks": int(len(count)), "block_px": side,
             "downweighted": float(np.mean(w_block[block] < 1.0)), "weight_min": float(w_block.min()),
             "evidence_kept": float(np.mean(w_block[block]))}
+
+
+def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_lengths: float | None = None) -> list[dict]:
+    """Scale both photos' point weights of every photo-consistency pair by ``σ²/(σ² + τ_b²)`` (see the
+    module docstring) at ``x_full``; returns per pair what was found.
+
+    Blocks are photo ``a``'s, ``block_lengths`` (default the score estimator's) correlation lengths
+    ``length_px`` wide, and ``τ²``, ``σ²`` are measured on every one of ``a``'s points that ``b`` sees;
+    ``σ²`` is the median block's noise. Photo ``b``'s points take the factor of the nearest of those
+    points on the face (none within reach: 1).
+    """
+    from scipy.spatial import cKDTree
+
+    from ..objective._information import BLOCK_LENGTHS
+
+    side = max(float(BLOCK_LENGTHS if block_lengths is None else block_lengths) * float(length_px), 2.0)
+    out = []
+    for term, (a, b), _ in multi.consistency:
+        if len(term.seen_by_both) < MIN_SHARED_POINTS or not np.isfinite(side):
+            out.append({"photos": [a + 1, b + 1], "blocks": 0})
+            continue
+        oa, ob = multi.objectives[a], multi.objectives[b]
+        xa, xb = multi.layout.photo_vector(x_full, a), multi.layout.photo_vector(x_full, b)
+        seen, u, v, ra, rb, ok = term.colour_residuals(xa, xb)
+        shared = np.sum(ra * rb, 0)                         # |δ|² + noise with zero mean
+        apart = 0.5 * np.sum((ra - rb) ** 2, 0)             # the noise
+        # photo a's blocks (its own points and the pair's, in its pixels)
+        ua, va, _, _ = oa.energy_and_gradient(xa, _residuals=True)
+        cells = np.floor(np.concatenate([np.stack([ua, va], 1), np.stack([u, v], 1)]) / side).astype(np.int64)
+        _, block = np.unique(cells, axis=0, return_inverse=True)
+        block = block.ravel()
+        own, pair = block[:oa.K], block[oa.K:]
+        nb = int(block.max()) + 1
+        count = np.bincount(pair[ok], minlength=nb)
+        tau2 = np.bincount(pair[ok], shared[ok], minlength=nb) / np.maximum(count, 1)
+        noise = np.bincount(pair[ok], apart[ok], minlength=nb) / np.maximum(count, 1)
+        enough = count >= MIN_SHARED_POINTS
+        if not enough.any():
+            out.append({"photos": [a + 1, b + 1], "blocks": 0})
+            continue
+        sigma2 = float(np.median(noise[enough]))
+        factor = np.where(enough, sigma2 / (sigma2 + np.maximum(tau2, 0.0)), 1.0)
+        fa = factor[own]
+        oa.point_weights = (oa.point_weights * fa).astype(np.float32)
+        # photo b: the nearest shared point's factor, within the shared points' own spacing
+        S_pair = oa.s_mean[:, seen] + np.tensordot(xa[:term.ns], oa.s_basis[:, :, seen], 1)
+        S_b = ob.s_mean + np.tensordot(xb[:ob.ns], ob.s_basis, 1)
+        tree = cKDTree(S_pair.T)
+        spacing = tree.query(S_pair.T, k=2)[0][:, 1]
+        dist, nearest = tree.query(S_b.T)
+        fb = np.where(dist <= 2.0 * np.percentile(spacing, 95), factor[pair][nearest], 1.0)
+        ob.point_weights = (ob.point_weights * fb).astype(np.float32)
+        out.append({"photos": [a + 1, b + 1], "blocks": int(enough.sum()), "noise": sigma2,
+                    "weight_mean": [float(fa.mean()), float(fb.mean())],
+                    "weight_min": float(factor[enough].min()),
+                    "share_of_points_below_half": [float(np.mean(fa < 0.5)), float(np.mean(fb < 0.5))]})
+    return out

@@ -91,6 +91,7 @@ class PhotoConsistency:
         self.penalty = float(a.penalty if penalty is None else penalty)
         self.rng = np.random.default_rng(rng)
         self.M = 0
+        self.index = self.seen_by_both = np.zeros(0, np.int64)
         self.use_kernel = a.use_kernel          # the compiled loop (False: the numpy path, same formulas)
         self.s_mean = np.zeros((3, 0))
         self.s_basis = np.zeros((self.ns, 3, 0))
@@ -125,9 +126,11 @@ class PhotoConsistency:
         idx = idx[z[idx] <= depth[py, px] + OCCLUSION_TOLERANCE_MM]
         if len(idx) < MIN_POINTS:
             idx = idx[:0]
-        elif len(idx) > self.n_points:
+        self.seen_by_both = idx                 # every one of a's points b sees (colour_residuals)
+        if len(idx) > self.n_points:
             idx = np.sort(self.rng.choice(idx, size=self.n_points, replace=False))
         self.M = len(idx)
+        self.index = idx                    # which of photo a's sample points
         self.s_mean = np.ascontiguousarray(a.s_mean[:, idx])
         self.s_basis = np.ascontiguousarray(a.s_basis[:, :, idx])
         self._basis_flat = self.s_basis.reshape(self.ns, 3 * self.M)
@@ -245,3 +248,23 @@ class PhotoConsistency:
             J += factor[:, None, None] * np.einsum("cym,nym->cmn", dI_dS, self.s_basis)
         J[:, ~valid] = 0.0
         return pa["u"], pa["v"], np.where(valid, r, 0.0), valid, J
+
+    def colour_residuals(self, x_a: np.ndarray, x_b: np.ndarray):
+        """Both photos' colour-term residuals ``I − I_model`` (unweighted) at every one of photo ``a``'s
+        sample points that photo ``b`` sees (not only this term's ``M``): their indices among ``a``'s
+        points, ``a``'s pixels ``u, v``, ``r_a``, ``r_b`` (3, n) and where both are valid. Photo ``b``'s
+        model colour is rendered at ``a``'s points with ``b``'s camera and light (a copy of ``b``'s
+        objective on those points; ``b`` itself keeps its own)."""
+        import copy
+
+        a, b = self.a, self.b
+        x_a, x_b = np.asarray(x_a, np.float64), np.asarray(x_b, np.float64)
+        idx = self.seen_by_both
+        on_a = copy.copy(a)
+        on_a.point_weights = np.ones(a.K, np.float32)
+        u, v, r_a, ok_a = on_a.energy_and_gradient(x_a, idx, _residuals=True)
+        on_b = copy.copy(b)
+        ref = b.model.shape_mean.astype(np.float64) + np.tensordot(x_b[:b.ns], b._shape_basis, 1)
+        on_b._set_points(a.corners[idx], a.bary[idx], ref, x_b[:b.ns], cavity=np.zeros(len(idx), bool))
+        _, _, r_b, ok_b = on_b.energy_and_gradient(x_b, _residuals=True)
+        return idx, u, v, r_a, r_b, ok_a & ok_b

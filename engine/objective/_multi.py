@@ -188,6 +188,8 @@ class MultiPhotoObjective:
         self.nfev = 0
         self.model = first.model
         self.consistency: list = []       # [term, (a, b), λ_ab]: photos of one moment (add_consistency)
+        self.consistency_report: list = []     # what the fit measured of them (engine.fitting._multi)
+        self.shared_albedo, self.shared_albedo_report = False, None
 
     def add_consistency(self, term, pair: tuple[int, int], lam: float | None) -> None:
         """Add the photo-consistency ``E_ab`` of photos ``pair = (a, b)`` (taken at one moment;
@@ -220,6 +222,7 @@ class MultiPhotoObjective:
         out.colour_prior, out.nfev, out.model = self.colour_prior, 0, self.model
         out.consistency = [[term, (photos.index(a), photos.index(b)), lam]
                            for term, (a, b), lam in self.consistency if a in photos and b in photos]
+        out.consistency_report, out.shared_albedo, out.shared_albedo_report = [], self.shared_albedo, None
         return out, index
 
     def set_noise(self, lambdas) -> None:

@@ -65,7 +65,8 @@ def register(subparsers) -> None:
                           "given 3d")
     fit.add_argument("--same-moment", action="store_true",
                      help="several photos taken at one moment (a stereo pair, a camera rig): one expression "
-                          "for all of them (default: each photo its own)")
+                          "for all of them, and the photos compared with each other through the shape "
+                          "(default: each photo its own expression)")
     fit.add_argument("--texture", choices=("photo", "model"), default="photo",
                      help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
     fit.add_argument("--threads", type=int, choices=(1, 2), default=None,

@@ -56,8 +56,9 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
         time_limit=(float | None, Field(None, gt=0, le=settings.max_time_limit,
                                         description="stop the optimiser after this many seconds")),
         same_moment=(bool, Field(False, description="several photos taken at one moment (a stereo pair, a camera "
-                                                     "rig): one expression for all of them; default: each photo "
-                                                     "its own")),
+                                                     "rig): one expression for all of them, and the photos "
+                                                     "compared with each other through the shape; default: each "
+                                                     "photo its own expression")),
         # issue 9 item 3 (engine.output): which texture mesh.glb gets
         texture=(Literal["photo", "model"], Field("photo", description="mesh.glb's texture: the photo's own "
                                                   "(shading undone, the model colour where the face is hidden) "

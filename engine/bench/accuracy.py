@@ -18,6 +18,12 @@ right; each xpop face's frontal + turned (scored against the frontal ground trut
 photos (each scored against its own ground truth with that photo's expression); and james + another
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
 
+With ``--multi``, james's pair is also fitted as what it is, two photos of one moment (condition
+``moment``: ``shared_expression``, so the photos are compared with each other too, ``photo_consistency``),
+and ``--sets dev`` adds the synthesised photos of one moment of ``engine.bench._moment`` — each ``dev``
+ground truth seen by a stereo pair as james's, plain (``moment``) and with a beard the colour model
+cannot explain (``moment-beard``), both with the given landmarks and the detected ones.
+
 ``--seeds 1-6`` runs every fit once per seed (the GA's and the sample points' luck moves a real photo's
 error by 0.1 mm between seeds): each row then gives the mean over the seeds with the standard error of
 the per-seed means, and the worst photo over every seed (with that seed). ``--compare OLD.json`` pairs
@@ -139,18 +145,29 @@ def _multi_job(args):
 
 def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed):
     """One multi-photo fit; ``kind``: ``pair`` (photo 1's mesh, with its expression, against its ground truth),
-    ``all`` (each photo's mesh, with its expression, against its own ground truth) or ``stranger``
-    (the last photo is somebody else: also fit without it, compare the identities)."""
+    ``moment`` (the same, the photos taken at one instant; for a ``dev`` photo the synthesised pair of
+    its ground truth, ``moment-beard`` with a beard), ``all`` (each photo's mesh, with its expression,
+    against its own ground truth) or ``stranger`` (the last photo is somebody else: also fit without it,
+    compare the identities)."""
     from engine.fitting import fit
     from engine.io import load_image, read_pts
 
     model = _model(model_path)
-    images = [load_image(p.image) for p in photos]
-    if source == "given":
-        lms = [read_pts(p.pts) for p in photos]
+    if kind.startswith("moment") and photos[0].set == "dev":     # synthesised photos of one moment
+        from ._moment import render_moment
+
+        images, given = render_moment(photos[0], beard=kind == "moment-beard")
+        lms = given if source == "given" else ["detect"] * len(images)
+        photos = [photos[0]] * len(images)            # one ground truth
     else:
-        lms = ["detect" if detected_landmarks(p, im) is not None else None for p, im in zip(photos, images)]
-    rec = {"set": photos[0].set, "photo": "+".join(p.name for p in photos), "condition": kind,
+        images = [load_image(p.image) for p in photos]
+        if source == "given":
+            lms = [read_pts(p.pts) for p in photos]
+        else:
+            lms = ["detect" if detected_landmarks(p, im) is not None else None for p, im in zip(photos, images)]
+    if kind.startswith("moment"):        # one instant: one expression, and the photos compared with each other
+        options = {**(options or {}), "shared_expression": True}
+    rec = {"set": photos[0].set, "photo": "+".join(dict.fromkeys(p.name for p in photos)), "condition": kind,
            "source": source, "method": method}
     t = time.perf_counter()
     res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
@@ -196,6 +213,7 @@ def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None, 
             if "james" in sets:
                 james = load_set("james")
                 jobs.append(("pair", james, src, m, model_path, options, seed))
+                jobs.append(("moment", james, src, m, model_path, options, seed))
                 for stranger in load_set("xpop", conditions=["frontal"], limit=strangers):
                     jobs.append(("stranger", james + [stranger], src, m, model_path, options, seed))
             if "xpop" in sets:
@@ -208,6 +226,10 @@ def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None, 
                     if len(d) == 3:
                         jobs.append(("all", [d["frontal"], d["turned"], d["expressive"]], src, m, model_path,
                                      options, seed))
+            if "dev" in sets:
+                for ph in load_set("dev", conditions=["frontal"], limit=limit):
+                    for kind in ("moment", "moment-beard"):
+                        jobs.append((kind, [ph], src, m, model_path, options, seed))
     return jobs
 
 

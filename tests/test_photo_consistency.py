@@ -274,3 +274,22 @@ def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(tiny_model):
     assert found["photos"] == [1, 2] and found["blocks"] > 0 and len(found["weight_mean"]) == 2
     off = fit(images, m, landmarks=marks, options={**FAST, "shared_albedo": False}, rng=0)
     assert "shared_albedo" not in off.noise and "consistency" in off.noise
+
+
+def test_three_photos_of_one_moment_each_compared_with_the_first(tiny_model):
+    """Three photos: two comparisons (photo 1 with 2, 1 with 3); photo 1's weights are scaled once (the
+    mean of its two pairs' factors), not once per pair."""
+    from engine.fitting import fit
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(4))
+    images, cams, _ = _moment(m, 0.7 * a, 0.6 * b)
+    cam3 = _camera(0.0)
+    light3 = _light(cam3)
+    images.append(render(m.shape(0.7 * a), np.clip(m.colour(0.6 * b), 0, 1), m.triangles, cam3, light3,
+                         background=(0.3, 0.3, 0.35)).to_uint8())
+    marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams + [cam3]]
+    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    assert [rep["photos"] for rep in res.noise["consistency"]] == [[1, 2], [1, 3]]
+    assert [rep["photos"] for rep in res.noise["shared_albedo"]] == [[1, 2], [1, 3]]
+    assert all(rep["points"] > 100 and rep["lambda"] > 0 for rep in res.noise["consistency"])

@@ -164,7 +164,8 @@ def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_len
     Blocks are photo ``a``'s, ``block_lengths`` (default the score estimator's) correlation lengths
     ``length_px`` wide, and ``τ²``, ``σ²`` are measured on every one of ``a``'s points that ``b`` sees;
     ``σ²`` is the median block's noise. Photo ``b``'s points take the factor of the nearest of those
-    points on the face (none within reach: 1).
+    points on the face (none within reach: 1). A photo in several pairs (the first, which every later
+    photo is compared with) takes the mean of its pairs' factors: each pair estimates the same one.
     """
     from scipy.spatial import cKDTree
 
@@ -172,6 +173,7 @@ def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_len
 
     side = max(float(BLOCK_LENGTHS if block_lengths is None else block_lengths) * float(length_px), 2.0)
     out = []
+    factors: dict[int, list[np.ndarray]] = {}           # per photo, one per-point factor per pair it is in
     for term, (a, b), _ in multi.consistency:
         if len(term.seen_by_both) < MIN_SHARED_POINTS or not np.isfinite(side):
             out.append({"photos": [a + 1, b + 1], "blocks": 0})
@@ -198,7 +200,7 @@ def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_len
         sigma2 = float(np.median(noise[enough]))
         factor = np.where(enough, sigma2 / (sigma2 + np.maximum(tau2, 0.0)), 1.0)
         fa = factor[own]
-        oa.point_weights = (oa.point_weights * fa).astype(np.float32)
+        factors.setdefault(a, []).append(fa)
         # photo b: the nearest shared point's factor, within the shared points' own spacing
         S_pair = oa.s_mean[:, seen] + np.tensordot(xa[:term.ns], oa.s_basis[:, :, seen], 1)
         S_b = ob.s_mean + np.tensordot(xb[:ob.ns], ob.s_basis, 1)
@@ -206,9 +208,12 @@ def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_len
         spacing = tree.query(S_pair.T, k=2)[0][:, 1]
         dist, nearest = tree.query(S_b.T)
         fb = np.where(dist <= 2.0 * np.percentile(spacing, 95), factor[pair][nearest], 1.0)
-        ob.point_weights = (ob.point_weights * fb).astype(np.float32)
+        factors.setdefault(b, []).append(fb)
         out.append({"photos": [a + 1, b + 1], "blocks": int(enough.sum()), "noise": sigma2,
                     "weight_mean": [float(fa.mean()), float(fb.mean())],
                     "weight_min": float(factor[enough].min()),
                     "share_of_points_below_half": [float(np.mean(fa < 0.5)), float(np.mean(fb < 0.5))]})
+    for p, found in factors.items():
+        obj = multi.objectives[p]
+        obj.point_weights = (obj.point_weights * np.mean(found, 0)).astype(np.float32)
     return out

@@ -22,7 +22,8 @@ With ``--multi``, james's pair is also fitted as what it is, two photos of one m
 ``moment``: ``shared_expression``, so the photos are compared with each other too, ``photo_consistency``),
 and ``--sets dev`` adds the synthesised photos of one moment of ``engine.bench._moment`` — each ``dev``
 ground truth seen by a stereo pair as james's, plain (``moment``) and with a beard the colour model
-cannot explain (``moment-beard``), both with the given landmarks and the detected ones.
+cannot explain (``moment-beard``), both with the given landmarks and the detected ones, and beside them
+each moment's first photo fitted alone (``moment-single``, ``moment-beard-single``).
 
 ``--seeds 1-6`` runs every fit once per seed (the GA's and the sample points' luck moves a real photo's
 error by 0.1 mm between seeds): each row then gives the mean over the seeds with the standard error of
@@ -156,8 +157,10 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
     if kind.startswith("moment") and photos[0].set == "dev":     # synthesised photos of one moment
         from ._moment import render_moment
 
-        images, given = render_moment(photos[0], beard=kind == "moment-beard")
+        images, given = render_moment(photos[0], beard=kind.startswith("moment-beard"))
         lms = given if source == "given" else ["detect"] * len(images)
+        if kind.endswith("-single"):                  # the moment's first photo alone, for comparison
+            images, lms = images[:1], lms[:1]
         photos = [photos[0]] * len(images)            # one ground truth
     else:
         images = [load_image(p.image) for p in photos]
@@ -170,7 +173,10 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
     rec = {"set": photos[0].set, "photo": "+".join(dict.fromkeys(p.name for p in photos)), "condition": kind,
            "source": source, "method": method}
     t = time.perf_counter()
-    res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
+    if len(images) == 1:
+        res = fit(images[0], model, method=method, landmarks=lms[0], options=options, rng=seed)
+    else:
+        res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
     rec["seconds"] = time.perf_counter() - t
     gt = GroundTruth()
     mean = model.shape(np.zeros(model.n_shape)).astype(np.float64)
@@ -228,7 +234,7 @@ def multi_jobs(sets, landmarks, methods, model_path, options, seed, limit=None, 
                                      options, seed))
             if "dev" in sets:
                 for ph in load_set("dev", conditions=["frontal"], limit=limit):
-                    for kind in ("moment", "moment-beard"):
+                    for kind in ("moment", "moment-beard", "moment-single", "moment-beard-single"):
                         jobs.append((kind, [ph], src, m, model_path, options, seed))
     return jobs
 

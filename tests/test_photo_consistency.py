@@ -44,20 +44,34 @@ def _moment(model, alpha, beta, paint=None, noise=0.0):
     return images, cams, lights
 
 
+def _objectives(model, alpha, beta, shots, n_points, landmarks=False):
+    """Each photo's objective built on its true camera (so the true vector has ρ offsets 0), blur 1 px."""
+    objs = []
+    for img, cam, light, seed in zip(*shots, (1, 2, 3)):
+        lay = ParameterLayout(model.n_shape, model.n_colour)
+        lay.x_init = lay.vector(alpha, beta, light)
+        marks = cam.project(model.landmark_positions(alpha)) if landmarks else None
+        obj = Objective(model, img, lay, cam, marks, n_points=n_points, rng=seed)
+        obj.set_blur(1.0)
+        objs.append(obj)
+    return objs
+
+
+def _painted_face(model):
+    """A face and a dark, speckled paint on its lower face (per vertex): ``(α, β, painted, factors)``."""
+    rng = np.random.default_rng(5)
+    a, b = model.sample(rng)
+    painted = model.shape_mean[:, 1] < -20
+    return 0.8 * a, 0.5 * b, painted, np.where(painted, 0.35 + 0.5 * rng.random(model.n_vertices), 1.0)
+
+
 @pytest.fixture(scope="module")
 def true_pair(tiny_model):
     """Both photos' objectives built on their true cameras, so the true vector has ρ offsets 0."""
     m = tiny_model
     a, b = m.sample(np.random.default_rng(3))
     a, b = 0.8 * a, 0.6 * b
-    images, cams, lights = _moment(m, a, b)
-    objs = []
-    for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
-        lay = ParameterLayout(m.n_shape, m.n_colour)
-        lay.x_init = lay.vector(a, b, light)
-        obj = Objective(m, img, lay, cam, cam.project(m.landmark_positions(a)), n_points=800, rng=seed)
-        obj.set_blur(1.0)
-        objs.append(obj)
+    objs = _objectives(m, a, b, _moment(m, a, b), 800, landmarks=True)
     term = PhotoConsistency(objs[0], objs[1], n_points=400, rng=0)
     assert term.resample(objs[0].layout.x_init, objs[1].layout.x_init) == 400
     return term, objs
@@ -173,14 +187,22 @@ FAST = {"population": 30, "generations": 60, "n_points": 1000, "given_landmark_s
         "shared_expression": True}
 
 
-def test_a_fit_of_one_moment_reports_its_comparison_and_an_option_turns_it_off(tiny_model):
+@pytest.fixture(scope="module")
+def moment_fit(tiny_model):
+    """A default fit of two photos of one moment: ``(model, images, landmarks, result)``."""
     from engine.fitting import fit
 
     m = tiny_model
     a, b = m.sample(np.random.default_rng(4))
     images, cams, _ = _moment(m, 0.7 * a, 0.6 * b)
     marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams]
-    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    return m, images, marks, fit(images, m, landmarks=marks, options=FAST, rng=0)
+
+
+def test_a_fit_of_one_moment_reports_its_comparison_and_an_option_turns_it_off(moment_fit):
+    from engine.fitting import fit
+
+    m, images, marks, res = moment_fit
     (rep,) = res.noise["consistency"]
     assert rep["photos"] == [1, 2] and rep["points"] == 500 and rep["lambda"] > 0 and rep["blocks"] >= 8
     assert rep["energy_at_fit"] < rep["energy"]                   # the fit made the photos agree more
@@ -196,21 +218,9 @@ def test_a_texture_the_colour_model_cannot_explain_leaves_the_photos_in_agreemen
     pulls a fit's shape to explain the paint by shading — but the two photos still agree with each
     other there: the comparison's minimum stays at the truth."""
     m = tiny_model
-    rng = np.random.default_rng(5)
-    a, b = m.sample(rng)
-    a, b = 0.8 * a, 0.5 * b
-    paint = np.where(m.shape_mean[:, 1] < -20, 0.35 + 0.5 * rng.random(m.n_vertices), 1.0)   # the lower face
-    objs = {}
-    for painted in (False, True):
-        images, cams, lights = _moment(m, a, b, paint if painted else None)
-        pair = []
-        for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
-            lay = ParameterLayout(m.n_shape, m.n_colour)
-            lay.x_init = lay.vector(a, b, light)
-            obj = Objective(m, img, lay, cam, None, n_points=800, rng=seed)
-            obj.set_blur(1.0)
-            pair.append(obj)
-        objs[painted] = pair
+    a, b, _, paint = _painted_face(m)
+    objs = {painted: _objectives(m, a, b, _moment(m, a, b, paint if painted else None), 800)
+            for painted in (False, True)}
     (oa, ob), (pa, pb) = objs[False], objs[True]
     x = oa.layout.x_init
     colour = {k: float(v[0].energy_full(x[None])[0]) for k, v in objs.items()}
@@ -234,19 +244,8 @@ def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_
     from engine.objective._multi import MultiLayout, MultiPhotoObjective
 
     m = tiny_model
-    rng = np.random.default_rng(5)
-    a, b = m.sample(rng)
-    a, b = 0.8 * a, 0.5 * b
-    painted_vertex = m.shape_mean[:, 1] < -20
-    paint = np.where(painted_vertex, 0.35 + 0.5 * rng.random(m.n_vertices), 1.0)
-    images, cams, lights = _moment(m, a, b, paint, noise=0.03)
-    objs = []
-    for img, cam, light, seed in zip(images, cams, lights, (1, 2)):
-        lay = ParameterLayout(m.n_shape, m.n_colour)
-        lay.x_init = lay.vector(a, b, light)
-        obj = Objective(m, img, lay, cam, None, n_points=1500, rng=seed)
-        obj.set_blur(1.0)
-        objs.append(obj)
+    a, b, painted_vertex, paint = _painted_face(m)
+    objs = _objectives(m, a, b, _moment(m, a, b, paint, noise=0.03), 1500)
     layout = MultiLayout.from_layouts([o.layout for o in objs], m.n_shape)
     multi = MultiPhotoObjective(objs, layout, unit=1e-4)
     term = PhotoConsistency(objs[0], objs[1], n_points=800, rng=0)
@@ -262,14 +261,10 @@ def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_
         assert np.median(w[painted]) < 0.3 and np.median(w[clean]) > 0.9, (np.median(w[painted]), np.median(w[clean]))
 
 
-def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(tiny_model):
+def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(moment_fit):
     from engine.fitting import fit
 
-    m = tiny_model
-    a, b = m.sample(np.random.default_rng(4))
-    images, cams, _ = _moment(m, 0.7 * a, 0.6 * b)
-    marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams]
-    res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    m, images, marks, res = moment_fit
     (found,) = res.noise["shared_albedo"]
     assert found["photos"] == [1, 2] and found["blocks"] > 0 and len(found["weight_mean"]) == 2
     off = fit(images, m, landmarks=marks, options={**FAST, "shared_albedo": False}, rng=0)

@@ -288,3 +288,40 @@ def test_three_photos_of_one_moment_each_compared_with_the_first(tiny_model):
     assert [rep["photos"] for rep in res.noise["consistency"]] == [[1, 2], [1, 3]]
     assert [rep["photos"] for rep in res.noise["shared_albedo"]] == [[1, 2], [1, 3]]
     assert all(rep["points"] > 100 and rep["lambda"] > 0 for rep in res.noise["consistency"])
+
+
+def test_the_combined_objective_adds_the_comparison_at_its_weight_with_its_gradient(true_pair):
+    """In a MultiPhotoObjective the comparison enters as (λ/λ_ab) E_ab: the energy and the gradient of
+    the combined vector with it are those without it plus the term's own, mapped onto the shared
+    shape block and each photo's ρ; λ_ab = None leaves it out."""
+    import copy
+
+    from engine.objective._multi import MultiLayout, MultiPhotoObjective
+
+    term, objs = true_pair
+    oa, ob = (copy.copy(o) for o in objs)        # the combined objective takes their priors over
+    layout = MultiLayout.from_layouts([oa.layout, ob.layout], oa.ns)
+    multi = MultiPhotoObjective([oa, ob], layout, unit=1e-4)
+    x = layout.x_init + 0.02 * np.random.default_rng(1).standard_normal(layout.size) * layout.free
+    e0, g0 = multi.energy_and_gradient(x)
+    E0 = multi.energy_full(x[None])[0]
+    multi.add_consistency(term, (0, 1), None)
+    assert multi.energy_full(x[None])[0] == E0                        # unusable: weight 0
+    multi.consistency[0][2] = 2e-4
+    c = multi.consistency_weight(0)
+    assert c == pytest.approx(0.5)
+    xa, xb = layout.photo_vector(x, 0), layout.photo_vector(x, 1)
+    et, gs, ga, gb = term.energy_and_gradient(xa, xb)
+    e1, g1 = multi.energy_and_gradient(x)
+    assert e1 == pytest.approx(e0 + c * et, rel=1e-12)
+    expected = g0.copy()
+    expected[:term.ns] += c * gs
+    ra, rb = layout.rho_start(0), layout.rho_start(1)
+    expected[ra:ra + len(ga)] += c * ga
+    expected[rb:rb + len(gb)] += c * gb
+    np.testing.assert_allclose(g1, expected, rtol=1e-10, atol=1e-14)
+    E1, parts = multi.energy_full(x[None], parts=True)
+    assert E1[0] == pytest.approx(E0 + c * term.energy_full(xa[None], xb[None])[0], rel=1e-6)
+    assert parts["consistency"].shape == (1, 1)
+    sub, _ = multi.subset([1])                                        # one photo: no comparison
+    assert sub.consistency == []

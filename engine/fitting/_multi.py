@@ -695,7 +695,6 @@ def _linear_rows(model, cam, lm, vids, id_basis, ex_basis, weight):
     return project(id_basis), (None if ex_basis is None else project(ex_basis)), b
 
 
-# --------------------------------------------------------------------------- the stages
 # --------------------------------------------------------------------------- photos of one moment
 def add_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises, opts: FitOptions, rngs) -> None:
     """Compare every later photo with the first (:class:`engine.objective._consistency.PhotoConsistency`):
@@ -746,6 +745,7 @@ def measure_consistency(multi: MultiPhotoObjective, x_full: np.ndarray, noises) 
     return out
 
 
+# --------------------------------------------------------------------------- the stages
 def _multi_refresh(model, marks, noises, photo_opts):
     """Each photo's own stage refresh (its blur at the model's resolution, points on its visible
     surface, its photo noise re-measured at the current best, its jaw contour), then the photo

@@ -176,7 +176,9 @@ def _in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
 def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, found=None) -> FitResult:
     """The fit of ``photos``; ``found``: their landmark step's output, when already done."""
     from ._expression import fit_view
-    from ._pipeline import build_objective, find_landmarks, initial_light, initial_pose, model_resolution, photo_noise
+    from ..pose._colour import multi_initial_colour
+    from ._pipeline import (build_objective, find_landmarks, initial_light, initial_pose, model_resolution,
+                            photo_noise, update_photo_noise)
 
     n = len(photos)
     n_identity = _identity_count(model, opts)
@@ -217,6 +219,13 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         lams = np.array([nz["lambda"] for nz in noises])
         unit = len(lams) / float(np.sum(1.0 / lams))         # harmonic mean: the weights c_p average 1
         multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
+    if opts.initial_colour:
+        with timer("colour"):
+            layout.x_init = multi_initial_colour(multi, layout.x_init, opts.colour_rounds)
+            for p, obj in enumerate(objectives):
+                update_photo_noise(obj, layout.photo_vector(layout.x_init, p), noises[p], after="initial colour")
+            multi.set_noise([nz["lambda"] for nz in noises])
+    with timer("noise"):
         if opts.shared_expression and n > 1 and opts.photo_consistency:   # one moment: one surface, one light
             add_consistency(multi, layout.x_init, noises, opts, photo_rngs)
             if opts.shared_albedo:

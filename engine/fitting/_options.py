@@ -138,6 +138,15 @@ class FitOptions:
         weights down-weighting single points the model cannot explain (eyes, hair, teeth,
         background mixed in at the silhouette; :func:`engine.fitting._robust.robust_photo_weights`).
         The robust likelihoods need an estimated photo noise (not ``photo_noise="fixed"``).
+    initial_colour : bool
+        Start the optimiser from the colour coefficients' MAP (default True): at the landmark start
+        the colour term is exactly quadratic in ``β``, so its minimum under the prior is solved for,
+        alternated ``colour_rounds`` times with the initial light's least squares, and the photo
+        noise is measured again there (:mod:`engine.pose._colour`). False: the mean colour, as
+        rounds 1–13.
+    colour_rounds : int
+        How often the light's least squares is fitted again to the solved colour, and the colour to
+        that light, at the start (default 1).
     antialias : bool
         Compare the photo at the model's resolution (default True): every stage's blur is
         combined with the anti-aliasing Gaussian for the projected vertex spacing at the start
@@ -231,6 +240,8 @@ class FitOptions:
     photo_noise: str = "estimated"
     photo_noise_estimator: str = "score"
     photo_likelihood: str = "blocks"
+    initial_colour: bool = True
+    colour_rounds: int = 1
     antialias: bool = True
     mouth_cavity: bool = True
     identity_check: bool = True
@@ -286,7 +297,10 @@ class FitOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"option {name}: expected a finite number >= 0, got {v!r}")
-        for name in ("shared_expression", "photo_consistency", "shared_albedo"):
+        if isinstance(self.colour_rounds, bool) or not isinstance(self.colour_rounds, (int, np.integer)) \
+                or self.colour_rounds < 0:
+            raise ValueError(f"option colour_rounds: expected an integer >= 0, got {self.colour_rounds!r}")
+        for name in ("shared_expression", "photo_consistency", "shared_albedo", "initial_colour"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"option {name}: expected true or false, got {getattr(self, name)!r}")
         v = self.consistency_points

@@ -97,6 +97,10 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         layout.x_init = layout.clip(initial_light(objective, layout.x_init))
     with timer("noise"):
         noise = photo_noise(objective, layout.x_init, opts, photo_only=marks.points is None)
+    if opts.initial_colour:
+        with timer("colour"):
+            layout.x_init = initial_colour(objective, layout.x_init, opts.colour_rounds)
+            update_photo_noise(objective, layout.x_init, noise, after="initial colour")
     with timer("optimise"):
         ga_settings = opts.ga_settings(marks.points is not None)
         stages = plan_stages(method, opts, opts.total_units(method, marks.points is not None), ga_settings)
@@ -401,7 +405,7 @@ def photo_weights_estep(objective: Objective, x_full: np.ndarray, noise: dict) -
     return None
 
 
-def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) -> None:
+def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict, after: str | None = None) -> None:
     """Re-measure the photo noise at the current best fit and rescale the priors to it (EM).
 
     The start's residuals hold the initial estimate's misfit (mean colour, landmark-only shape)
@@ -411,7 +415,8 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
     weights are its E-step at the same fit, on the stage's new points (:mod:`engine.fitting._robust`:
     the block M-estimator's or the Student-t's), and the noise is the weighted residuals'; a noise
     measured at the start only keeps its value, but the weights are still found. ``noise`` is
-    updated in place.
+    updated in place; ``after`` names the step the update follows in the report (default: a stage's
+    refresh).
     """
     robust = photo_weights_estep(objective, x_full, noise)   # the robust likelihood's E-step on these points
     if "lambda_start" not in noise:          # fixed noise, measured at the start only, or a photo-only fit
@@ -423,9 +428,19 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: dict) ->
         stats["robust"] = robust
     if "lambda" not in stats:
         return
+    if after is not None:
+        stats["after"] = after
     objective.rescale_priors(stats["lambda"] / noise["lambda"])
     noise["updates"].append(stats)
     noise.update(stats)
+
+
+def initial_colour(objective: Objective, x_full: np.ndarray, rounds: int) -> np.ndarray:
+    """Step 4c: the colour coefficients' MAP at the start, alternated with the light
+    (:func:`engine.pose._colour.initial_colour`)."""
+    from ..pose._colour import initial_colour as colour_map_start
+
+    return colour_map_start(objective, x_full, rounds)
 
 
 def initial_light(objective: Objective, x_full: np.ndarray) -> np.ndarray:

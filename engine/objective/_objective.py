@@ -853,6 +853,39 @@ class Objective:
             e += self._landmark_energy_and_gradient(x, Q, T, f, dRd, grad)
         return e, grad
 
+    def colour_curvature(self, x_full: np.ndarray) -> np.ndarray:
+        """The colour term's curvature ``∂²E_I/∂β²`` ``(n_colour, n_colour)`` at ``x_full``, prior left out.
+
+        The model's pixel is linear in the albedo, so with everything else fixed ``E_I`` is exactly
+        quadratic in ``β``: ``(2/K) Σ_k w_k A_kᵀ A_k`` over the points in view, ``A_k = ∂I_k/∂β`` (the
+        point's shading and colour transform applied to its colour basis rows).
+        """
+        x = np.asarray(x_full, np.float64)
+        ns, nc, rho = self.ns, self.nc, np.asarray(x_full, np.float64)[self.layout.rho0:]
+        if nc == 0:
+            return np.zeros((0, 0))
+        S = self.s_mean + np.tensordot(x[:ns], self.s_basis, 1)
+        Q = euler_matrices(rho[0:3]) @ self.R0
+        Xc = Q @ S + (self.T0 + rho[3:6])[:, None]
+        f = self.f0 * np.exp(rho[_R["log_focal"]])
+        z = Xc[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = f * Xc[0] / z + self.camera0.cx
+            v = f * Xc[1] / z + self.camera0.cy
+        m_raw = self.n_ref + np.tensordot(x[:ns] - self.alpha_ref, self.n_basis, 1)
+        N = Q @ (m_raw / np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3)))
+        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (z > 1e-3)
+        valid &= np.sum(N * Xc, 0) < 0
+        ndl = light_direction(rho[_R["light_azimuth"]], rho[_R["light_elevation"]]) @ N
+        shade = rho[_R["ambient_r"]:_R["ambient_r"] + 3, None] + rho[_R["diffuse_r"]:_R["diffuse_r"] + 3, None] * (
+            self.lit * np.maximum(ndl, 0))                                          # (3, K)
+        con = rho[_R["contrast"]]
+        M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
+        dG = self.c_basis * (rho[_R["gain_r"]:_R["gain_r"] + 3, None] * shade)[None]   # (nc, 3, K)
+        A = np.einsum("ab,nbk->nak", M, dG) * np.sqrt(self.point_weights.astype(np.float64) * valid)[None, None]
+        A = A.reshape(nc, -1)
+        return (2.0 / self.K) * (A @ A.T)
+
     def _landmark_energy_and_gradient(self, x, Q, T, f, dRd, grad) -> float:
         """The landmark term of :meth:`energy_and_gradient`; adds its gradient to ``grad`` in place."""
         ns, r0 = self.ns, self.layout.rho0

@@ -7,6 +7,7 @@
               per photo; poses refined) ─► model_resolution (each photo's blur at the model's resolution)
            ─► build_objective + initial_light + photo_noise (each) ─► MultiPhotoObjective (shared α, β;
               ρ, e per photo; each colour term divided by its own noise factor, the priors once)
+           ─► multi_initial_colour (the shared colour's MAP, each photo's light again, their noise again)
            ─► run_stages (the same GA / SGD runners on the combined vector; before every later stage
               each photo's noise re-measured at the current best, the weights with it)
            ─► identity_check (leave-one-out in the photos' local quadratic models, nats)

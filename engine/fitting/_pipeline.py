@@ -1,7 +1,8 @@
 """The fitting pipeline behind :func:`engine.fit`, one named step per stage of the data flow::
 
     photo ─► find_landmarks ─► initial_pose (pose + linear landmark shape, or photo-only search)
-          ─► build_objective ─► initial_light ─► run_stages (GA | SGD, coarse to fine)
+          ─► build_objective ─► initial_light ─► photo_noise ─► initial_colour (the colour's MAP, the
+             light again, the noise again) ─► run_stages (GA | SGD, coarse to fine)
           ─► make_result (coefficients, camera, light, mesh, energy history, timings)
 
 Both engines share the initialisation policy (:attr:`FitOptions.init`): ``"estimate"`` starts from

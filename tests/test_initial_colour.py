@@ -119,7 +119,7 @@ def test_shared_colour_of_two_photos(tiny_model):
 
 
 def test_options():
-    assert FitOptions().initial_colour is True and FitOptions().colour_rounds == 1
+    assert FitOptions().initial_colour is None and FitOptions().colour_rounds == 1
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="colour_rounds"):
             FitOptions(colour_rounds=bad)
@@ -144,3 +144,31 @@ def test_fit_starts_from_the_solved_colour(tiny_model, render_face):
     err_on = np.linalg.norm(on.beta - b)
     err_off = np.linalg.norm(off.beta - b)
     assert err_on < err_off
+
+
+def test_photos_of_one_moment_keep_the_mean_colour_unless_asked(tiny_model):
+    """By default the colour's MAP starts one photo and photos of different moments, not photos of one
+    moment (their comparison carries the shape where the colour model fails); asked, it starts them too."""
+    from engine.render import Camera, Light, render
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(5))
+    light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4])
+    imgs, lms = [], []
+    for yaw in (0.25, -0.25):
+        c, s = np.cos(yaw), np.sin(yaw)
+        cam = Camera(np.diag([1.0, -1, -1]) @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), [0, 0, 900], 1200,
+                     128, 128, 256, 256)
+        imgs.append(render(m.shape(a), np.clip(m.colour(b), 0, 1), m.triangles, cam, light,
+                           background=np.array([0.2, 0.3, 0.4])).to_uint8())
+        lms.append(cam.project(m.landmark_positions(a)))
+    opts = dict(generations=2, population=8, n_points=300, expressions=False, identity_check=False)
+
+    def colour_step(**extra):
+        res = fit(imgs, m, landmarks=lms, options={**opts, **extra}, rng=0)
+        return all("initial colour" in [u.get("after") for u in pf.result.noise["updates"]] for pf in res.photos)
+
+    assert colour_step()                                    # different moments
+    assert not colour_step(shared_expression=True)          # one moment
+    assert colour_step(shared_expression=True, initial_colour=True)
+    assert not colour_step(initial_colour=False)

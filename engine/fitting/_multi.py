@@ -220,17 +220,23 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
         lams = np.array([nz["lambda"] for nz in noises])
         unit = len(lams) / float(np.sum(1.0 / lams))         # harmonic mean: the weights c_p average 1
         multi = MultiPhotoObjective(objectives, layout, photo_weights=unit / lams, unit=unit)
-    if opts.initial_colour:
+        one_moment = bool(opts.shared_expression and n > 1 and opts.photo_consistency)
+        if one_moment:                                  # one moment: one surface, one light
+            add_consistency(multi, layout.x_init, noises, opts, photo_rngs)
+            if opts.shared_albedo:
+                apply_shared_albedo(multi, layout.x_init, noises)
+    if opts.initial_colour or (opts.initial_colour is None and not one_moment):
         with timer("colour"):
+            # the shared colour under every weight the photos' points carry (a shared misfit such as a
+            # beard weighed down), then each photo's noise, and what depends on it, measured there
             layout.x_init = multi_initial_colour(multi, layout.x_init, opts.colour_rounds)
             for p, obj in enumerate(objectives):
                 update_photo_noise(obj, layout.photo_vector(layout.x_init, p), noises[p], after="initial colour")
             multi.set_noise([nz["lambda"] for nz in noises])
-    with timer("noise"):
-        if opts.shared_expression and n > 1 and opts.photo_consistency:   # one moment: one surface, one light
-            add_consistency(multi, layout.x_init, noises, opts, photo_rngs)
-            if opts.shared_albedo:
-                apply_shared_albedo(multi, layout.x_init, noises)
+            if one_moment:
+                if opts.shared_albedo:
+                    apply_shared_albedo(multi, layout.x_init, noises)
+                measure_consistency(multi, layout.x_init, noises)
     with timer("optimise"):
         with_marks = any(m.points is not None for m in marks)
         ga_settings = opts.ga_settings(with_marks)

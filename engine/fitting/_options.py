@@ -138,12 +138,15 @@ class FitOptions:
         weights down-weighting single points the model cannot explain (eyes, hair, teeth,
         background mixed in at the silhouette; :func:`engine.fitting._robust.robust_photo_weights`).
         The robust likelihoods need an estimated photo noise (not ``photo_noise="fixed"``).
-    initial_colour : bool
-        Start the optimiser from the colour coefficients' MAP (default True): at the landmark start
-        the colour term is exactly quadratic in ``β``, so its minimum under the prior is solved for,
-        alternated ``colour_rounds`` times with the initial light's least squares, and the photo
-        noise is measured again there (:mod:`engine.pose._colour`). False: the mean colour, as
-        rounds 1–13.
+    initial_colour : bool or None
+        Start the optimiser from the colour coefficients' MAP: at the landmark start the colour term
+        is exactly quadratic in ``β``, so its minimum under the prior is solved for, alternated
+        ``colour_rounds`` times with the initial light's least squares, and the photo noise is
+        measured again there (:mod:`engine.pose._colour`). False: the mean colour, as rounds 1–13.
+        None (default): True for one photo and for photos of different moments, False for photos of
+        one moment (``shared_expression`` with ``photo_consistency``), where the photos' comparison
+        carries the shape where the colour model fails and the solved colour's sharper colour term
+        outweighs it (``docs/fitting.md``, "Round 14").
     colour_rounds : int
         How often the light's least squares is fitted again to the solved colour, and the colour to
         that light, at the start (default 1).
@@ -240,7 +243,7 @@ class FitOptions:
     photo_noise: str = "estimated"
     photo_noise_estimator: str = "score"
     photo_likelihood: str = "blocks"
-    initial_colour: bool = True
+    initial_colour: bool | None = None
     colour_rounds: int = 1
     antialias: bool = True
     mouth_cavity: bool = True
@@ -300,7 +303,9 @@ class FitOptions:
         if isinstance(self.colour_rounds, bool) or not isinstance(self.colour_rounds, (int, np.integer)) \
                 or self.colour_rounds < 0:
             raise ValueError(f"option colour_rounds: expected an integer >= 0, got {self.colour_rounds!r}")
-        for name in ("shared_expression", "photo_consistency", "shared_albedo", "initial_colour"):
+        if self.initial_colour is not None and not isinstance(self.initial_colour, (bool, np.bool_)):
+            raise ValueError(f"option initial_colour: expected true, false or null, got {self.initial_colour!r}")
+        for name in ("shared_expression", "photo_consistency", "shared_albedo"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"option {name}: expected true or false, got {getattr(self, name)!r}")
         v = self.consistency_points

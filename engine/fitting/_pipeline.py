@@ -98,7 +98,7 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
         layout.x_init = layout.clip(initial_light(objective, layout.x_init))
     with timer("noise"):
         noise = photo_noise(objective, layout.x_init, opts, photo_only=marks.points is None)
-    if opts.initial_colour:
+    if opts.initial_colour is not False:
         with timer("colour"):
             layout.x_init = initial_colour(objective, layout.x_init, opts.colour_rounds)
             update_photo_noise(objective, layout.x_init, noise, after="initial colour")

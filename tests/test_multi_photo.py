@@ -252,7 +252,8 @@ def test_each_photo_is_compared_at_the_model_resolution_and_its_noise_re_measure
     blur = [pf.result.options["blur"] for pf in res.photos]
     assert blur[1][-1] > blur[0][-1] > 0
     lams = np.array([pf.result.noise["lambda"] for pf in res.photos])
-    assert all(len(pf.result.noise["updates"]) == 1 for pf in res.photos)
+    # measured again at the start's solved colour, then before the last stage
+    assert all([u.get("after") for u in pf.result.noise["updates"]] == ["initial colour", None] for pf in res.photos)
     unit = 2 / np.sum(1 / lams)
     np.testing.assert_allclose([pf.energy_parts["photo_weight"] for pf in res.photos], unit / lams, rtol=1e-9)
 

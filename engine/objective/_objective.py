@@ -861,7 +861,7 @@ class Objective:
         point's shading and colour transform applied to its colour basis rows).
         """
         x = np.asarray(x_full, np.float64)
-        ns, nc, rho = self.ns, self.nc, np.asarray(x_full, np.float64)[self.layout.rho0:]
+        ns, nc, rho = self.ns, self.nc, x[self.layout.rho0:]
         if nc == 0:
             return np.zeros((0, 0))
         S = self.s_mean + np.tensordot(x[:ns], self.s_basis, 1)

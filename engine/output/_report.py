@@ -37,8 +37,9 @@ REPORT_KEYS = {
     "noise": "the photo term's noise estimate at the start: sigma2 (per channel), length_px, n_eff, area_px, "
              "and lambda, the weight of the priors and landmark terms relative to the photo term (MAP); "
              "'updates': the noise measured again (EM), first at the start's solved colour ('after': "
-             "'initial colour'), then before every later stage; for photos of one moment also 'consistency' (per pair compared: photos, points, lambda, blocks, energy "
-             "at the start and energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each photo's mean "
+             "'initial colour'), then before every later stage; for photos of one moment also "
+             "'consistency' (per pair compared: photos, points, lambda, blocks, energy at the start and "
+             "energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each photo's mean "
              "weight, weight_min, share_of_points_below_half)",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "

@@ -4,11 +4,11 @@ The start used to compare the photo with the model's *mean* colour, so the resid
 is first measured on held the colour misfit as well as the photo's noise: the first stage then
 weighed the photo as if it were several times noisier than it is, and had to find 99 colour
 coefficients by search. The model's pixel is linear in the albedo ``T = T̄ + Σ βᵢ tᵢ`` (the
-paper's eq. 3) under the Phong light, so given the shape, pose and light the energy (eq. 4) is exactly
-quadratic in ``β`` and its minimum under the N(0, 1) prior is one Newton step. The light's least squares (:func:`engine.pose._light.initial_light`, fitted with
-the mean colour) depends on the colour and the colour's MAP on the light, so the light is fitted again
-to the solved colour and the colour to that light (``rounds`` times; the first solve takes most of
-what the alternation gains).
+paper's eq. 3) under the Phong light, so given the shape, pose and light the energy (eq. 4) is
+exactly quadratic in ``β`` and its minimum under the N(0, 1) prior is one Newton step. The light's
+least squares (:func:`engine.pose._light.initial_light`, fitted with the mean colour) depends on the
+colour and the colour's MAP on the light, so the light is fitted again to the solved colour and the
+colour to that light (``rounds`` times; the first solve takes most of what the alternation gains).
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ def _newton(x: np.ndarray, sl: slice, curvature: np.ndarray, prior: np.ndarray, 
     H = curvature + np.diag(2.0 * np.broadcast_to(prior, (curvature.shape[0],)))
     out = np.array(x, np.float64)
     try:
-        out[sl] = out[sl] - np.linalg.solve(H, gradient[sl])
-    except np.linalg.LinAlgError:        # no colour evidence at all (no point in view): keep the colour
+        step = np.linalg.solve(H, gradient[sl])
+    except np.linalg.LinAlgError:        # no colour evidence and no prior: keep the colour
         return out
-    return np.clip(out, lower, upper)
+    out[sl] = np.clip(out[sl] - step, lower[sl], upper[sl])
+    return out
 
 
 def colour_map(obj, x: np.ndarray) -> np.ndarray:
@@ -68,8 +69,8 @@ def multi_colour_map(multi, x: np.ndarray) -> np.ndarray:
 
 
 def initial_colour(obj, x: np.ndarray, rounds: int) -> np.ndarray:
-    """``rounds`` alternations of the colour's MAP and the light's least squares, then the colour's
-    MAP for the final light (``rounds = 0``: the colour alone)."""
+    """The colour's MAP at ``x``, then ``rounds`` times the light's least squares for that colour and
+    the colour's MAP for that light (``rounds = 0``: the colour alone)."""
     x = colour_map(obj, x)
     for _ in range(int(rounds)):
         x = colour_map(obj, obj.layout.clip(initial_light(obj, x)))

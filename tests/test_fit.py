@@ -71,9 +71,10 @@ def test_fit_recovers_rendered_face(tiny_model, photo, method):
         for s in np.unique(h["stage"]):
             e = h["best"][h["stage"] == s]
             assert len(e) > 1 and np.all(np.diff(e) <= 0), s
-    else:                    # SGD's monitored energy (window means of the stochastic E) ends below its start
-        e = h["monitored"][np.isfinite(h["monitored"])]
-        assert len(e) > 2 and e[-1] < e[0], (e[0], e[-1])
+    else:                    # within each stage SGD's monitored (full) energy ends below its start
+        for s in np.unique(h["stage"]):
+            e = h["monitored"][(h["stage"] == s) & np.isfinite(h["monitored"])]
+            assert len(e) > 2 and e[-1] < e[0], (s, e[0], e[-1])
     assert res.evaluations > 0 and res.seconds > 0 and "optimise" in res.timings
     assert res.vertices.shape == (tiny_model.n_vertices, 3)
     assert res.colours.min() >= 0 and res.colours.max() <= 1

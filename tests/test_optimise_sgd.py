@@ -200,6 +200,10 @@ def test_deterministic_with_the_same_seed():
     (dict(step_sizes=-1.0), "step_sizes"),
     (dict(iterations=0), "iterations"),
     (dict(divergence_factor=0.5), "divergence_factor"),
+    (dict(metric="newton"), "metric"),
+    (dict(metric="curvature"), "needs full_func"),
+    (dict(metric=np.ones(3)), "metric"),
+    (dict(metric=-np.ones(D)), "metric"),
 ])
 def test_bad_options_are_clear_errors(kwargs, match):
     problem = NoisyLeastSquares(0)
@@ -208,3 +212,50 @@ def test_bad_options_are_clear_errors(kwargs, match):
     x0 = options.pop("x0")
     with pytest.raises(ValueError, match=match):
         StochasticGradientDescent(problem.func_grad, x0, BOX, **options)
+
+
+class StiffAndSoft:
+    """``E(x) = Σ_k c_k (x_k - x*_k)²`` plus row noise, with curvatures ``c_k`` over four decades in
+    ONE step-size group: the case of a morphable model's σ-unit coefficients (the leading components
+    far stiffer than the last)."""
+
+    def __init__(self, seed=0):
+        rs = np.random.default_rng(seed)
+        self.c = np.logspace(0, 4, D)
+        self.x_star = rs.uniform(-1, 1, D)
+
+    def func_grad(self, x, rng):
+        noise = 0.01 * rng.standard_normal(D) * np.sqrt(self.c)
+        return float(self.c @ (x - self.x_star) ** 2), 2.0 * self.c * (x - self.x_star) + noise
+
+    def full(self, X):
+        return ((X - self.x_star) ** 2) @ self.c
+
+
+def test_curvature_metric_preconditions_one_group():
+    problem = StiffAndSoft(0)
+    x0 = np.zeros(D)
+    runs = {m: StochasticGradientDescent(problem.func_grad, x0, BOX, full_func=problem.full, groups=np.zeros(D),
+                                         iterations=200, rng=1, metric=m).solve() for m in (None, "curvature")}
+    plain, newton = runs[None], runs["curvature"]
+    assert plain.metric is None
+    # on a quadratic the probes' second differences are exact: m ∝ 1/sqrt(c)
+    ratio = newton.metric * np.sqrt(problem.c)
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-6)
+    # one step size limited by the stiffest axis leaves the soft ones where they started; the metric
+    # moves every axis at its own rate
+    soft = slice(0, 3)
+    assert np.abs(plain.x[soft] - problem.x_star[soft]).max() > 0.1
+    assert np.abs(newton.x - problem.x_star).max() < 0.01
+    assert problem.full(newton.x[None])[0] < 1e-2 * problem.full(plain.x[None])[0]
+    # the probes are one batched call of 2 D rows (+ the centre), counted in nfev
+    assert newton.nfev >= plain.nfev
+
+
+def test_given_metric_is_used_as_is():
+    problem = StiffAndSoft(0)
+    m = 1.0 / np.sqrt(problem.c)
+    res = StochasticGradientDescent(problem.func_grad, np.zeros(D), BOX, full_func=problem.full, groups=np.zeros(D),
+                                    iterations=100, rng=1, metric=m).solve()
+    np.testing.assert_array_equal(res.metric, m)
+    assert np.abs(res.x - problem.x_star).max() < 0.01

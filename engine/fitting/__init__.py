@@ -10,10 +10,11 @@ Data flow, one private module per part::
 :class:`FitProgress`.
 """
 
-from ._options import GA_DEFAULTS, GA_DEFAULTS_PHOTO_ONLY, GA_GENERATIONS, METHODS, FitError, FitOptions
+from ._options import (GA_DEFAULTS, GA_DEFAULTS_PHOTO_ONLY, GA_GENERATIONS, METHODS, SGD_DEFAULTS, FitError,
+                       FitOptions)
 from ._multi import fit_multi
 from ._pipeline import fit
 from ._result import LANDMARK_SOURCES, FitProgress, FitResult, PhotoFit
 
 __all__ = ["fit", "fit_multi", "PhotoFit", "FitOptions", "FitProgress", "FitResult", "FitError", "METHODS", "GA_DEFAULTS",
-           "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS", "LANDMARK_SOURCES"]
+           "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS", "SGD_DEFAULTS", "LANDMARK_SOURCES"]

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FitOptions", "FitError", "METHODS", "GA_DEFAULTS", "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS"]
+__all__ = ["FitOptions", "FitError", "METHODS", "GA_DEFAULTS", "GA_DEFAULTS_PHOTO_ONLY", "GA_GENERATIONS",
+           "SGD_DEFAULTS"]
 
 #: The optimisers :func:`engine.fit` can run (its stage runners, ``engine.fitting._stages``).
 METHODS = ("ga", "sgd")
@@ -25,6 +26,11 @@ GA_DEFAULTS = {"strategy": "paper+es", "c_max": "generation", "es_samples": 64, 
 #: (docs/fitting.md, ``python -m engine.bench.fit --methods ga --landmarks without``).
 GA_DEFAULTS_PHOTO_ONLY = {"strategy": "paper+local", "c_max": "generation", "local_steps": 10,
                           "local_samples": 3, "coarse_points": None}
+
+#: SGD settings unless ``FitOptions.sgd`` overrides them: steps preconditioned by the energy's diagonal
+#: curvature, measured at each stage's start (round 15, docs/fitting.md); ``{"metric": None}`` gives
+#: Blanz & Vetter's plain gradient steps.
+SGD_DEFAULTS = {"metric": "curvature"}
 
 #: Default GA generations (``FitOptions.generations=None``) per strategy.
 GA_GENERATIONS = {"paper+es": 300, "paper+local": 150, "paper": 150}
@@ -219,7 +225,9 @@ class FitOptions:
         ``{"strategy": "paper", "c_max": "initial", "coarse_points": None}`` for the paper's GA
         exactly.
     sgd : dict
-        Extra keyword arguments for :class:`engine.optimise.StochasticGradientDescent`.
+        Keyword arguments for :class:`engine.optimise.StochasticGradientDescent`, on top of
+        :data:`SGD_DEFAULTS` (steps preconditioned by the energy's diagonal curvature). Pass
+        ``{"metric": None}`` for Blanz & Vetter's plain gradient steps.
     """
 
     population: int = 32
@@ -377,6 +385,10 @@ class FitOptions:
     def ga_settings(self, with_landmarks: bool) -> dict[str, Any]:
         """The GA settings of a fit: the defaults for the setting, updated by :attr:`ga`."""
         return {**(GA_DEFAULTS if with_landmarks else GA_DEFAULTS_PHOTO_ONLY), **self.ga}
+
+    def sgd_settings(self) -> dict[str, Any]:
+        """The SGD settings of a fit: :data:`SGD_DEFAULTS` updated by :attr:`sgd`."""
+        return {**SGD_DEFAULTS, **self.sgd}
 
     def total_units(self, method: str, with_landmarks: bool) -> int:
         """Generations (GA) or iterations (SGD) over all stages."""

@@ -176,7 +176,7 @@ class _SGDRunner:
 
         kwargs = dict(full_func=obj, groups=self.groups, iterations=stage.units, rng=self.rng,
                       callback=callback, time_limit=time_limit)
-        kwargs.update(self.opts.sgd)
+        kwargs.update(self.opts.sgd_settings())
         x0 = np.clip(x_free, self.lower, self.upper)
         return StochasticGradientDescent(func_grad, x0, Bounds(self.lower, self.upper), **kwargs).solve()
 

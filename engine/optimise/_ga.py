@@ -45,7 +45,7 @@ from ._operators import (
     AdaptationRule,
     DiagonalES,
     adapt_probabilities,
-    diagonal_curvature,
+    axis_curvature_scale,
     arithmetic_crossover,
     fitness_correlation,
     fitness_from_energy,
@@ -357,26 +357,9 @@ class GeneticOptimizer:
             self._local_scale = max(self._local_scale * 0.84, 1e-3)
 
     def _curvature_scale(self, probe: np.ndarray) -> np.ndarray:
-        """Per-gene ES scale ``∝ 1/sqrt(∂²E/∂x_k²)`` from ONE batched call of ``2 D`` axis probes.
-
-        The probes are ``best ± probe_k e_k`` (clipped to the box). The scale is normalised to the
-        probe's geometric mean and kept within ``[probe/30, 30 probe]`` (a flat or noisy direction
-        keeps its probe scale), so it only re-weights the genes: ``σ`` still sets the step length.
-        """
-        d = self.dim
-        eye = np.eye(d)
-        plus = np.minimum(self.best_x + eye * probe, self.upper)
-        minus = np.maximum(self.best_x - eye * probe, self.lower)
-        energies = self._evaluate(np.vstack([plus, minus]))
-        curv = diagonal_curvature(energies[:d], energies[d:], self.best_energy,
-                                  np.diag(plus) - self.best_x, self.best_x - np.diag(minus))
-        ok = np.isfinite(curv) & (curv > 0)
-        if not ok.any():
-            return probe
-        raw = np.where(ok, 1.0 / np.sqrt(np.where(ok, curv, 1.0)), np.nan)
-        log_gap = np.nanmean(np.log(raw[ok]) - np.log(probe[ok]))
-        raw = np.where(ok, raw * np.exp(-log_gap), probe)
-        return np.clip(raw, probe / 30.0, probe * 30.0)
+        """Per-gene ES scale ``∝ 1/sqrt(∂²E/∂x_k²)`` at the best point (:func:`axis_curvature_scale`):
+        it only re-weights the genes; ``σ`` still sets the step length."""
+        return axis_curvature_scale(self._evaluate, self.best_x, self.best_energy, self.lower, self.upper, probe)
 
     def _es_step(self, es_rows: np.ndarray, es_energy: np.ndarray, children: np.ndarray,
                  child_energy: np.ndarray, c_max: float) -> None:

@@ -7,6 +7,7 @@ They are public within the package so that the tests can drive them directly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -271,6 +272,29 @@ class DiagonalES:
         """Move the mean to a better point found elsewhere (the GA's elite)."""
         self.mean = np.array(x, dtype=np.float64)
         self.mean_energy = float(energy)
+
+
+def axis_curvature_scale(evaluate: Callable[[np.ndarray], np.ndarray], x: np.ndarray, energy: float,
+                         lower: np.ndarray, upper: np.ndarray, probe: np.ndarray) -> np.ndarray:
+    """A per-dimension scale ``∝ 1/sqrt(∂²E/∂x_k²)`` at ``x`` from ONE batched call of ``2 D`` axis probes.
+
+    The probes are ``x ± probe_k e_k`` (clipped to the box); ``energy`` is ``E(x)``. The scale is
+    normalised to the probe's geometric mean and kept within ``[probe/30, 30 probe]`` (a flat or noisy
+    direction keeps its probe scale), so it only re-weights the dimensions: a diagonal Newton metric.
+    """
+    d = x.shape[0]
+    eye = np.eye(d)
+    plus = np.minimum(x + eye * probe, upper)
+    minus = np.maximum(x - eye * probe, lower)
+    energies = np.asarray(evaluate(np.vstack([plus, minus])), np.float64)
+    curv = diagonal_curvature(energies[:d], energies[d:], energy, np.diag(plus) - x, x - np.diag(minus))
+    ok = np.isfinite(curv) & (curv > 0)
+    if not ok.any():
+        return probe.copy()
+    raw = np.where(ok, 1.0 / np.sqrt(np.where(ok, curv, 1.0)), np.nan)
+    log_gap = np.nanmean(np.log(raw[ok]) - np.log(probe[ok]))
+    raw = np.where(ok, raw * np.exp(-log_gap), probe)
+    return np.clip(raw, probe / 30.0, probe * 30.0)
 
 
 def diagonal_curvature(energy_plus: np.ndarray, energy_minus: np.ndarray, energy_centre: float,

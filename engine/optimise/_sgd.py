@@ -5,7 +5,7 @@ subset (of triangles, for a face) drawn from ``rng``; the solver only sees numbe
 (Wang et al. 2007, section 4, steps 2-5)::
 
     E, g = func_grad(x, rng)                  random subset, analytic gradient
-    x   <- clip(x - λ[group] * g, bounds)     per-group step sizes λ
+    x   <- clip(x - λ[group] * m² * g, bounds)  per-group step sizes λ, per-dimension metric m
 
 The step sizes are *found by trial* (the paper's "采用尝试的方法确定迭代步长"): at the start and every
 ``retune_every`` iterations, for every group a ladder of step sizes is tried from the current point along
@@ -13,6 +13,10 @@ the current gradient and the one that lowers E most is kept (on ``full_func`` wh
 one batched call -- else on the stochastic estimate with common random numbers). The run cannot diverge:
 a non-finite E or gradient, or a monitored E that stays above ``divergence_factor`` times the best seen,
 sends x back to the best point seen with all step sizes halved.
+
+With ``metric="curvature"`` the descent runs in the coordinates ``x / m``, ``m ∝ 1/sqrt(∂²E/∂x_k²)``
+measured once at the start: a diagonal Newton preconditioner, so that a group's one step size suits
+both its stiff and its soft dimensions (Blanz & Vetter 2003's stochastic Newton takes the full Hessian).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from ._common import (
     History,
     make_result,
 )
+from ._operators import axis_curvature_scale
 
 __all__ = ["StochasticGradientDescent", "sgd_minimize", "STATUS_DIVERGED"]
 
@@ -71,7 +76,15 @@ class StochasticGradientDescent:
         Initial step sizes (the trial ladder is centred on them). Default: per group, the step that
         moves by ``initial_step_fraction`` of the group's mean box width along the initial gradient.
     initial_step_fraction : float, default 0.01
-        See ``step_sizes``; for infinite bounds the width is taken as ``2 (|x0| + 1)``.
+        See ``step_sizes``; for infinite bounds the width is taken as ``2 (|x0| + 1)``. Also the
+        curvature probe of ``metric="curvature"``, as a fraction of each dimension's width.
+    metric : None, "curvature" or (D,) array, default None
+        A per-dimension scale ``m`` (> 0): each step is ``λ[group] m² ∇E``, i.e. descent in the
+        coordinates ``x / m``. ``"curvature"`` (needs ``full_func``): ``m ∝ 1/sqrt(∂²E/∂x_k²)`` at
+        ``x0``, from ONE batched call of ``2 D`` axis probes (:func:`axis_curvature_scale`, the GA's
+        ES metric), so that one step size per group suits its stiff and soft dimensions alike (in a
+        morphable model's σ units the leading components are far stiffer than the last). None:
+        plain gradient steps (Blanz & Vetter 1999).
     step_ladder : sequence of float, default ``4**(-3..3)``
         Multipliers of the current step size tried per group.
     retune_every : int, default 100
@@ -111,7 +124,8 @@ class StochasticGradientDescent:
     def __init__(self, func_grad: Callable[..., tuple[float, np.ndarray]], x0: np.ndarray, bounds: Bounds | Any, *,
                  full_func: Callable[[np.ndarray], np.ndarray] | None = None, groups: np.ndarray | None = None,
                  iterations: int = 1000, step_sizes: float | np.ndarray | None = None,
-                 initial_step_fraction: float = 0.01, step_ladder: tuple[float, ...] = DEFAULT_LADDER,
+                 initial_step_fraction: float = 0.01, metric: str | np.ndarray | None = None,
+                 step_ladder: tuple[float, ...] = DEFAULT_LADDER,
                  retune_every: int = 100, check_every: int = 10, smoothing_window: int = 10,
                  divergence_factor: float = 2.0, divergence_patience: int = 3, max_backtracks: int = 30,
                  trial_rounds: int = 4, step_safety: float = 0.5, verify_iterations: int = 3, blowup_factor: float = 100.0,
@@ -143,6 +157,19 @@ class StochasticGradientDescent:
         self.initial_step_fraction = float(initial_step_fraction)
         if not self.initial_step_fraction > 0:
             raise ValueError(f"initial_step_fraction: > 0 needed, got {initial_step_fraction!r}")
+        self.metric_mode, self.metric = None, None
+        if isinstance(metric, str):
+            if metric != "curvature":
+                raise ValueError(f"metric: None, 'curvature' or a (D,) array, got {metric!r}")
+            if full_func is None:
+                raise ValueError("metric='curvature' needs full_func (the probes are one batched call)")
+            self.metric_mode = "curvature"
+        elif metric is not None:
+            m = np.array(metric, dtype=np.float64).reshape(-1)
+            if m.shape[0] != self.dim or not np.all(np.isfinite(m) & (m > 0)):
+                raise ValueError(f"metric: expected {self.dim} finite values > 0")
+            self.metric_mode, self.metric = "given", m
+        self._metric2 = np.ones(self.dim)
         self.initial_steps = None
         if step_sizes is not None:
             steps = np.broadcast_to(np.asarray(step_sizes, dtype=np.float64), (self.n_groups,)).copy()
@@ -207,9 +234,21 @@ class StochasticGradientDescent:
         return out
 
     # -- step sizes ----------------------------------------------------------------------------
-    def _default_steps(self, x: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+    def _widths(self, x: np.ndarray) -> np.ndarray:
         width = self.upper - self.lower
-        width = np.where(np.isfinite(width), width, 2.0 * (np.abs(x) + 1.0))
+        return np.where(np.isfinite(width), width, 2.0 * (np.abs(x) + 1.0))
+
+    def _measure_metric(self, x: np.ndarray) -> np.ndarray:
+        """``m`` at ``x``: given, or from the energy's axis curvature (one batched call)."""
+        if self.metric_mode == "given":
+            return self.metric
+        probe = self.initial_step_fraction * self._widths(x)
+        energy = float(self._full(x[None])[0])
+        return axis_curvature_scale(self._full, x, energy, self.lower, self.upper, probe)
+
+    def _default_steps(self, x: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+        width = self._widths(x)
+        gradient = self._metric2 * gradient       # the step's direction, in x's units
         mean_width = np.bincount(self.group_of, width, self.n_groups) / np.bincount(self.group_of, None, self.n_groups)
         rms = np.sqrt(np.bincount(self.group_of, gradient ** 2, self.n_groups) /
                       np.bincount(self.group_of, None, self.n_groups))
@@ -217,7 +256,7 @@ class StochasticGradientDescent:
         return np.where(rms > 0, steps, self.initial_step_fraction * mean_width)
 
     def _step(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        return np.clip(x - steps[self.group_of] * gradient, self.lower, self.upper)
+        return np.clip(x - steps[self.group_of] * self._metric2 * gradient, self.lower, self.upper)
 
     def _trial_points(self, x: np.ndarray, gradient: np.ndarray, groups: np.ndarray,
                       candidates: np.ndarray) -> np.ndarray:
@@ -228,7 +267,8 @@ class StochasticGradientDescent:
         dims = np.flatnonzero(slot[self.group_of] >= 0)
         points = np.repeat(x[None], groups.size * n_ladder, axis=0)
         rows = slot[self.group_of[dims]][:, None] * n_ladder + np.arange(n_ladder)[None, :]
-        points[rows, dims[:, None]] -= candidates[slot[self.group_of[dims]]] * gradient[dims, None]
+        direction = self._metric2 * gradient
+        points[rows, dims[:, None]] -= candidates[slot[self.group_of[dims]]] * direction[dims, None]
         return np.clip(points, self.lower, self.upper, out=points)
 
     def _trial(self, x: np.ndarray, gradient: np.ndarray, steps: np.ndarray) -> np.ndarray:
@@ -333,16 +373,20 @@ class StochasticGradientDescent:
             ``x``, ``fun`` (full E at ``x`` with ``full_func``, else the smoothed stochastic E), ``nit``,
             ``nfev`` (func_grad calls + full_func rows), ``njev`` (func_grad calls), ``status``
             (0 done, 1 callback, 2 time limit, 3 gave up diverging), ``message``, ``success``, ``seconds``,
-            ``step_sizes`` (final, per group), ``groups`` (group index per dimension), ``backtracks``,
-            ``history``: per iteration ``energy`` (stochastic E), ``monitored`` (the energy divergence is
-            judged on; NaN where not evaluated), ``step_scale`` (geometric mean of the step sizes over
-            their initial values), ``backtracked`` (1 where the run backtracked).
+            ``step_sizes`` (final, per group), ``metric`` (the per-dimension ``m``, or None), ``groups``
+            (group index per dimension), ``backtracks``, ``history``: per iteration ``energy``
+            (stochastic E), ``monitored`` (the energy divergence is judged on; NaN where not evaluated),
+            ``step_scale`` (geometric mean of the step sizes over their initial values), ``backtracked``
+            (1 where the run backtracked).
         """
         clock = Clock(self.time_limit)
         rng = self.rng
         self.nfev = self.njev = 0
         history = History(("energy", "monitored", "step_scale", "backtracked"), self.iterations)
         x = self.x0.copy()
+        if self.metric_mode is not None:
+            self.metric = self._measure_metric(x)
+            self._metric2 = self.metric ** 2
         steps = None
         reference_steps = None
         best_x, best_monitored = x.copy(), np.inf
@@ -429,7 +473,8 @@ class StochasticGradientDescent:
         fields = dict(x=best_x.copy(), fun=float(best_monitored), nit=nit, nfev=self.nfev, njev=self.njev,
                       status=status, history=history.arrays() if final else history.view(), seconds=clock.seconds,
                       step_sizes=None if steps is None else steps.copy(), groups=self.group_of.copy(),
-                      backtracks=backtracks, last_x=x.copy())
+                      backtracks=backtracks, last_x=x.copy(),
+                      metric=None if self.metric_mode is None else self.metric.copy())
         if status == STATUS_DIVERGED:
             fields.update(success=False, message=message)
         return make_result(**fields)

@@ -8,6 +8,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from engine.model import MorphableModel, build_model, generalised_procrustes, pca
+from engine.model._pca import out_of_sample_variance
 from engine.registration import REGISTRATIONS, RegistrationUnavailable
 from facefit.cli import main as facefit_main
 
@@ -40,6 +41,44 @@ def test_pca_std_is_singular_value_over_sqrt_n_minus_1(faces):
     sing = np.linalg.svd(centred, compute_uv=False)
     np.testing.assert_allclose(result.std, sing[:3] / np.sqrt(len(shapes) - 1))
     assert result.total_variance == pytest.approx(np.sum(sing ** 2) / (len(shapes) - 1))
+
+
+def test_out_of_sample_variance_is_leave_one_out():
+    rs = np.random.default_rng(0)
+    data = rs.standard_normal((12, 20, 3)) * np.linspace(3.0, 0.2, 20)[None, :, None]
+    flat = data.reshape(12, -1)
+    got = out_of_sample_variance(data, 5)
+    # the definition, the slow way: hold face i out, PCA of the others, project face i
+    want = np.zeros(5)
+    for i in range(12):
+        others = np.delete(flat, i, 0)
+        _, _, vt = np.linalg.svd(others - others.mean(0), full_matrices=False)
+        want += (vt[:5] @ (flat[i] - others.mean(0))) ** 2
+    np.testing.assert_allclose(got, want / 12, rtol=1e-9)
+    # ranks the held-out PCAs cannot reach repeat the last one measured
+    every = out_of_sample_variance(data, 11)
+    assert every.shape == (11,) and every[-1] == every[-2]
+
+
+def test_out_of_sample_prior_predicts_new_faces_better():
+    """Few faces, many dimensions: the sample spectrum's tail misstates a new face's spread; the
+    held-out estimate tracks it (checked on 2,000 new faces from the same population)."""
+    rs = np.random.default_rng(1)
+    spectrum = 1.0 / np.arange(1, 301) ** 0.7
+    train = rs.standard_normal((40, 100, 3)) * np.sqrt(spectrum).reshape(100, 3)
+    sample, held = pca(train, 20), pca(train, 20, prior="out-of-sample")
+    assert held.prior == "out-of-sample" and sample.prior == "sample"
+    np.testing.assert_array_equal(held.sample_std, sample.std)
+    np.testing.assert_array_equal(held.basis, sample.basis)
+    assert np.all(np.diff(held.std) <= 0)                       # isotonic: non-increasing
+    new = rs.standard_normal((2000, 100, 3)) * np.sqrt(spectrum).reshape(100, 3)
+    true_std = np.sqrt(np.mean((((new - sample.mean).reshape(2000, -1)) @ sample.basis.reshape(20, -1).T) ** 2, 0))
+    tail = slice(5, 20)
+    err_sample = np.abs(np.log(sample.std[tail] / true_std[tail])).mean()
+    err_held = np.abs(np.log(held.std[tail] / true_std[tail])).mean()
+    assert err_held < 0.5 * err_sample, (err_held, err_sample)
+    with pytest.raises(ValueError, match="prior"):
+        pca(train, 5, prior="bayes")
 
 
 def test_model_from_pca_projects_a_training_face_exactly(faces, tiny_model):

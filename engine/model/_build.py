@@ -25,7 +25,7 @@ from engine.io import list_scans, load_scan
 from engine.registration import REGISTRATIONS, RegisteredFace, Registration, register_scans
 
 from ._format import MorphableModel
-from ._pca import PcaResult, pca
+from ._pca import PRIORS, PcaResult, pca
 from ._procrustes import generalised_procrustes
 
 LICENCE = "research use; derived from CC0-labelled 3DMM-Face-Sample scans"
@@ -70,7 +70,7 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
                 processes: int = 2, progress: bool = True, procrustes: str = "rigid",
                 registration: Registration | None = None, return_report: bool = False,
                 max_failure_fraction: float = 0.1, expressions: str = "auto",
-                n_expression: int | None = None, ict_dir: str | Path | None = None):
+                n_expression: int | None = None, ict_dir: str | Path | None = None, prior: str = "sample"):
     """Build a morphable model from the scans of a folder.
 
     Parameters
@@ -106,6 +106,10 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         Expression components (default :data:`engine.model._expressions.DEFAULT_COMPONENTS`).
     ict_dir : path, optional
         ICT-FaceKit folder (default ``<shared>/models/ict-facekit``).
+    prior : {"sample", "out-of-sample"}
+        Each component's standard deviation: the scans' own spread, or a held-out scan's
+        (leave-one-out, :func:`engine.model._pca.out_of_sample_variance`): the prior of a face the model
+        has not seen.
 
     Returns
     -------
@@ -125,6 +129,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         raise FileNotFoundError(f"--expressions ict: no ICT-FaceKit arrays at {_ict_folder(ict_dir)}")
     if n_components < 1:
         raise ValueError(f"n_components must be at least 1, got {n_components}")
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
     if processes < 1:
         raise ValueError(f"processes must be at least 1, got {processes}")
     if registration is None:
@@ -146,8 +152,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     landmarks = np.asarray(registration.landmarks)
     aligned, procrustes_info = generalised_procrustes(np.stack([f.vertices for f in faces]), landmarks,
                                                       mode=procrustes)
-    shape_pca = pca(aligned, n_components)
-    colour_pca = pca(np.stack([f.colours for f in faces]), n_components)
+    shape_pca = pca(aligned, n_components, prior=prior)
+    colour_pca = pca(np.stack([f.colours for f in faces]), n_components, prior=prior)
     seconds = time.perf_counter() - start
     memory = _peak_memory_mb(processes)
     provenance = _provenance(registration, scan_dir, names, faces, failures, shape_pca, colour_pca,
@@ -205,6 +211,11 @@ def _check_failures(method: str, failures: dict[str, str], n_scans: int, max_fra
     warnings.warn(f"registration ({method}) failed for {sorted(failures)}; they are left out")
 
 
+def _std_ratio(result: PcaResult) -> list[float]:
+    ratio = np.divide(result.std, result.sample_std, out=np.ones_like(result.std), where=result.sample_std > 0)
+    return np.round(ratio, 4).tolist()
+
+
 def _provenance(registration: Registration, scan_dir, names: list[str], faces: list[RegisteredFace],
                 failures: dict[str, str], shape_pca: PcaResult, colour_pca: PcaResult, *, n_components: int,
                 procrustes: dict, seconds: float, memory: dict[str, float], processes: int) -> dict:
@@ -225,6 +236,8 @@ def _provenance(registration: Registration, scan_dir, names: list[str], faces: l
         "orthonormal": True,
         "shape_total_variance": shape_pca.total_variance,
         "colour_total_variance": colour_pca.total_variance,
+        # the prior's std over the scans' own, per rank: what holding a scan out changes
+        "prior": {"std": shape_pca.prior, "shape_ratio": _std_ratio(shape_pca), "colour_ratio": _std_ratio(colour_pca)},
         "registered_landmark_error_mm": {"mean": float(lm_err.mean()), "median": float(np.median(lm_err)),
                                          "max": float(lm_err.max())},
         "build_seconds": round(seconds, 2),

@@ -49,6 +49,8 @@ def register(subparsers) -> None:
     build.add_argument("--procrustes", choices=["rigid", "similarity"], default="rigid",
                        help="pose removal before PCA (default rigid: keeps face size)")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.add_argument("--prior", choices=["sample", "out-of-sample"], default="sample",
+                       help="each component's std: the scans' own spread, or a held-out scan's (leave-one-out)")
     build.add_argument("--expressions", choices=["ict", "none"], default=None,
                        help="add the ICT-FaceKit expression space (default: ict when its folder is present)")
     _expression_options(build)
@@ -100,7 +102,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
                             limit=args.limit, registered_dir=args.registered_dir,
                             processes=args.processes, progress=not args.quiet,
                             procrustes=args.procrustes, expressions=args.expressions or "auto",
-                            n_expression=args.expression_components, ict_dir=args.ict)
+                            n_expression=args.expression_components, ict_dir=args.ict, prior=args.prior)
     except (RegistrationUnavailable, ValueError, FileNotFoundError, RuntimeError) as exc:
         return _fail("build", exc)
     model.save(args.out)

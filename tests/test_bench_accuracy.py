@@ -84,3 +84,17 @@ def test_command_line_rejects_bad_seeds_and_a_file_that_is_not_its_output(tmp_pa
     with pytest.raises(SystemExit):
         accuracy.main(["--compare", str(other)])
     assert "not an output of this bench" in capsys.readouterr().err
+
+
+def test_bench_method_names_map_to_the_engines_with_their_settings_under_the_users():
+    from engine.bench._methods import METHODS, engine_method
+    from engine.fitting import FitOptions
+
+    assert set(METHODS) >= {"ga", "sgd", "ga-paper", "sgd-plain"}
+    assert engine_method("sgd", {"iterations": 10}) == ("sgd", {"iterations": 10})
+    method, opts = engine_method("sgd-plain", {"sgd": {"step_safety": 0.25}, "iterations": 10})
+    assert method == "sgd" and opts == {"sgd": {"metric": None, "step_safety": 0.25}, "iterations": 10}
+    assert FitOptions.from_dict(opts).sgd_settings()["metric"] is None
+    method, opts = engine_method("ga-paper", {"ga": {"c_max": "generation"}})
+    assert method == "ga" and opts["ga"] == {"strategy": "paper", "c_max": "generation", "coarse_points": None}
+    FitOptions.from_dict(opts)      # every key a real option

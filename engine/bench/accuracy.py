@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._methods import METHODS, engine_method
 from ._sets import SETS, GroundTruth, load_set, true_focal
 
 RESULTS = Path("bench/results")
@@ -114,9 +115,7 @@ def _fit_and_score(photo, source, method, model_path, options, seed, oracle_foca
             rec["error"] = "no true focal length for this photo"
             return rec
         opts.update(focal=focal_true, focal_source="given")
-    if method == "ga-paper":
-        opts["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **opts.get("ga", {})}
-        method = "ga"
+    method, opts = engine_method(method, opts)
     t = time.perf_counter()
     res = fit(image, model, method=method, landmarks=lm, options=opts, rng=seed)
     rec["seconds"] = time.perf_counter() - t
@@ -172,6 +171,7 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
         options = {**(options or {}), "shared_expression": True}
     rec = {"set": photos[0].set, "photo": "+".join(dict.fromkeys(p.name for p in photos)), "condition": kind,
            "source": source, "method": method}
+    method, options = engine_method(method, options)
     t = time.perf_counter()
     if len(images) == 1:
         res = fit(images[0], model, method=method, landmarks=lms[0], options=options, rng=seed)
@@ -417,7 +417,8 @@ def main(argv=None) -> int:
     p.add_argument("--sets", nargs="+", default=["xpop", "james"], choices=SETS)
     p.add_argument("--conditions", nargs="+", default=None)
     p.add_argument("--landmarks", nargs="+", default=["detected", "given"], choices=["detected", "given"])
-    p.add_argument("--methods", nargs="+", default=["ga"], choices=["ga", "sgd", "ga-paper"])
+    p.add_argument("--methods", nargs="+", default=["ga"], choices=list(METHODS),
+                   help="ga-paper: the paper's GA exactly; sgd-plain: Blanz & Vetter's plain SGD steps")
     p.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     p.add_argument("--model", default=None)
     p.add_argument("--options", type=json.loads, default=None, help="FitOptions as JSON")

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._methods import METHODS, engine_method
+
 
 def _load_model(path: str | None):
     from engine._paths import default_model_path, model_dir
@@ -88,10 +90,7 @@ def _fit_one(entry, bench_dir, model, method, with_lm, options, seed):
     if method == "ga-no-linear":  # GA without the linear landmark shape fit as start (α from 0)
         options = dict(options or {}, shape_from_landmarks=False)
         method = "ga"
-    if method == "ga-paper":  # the paper's GA exactly, without the elite local refinement
-        options = dict(options or {})
-        options["ga"] = {"strategy": "paper", "c_max": "initial", "coarse_points": None, **options.get("ga", {})}
-        method = "ga"
+    method, options = engine_method(method, options)   # ga-paper, sgd-plain: the published baselines exactly
     img = load_image(bench_dir / entry["image"])
     pts = read_pts(bench_dir / entry["landmarks"])
     t = time.perf_counter()
@@ -386,9 +385,9 @@ def main(argv=None):
                         "which takes the rest of the arguments (--sets, --landmarks, --strangers, ...)")
     p.add_argument("--multi-cost", action="store_true",
                    help="time and memory of several photos: `python -m engine.bench.accuracy --multi-cost`")
-    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=["ga", "sgd", "ga-paper", "init", "ga-no-linear"],
-                   help="ga-paper: the paper's GA exactly; init: the initial estimate only; "
-                        "ga-no-linear: GA without the linear landmark shape start")
+    p.add_argument("--methods", nargs="+", default=["ga", "sgd"], choices=[*METHODS, "init", "ga-no-linear"],
+                   help="ga-paper: the paper's GA exactly; sgd-plain: Blanz & Vetter's plain SGD steps; init: the "
+                        "initial estimate only; ga-no-linear: GA without the linear landmark shape start")
     p.add_argument("--conditions", nargs="+", default=["frontal", "turned"], choices=["frontal", "turned"])
     p.add_argument("--landmarks", nargs="+", default=["with", "without"], choices=["with", "without"])
     p.add_argument("--limit", type=int, default=None, help="first N faces only")

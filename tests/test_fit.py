@@ -246,3 +246,25 @@ def test_fit_recovers_an_expression(photo):
     assert rms(with_e.vertices) < 0.8 * rms(without.vertices)
     # the identity alone (neutral.glb) is the mesh without the expression displacement
     np.testing.assert_allclose(m.shape(with_e.alpha, with_e.expression), with_e.vertices, atol=1e-4)
+
+
+def test_expression_scale_narrows_or_fixes_the_expression(photo):
+    """``expression_scale`` sets the expression prior's s.d. (and the ±3 σ bounds) in the model's
+    units; 0 fixes the expression at the prior's centre. The result is in the model's coefficients."""
+    from engine.model import synthetic_model
+
+    m = synthetic_model(n_expression=4)
+    img0, lm0, a, b, cam = photo
+    truth = m.shape(a, np.array([2.5, 0.0, 0.0, 0.0]))         # jaw open beyond ±3 × 0.5
+    img = render(truth, np.clip(m.colour(b), 0, 1), m.triangles, cam, Light()).to_uint8()
+    lm = cam.project(truth[m.landmarks])
+    exact = {**FAST, "given_landmark_scale": 0.005}
+    half = fit(img, m, landmarks=lm, options={**exact, "expression_scale": 0.5}, rng=0)
+    assert np.all(np.abs(half.expression - m.neutral_expression()) <= 1.5 + 1e-9), half.expression
+    assert half.expression[0] > 1.0                                # still opened, to the narrower bound
+    np.testing.assert_allclose(m.shape(half.alpha, half.expression), half.vertices, atol=1e-4)
+    fixed = fit(img, m, landmarks=lm, options={**exact, "expression_scale": 0}, rng=0)
+    assert np.array_equal(fixed.expression, m.neutral_expression())
+    np.testing.assert_allclose(m.shape(fixed.alpha, fixed.expression), fixed.vertices, atol=1e-4)
+    with pytest.raises(ValueError, match="expression_scale"):
+        fit(img, m, landmarks=lm, options={**exact, "expression_scale": -1}, rng=0)

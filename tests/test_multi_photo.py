@@ -73,6 +73,20 @@ def test_photos_of_one_moment_share_one_expression(expressive):
     for pf in res.photos:
         np.testing.assert_allclose(pf.result.vertices, m.shape(res.alpha, got[0]), atol=1e-3)
     assert res.options["shared_expression"] is True
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_a_fixed_expression_is_every_photos_prior_centre(expressive, shared):
+    """``expression_scale=0`` for several photos: no expression coefficients are fitted, and every
+    photo reports (and its mesh carries) the prior's centre, with or without ``shared_expression``."""
+    m, a, b = expressive
+    shots = [_shot(m, a, b, 0.3, 1), _shot(m, a, b, -0.3, 2, np.array([1.5, 0.0, 0.0, 0.0]))]
+    opts = {**FAST, "generations": 20, "given_landmark_scale": 0.005, "expression_scale": 0,
+            "shared_expression": shared}
+    res = fit([s[0] for s in shots], m, landmarks=[s[1] for s in shots], options=opts, rng=0)
+    for pf in res.photos:
+        np.testing.assert_array_equal(pf.expression, m.neutral_expression())
+        np.testing.assert_allclose(pf.result.vertices, m.shape(res.alpha, pf.expression), atol=1e-3)
     for pf in res.photos:   # the identity check compares identity and colour; the expression is profiled out
         assert pf.energy_parts["identity_nats"] == pytest.approx(pf.score * (m.n_shape + m.n_colour), rel=1e-9)
 

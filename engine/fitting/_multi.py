@@ -184,7 +184,7 @@ def _run(photos, model, method, marks_in, opts, rng, callback, names, timer, fou
     n = len(photos)
     n_identity = _identity_count(model, opts)
     # the model as the fit sees it: the identity, and per photo its expression (as one photo's fit)
-    view = fit_view(model, n_identity, opts.expressions, opts.expression_prior)
+    view = fit_view(model, n_identity, opts.expressions, opts.expression_prior, opts.expression_scale)
     root = np.random.default_rng(opts.seed if rng is None else rng)
     optimiser_rng, *photo_rngs = root.spawn(1 + n)
     marks, starts = [], []
@@ -484,8 +484,8 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     x = layout.x_init.copy()
     x[:layout.n_identity], x[layout.n_shape:head] = inner.alpha, inner.beta
     if layout.shared_expression:     # photos of one moment: the others' expression is this photo's too
-        centre = getattr(multi.objectives[odd].model, "expression_centre", 0.0)
-        x[layout.n_identity:layout.n_shape] = np.asarray(inner.photos[0].expression, np.float64) - centre
+        x[layout.n_identity:layout.n_shape] = _fitted_expression(multi.objectives[odd].model,
+                                                                 inner.photos[0].expression)
     xp, _ = _continue(multi, [odd], x, opts, rng, shared=x[:head])
     _, index = multi.subset([odd])
     x[index] = xp
@@ -537,6 +537,20 @@ def _find(find_landmarks, given, photo, opts, name):
 
 def _identity_count(model, opts) -> int:
     return model.n_shape if opts.n_shape is None else min(opts.n_shape, model.n_shape)
+
+
+def _model_expression(view, own: np.ndarray | None) -> np.ndarray | None:
+    """A photo's fitted expression block in the model's coefficients (the view's centre and scale)."""
+    if not hasattr(view, "model_expression"):
+        return own
+    return view.model_expression(np.zeros(0) if own is None else own)
+
+
+def _fitted_expression(view, expression: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`_model_expression`."""
+    if not hasattr(view, "fitted_expression"):
+        return np.asarray(expression, np.float64)
+    return view.fitted_expression(expression)
 
 
 class _PhotoStreams:
@@ -825,7 +839,7 @@ def _photo_fit(method, model, multi: MultiPhotoObjective, x: np.ndarray, p: int,
              "photo_weight": float(multi.photo_weights[p])}
     # in the model's coefficients (the fit's are relative to its prior's centre, as one photo's are)
     own = layout.photo_expression(x, p)
-    expression = None if own is None else own + getattr(obj.model, "expression_centre", 0.0)
+    expression = _model_expression(obj.model, own)
     return PhotoFit(p, names[p], view, expression, parts)
 
 

@@ -117,6 +117,11 @@ class FitOptions:
         (:meth:`engine.model.MorphableModel.neutral_expression`; the scans' mean has the mouth
         open because most scans do, a face at rest has its lips together). ``"mean"``: on
         ``e = 0``, the scans' mean expression.
+    expression_scale : float
+        The expression prior's s.d. as a multiple of the model's (default 1; the GA's ±3 σ bounds
+        scale with it). ``0`` fixes the expression at the prior's centre: a photo known to show a face
+        at rest. A tighter prior helps a real photo of a face at rest and costs faces with an
+        expression; measured in docs/fitting.md ("Round 16"), which is why the default stays 1.
     photo_noise : {"estimated", "start", "fixed"}
         ``"estimated"`` (default): the weight of every prior and landmark term relative to the
         photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals (variance and
@@ -263,6 +268,7 @@ class FitOptions:
     multi_pixels: int = 16_000_000
     expressions: bool = True
     expression_prior: str = "neutral"
+    expression_scale: float = 1.0
     landmark_weight: float = 50.0
     jaw_weight: float = 1.0
     shape_prior: float = 5e-5
@@ -332,6 +338,9 @@ class FitOptions:
                              f"got {self.landmark_correlation!r}")
         if self.expression_prior not in ("neutral", "mean"):
             raise ValueError(f"option expression_prior: expected 'neutral' or 'mean', got {self.expression_prior!r}")
+        if (isinstance(self.expression_scale, bool) or not isinstance(self.expression_scale, (int, float))
+                or not np.isfinite(self.expression_scale) or self.expression_scale < 0):
+            raise ValueError(f"option expression_scale: expected a number >= 0, got {self.expression_scale!r}")
         if self.point_sampling not in ("stratified", "random"):
             raise ValueError("option point_sampling: expected 'stratified' or 'random', "
                              f"got {self.point_sampling!r}")

@@ -84,7 +84,7 @@ def _run(photo, model, method, landmarks, opts, rng, callback) -> FitResult:
     timer = _StepTimer()
     output_model = model
     model = fit_view(model, _n_components(model, opts)[0], opts.expressions,  # identity (+ expression)
-                     opts.expression_prior)
+                     opts.expression_prior, opts.expression_scale)
     streams = _RandomStreams(opts.seed if rng is None else rng)
     with timer("landmarks"):
         marks = find_landmarks(landmarks, photo, opts)

@@ -120,8 +120,8 @@ class FitOptions:
     expression_scale : float
         The expression prior's s.d. as a multiple of the model's (default 1; the GA's ±3 σ bounds
         scale with it). ``0`` fixes the expression at the prior's centre: a photo known to show a face
-        at rest. A tighter prior helps a real photo of a face at rest and costs faces with an
-        expression; measured in docs/fitting.md ("Round 16"), which is why the default stays 1.
+        at rest. Narrower, it helped the one real photo of a face at rest and cost the cross-population
+        renders, neutral ones too (docs/fitting.md, "Round 16"), which is why the default stays 1.
     photo_noise : {"estimated", "start", "fixed"}
         ``"estimated"`` (default): the weight of every prior and landmark term relative to the
         photo term, ``λ = 2σ²/N_eff``, is measured on the photo's residuals (variance and

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["free_cpus", "runnable_others"]
+__all__ = ["free_cpus", "runnable_others", "thread_limits"]
 
 
 def free_cpus(own: int = 1) -> int:
@@ -49,3 +49,34 @@ def runnable_others(own: int, samples: int = 9) -> float | None:
     except (OSError, ValueError, IndexError):
         return None
     return max(0.0, float(sorted(counts)[len(counts) // 2]) - own)
+
+
+class thread_limits:
+    """Limit BLAS (threadpoolctl) and numba threads for the duration of a fit."""
+
+    def __init__(self, n: int) -> None:
+        self.n = int(n)
+
+    def __enter__(self):
+        self._blas = None
+        self._numba = None
+        try:
+            from threadpoolctl import threadpool_limits
+            self._blas = threadpool_limits(limits=self.n)
+        except Exception:  # pragma: no cover - threadpoolctl missing
+            pass
+        try:
+            import numba
+            self._numba = numba.get_num_threads()
+            numba.set_num_threads(max(1, min(self.n, numba.config.NUMBA_NUM_THREADS)))
+        except Exception:  # pragma: no cover - numba missing
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+        if self._numba is not None:
+            import numba
+            numba.set_num_threads(self._numba)
+        return False

@@ -175,24 +175,20 @@ def _run_fit(args: argparse.Namespace) -> int:
         landmarks = [None] * len(photos)
     else:
         landmarks = ["detect"] * len(photos)
-    several = len(photos) > 1
-    image, landmarks = (images, landmarks) if several else (images[0], landmarks[0])
     options = {key: value for key, value in (("population", args.population), ("generations", args.generations),
                                             ("iterations", args.iterations), ("time_limit", args.time_limit),
                                             ("seed", args.seed), ("landmark_convention", args.landmark_convention))
                if value is not None}
     if args.same_moment:
-        options["shared_expression"] = True
+        options["same_moment"] = True
     if args.focal is not None:
         options.update(focal=args.focal, focal_source="given")
     else:
-        from engine.io import exif_focal_options
-        exif = [exif_focal_options(p.read_bytes(), im.shape) for p, im in zip(photos, images)]
-        if all(e == exif[0] for e in exif):   # one focal for every photo (one camera), else each searched
-            options.update(exif[0])
+        from engine.io import exif_focal_for_photos
+        options.update(exif_focal_for_photos([p.read_bytes() for p in photos], [im.shape for im in images]))
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
-    from engine.fitting import FitError, FitOptions, fit, fit_multi
+    from engine.fitting import FitError, FitOptions, fit
     from engine.objective._kernel import preload
     from engine._threads import free_cpus
     from engine.objective._objective import set_population_threads
@@ -216,21 +212,17 @@ def _run_fit(args: argparse.Namespace) -> int:
     layout = _Background(prepare)
     progress = _Progress(enabled=not args.quiet, method=args.method, on_first=layout.start)
     try:
-        if several:
-            result = fit_multi(images, model, method=args.method, landmarks=landmarks, options=fit_options,
-                               rng=rng, callback=progress, names=[str(p) for p in photos])
-        else:
-            result = fit(image, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
-                         callback=progress)
+        result = fit(images, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
+                     callback=progress, names=[str(p) for p in photos])
     except NoFaceError as exc:
-        raise CommandError(str(exc) if several else f"{photos[0]}: {exc}") from None
+        raise CommandError(str(exc)) from None
     except FitError as exc:  # input the fit cannot use; anything else is a bug and keeps its traceback
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
         layout.join()
         set_population_threads(threads_before)
-    paths = write_outputs(result, model, image, args.out, texture=args.texture)
+    paths = write_outputs(result, model, images, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
     for warning in getattr(result, "warnings", []):
         print(f"facefit fit: warning: {warning}", file=sys.stderr)

@@ -33,7 +33,7 @@ class FitParametersBase(BaseModel):
         names = ("population", "generations", "iterations", "seed", "time_limit")
         out = {n: getattr(self, n) for n in names if getattr(self, n) is not None}
         if self.same_moment:
-            out["shared_expression"] = True
+            out["same_moment"] = True
         return out
 
 

@@ -146,46 +146,56 @@ def run_fit(request: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run(job, request, settings, store, reporter) -> dict[str, Any]:
+    """The fit of the job's stored photos (one or several of one person): load, fit, store the artefacts;
+    a photo that seems to show somebody else is a warning in the status, not a failure."""
     from rq.timeouts import JobTimeoutException
 
-    try:
-        data = store.get(job.id, jobs.INPUT_NAME)
-        if data is None:
-            _fail(job, "input-missing", "Input missing",
-                  "the uploaded photo is no longer stored (it expired while the job waited); submit it again")
-            raise RuntimeError("input image missing from the store")
-        from engine.io import load_image
+    from engine.io import exif_focal_for_photos, load_image
 
-        image = load_image(data, max_pixels=settings.max_pixels)
-        model = models.get_model(settings.model_dir, request.get("model") or settings.default_model)
-        landmarks = request.get("landmarks", "detect")  # 68 [x, y] | "detect" | None (photo only)
+    try:
         n_photos = int(request.get("photos", 1))
-        if n_photos > 1:
-            return _run_several(job, request, settings, store, reporter, data, image, model, n_photos)
-        if isinstance(landmarks, list):
-            landmarks = np.asarray(landmarks, dtype=np.float64)
+        datas = []
+        for k in range(1, n_photos + 1):
+            data = store.get(job.id, jobs.input_name(k))
+            if data is None:
+                which = "the uploaded photo" if n_photos == 1 else f"photo {k} of {n_photos}"
+                _fail(job, "input-missing", "Input missing",
+                      f"{which} is no longer stored (it expired while the job waited); submit it again")
+                raise RuntimeError(f"input image {k} missing from the store")
+            datas.append(data)
+        images = [load_image(d, max_pixels=settings.max_pixels) for d in datas]
+        model = models.get_model(settings.model_dir, request.get("model") or settings.default_model)
+        # per photo 68 [x, y] | "detect" | None (photo only); one entry for a single photo
+        landmarks = request.get("landmarks", "detect") if n_photos == 1 else (
+            request.get("landmarks") or ["detect"] * n_photos)
+        if n_photos == 1:
+            landmarks = [landmarks]
+        landmarks = [np.asarray(m, np.float64) if isinstance(m, list) else m for m in landmarks]
+        options = {**exif_focal_for_photos(datas, [im.shape for im in images]), **dict(request.get("options") or {})}
         fit, _ = _engine()
         t0 = time.perf_counter()
-        from engine.io import exif_focal_options
-
-        options = {**exif_focal_options(data, image.shape), **dict(request.get("options") or {})}
         with _population_threads(settings):
-            result = fit(image, model, method=request.get("method", "ga"), landmarks=landmarks,
-                         options=options, callback=reporter)
+            result = fit(images, model, method=request.get("method", "ga"), landmarks=landmarks, options=options,
+                         callback=reporter, names=[f"photo {k}" for k in range(1, n_photos + 1)])
         fit_seconds = time.perf_counter() - t0
         if reporter.cancelled or reporter.check_cancel():
             return _cancelled(job, store)
-        stored = _store_outputs(job, store, settings, reporter, result, model, image, request, fit_seconds)
+        stored = _store_outputs(job, store, settings, reporter, result, model, images, request, fit_seconds)
         if stored is None:
             return _cancelled(job, store)
         outputs, timings, summary = stored
-        job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary)
+        if n_photos > 1:
+            summary["photos"] = [{"name": v.name, "overlay": name, "outlier": v.outlier,
+                                  "landmark_error_px": _number(np.nanmean(v.landmark_residuals_px))}
+                                 for v, name in zip(result.views, [n for n in outputs if n.startswith("overlay")])]
+        job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary,
+                        warnings=list(result.warnings))
         last = job.meta.get("progress") or {}
-        job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0,
-                                "iteration": _number(getattr(result, "nit", None), int) or last.get("iteration") or 0,
+        job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0, "iteration": last.get("iteration") or 0,
                                 "best_energy": summary["energy"], "evaluations": summary["evaluations"]}
         job.save_meta()
-        store.delete(job.id, jobs.INPUT_NAME)
+        for k in range(1, n_photos + 1):
+            store.delete(job.id, jobs.input_name(k))
         return summary
     except JobTimeoutException:
         _fail_timeout(job)
@@ -202,51 +212,6 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             _fail(job, "fit-failed", "Fit failed",
                   f"the fit failed inside the worker ({type(exc).__name__}); the error was logged on the worker")
         raise
-
-
-def _run_several(job, request, settings, store, reporter, data, image, model, n_photos) -> dict[str, Any]:
-    """A fit of several photos of one person (issue 8): the same steps over every stored photo;
-    a photo that seems to show somebody else is a warning in the status, not a failure."""
-    from engine.fitting import fit_multi
-    from engine.io import exif_focal_options, load_image
-
-    datas, images = [data], [image]
-    for k in range(2, n_photos + 1):
-        more = store.get(job.id, jobs.input_name(k))
-        if more is None:
-            _fail(job, "input-missing", "Input missing",
-                  f"photo {k} of {n_photos} is no longer stored (it expired while the job waited); submit again")
-            raise RuntimeError(f"input image {k} missing from the store")
-        datas.append(more)
-        images.append(load_image(more, max_pixels=settings.max_pixels))
-    landmarks = [np.asarray(m, np.float64) if isinstance(m, list) else m
-                 for m in (request.get("landmarks") or ["detect"] * n_photos)]
-    exif = [exif_focal_options(d, im.shape) for d, im in zip(datas, images)]
-    focal = exif[0] if all(e == exif[0] for e in exif) else {}     # one camera's focal for all, else each searched
-    options = {**focal, **dict(request.get("options") or {})}
-    t0 = time.perf_counter()
-    with _population_threads(settings):
-        result = fit_multi(images, model, method=request.get("method", "ga"), landmarks=landmarks, options=options,
-                           callback=reporter, names=[f"photo {k}" for k in range(1, n_photos + 1)])
-    fit_seconds = time.perf_counter() - t0
-    if reporter.cancelled or reporter.check_cancel():
-        return _cancelled(job, store)
-    stored = _store_outputs(job, store, settings, reporter, result, model, images, request, fit_seconds)
-    if stored is None:
-        return _cancelled(job, store)
-    outputs, timings, summary = stored
-    summary["photos"] = [{"name": pf.name, "overlay": name, "outlier": pf.outlier,
-                          "landmark_error_px": _number(np.nanmean(pf.result.landmark_residuals_px))}
-                         for pf, name in zip(result.photos, [n for n in outputs if n.startswith("overlay")])]
-    job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary,
-                    warnings=list(result.warnings))
-    last = job.meta.get("progress") or {}
-    job.meta["progress"] = {**_progress_dict(last), "fraction": 1.0, "iteration": last.get("iteration") or 0,
-                            "best_energy": summary["energy"], "evaluations": summary["evaluations"]}
-    job.save_meta()
-    for k in range(1, n_photos + 1):
-        store.delete(job.id, jobs.input_name(k))
-    return summary
 
 
 def _store_outputs(job, store, settings, reporter, result, model, image, request, fit_seconds):

@@ -1,7 +1,7 @@
 """Photos of one moment, synthesised: each ``dev`` ground-truth face seen by a stereo pair.
 
 The only real photos of one moment we have are james's pair. To measure what comparing such photos
-with each other does (``FitOptions.photo_consistency``, ``shared_albedo``) on more than one face, the
+with each other does (``FitOptions.same_moment``) on more than one face, the
 bench renders each of the 12 ``dev`` ground-truth meshes (their own topology and colours, not the
 model's) as two photos of one instant: cameras 48° apart as james's (yaw ±24°), 768×1024, a 3,200 px
 focal length at 1 m, one light fixed to the face, Phong, sensor noise. Optionally the lower face

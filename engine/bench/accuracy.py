@@ -5,7 +5,7 @@ landmark source (``detected`` by the dlib detector, ``given`` = the set's ``.pts
 fit's 3D error (the shared metric, ``engine.metrics.scan_to_mesh_error``) is printed beside the
 error of the model's unfitted mean face on the same photo, as a ratio (and beside the face the fit's
 prior is centred on, when that differs: the mean face with the mouth closed by the model's neutral
-expression, ``FitOptions.expression_prior``). Per set × condition: the mean
+expression). Per set × condition: the mean
 errors, the ratio of the means, and the worst photo's ratio (the robustness rule: no photo more than
 5 % worse than its mean face). All figures also go to ``bench/results/accuracy.json``.
 
@@ -19,7 +19,7 @@ photos (each scored against its own ground truth with that photo's expression); 
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
 
 With ``--multi``, james's pair is also fitted as what it is, two photos of one moment (condition
-``moment``: ``shared_expression``, so the photos are compared with each other too, ``photo_consistency``),
+``moment``: ``same_moment``, one expression, and the photos compared with each other too),
 and ``--sets dev`` adds the synthesised photos of one moment of ``engine.bench._moment`` — each ``dev``
 ground truth seen by a stereo pair as james's, plain (``moment``) and with a beard the colour model
 cannot explain (``moment-beard``), both with the given landmarks and the detected ones, and beside them
@@ -124,7 +124,7 @@ def _fit_and_score(photo, source, method, model_path, options, seed, oracle_foca
     rec["mean_face_mm"] = gt.error(model, model.shape(np.zeros(model.n_shape)).astype(np.float64), photo).mean
     rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
     # the face the fit's prior is centred on, when that is not the mean face (the mouth closed)
-    centre = model.neutral_expression() if res.options.get("expression_prior") == "neutral" else np.zeros(0)
+    centre = model.neutral_expression() if getattr(model, "n_expression", 0) else np.zeros(0)
     rec["prior_face_mm"] = (gt.error(model, model.shape(None, centre).astype(np.float64), photo).mean
                             if np.any(centre) else rec["mean_face_mm"])
     rec["focal_px"] = float(res.camera.focal)
@@ -168,24 +168,21 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
         else:
             lms = ["detect" if detected_landmarks(p, im) is not None else None for p, im in zip(photos, images)]
     if kind.startswith("moment"):        # one instant: one expression, and the photos compared with each other
-        options = {**(options or {}), "shared_expression": True}
+        options = {**(options or {}), "same_moment": True}
     rec = {"set": photos[0].set, "photo": "+".join(dict.fromkeys(p.name for p in photos)), "condition": kind,
            "source": source, "method": method}
     method, options = engine_method(method, options)
     t = time.perf_counter()
-    if len(images) == 1:
-        res = fit(images[0], model, method=method, landmarks=lms[0], options=options, rng=seed)
-    else:
-        res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
+    res = fit(images, model, method=method, landmarks=lms, options=options, rng=seed)
     rec["seconds"] = time.perf_counter() - t
     gt = GroundTruth()
     mean = model.shape(np.zeros(model.n_shape)).astype(np.float64)
     rec["warnings"] = res.warnings
-    rec["flagged"] = [pf.outlier for pf in res.photos]
-    rec["z"] = [pf.score for pf in res.photos]
-    rec["identity_ratio"] = [pf.energy_parts.get("identity_ratio", float("nan")) for pf in res.photos]
+    rec["flagged"] = [pf.outlier for pf in res.views]
+    rec["z"] = [pf.score for pf in res.views]
+    rec["identity_ratio"] = [pf.energy_parts.get("identity_ratio", float("nan")) for pf in res.views]
     if kind == "all":
-        errs = [gt.error(model, pf.result.vertices, ph).mean for pf, ph in zip(res.photos, photos)]
+        errs = [gt.error(model, pf.vertices, ph).mean for pf, ph in zip(res.views, photos)]
         means = [gt.error(model, mean, ph).mean for ph in photos]
         rec["per_photo_mm"] = errs
         rec["per_photo_mean_face_mm"] = means
@@ -204,8 +201,8 @@ def _multi_fit_and_score(kind, photos, source, method, model_path, options, seed
         rec["error_change"] = rec["fit_mm"] / rec["without_mm"] - 1.0
         # identity change relative to how far the fit without it moved from the mean face
         rec["identity_change"] = float(np.linalg.norm(neutral - base) / np.linalg.norm(base - mean))
-        rec["stranger_flagged"] = bool(res.photos[-1].outlier)
-        rec["others_flagged"] = bool(any(pf.outlier for pf in res.photos[:-1]))
+        rec["stranger_flagged"] = bool(res.views[-1].outlier)
+        rec["others_flagged"] = bool(any(pf.outlier for pf in res.views[:-1]))
     rec["ratio"] = rec["fit_mm"] / rec["mean_face_mm"]
     return rec
 

@@ -13,34 +13,25 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ShapeWithExpression", "fit_view"]
+__all__ = ["ShapeWithExpression", "IdentityOnly", "fit_view"]
 
 
 class ShapeWithExpression:
     """A :class:`~engine.model.MorphableModel` whose shape basis is ``[identity[:ns], expression[:ne]]``.
 
-    Everything but the shape basis (mean, triangles, landmarks, colour, UVs, provenance) is the
-    model's own.
+    Everything but the shape basis and mean (triangles, landmarks, colour, UVs, provenance) is the
+    model's own. The fit's expression coefficients are relative to ``centre`` (the prior's mean), so the
+    view's mean is the model's mean with that expression.
     """
 
-    def __init__(self, model, n_identity: int, n_expression: int, centre: np.ndarray | None = None,
-                 scale: float = 1.0) -> None:
+    def __init__(self, model, n_identity: int, n_expression: int, centre: np.ndarray | None = None) -> None:
         self._model = model
         self.n_identity = int(n_identity)
-        # the prior's s.d. relative to the model's (FitOptions.expression_scale); 0 fixes the
-        # expression at ``centre``: no expression columns, the view's mean carries it
-        self.expression_scale = float(scale)
-        n_expression = int(n_expression)
-        self.n_expression_fitted = ne = n_expression if self.expression_scale > 0 else 0
-        self.shape_basis = np.concatenate([model.shape_basis[:self.n_identity],
-                                           model.expression_basis[:ne]])
+        self.n_expression_fitted = ne = int(n_expression)
+        self.shape_basis = np.concatenate([model.shape_basis[:self.n_identity], model.expression_basis[:ne]])
         self.shape_std = np.concatenate([model.shape_std[:self.n_identity],
-                                         model.expression_std[:ne] * self.expression_scale]).astype(np.float32)
-        # the fit's expression coefficients are relative to ``centre`` (its prior's mean) in units of
-        # the prior's s.d.: the view's mean is the model's mean with that expression, and split() gives
-        # the model's coefficients
-        self.expression_centre = (np.zeros(n_expression) if centre is None
-                                  else np.asarray(centre, np.float64)[:n_expression].copy())
+                                         model.expression_std[:ne]]).astype(np.float32)
+        self.expression_centre = np.zeros(ne) if centre is None else np.asarray(centre, np.float64)[:ne].copy()
         self.shape_mean = model.shape_mean
         if np.any(self.expression_centre):
             self.shape_mean = (model.shape_mean + model.expression_displacement(self.expression_centre)
@@ -56,16 +47,12 @@ class ShapeWithExpression:
         return c[:self.n_identity].copy(), self.model_expression(c[self.n_identity:self.n_shape])
 
     def model_expression(self, fitted: np.ndarray) -> np.ndarray:
-        """The model's expression coefficients for the fit's (relative to the centre, in prior s.d.)."""
-        if not self.n_expression_fitted:
-            return self.expression_centre.copy()
-        return np.asarray(fitted, np.float64) * self.expression_scale + self.expression_centre
+        """The model's expression coefficients for the fit's (relative to the centre)."""
+        return np.asarray(fitted, np.float64) + self.expression_centre
 
     def fitted_expression(self, expression: np.ndarray) -> np.ndarray:
-        """The inverse of :meth:`model_expression` (empty when the expression is fixed)."""
-        if not self.n_expression_fitted:
-            return np.zeros(0)
-        return (np.asarray(expression, np.float64) - self.expression_centre) / self.expression_scale
+        """The inverse of :meth:`model_expression`."""
+        return np.asarray(expression, np.float64) - self.expression_centre
 
     def shape(self, coefficients: np.ndarray | None = None, expression=None) -> np.ndarray:
         """Vertices for the stacked coefficients (identity + expression)."""
@@ -81,14 +68,37 @@ class ShapeWithExpression:
         return getattr(self._model, name)
 
 
-def fit_view(model, n_shape: int, use_expressions: bool, prior: str, scale: float = 1.0):
-    """The model as the fit sees it: ``model`` itself, or identity + expression stacked, the
-    expression's prior centred on the model's neutral expression (``prior="neutral"``:
-    :meth:`~engine.model.MorphableModel.neutral_expression`, the mouth closed) or on its mean
-    (``"mean"``: ``e = 0``, the scans' own), its s.d. ``scale`` times the model's (0: the expression
-    fixed at that centre)."""
+class IdentityOnly:
+    """A model's view with its identity cut to ``n_identity`` components and no expression."""
+
+    def __init__(self, model, n_identity: int) -> None:
+        self._model = model
+        self.shape_basis = model.shape_basis[:n_identity]
+        self.shape_std = model.shape_std[:n_identity]
+        self.n_identity = int(n_identity)
+        self.n_shape = int(n_identity)
+        self.n_expression_fitted = 0
+
+    def split(self, coefficients: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(coefficients, np.float64)[:self.n_identity].copy(), np.zeros(0)
+
+    def model_expression(self, fitted: np.ndarray) -> np.ndarray:
+        return np.zeros(0)
+
+    def fitted_expression(self, expression: np.ndarray) -> np.ndarray:
+        return np.zeros(0)
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+
+def fit_view(model, n_identity: int | None, use_expressions: bool):
+    """The model as the fit sees it: the identity's first ``n_identity`` components (None: all) and,
+    with ``use_expressions`` and a model that has them, the expression space stacked after them, its
+    N(0, 1) prior centred on the model's neutral expression (the mouth closed:
+    :meth:`~engine.model.MorphableModel.neutral_expression`; the scans' mean has it open)."""
+    k = model.n_shape if n_identity is None else min(int(n_identity), model.n_shape)
     ne = model.n_expression if use_expressions and getattr(model, "n_expression", 0) else 0
     if ne == 0:
-        return model
-    return ShapeWithExpression(model, n_shape, ne, model.neutral_expression() if prior == "neutral" else None,
-                               scale=scale)
+        return IdentityOnly(model, k)
+    return ShapeWithExpression(model, k, ne, model.neutral_expression())

@@ -1,24 +1,9 @@
-"""The photo term's robust likelihood: a multivariate Student-t fitted to the colour residuals.
-
-A Gaussian photo likelihood lets the few points the model cannot explain at all — eyes, eyebrows
-and hair, teeth, background mixed in at the silhouette, cast shadows — pull the fit as hard as
-squared residuals of many standard deviations do (the residuals at a fit have excess kurtosis
-2–12 on ``xpop``). The Student-t is a Gaussian scale mixture: each point ``k`` has its own
-precision ``τ_k ~ Γ(ν/2, ν/2)``, and EM on it is iteratively reweighted least squares with
-
-    ``w_k = (ν + c) / (ν + d_k / σ²)``,  ``d_k = ‖r_k‖²``
-
-(Lange, Little & Taylor 1989), ``c`` the independent channels a point's residual amounts to (the
-participation ratio of the channels' 3 × 3 covariance, :func:`engine.fitting._pipeline.measure_photo_noise`).
-The scale ``σ²`` and the degrees of freedom ``ν`` are both estimated here by maximum likelihood
-(ECME, Liu & Rubin 1995): nothing is set by hand; a photo whose residuals are Gaussian gets a
-large ``ν`` and weights near 1. The weights are the E-step at the current best fit; the
-optimiser's stage is the M-step, as for the photo noise itself.
+"""The photo term's robust likelihood: the colour model's misfit bounded per block of the face.
 
 A real photo's misfit is not in single points but in *regions*: a beard or stubble, make-up, a
 cast shadow, skin the colour model has no component for, spanning tens of correlation lengths.
-The point-wise t does not single it out (each of the region's points is only moderately off). The block
-M-estimator (:func:`block_photo_weights`, ``photo_likelihood="blocks"``) bounds the pull of every
+A point-wise robust likelihood does not single it out (each of the region's points is only
+moderately off). The block M-estimator (:func:`block_photo_weights`) bounds the pull of every
 block of the face (the score estimator's blocks, two correlation lengths wide, whose residuals are
 nearly independent): Huber's weight ``min(1, k s / ‖r_b‖)`` on the block's RMS residual ``‖r_b‖``,
 with ``s`` the median point's block RMS and Huber's ``k = 1.345``. No block then pulls harder than one
@@ -39,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fit_student_t_scale", "robust_photo_weights", "block_photo_weights", "shared_albedo_weights"]
+__all__ = ["block_photo_weights", "shared_albedo_weights"]
 
 #: Fewest points of a block seen by both cameras for its albedo error to be estimated (else weight 1).
 MIN_SHARED_POINTS = 3
@@ -47,75 +32,6 @@ MIN_SHARED_POINTS = 3
 #: Huber's tuning constant (95 % efficiency under Gaussian noise, Huber 1964): a block whose RMS
 #: residual is above ``HUBER_K`` times the typical block's pulls no harder than one at that bound.
 HUBER_K = 1.345
-
-#: the degrees of freedom searched (log-spaced); at the top end the t is a Gaussian for any sample here
-_NU_GRID = np.geomspace(0.5, 1000.0, 96)
-
-
-def _loglik(d: np.ndarray, sigma2: float, nu: np.ndarray, c: float) -> np.ndarray:
-    """Σ_k log p(r_k) of a c-dimensional Student-t with scale σ² per dimension, for each ν (in d only)."""
-    from scipy.special import gammaln
-
-    nu = np.atleast_1d(nu)[:, None]
-    per = (gammaln((nu + c) / 2) - gammaln(nu / 2) - 0.5 * c * np.log(nu * sigma2)
-           - 0.5 * (nu + c) * np.log1p(d[None] / (nu * sigma2)))
-    return per.sum(1)
-
-
-def fit_student_t_scale(d: np.ndarray, c: float, iterations: int = 100, tol: float = 1e-6) -> tuple[float, float]:
-    """Maximum-likelihood ``(σ², ν)`` of a ``c``-dimensional Student-t to squared residual norms ``d``.
-
-    ECME: the E-step's weights give ``σ²`` in closed form, ``ν`` maximises the observed-data
-    likelihood over a log grid (then a parabola through the best three).
-    """
-    d = np.asarray(d, np.float64)
-    if len(d) == 0 or not np.all(np.isfinite(d)):
-        raise ValueError("fit_student_t_scale: finite squared residuals expected")
-    sigma2 = max(float(np.mean(d)) / c, 1e-300)
-    nu = float(_NU_GRID[-1])
-    for _ in range(iterations):
-        w = (nu + c) / (nu + d / sigma2)
-        new_sigma2 = max(float(np.mean(w * d)) / c, 1e-300)
-        ll = _loglik(d, new_sigma2, _NU_GRID, c)
-        i = int(np.argmax(ll))
-        new_nu = float(_NU_GRID[i])
-        if 0 < i < len(_NU_GRID) - 1:   # vertex of the parabola through the best three (in log ν)
-            y0, y1, y2 = ll[i - 1:i + 2]
-            den = y0 - 2 * y1 + y2
-            if den < 0:
-                step = np.log(_NU_GRID[1] / _NU_GRID[0])
-                new_nu = float(np.exp(np.log(new_nu) + 0.5 * step * (y0 - y2) / den))
-        done = abs(new_sigma2 - sigma2) <= tol * sigma2 and abs(np.log(new_nu / nu)) <= tol
-        sigma2, nu = new_sigma2, new_nu
-        if done:
-            break
-    return sigma2, nu
-
-
-def robust_photo_weights(objective, x_full: np.ndarray) -> dict:
-    """Set the objective's point weights to the Student-t's EM weights at ``x_full``; returns the fit.
-
-    The residuals are taken unweighted (the weights are reset first) on the objective's current
-    points and blur. Invisible points keep weight 1 (their cost is the constant penalty). The
-    weights are scaled to mean 1 over the visible points, so the energy keeps its level beside
-    that penalty; the photo noise measured after them is the weighted one.
-    """
-    objective.set_point_weights(None)
-    _, _, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
-    r = res[:, valid]
-    if r.shape[1] < 50:
-        return {"likelihood": "gaussian", "reason": "fewer than 50 visible points"}
-    cov = np.cov(r)
-    c = float(np.trace(cov) ** 2 / max(np.trace(cov @ cov), 1e-300))
-    d = np.sum((r - r.mean(1, keepdims=True)) ** 2, 0)
-    sigma2, nu = fit_student_t_scale(d, c)
-    w_vis = (nu + c) / (nu + d / sigma2)
-    w_vis /= w_vis.mean()
-    w = np.ones(objective.K)
-    w[valid] = w_vis
-    objective.set_point_weights(w)
-    return {"likelihood": "student", "nu": nu, "scale2": sigma2, "channels": c,
-            "weight_min": float(w_vis.min()), "below_half": float(np.mean(w_vis < 0.5))}
 
 
 def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | None = None) -> dict:
@@ -126,7 +42,8 @@ def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | No
     correlation length from :meth:`Objective.residual_noise`); a block with RMS residual ``z``
     times the median point's block RMS gets the weight ``min(1, HUBER_K / z)`` for all its points.
     The residuals are taken unweighted on the objective's current points and blur; the weights are
-    scaled to mean 1 over the visible points (as :func:`robust_photo_weights`); invisible points
+    scaled to mean 1 over the visible points (the energy keeps its level beside the penalty of the
+    invisible ones); invisible points
     keep 1. Returns the E-step's figures.
     """
     from ..objective._information import BLOCK_LENGTHS

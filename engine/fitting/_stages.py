@@ -17,12 +17,17 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import Bounds, OptimizeResult
 
-from ..objective import RHO, Objective, ParameterLayout
+from ..objective import MultiPhotoObjective
 from ..optimise import STATUS_CALLBACK, GeneticOptimizer, StochasticGradientDescent
 from ._options import FitOptions
 from ._result import FitProgress
 
-__all__ = ["Stage", "StagesOutcome", "plan_stages", "run_stages", "STAGE_RUNNERS"]
+__all__ = ["Stage", "StagesOutcome", "plan_stages", "run_stages", "refresh_stage", "STAGE_RUNNERS", "GARunner",
+           "SGDRunner", "INIT_SPREAD"]
+
+#: ``init="estimate"``: the GA's initial population is the estimate plus Gaussian noise of this fraction of
+#: each parameter's bound range (a population that starts on the estimate, yet can tell its gradient).
+INIT_SPREAD = 0.01
 
 
 @dataclass(frozen=True)
@@ -89,7 +94,7 @@ def plan_stages(method: str, opts: FitOptions, total_units: int, ga_settings: di
     return stages
 
 
-def refresh_stage(objective: Objective, stage: Stage, x_full: np.ndarray) -> None:
+def refresh_stage(objective, stage: Stage, x_full: np.ndarray) -> None:
     """Bring the objective up to date for ``stage`` at the current best ``x_full``.
 
     Sets the stage's blur and redraws the sample points on the surface visible in ``x_full``
@@ -101,21 +106,22 @@ def refresh_stage(objective: Objective, stage: Stage, x_full: np.ndarray) -> Non
         objective.resample(x_full, n_points=stage.n_points)
 
 
-class _GARunner:
+class GARunner:
     """The paper's GA: one solver through every stage (a new stage restarts it on the refreshed
     objective with the population, ES step size and rng it had)."""
 
     method = "ga"
     progress_every = 1
 
-    def __init__(self, objective: Objective, opts: FitOptions, ga_settings: dict, rng: np.random.Generator):
+    def __init__(self, objective: MultiPhotoObjective, opts: FitOptions, ga_settings: dict,
+                 rng: np.random.Generator):
         self.objective, self.opts, self.rng = objective, opts, rng
         self.lower, self.upper = objective.layout.free_bounds()
         self.kwargs = {k: v for k, v in ga_settings.items() if k != "coarse_points"}
         if isinstance(self.kwargs.get("es_scale"), str) and self.kwargs["es_scale"] == "curvature" \
                 and "es_probe" not in self.kwargs:
             # probe steps of the initial spread at every stage (the population may have collapsed by then)
-            self.kwargs["es_probe"] = np.maximum(opts.init_spread, 1e-3) * (self.upper - self.lower)
+            self.kwargs["es_probe"] = INIT_SPREAD * (self.upper - self.lower)
         self.solver: GeneticOptimizer | None = None
 
     def skips(self, stage: Stage) -> bool:
@@ -124,7 +130,7 @@ class _GARunner:
     def _initial_population(self, x_free: np.ndarray):
         if self.opts.init == "random":
             return "random"
-        spread = self.opts.init_spread * (self.upper - self.lower)
+        spread = INIT_SPREAD * (self.upper - self.lower)
         shape = (self.opts.population, len(self.lower))
         init = np.clip(x_free + self.rng.standard_normal(shape) * spread, self.lower, self.upper)
         init[0] = x_free
@@ -145,26 +151,26 @@ class _GARunner:
         return np.asarray(res.history.get("best", [res.fun]))
 
 
-class _SGDRunner:
-    """Blanz & Vetter's SGD: a new run per stage from the best point, on random subsets of the
-    stage's sample points."""
+class SGDRunner:
+    """Blanz & Vetter's SGD: a new run per stage from the best point; per iteration ``sgd_points``
+    random sample points in every photo (each photo's colour term estimated as for one photo)."""
 
     method = "sgd"
     progress_every = 10
 
-    def __init__(self, objective: Objective, opts: FitOptions, ga_settings: dict, rng: np.random.Generator):
+    def __init__(self, objective: MultiPhotoObjective, opts: FitOptions, ga_settings: dict,
+                 rng: np.random.Generator):
         self.objective, self.opts, self.rng = objective, opts, rng
         self.layout = objective.layout
         self.lower, self.upper = self.layout.free_bounds()
-        self.groups = sgd_groups(self.layout)
+        self.groups = self.layout.sgd_groups()
 
     def skips(self, stage: Stage) -> bool:
         return False
 
     def sample_points(self, r: np.random.Generator):
-        """The iteration's random subset of the sample points (Blanz & Vetter's minibatch)."""
-        pool = self.objective.K
-        return r.choice(pool, size=min(self.opts.sgd_points, pool), replace=False)
+        """The iteration's random subset of every photo's sample points (Blanz & Vetter's minibatch)."""
+        return [r.choice(o.K, size=min(self.opts.sgd_points, o.K), replace=False) for o in self.objective.objectives]
 
     def run(self, stage: Stage, x_free: np.ndarray, callback, time_limit) -> OptimizeResult:
         obj, layout = self.objective, self.layout
@@ -187,40 +193,21 @@ class _SGDRunner:
 
 #: One stage runner per method: ``runner(objective, opts, ga_settings, rng)`` with ``skips(stage)``,
 #: ``run(stage, x_free, callback, time_limit) -> OptimizeResult`` and ``energy_trace(result)``.
-STAGE_RUNNERS = {"ga": _GARunner, "sgd": _SGDRunner}
+STAGE_RUNNERS = {"ga": GARunner, "sgd": SGDRunner}
 
 
-def sgd_groups(layout: ParameterLayout) -> np.ndarray:
-    """Step-size groups for SGD (free parameters only): shape, colour, rotation, translation xy,
-    depth, focal, ambient, diffuse, light direction, specular/shininess, colour transform."""
-    ns, nc = layout.n_shape, layout.n_colour
-    label = np.zeros(layout.size, int)
-    label[ns:ns + nc] = 1
-    r0 = layout.rho0
-    table = {"rot_x": 2, "rot_y": 2, "rot_z": 2, "trans_x": 3, "trans_y": 3, "trans_z": 4,
-             "log_focal": 5, "ambient_r": 6, "ambient_g": 6, "ambient_b": 6, "diffuse_r": 7,
-             "diffuse_g": 7, "diffuse_b": 7, "light_azimuth": 8, "light_elevation": 8,
-             "specular": 9, "shininess": 9}
-    for name, i in RHO.items():
-        label[r0 + i] = table.get(name, 10)
-    free = label[layout.free_index]
-    _, dense = np.unique(free, return_inverse=True)   # consecutive group ids
-    return dense
-
-
-def run_stages(method: str, objective: Objective, stages: list[Stage], opts: FitOptions, ga_settings: dict,
-               rng: np.random.Generator, *, callback: Callable[[FitProgress], bool | None] | None = None,
-               fit_start: float | None = None,
-               refresh: Callable[[Objective, Stage, np.ndarray], None] = refresh_stage,
-               runners: dict | None = None) -> StagesOutcome:
+def run_stages(method: str, objective: MultiPhotoObjective, stages: list[Stage], opts: FitOptions,
+               ga_settings: dict, rng: np.random.Generator, *,
+               callback: Callable[[FitProgress], bool | None] | None = None, fit_start: float | None = None,
+               refresh: Callable[[MultiPhotoObjective, Stage, np.ndarray], None] = refresh_stage) -> StagesOutcome:
     """Run the optimiser through ``stages``, from ``objective.layout.x_init``.
 
     Parameters
     ----------
     method : {"ga", "sgd"}
         Key of :data:`STAGE_RUNNERS`.
-    objective : Objective
-        The fit's energy; ``refresh`` updates it before each stage.
+    objective : MultiPhotoObjective
+        The fit's energy over every photo; ``refresh`` updates it before each stage.
     stages : list of Stage
         From :func:`plan_stages`.
     opts : FitOptions
@@ -234,8 +221,6 @@ def run_stages(method: str, objective: Objective, stages: list[Stage], opts: Fit
         ``time.perf_counter()`` at the start of the fit (for ``FitProgress.seconds``).
     refresh : callable
         ``refresh(objective, stage, x_full)`` before each stage (default :func:`refresh_stage`).
-    runners : dict, optional
-        Runner per method (default :data:`STAGE_RUNNERS`; the multi-photo fit passes its own SGD runner).
 
     Returns
     -------
@@ -248,7 +233,7 @@ def run_stages(method: str, objective: Objective, stages: list[Stage], opts: Fit
     x_free = layout.to_free(layout.x_init)
     if opts.init == "random":
         x_free = lower + rng.random(len(lower)) * (upper - lower)
-    runner = (STAGE_RUNNERS if runners is None else runners)[method](objective, opts, ga_settings, rng)
+    runner = STAGE_RUNNERS[method](objective, opts, ga_settings, rng)
     outcome = StagesOutcome(x_free)
     total = sum(s.units for s in stages)
     done = 0

@@ -130,4 +130,11 @@ def exif_focal_options(data: bytes, image_shape) -> dict:
     return {} if got is None else {"focal": float(got.focal_px), "focal_source": got.source}
 
 
-__all__ = ["read_exif_focal", "exif_focal_options", "ExifFocal", "FULL_FRAME_DIAGONAL_MM"]
+def exif_focal_for_photos(datas, shapes) -> dict:
+    """The fit options of several photos' EXIF: one camera's focal when every photo says the same (the
+    fit fixes it), else ``{}`` (each photo's focal estimated under the prior)."""
+    found = [exif_focal_options(d, s) for d, s in zip(datas, shapes)]
+    return found[0] if found and all(e == found[0] for e in found) else {}
+
+
+__all__ = ["read_exif_focal", "exif_focal_options", "exif_focal_for_photos", "ExifFocal", "FULL_FRAME_DIAGONAL_MM"]

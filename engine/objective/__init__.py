@@ -5,8 +5,9 @@ vector ``x = [α, β, ρ]``.
 """
 
 from ._objective import Objective, euler_matrices
+from ._multi import MultiLayout, MultiPhotoObjective
 from ._params import (LIGHT_NAMES, N_RHO, POSE_NAMES, RHO, RHO_NAMES, ParameterLayout,
                       direction_angles, light_direction)
 
-__all__ = ["Objective", "ParameterLayout", "RHO_NAMES", "RHO", "N_RHO", "POSE_NAMES", "LIGHT_NAMES",
+__all__ = ["Objective", "MultiPhotoObjective", "MultiLayout", "ParameterLayout", "RHO_NAMES", "RHO", "N_RHO", "POSE_NAMES", "LIGHT_NAMES",
            "light_direction", "direction_angles", "euler_matrices"]

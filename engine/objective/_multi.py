@@ -130,8 +130,8 @@ class MultiLayout(FreeVector):
 
     def sgd_groups(self) -> np.ndarray:
         """SGD step-size groups (free parameters only): shared shape, shared colour, then the
-        single-photo groups of each photo's ρ (every photo's rotation shares one group, …) and
-        the expressions (:func:`engine.fitting._stages.sgd_groups` for one photo)."""
+        groups of each photo's ρ (every photo's rotation shares one group, …); the expressions
+        share the shape's group."""
         table = {"rot_x": 2, "rot_y": 2, "rot_z": 2, "trans_x": 3, "trans_y": 3, "trans_z": 4,
                  "log_focal": 5, "ambient_r": 6, "ambient_g": 6, "ambient_b": 6, "diffuse_r": 7,
                  "diffuse_g": 7, "diffuse_b": 7, "light_azimuth": 8, "light_elevation": 8,
@@ -142,7 +142,7 @@ class MultiLayout(FreeVector):
             r0 = self.rho_start(p)
             for name, i in RHO.items():
                 label[r0 + i] = table.get(name, 10)
-            label[self.expression_slice(p)] = 11
+            label[self.expression_slice(p)] = 0       # the expression steps with the shape it deforms
         _, dense = np.unique(label[self.free_index], return_inverse=True)
         return dense
 

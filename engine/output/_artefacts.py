@@ -8,71 +8,130 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterable
 
-from ._glb import export_glb
-from ._multi import extra_exporters, multi_report, photo_views
-from ._overlay import render_overlay
-from ._report import make_report
-from ._texture import TEXTURES, PhotoView
+import numpy as np
 
-__all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "report_json", "write_outputs"]
+from ._glb import export_glb
+from ._overlay import render_overlay
+from ._report import make_report, to_jsonable
+from ._texture import TEXTURES, PhotoView, bake_photo_texture, model_uv
+
+__all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "report_json", "write_outputs",
+           "media_type", "overlay_name", "artefact_names", "identity_vertices"]
+
+
+def overlay_name(p: int) -> str:
+    """The overlay of photo ``p`` (0-based): ``overlay.png`` for the first, ``overlay_2.png``, …"""
+    return "overlay.png" if p == 0 else f"overlay_{p + 1}.png"
+
+
+#: Media type of each kind of artefact, by file extension.
+_MEDIA_BY_EXTENSION = {".glb": "model/gltf-binary", ".json": "application/json", ".png": "image/png"}
+
+
+def media_type(name: str) -> str | None:
+    """The media type of an artefact's file name (None: not an artefact's)."""
+    return next((t for ext, t in _MEDIA_BY_EXTENSION.items() if name.endswith(ext)), None)
+
+
+def _images(result, image) -> list:
+    """One photo (or None) per view of ``result``."""
+    n = result.n_photos
+    if isinstance(image, (list, tuple)):
+        if len(image) != n:
+            raise ValueError(f"{len(image)} photos given for a fit of {n}")
+        return list(image)
+    return [image] + [None] * (n - 1)
+
+
+def identity_vertices(result, model) -> np.ndarray:
+    """The fitted identity without a photo's expression: at the neutral expression the fit's prior is
+    centred on (the mouth closed), or the identity alone for a model without an expression space."""
+    centre = model.neutral_expression() if getattr(model, "n_expression", 0) else None
+    return np.asarray(model.shape(result.alpha, centre), np.float64)
+
+
+def photo_texture(result, model, image, options):
+    """The photos' own texture, baked once per :func:`export_artefacts` call and shared by ``mesh.glb``
+    and ``neutral.glb`` (same UVs): each photo sampled on the face as it shows it (its expression)."""
+    memo = options.get("memo")
+    if memo is not None and "photo_texture" in memo:
+        return memo["photo_texture"]
+    images = _images(result, image)
+    if any(im is None for im in images):
+        raise ValueError("mesh.glb with texture='photo' needs every photo the fit was made on; "
+                         "pass the photos, or texture='model'")
+    photos = [PhotoView(im, v.camera, v.light, v.vertices) for im, v in zip(images, result.views)]
+    baked = bake_photo_texture(result.vertices, result.colours, model.triangles, model_uv(model), photos, size=512)
+    if memo is not None:
+        memo["photo_texture"] = baked, photos
+    return baked, photos
 
 
 def report_json(result, model, image=None, **options) -> bytes:
     """``report.json``: :func:`make_report` as indented UTF-8 JSON (NaN/inf already ``null``)."""
     report = make_report(result, model)
-    if getattr(result, "photos", None):       # several photos (issue 8): per-photo sections
-        report.update(multi_report(result))
-    return (json.dumps(report, indent=1, allow_nan=False) + "\n").encode("utf-8")
+    return (json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n").encode("utf-8")
+
+
+def _glb(result, model, image, texture: str, options) -> bytes:
+    if texture == "model":
+        return export_glb(result, model)
+    baked, photos = photo_texture(result, model, image, options)
+    return export_glb(result, model, photos=photos, baked=baked)
 
 
 def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
+    """The fitted face with the first photo's expression."""
+    return _glb(result, model, image, texture, options)
+
+
+def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
+    """The shared identity without expression (:func:`identity_vertices`), the same texture."""
+    neutral = replace(result, views=[replace(result.views[0], vertices=identity_vertices(result, model))]
+                      + list(result.views[1:]))
     if texture == "model":
-        return export_glb(result, model)
-    if image is None:
-        raise ValueError("mesh.glb with texture='photo' needs the photo the fit was made on; "
-                         "pass the image, or texture='model'")
-    if getattr(result, "photos", None):       # several photos (issue 8): one view per photo
-        return export_glb(result, model, photos=photo_views(result, image))
-    photos = [PhotoView(image, result.camera, result.light)]
-    return export_glb(result, model, photos=photos, baked=single_photo_texture(result, model, photos, options))
+        return export_glb(neutral, model)
+    baked, photos = photo_texture(result, model, image, options)
+    return export_glb(neutral, model, photos=photos, baked=baked)
 
 
-def single_photo_texture(result, model, photos, options):
-    """The photo texture of a one-photo fit, baked once per :func:`export_artefacts` call (``mesh.glb``
-    and ``neutral.glb`` share it: same UVs, same photo seen on the same fitted face)."""
-    memo = options.get("memo")
-    if memo is not None and "photo_texture" in memo:
-        return memo["photo_texture"]
-    from ._texture import bake_photo_texture, model_uv
-
-    uv = model_uv(model)
-    baked = bake_photo_texture(result.vertices, result.colours, model.triangles, uv, photos, size=512)
-    if memo is not None:
-        memo["photo_texture"] = baked
-    return baked
-
-
-def _overlay_png(result, model, image, **options) -> bytes:
-    if isinstance(image, (list, tuple)):      # several photos (issue 8): the first one's
-        image = image[0]
-    if image is None:
-        raise ValueError("overlay.png needs the photo the fit was made on")
-    return render_overlay(image, result, model)
+def _overlay_of(p: int):
+    def export(result, model, image=None, **options) -> bytes:
+        im = _images(result, image)[p]
+        if im is None:
+            raise ValueError(f"{overlay_name(p)} needs photo {p + 1} of the fit")
+        return render_overlay(im, result.views[p], model)
+    return export
 
 
 #: File name → ``exporter(result, model, image, **options) -> bytes`` (as trimesh's exporters are keyed
-#: by format); each takes the options it knows (``texture``) and ignores the others.
+#: by format); each takes the options it knows (``texture``) and ignores the others. A fit of several
+#: photos adds ``overlay_2.png``, … (:func:`artefact_names`).
 EXPORTERS: dict[str, Callable[..., bytes]] = {"mesh.glb": _mesh_glb, "report.json": report_json,
-                                              "overlay.png": _overlay_png}
+                                              "overlay.png": _overlay_of(0), "neutral.glb": _neutral_glb}
 
 #: Media type of each artefact, for whoever serves them.
-MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
+MEDIA_TYPES = {name: media_type(name) for name in EXPORTERS}
 
-#: The artefacts of a fit, in the order they are made.
+#: The artefacts of every fit, in the order they are made.
 OUTPUT_NAMES = tuple(EXPORTERS)
+
+
+def artefact_names(result) -> tuple[str, ...]:
+    """The artefacts of ``result``: :data:`OUTPUT_NAMES`, and one overlay per further photo."""
+    return OUTPUT_NAMES + tuple(overlay_name(p) for p in range(1, result.n_photos))
+
+
+def _exporter(name: str):
+    if name in EXPORTERS:
+        return EXPORTERS[name]
+    if name.startswith("overlay_") and name.endswith(".png") and name[8:-4].isdigit():
+        return _overlay_of(int(name[8:-4]) - 1)
+    return None
 
 
 def export_artefacts(result, model, image, names: Iterable[str] | None = None, *,
@@ -85,10 +144,10 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     model : MorphableModel
         The model the fit used (triangles, UVs, landmark vertices, provenance).
     image : (H, W, 3) uint8 or None, or a list of photos
-        The photo (for ``overlay.png``); for a fit of several photos the list of them, in order
-        (``neutral.glb``, ``overlay_2.png``, … are added: :mod:`engine.output._multi`).
+        The photo; for a fit of several photos the list of them, in order (``overlay_2.png``, … are
+        added).
     names : iterable of str, optional
-        Which artefacts (keys of :data:`EXPORTERS`; default all).
+        Which artefacts (default all: :func:`artefact_names`).
     texture : "photo" | "model"
         ``mesh.glb``'s texture: the photo baked in as albedo where the fitted face is visible
         (the model colour elsewhere; ``engine.output.bake_photo_texture``), or the colour
@@ -97,13 +156,14 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     Returns
     -------
     dict
-        ``{"mesh.glb": bytes, "report.json": bytes, "overlay.png": bytes}`` (or the ``names`` asked for).
+        ``{name: bytes}`` in the order of ``names``.
     """
-    table = {**EXPORTERS, **extra_exporters(result)}   # + neutral.glb, overlay_2.png, … for several photos
-    names = tuple(table) if names is None else tuple(names)
-    unknown = [n for n in names if n not in table]
+    known = artefact_names(result)
+    names = known if names is None else tuple(names)
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise ValueError(f"unknown artefact(s) {unknown}; known: {list(table)}")
+        raise ValueError(f"unknown artefact(s) {unknown}; known: {list(known)}")
+    table = {name: _exporter(name) for name in names}
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
     memo: dict = {}                           # work the exporters share (the photo texture)
@@ -143,7 +203,7 @@ def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
     Returns
     -------
     dict
-        ``{"mesh.glb": path, "report.json": path, "overlay.png": path}``.
+        ``{name: path}``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -37,10 +37,7 @@ REPORT_KEYS = {
     "noise": "the photo term's noise estimate at the start: sigma2 (per channel), length_px, n_eff, area_px, "
              "and lambda, the weight of the priors and landmark terms relative to the photo term (MAP); "
              "'updates': the noise measured again (EM), first at the start's solved colour ('after': "
-             "'initial colour'), then before every later stage; for photos of one moment also "
-             "'consistency' (per pair compared: photos, points, lambda, blocks, energy at the start and "
-             "energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each photo's mean "
-             "weight, weight_min, share_of_points_below_half)",
+             "'initial colour'), then before every later stage (the first photo's; 'photos' has each one's)",
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "
                    "of landmarks3d, 'source': 'given' | 'detected' (FitResult.landmarks_source) | 'none' "
@@ -49,6 +46,14 @@ REPORT_KEYS = {
     "landmark_residuals_px": "{'per_point': 68 distances fitted-input (px) or null, 'mean', 'median', 'max'}",
     "mesh": "{'vertices', 'triangles', 'units': 'mm', 'glb_units': 'metres'}",
     "model": "provenance of the morphable model: name, method, licence, vertices, shape/colour components",
+    "photos": "one entry per photo, in order (the first is the one camera, light, landmarks above describe): "
+              "index (1-based), name, overlay (its overlay's file name), camera, light, parameters, expression, "
+              "landmarks2d, landmark_residuals_px, focal_source, noise, energy, energy_parts, "
+              "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier",
+    "warnings": "what the user should know about the fit (list of str; e.g. a photo that may show somebody else)",
+    "consistency": "photos of one moment: their comparison ('consistency': per pair compared: photos, points, "
+                   "lambda, blocks, energy, energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each "
+                   "photo's mean weight, weight_min, share_of_points_below_half); {} otherwise",
 }
 
 
@@ -162,8 +167,30 @@ def make_report(result, model) -> dict:
         "mesh": {"vertices": int(len(vertices)), "triangles": int(len(model.triangles)), "units": "mm",
                  "glb_units": "metres"},
         "model": _model_provenance(model),
+        "photos": [_photo_section(v) for v in getattr(result, "views", None) or []],
+        "warnings": list(getattr(result, "warnings", None) or []),
+        "consistency": getattr(result, "consistency", None) or {},
     }
     return to_jsonable(report)
+
+
+def _residual_stats(res) -> dict:
+    res = None if res is None else np.asarray(res, np.float64)
+    finite = res is not None and bool(np.isfinite(res).any())
+    return {"per_point": res if finite else None, "mean": float(np.nanmean(res)) if finite else None,
+            "median": float(np.nanmedian(res)) if finite else None, "max": float(np.nanmax(res)) if finite else None}
+
+
+def _photo_section(v) -> dict:
+    """One photo's part of the report (:class:`engine.fitting.PhotoFit`)."""
+    return {"index": v.index + 1, "name": v.name, "overlay": "overlay.png" if v.index == 0 else f"overlay_{v.index + 1}.png",
+            "camera": _camera_dict(v.camera), "light": to_jsonable(v.light), "parameters": v.parameters,
+            "expression": v.expression,
+            "landmarks2d": {"input": v.landmarks2d_input, "fitted": v.landmarks2d_fitted,
+                            "source": v.landmarks_source or "none"},
+            "landmark_residuals_px": _residual_stats(v.landmark_residuals_px), "focal_source": v.focal_source,
+            "noise": v.noise, "energy": v.energy, "energy_parts": v.energy_parts,
+            "identity_excess_nats": v.score, "outlier": v.outlier}
 
 
 def _model_provenance(model) -> dict:

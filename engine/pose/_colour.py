@@ -17,7 +17,7 @@ import numpy as np
 
 from ._light import initial_light
 
-__all__ = ["colour_map", "multi_colour_map", "initial_colour", "multi_initial_colour"]
+__all__ = ["colour_map", "initial_colour"]
 
 
 def _newton(x: np.ndarray, sl: slice, curvature: np.ndarray, prior: np.ndarray, gradient: np.ndarray,
@@ -33,31 +33,21 @@ def _newton(x: np.ndarray, sl: slice, curvature: np.ndarray, prior: np.ndarray, 
     return out
 
 
-def colour_map(obj, x: np.ndarray) -> np.ndarray:
-    """``x`` with the colour coefficients at their MAP given everything else (one exact Newton step).
+def colour_map(multi, x: np.ndarray) -> np.ndarray:
+    """``x`` with the shared colour coefficients at their MAP given everything else (one exact Newton step).
 
     Parameters
     ----------
-    obj : engine.objective.Objective
-        The fit's objective: its sample points, point weights and priors (in the photo noise's unit).
+    multi : engine.objective.MultiPhotoObjective
+        The fit's objective over every photo: each photo's curvature at its own vector, weighted by its
+        energy factor, and the shared prior once (in the photo noise's unit).
     x : (D,) ndarray
-        Full parameter vector.
+        Combined full parameter vector.
 
     Returns
     -------
     (D,) ndarray
     """
-    ns, nc = obj.ns, obj.nc
-    if nc == 0:
-        return np.array(x, np.float64)
-    _, g = obj.energy_and_gradient(x)
-    lay = obj.layout
-    return _newton(x, slice(ns, ns + nc), obj.colour_curvature(x), obj.colour_prior, g, lay.lower, lay.upper)
-
-
-def multi_colour_map(multi, x: np.ndarray) -> np.ndarray:
-    """The shared colour's MAP for several photos (:class:`engine.objective.MultiPhotoObjective`): each
-    photo's curvature at its own vector, weighted by its energy factor, and the shared prior once."""
     lay = multi.layout
     ns, nc = lay.n_shape, lay.n_colour
     if nc == 0:
@@ -68,23 +58,14 @@ def multi_colour_map(multi, x: np.ndarray) -> np.ndarray:
     return _newton(x, slice(ns, ns + nc), H, multi.colour_prior, g, lay.lower, lay.upper)
 
 
-def initial_colour(obj, x: np.ndarray, rounds: int) -> np.ndarray:
-    """The colour's MAP at ``x``, then ``rounds`` times the light's least squares for that colour and
-    the colour's MAP for that light (``rounds = 0``: the colour alone)."""
-    x = colour_map(obj, x)
-    for _ in range(int(rounds)):
-        x = colour_map(obj, obj.layout.clip(initial_light(obj, x)))
-    return x
-
-
-def multi_initial_colour(multi, x: np.ndarray, rounds: int) -> np.ndarray:
-    """:func:`initial_colour` for several photos: the shared colour's MAP alternated with each photo's
-    own light."""
+def initial_colour(multi, x: np.ndarray, rounds: int = 1) -> np.ndarray:
+    """The shared colour's MAP at ``x``, then ``rounds`` times each photo's light least squares for that
+    colour and the colour's MAP for those lights (one round takes most of what the alternation gains)."""
     lay = multi.layout
-    x = multi_colour_map(multi, x)
+    x = colour_map(multi, x)
     for _ in range(int(rounds)):
         x = np.array(x, np.float64)
         for p, obj in enumerate(multi.objectives):
             x[lay.photo_index[p]] = obj.layout.clip(initial_light(obj, lay.photo_vector(x, p)))
-        x = multi_colour_map(multi, x)
+        x = colour_map(multi, x)
     return x

@@ -24,9 +24,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..render import Camera
+from ._pnp import _focal_search, _linear_shape, _solve_pnp
+from ._refine_kernel import refine_pose
 
 __all__ = ["LandmarkFit", "fit_landmarks", "focal_prior", "FOCAL_PRIOR_MM", "FOCAL_PRIOR_LOG_SD"]
 
@@ -82,45 +85,38 @@ def _skew(v):
                      np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
 
 
-def _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu, shift=None):
-    """``F``'s landmark part; ``r`` is returned as the points' own residuals (and the shifts ``c``,
-    ``(G, 2)``, for correlated groups)."""
+def _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu):
+    """``F``'s landmark part, with the residuals ``r``, ``q = |r|²/σ²`` and the camera-space points."""
     Xc = pts @ R.T + t
     z = Xc[:, 2]
     if not np.all(np.isfinite(Xc)) or np.any(z <= 1e-3):
         return np.inf, None, None, None, None
     r = np.stack([f * Xc[:, 0] / z + cam.cx, f * Xc[:, 1] / z + cam.cy], 1) - lm
-    extra, c = 0.0, None
-    if shift is not None:
-        (ru, cu), (rv, cv) = shift.split(r[:, 0]), shift.split(r[:, 1])
-        r, c, extra = np.stack([ru, rv], 1), np.stack([cu, cv], 1), float(shift.shift_cost(cu, cv))
     q = np.sum(r * r, 1) * inv_s2
-    return float(np.sum(_rho(q, nu))) + extra, r, q, Xc, c
+    return float(np.sum(_rho(q, nu))), r, q, Xc
 
 
-def _own_q(cam, pts, lm, inv_s2, nu, shift):
-    """``|r_i|² / σ_i²`` of each landmark's own residual at ``cam``."""
+def _own_q(cam, pts, lm, inv_s2):
+    """``|r_i|² / σ_i²`` of each landmark's residual at ``cam``."""
     r = cam.project(pts) - lm
-    if shift is not None:
-        r = np.stack([shift.split(r[:, 0])[0], shift.split(r[:, 1])[0]], 1)
     return np.sum(r ** 2, 1) * inv_s2
 
 
 def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarray, nu: float,
-                 iterations: int = 8, shift=None) -> Camera:
+                 iterations: int = 8) -> Camera:
     """Robust Levenberg–Marquardt on rotation (left-multiplied increments) and translation, fixed
-    focal; a step is taken only when it lowers the robust cost (compiled for independent landmarks:
-    :mod:`engine.pose._refine_kernel`; this loop is its reference)."""
-    import cv2
+    focal; a step is taken only when it lowers the robust cost (compiled:
+    :mod:`engine.pose._refine_kernel`; this loop is its reference, and the fallback without numba)."""
+    done = refine_pose(cam.R, cam.t, cam.focal, cam.cx, cam.cy, pts, lm, inv_s2, nu, iterations)
+    if done is not None:
+        return Camera(done[0], done[1], cam.focal, cam.cx, cam.cy, cam.width, cam.height)
+    return _refine_pose_numpy(cam, pts, lm, inv_s2, nu, iterations)
 
-    if shift is None:
-        from ._refine_kernel import refine_pose
 
-        done = refine_pose(cam.R, cam.t, cam.focal, cam.cx, cam.cy, pts, lm, inv_s2, nu, iterations)
-        if done is not None:
-            return Camera(done[0], done[1], cam.focal, cam.cx, cam.cy, cam.width, cam.height)
+def _refine_pose_numpy(cam: Camera, pts, lm, inv_s2, nu, iterations: int = 8) -> Camera:
+    """:func:`_refine_pose` in numpy (the compiled kernel's reference)."""
     R, t, f = cam.R.copy(), cam.t.copy(), cam.focal
-    cost, r, q, Xc, c = _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu, shift)
+    cost, r, q, Xc = _robust_cost(R, t, f, cam, pts, lm, inv_s2, nu)
     damping = 1e-6
     for _ in range(iterations):
         if r is None:
@@ -133,14 +129,8 @@ def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarra
         Jp[:, 1, 1] = f / z
         Jp[:, 1, 2] = -f * Xc[:, 1] / z ** 2
         J = np.concatenate([-Jp @ _skew(pts @ R.T), Jp], 2)      # (n, 2, 6): d r / d(ω, δt)
-        H, g = np.zeros((6, 6)), np.zeros(6)
-        if shift is not None:            # own parts' rows, and the shifts' rows with their prior
-            for a in range(2):
-                J[:, a], Jc = shift.project_rows(J[:, a])
-                H += (Jc * shift.shift_prec[:, None]).T @ Jc
-                g += (shift.shift_prec * c[:, a]) @ Jc
-        H += np.einsum("n,nai,naj->ij", w, J, J)
-        g += np.einsum("n,nai,na->i", w, J, r)
+        H = np.einsum("n,nai,naj->ij", w, J, J)
+        g = np.einsum("n,nai,na->i", w, J, r)
         for _ in range(8):
             step = -np.linalg.solve(H + damping * (np.trace(H) / 6 + 1e-12) * np.eye(6), g)
             if not np.all(np.isfinite(step)):
@@ -148,9 +138,9 @@ def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarra
                 continue
             dR, _ = cv2.Rodrigues(step[:3])
             R_new, t_new = dR @ R, t + step[3:]
-            new = _robust_cost(R_new, t_new, f, cam, pts, lm, inv_s2, nu, shift)
+            new = _robust_cost(R_new, t_new, f, cam, pts, lm, inv_s2, nu)
             if new[0] <= cost:
-                R, t, (cost, r, q, Xc, c) = R_new, t_new, new
+                R, t, (cost, r, q, Xc) = R_new, t_new, new
                 damping = max(damping / 10, 1e-9)
                 break
             damping *= 10
@@ -163,15 +153,12 @@ def _refine_pose(cam: Camera, pts: np.ndarray, lm: np.ndarray, inv_s2: np.ndarra
 
 def _initial_pose(pts, lm, f, cx, cy, w, h, keep) -> Camera:
     """A start for the robust steps: solvePnP of the landmarks that count (:func:`engine.pose._solve_pnp`)."""
-    from . import _solve_pnp
-
     return _solve_pnp(pts[keep], lm[keep], f, cx, cy, w, h)
 
 
 def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.ndarray, nu: float | None,
                   contour=None, focal: float | None = None, prior: tuple[float, float] | None = None,
-                  n_shape: int | None = None, rounds: int = 4, shape: bool = True,
-                  shift_share: np.ndarray | None = None) -> LandmarkFit:
+                  n_shape: int | None = None, rounds: int = 4, shape: bool = True) -> LandmarkFit:
     """MAP pose, focal and shape from 2D landmarks (see the module docstring).
 
     Parameters
@@ -192,24 +179,13 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         Log-normal focal prior (:func:`focal_prior`); None: no prior (a free search).
     n_shape : int, optional
         Shape components used (default all); ``shape=False`` keeps ``α = 0``.
-    shift_share : (68,) array, optional
-        The share of each landmark's variance its group shares (the equicorrelated likelihood,
-        :class:`engine.landmarks._noise.GroupShift`); None: independent landmarks.
     """
-    from . import _linear_shape
-
     lm = np.asarray(landmarks2d, np.float64)
     h, w = int(image_size[0]), int(image_size[1])
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     sig = np.asarray(sigma_px, np.float64)
     inv_s2 = np.where(np.isfinite(sig), 1.0 / np.maximum(sig, 1e-9) ** 2, 0.0)
     keep = inv_s2 > 0
-    shift = None
-    if shift_share is not None:
-        from ..landmarks._noise import GroupShift
-
-        shift = GroupShift(inv_s2, shift_share)
-        inv_s2 = shift.own_inv_s2
     nu = float(nu) if nu else 0.0
     k = model.n_shape if n_shape is None else min(int(n_shape), model.n_shape)
     # only the landmark vertices and the contour candidates are ever needed: their rows, once
@@ -236,24 +212,20 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
         alpha, ids = np.zeros(k), np.asarray(model.landmarks, np.int64).copy()
         cam = _initial_pose(positions(alpha, ids), lm, f, cx, cy, w, h, keep)
         for _ in range(rounds):
-            cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu, shift=shift)
+            cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu)
             if contour is not None:
                 ids[:17] = contour.select_from(candidates(alpha), cam)
             if shape and k:
-                q = _own_q(cam, positions(alpha, ids), lm, inv_s2, nu, shift)
+                q = _own_q(cam, positions(alpha, ids), lm, inv_s2)
                 weights = 2.0 * _rho_slope(q, nu) * inv_s2      # Σ w e² + |α|² is 2 × the IRLS MAP
                 at = np.searchsorted(pool, ids)
-                new = _linear_shape(lm, pool_mean[at], pool_basis[:, at], cam, 1.0, weights, shift)
+                new = _linear_shape(lm, pool_mean[at], pool_basis[:, at], cam, 1.0, weights)
                 if not np.all(np.isfinite(new)):
                     break
                 alpha = new
-        cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu, shift=shift)
-        if shift is None:
-            q = np.sum((cam.project(positions(alpha, ids)) - lm) ** 2, 1) * inv_s2
-            cost = float(np.sum(_rho(q, nu)) + 0.5 * alpha @ alpha)
-        else:
-            lm_cost, _, q, _, _ = _robust_cost(cam.R, cam.t, f, cam, positions(alpha, ids), lm, inv_s2, nu, shift)
-            cost = float(lm_cost + 0.5 * alpha @ alpha)
+        cam = _refine_pose(cam, positions(alpha, ids), lm, inv_s2, nu)
+        q = _own_q(cam, positions(alpha, ids), lm, inv_s2)
+        cost = float(np.sum(_rho(q, nu)) + 0.5 * alpha @ alpha)
         if not np.isfinite(cost):        # a focal so short that the face would sit behind the lens
             return np.inf, LandmarkFit(cam, np.zeros(k), ids, np.inf, np.zeros(len(lm)))
         if prior is not None:
@@ -263,8 +235,6 @@ def fit_landmarks(landmarks2d: np.ndarray, model, image_size, *, sigma_px: np.nd
 
     if focal is not None:
         return at_focal(float(focal))[1]
-    from . import _focal_search
-
     if prior is not None:
         # search ±3 s.d. of the prior: beyond it the prior alone outweighs any landmark evidence
         lo, hi = math.exp(prior[0] - 3 * prior[1]), math.exp(prior[0] + 3 * prior[1])

@@ -95,3 +95,38 @@ def small_model_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
     synthetic_model(n_shape=5, n_colour=5, resolution=24).save(folder / "default.npz")
     return folder
+
+
+_VIEW_FIELDS = ("camera", "light", "vertices", "expression", "parameters", "landmarks2d_input", "landmarks2d_fitted",
+                "landmark_residuals_px", "landmarks_source", "landmark_convention", "landmark_vertices",
+                "focal_source", "noise")
+
+
+def one_photo_result(**fields):
+    """A :class:`engine.fitting.FitResult` of one photo from the single-photo fields (camera, light,
+    vertices, landmarks, …) and the shared ones, for tests of what consumes a fit."""
+    from scipy.optimize import OptimizeResult
+
+    from engine.fitting import FitResult, PhotoFit
+
+    view = {k: fields.pop(k) for k in _VIEW_FIELDS if k in fields}
+    lm = view.get("landmarks2d_input")
+    fitted = view.get("landmarks2d_fitted")
+    n = len(fitted) if fitted is not None else 68
+    view.setdefault("expression", np.zeros(0))
+    view.setdefault("parameters", {})
+    view.setdefault("landmarks2d_input", None)
+    view.setdefault("landmarks2d_fitted", fitted)
+    view.setdefault("landmark_residuals_px", np.full(n, np.nan) if lm is None else np.linalg.norm(fitted - lm, axis=1))
+    view.setdefault("landmarks_source", None if lm is None else "given")
+    view.setdefault("landmark_convention", None if lm is None else "3d")
+    view.setdefault("landmark_vertices", None)
+    view.setdefault("focal_source", "given")
+    view.setdefault("noise", {})
+    photo = PhotoFit(index=0, name="photo 1", energy=float(fields.get("energy", 0.0)), energy_parts={},
+                     colours=fields["colours"], **view)
+    fields.setdefault("optimizer_result", OptimizeResult(x=np.zeros(3), fun=fields.get("energy", 0.0)))
+    for key, default in (("energy_history", np.zeros(1)), ("history", {}), ("evaluations", 1), ("seconds", 0.0),
+                         ("timings", {}), ("options", {}), ("stopped", False), ("method", "ga")):
+        fields.setdefault(key, default)
+    return FitResult(views=[photo], **fields)

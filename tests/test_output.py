@@ -17,7 +17,7 @@ import trimesh
 from engine.model import synthetic_model
 from engine.output import (REPORT_KEYS, bake_texture, export_glb, make_report, overlay_image, render_overlay,
                            srgb_to_linear, write_outputs)
-from engine.fitting import FitResult
+from conftest import one_photo_result
 from engine.render import Camera, Light, render
 
 VALIDATOR_DIR = Path(__file__).resolve().parent.parent / "tools" / "gltf-validate"
@@ -29,10 +29,7 @@ def frontal_camera(size=256):
 
 
 def make_result(**fields):
-    from scipy.optimize import OptimizeResult
-
-    return FitResult(**fields, optimizer_result=OptimizeResult(x=np.zeros(3), fun=fields["energy"]),
-                          parameters={"focal": 500.0})
+    return one_photo_result(**fields, parameters={"focal": 500.0})
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +218,7 @@ def test_report_has_documented_keys_and_is_json(model, fitted):
 def test_report_photo_only_fit(model, fitted):
     from dataclasses import replace
 
-    report = make_report(replace(fitted, landmarks2d_input=None, landmark_residuals_px=None), model)
+    report = make_report(fitted.with_view(landmarks2d_input=None, landmark_residuals_px=None), model)
     assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
     assert report["landmark_residuals_px"]["mean"] is None
     json.dumps(report, allow_nan=False)
@@ -246,7 +243,7 @@ def test_overlay_draws_face_and_landmarks(model, fitted, photo):
 
 def test_write_outputs(model, fitted, photo, tmp_path):
     paths = write_outputs(fitted, model, photo, tmp_path / "out")
-    assert set(paths) == {"mesh.glb", "report.json", "overlay.png"}
+    assert set(paths) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb"}
     for path in paths.values():
         assert path.exists() and path.stat().st_size > 0
     _load_trimesh(paths["mesh.glb"].read_bytes())
@@ -256,7 +253,9 @@ def test_write_outputs(model, fitted, photo, tmp_path):
 def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
     from engine.output import EXPORTERS, MEDIA_TYPES, OUTPUT_NAMES, export_artefacts
 
-    assert OUTPUT_NAMES == ("mesh.glb", "report.json", "overlay.png") and set(MEDIA_TYPES) == set(EXPORTERS)
+    assert OUTPUT_NAMES == ("mesh.glb", "report.json", "overlay.png", "neutral.glb")
+    assert MEDIA_TYPES == {"mesh.glb": "model/gltf-binary", "report.json": "application/json",
+                           "overlay.png": "image/png", "neutral.glb": "model/gltf-binary"}
     blobs = export_artefacts(fitted, model, photo)
     assert list(blobs) == list(OUTPUT_NAMES) and all(isinstance(b, bytes) for b in blobs.values())
     paths = write_outputs(fitted, model, photo, tmp_path / "out")
@@ -272,7 +271,7 @@ def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
 def test_report_says_where_the_landmarks_came_from(model, fitted, source, expected):
     from dataclasses import replace
 
-    report = make_report(replace(fitted, landmarks_source=source), model)
+    report = make_report(fitted.with_view(landmarks_source=source), model)
     assert report["landmarks2d"]["source"] == expected     # None: a result that does not say (photo-only is "none")
 
 
@@ -283,7 +282,8 @@ def test_one_photo_texture_is_baked_once_for_mesh_and_neutral(model, fitted, pho
     from engine.output import _texture, export_artefacts
 
     moved = fitted.vertices + np.array([0.0, -0.5, 0.3])       # as if an expression had moved the face
-    expressive = dataclasses.replace(fitted, vertices=moved, expression=np.array([0.5]), expression_names=("pc01",))
+    expressive = dataclasses.replace(fitted.with_view(vertices=moved, expression=np.array([0.5])),
+                                     expression_names=("pc01",))
     calls = []
     real = _texture.bake_photo_texture
     monkeypatch.setattr(_texture, "bake_photo_texture", lambda *a, **k: calls.append(1) or real(*a, **k))

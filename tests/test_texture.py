@@ -127,17 +127,13 @@ def test_disc_uv_does_not_fold(face):
 
 
 def _result(face, view):
-    from scipy.optimize import OptimizeResult
-
-    from engine.fitting import FitResult
+    from conftest import one_photo_result
 
     model, vertices, albedo = face
     lm = view.camera.project(vertices[model.landmarks])
-    return FitResult(method="ga", alpha=np.zeros(model.n_shape), beta=np.zeros(model.n_colour), camera=view.camera,
-                     light=view.light, vertices=vertices, colours=np.full_like(albedo, 0.5), energy=0.0,
-                     energy_history=np.zeros(1), history={}, evaluations=1, seconds=0.0, timings={},
-                     landmarks2d_input=lm, landmarks2d_fitted=lm, landmark_residuals_px=np.zeros(68), options={},
-                     stopped=False, optimizer_result=OptimizeResult(x=np.zeros(1), fun=0.0))
+    return one_photo_result(alpha=np.zeros(model.n_shape), beta=np.zeros(model.n_colour), camera=view.camera,
+                            light=view.light, vertices=vertices, colours=np.full_like(albedo, 0.5), energy=0.0,
+                            landmarks2d_input=lm, landmarks2d_fitted=lm)
 
 
 def _extras(glb: bytes) -> dict:
@@ -156,7 +152,7 @@ def test_export_artefacts_texture_option(face):
     assert 0.5 < _extras(photo)["photo_fraction"] <= 1.0
     with pytest.raises(ValueError, match="texture must be one of photo, model"):
         export_artefacts(result, model, view.image, texture="scan")
-    with pytest.raises(ValueError, match="needs the photo"):
+    with pytest.raises(ValueError, match="needs every photo"):
         export_artefacts(result, model, None, names=["mesh.glb"])
     assert list(export_artefacts(result, model, None, names=["report.json"])) == ["report.json"]
 

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..landmarks import NoFaceError, detect_landmarks, validate_landmarks
+from .. import landmarks as detector      # looked up at call time: a test or a service may swap it
+from ..landmarks import NoFaceError, validate_landmarks
 from ..landmarks._noise import LandmarkNoise
 from ._options import FitError, FitOptions
 
@@ -77,7 +78,7 @@ def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions, name: str = "
         if landmarks != "detect":
             raise FitError(f"{name}: landmarks must be a (68, 2) array, 'detect' or None, got {landmarks!r}")
         try:
-            points, source = np.asarray(detect_landmarks(photo), np.float64), "detected"
+            points, source = np.asarray(detector.detect_landmarks(photo), np.float64), "detected"
         except NoFaceError as exc:
             raise NoFaceError(f"{name}: {exc}") from None
     else:

@@ -3,7 +3,7 @@ the way (:class:`FitProgress`)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import OptimizeResult
@@ -142,6 +142,12 @@ class FitResult:
     @property
     def n_photos(self) -> int:
         return len(self.views)
+
+    def with_view(self, index: int = 0, **changes) -> "FitResult":
+        """A copy with photo ``index``'s :class:`PhotoFit` fields changed (``dataclasses.replace`` of it)."""
+        views = list(self.views)
+        views[index] = replace(views[index], **changes)
+        return replace(self, views=views)
 
     def to_trimesh(self, model=None):
         """The fitted face as a :class:`trimesh.Trimesh` with vertex colours (model coordinates, mm)."""

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -17,7 +16,8 @@ import numpy as np
 from ._glb import export_glb
 from ._overlay import render_overlay
 from ._report import make_report, to_jsonable
-from ._texture import TEXTURES, PhotoView, bake_photo_texture, model_uv
+from . import _texture
+from ._texture import TEXTURES, PhotoView, model_uv
 
 __all__ = ["EXPORTERS", "MEDIA_TYPES", "OUTPUT_NAMES", "export_artefacts", "report_json", "write_outputs",
            "media_type", "overlay_name", "artefact_names", "identity_vertices"]
@@ -65,7 +65,7 @@ def photo_texture(result, model, image, options):
         raise ValueError("mesh.glb with texture='photo' needs every photo the fit was made on; "
                          "pass the photos, or texture='model'")
     photos = [PhotoView(im, v.camera, v.light, v.vertices) for im, v in zip(images, result.views)]
-    baked = bake_photo_texture(result.vertices, result.colours, model.triangles, model_uv(model), photos, size=512)
+    baked = _texture.bake_photo_texture(result.vertices, result.colours, model.triangles, model_uv(model), photos, size=512)
     if memo is not None:
         memo["photo_texture"] = baked, photos
     return baked, photos
@@ -91,8 +91,7 @@ def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -
 
 def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
     """The shared identity without expression (:func:`identity_vertices`), the same texture."""
-    neutral = replace(result, views=[replace(result.views[0], vertices=identity_vertices(result, model))]
-                      + list(result.views[1:]))
+    neutral = result.with_view(0, vertices=identity_vertices(result, model))
     if texture == "model":
         return export_glb(neutral, model)
     baked, photos = photo_texture(result, model, image, options)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernel import _BROKEN, _CACHE, HAVE_NUMBA, _fail
+from .._numba import BROKEN, CACHE, HAVE_NUMBA, fail
 
 __all__ = ["consistency_energy", "preload"]
 
@@ -22,7 +22,7 @@ def consistency_energy(S, cams, planes, sizes, penalty):
     ``S`` (P, 3, M) points about the pivot; ``cams`` per photo ``(Q (P, 3, 3), T (P, 3), f (P,), cx, cy)``;
     ``planes`` per photo its three flat colour planes (float32); ``sizes`` per photo ``(width, height)``.
     """
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return None
     (Qa, Ta, fa, cxa, cya), (Qb, Tb, fb, cxb, cyb) = cams
     out = np.empty(S.shape[0])
@@ -35,7 +35,7 @@ def consistency_energy(S, cams, planes, sizes, penalty):
                 planes[1][0], planes[1][1], planes[1][2], int(sizes[1][0]), int(sizes[1][1]),
                 float(penalty), out)
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem on this machine: numpy
-        _fail(exc)
+        fail(exc)
         return None
     return out
 
@@ -53,7 +53,7 @@ def preload() -> None:
 if HAVE_NUMBA:
     from numba import njit
 
-    @njit(cache=_CACHE, nogil=True)
+    @njit(cache=CACHE, nogil=True)
     def _sample(r, g, b, w, h, u, v, out, k):  # pragma: no cover - compiled
         """Bilinear colour at ``(u, v)`` into ``out[:, k]``; False outside the image."""
         if not (u >= 0.0 and u <= w - 1 and v >= 0.0 and v <= h - 1):
@@ -76,7 +76,7 @@ if HAVE_NUMBA:
             out[c, k] = top + fy * (bottom - top)
         return True
 
-    @njit(cache=_CACHE, nogil=True)
+    @njit(cache=CACHE, nogil=True)
     def _energy(S, Qa, Ta, fa, cxa, cya, Qb, Tb, fb, cxb, cyb, ra, ga, ba, wa, ha, rb, gb, bb, wb, hb,
                 penalty, out):  # pragma: no cover - compiled
         P = S.shape[0]

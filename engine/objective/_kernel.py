@@ -31,17 +31,14 @@ from contextlib import contextmanager
 
 import numpy as np
 
-try:  # numba is a dependency, but keep the engine importable without it
+from .._numba import BROKEN, CACHE, HAVE_NUMBA, fail
+from ..pose import _refine_kernel
+
+_BROKEN = BROKEN          # the one list of failures, under the name this module always had
+
+if HAVE_NUMBA:
     from numba import njit, prange
-    HAVE_NUMBA = True
-except Exception:  # pragma: no cover - exercised only without numba
-    HAVE_NUMBA = False
 
-
-# cache the compiled kernel next to this file when that is writable (or where NUMBA_CACHE_DIR says);
-# a read-only install compiles once per process instead of failing
-_CACHE = os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK) or bool(os.environ.get("NUMBA_CACHE_DIR"))
-_BROKEN: list[str] = []
 _CALLED: set = set()            # colour kernels that have been compiled/loaded in this process
 _FIRST_CALL_LOCK = threading.Lock()
 
@@ -120,7 +117,7 @@ def _make_colour_kernel(integer_exponent: bool):
     """The fused kernel; ``integer_exponent`` (a compile-time constant of the closure, part of
     numba's cache key) selects the power-by-squaring specular term instead of ``powf``."""
 
-    @njit(parallel=True, fastmath=True, cache=_CACHE, nogil=True)
+    @njit(parallel=True, fastmath=True, cache=CACHE, nogil=True)
     def kernel(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, lit, img, width,
                umax, vmax, cx, cy, penalty, lum, out_e, out_vis):  # pragma: no cover - compiled
         # all per-point arithmetic in float32 (the inputs are float32; constants are float32 globals)
@@ -230,7 +227,7 @@ if HAVE_NUMBA:
     _colour_kernel_powf = _make_colour_kernel(False)
     _colour_kernel_int = _make_colour_kernel(True)
 
-    @njit(cache=_CACHE)
+    @njit(cache=CACHE)
     def _landmark_kernel(L, Q, T, f, cx, cy, target, inv_s2, nu, out):  # pragma: no cover - compiled
         # L: (P, 3·68) planar landmark positions (pivot-centred, object space), float64
         P = L.shape[0]
@@ -253,25 +250,6 @@ if HAVE_NUMBA:
             out[p] = acc
 
 
-def _is_compiler_error(exc: BaseException) -> bool:
-    """True for errors of numba/llvmlite themselves. Anything else that surfaces during a kernel
-    call (a job timeout signal, KeyboardInterrupt-like exceptions) is not a broken kernel and must
-    propagate, not switch the process to the numpy path."""
-    while exc is not None:
-        if not type(exc).__module__.startswith(("numba", "llvmlite")):
-            return False
-        exc = exc.__cause__ or exc.__context__
-    return True
-
-
-def _fail(exc):  # pragma: no cover - a numba/LLVM problem on this machine: use numpy
-    import warnings
-    if not _is_compiler_error(exc):
-        raise exc
-    _BROKEN.append(repr(exc))
-    warnings.warn(f"numba kernel unavailable ({exc!r}); using the slower numpy path", RuntimeWarning)
-
-
 def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, wts, lit, img, width, height,
                   cx, cy, penalty, lum, threads: int | None = None):
     """Mean colour energy and visible fraction per member, or ``None`` without numba.
@@ -284,7 +262,7 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, w
     ``(K,)`` share of the light source each point receives (0 in the mouth's cavity, else 1). ``threads``: numba threads for this
     call (members are split between them; each member's loop is the same), default the caller's.
     """
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return None
     P = S.shape[0]
     out_e = np.empty(P, np.float64)
@@ -303,7 +281,7 @@ def colour_energy(S, C, Q, T, f, d, amb, dif, ks, nu, gain, off, con, normals, w
         with _numba_threads(threads):
             kernel(*args)
     except Exception as exc:  # pragma: no cover
-        _fail(exc)
+        fail(exc)
         return None
     return out_e, out_vis
 
@@ -330,7 +308,7 @@ def _numba_threads(n: int | None):
 def concurrent_kernels() -> bool:
     """Whether two threads may run the colour kernel at once: numba's threading layer is loaded and
     is not ``workqueue`` (which aborts on concurrent use); the kernel releases the interpreter lock."""
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return False
     try:
         import numba
@@ -400,7 +378,7 @@ def _load_kernel(integer: bool) -> None:
     with _FIRST_CALL_LOCK:
         if kernel in _CALLED:
             return
-        if _CACHE and not _in_cache(kernel, _signature()):
+        if CACHE and not _in_cache(kernel, _signature()):
             _build_in_child(integer)
         _compile_here(integer)
         kernel.disable_compile()    # any other argument types would compile a second, in-process copy
@@ -413,7 +391,7 @@ def preload() -> None:
     numba's type registries, the cached machine code). A caller with other work in flight
     (``facefit fit`` while its landmarks are detected) overlaps them; nothing changes in what
     the kernels compute: the same cached code is loaded either way."""
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return
     f32, f64 = np.float32, np.float64
     one = np.ones((1, 3), f32)
@@ -426,11 +404,9 @@ def preload() -> None:
                                np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)
-        from ..pose._refine_kernel import preload as pose_kernel
-
-        pose_kernel()                       # the MAP start's pose step
+        _refine_kernel.preload()            # the MAP start's pose step
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem: the numpy path, as on first use
-        _fail(exc)
+        fail(exc)
 
 
 def landmark_energy(L, Q, T, f, cx, cy, target, inv_s2, nu):
@@ -440,13 +416,13 @@ def landmark_energy(L, Q, T, f, cx, cy, target, inv_s2, nu):
     ``L`` ``(P, 3·68)`` planar landmark positions, ``Q`` ``(P, 3, 3)``, ``T`` ``(P, 3)``, ``f``
     ``(P,)``, ``target`` ``(68, 2)`` px, ``inv_s2`` ``(68,)`` = ``1/σ_j²``.
     """
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return None
     out = np.empty(L.shape[0], np.float64)
     try:
         _landmark_kernel(L, Q, T, f, float(cx), float(cy), target, np.ascontiguousarray(inv_s2, np.float64),
                          float(nu), out)
     except Exception as exc:  # pragma: no cover
-        _fail(exc)
+        fail(exc)
         return None
     return out

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..objective._kernel import _CACHE, HAVE_NUMBA, _BROKEN, _fail
+from .._numba import BROKEN, CACHE, HAVE_NUMBA, fail
 
 __all__ = ["refine_pose", "preload"]
 
@@ -21,7 +21,7 @@ __all__ = ["refine_pose", "preload"]
 def refine_pose(R, t, f, cx, cy, pts, lm, inv_s2, nu, iterations):
     """``(R, t)`` after at most ``iterations`` robust LM steps at the fixed focal ``f``, or None
     when the compiled kernel is unavailable (the caller then runs its numpy loop)."""
-    if not HAVE_NUMBA or _BROKEN:
+    if not HAVE_NUMBA or BROKEN:
         return None
     R_out, t_out = np.array(R, np.float64), np.array(t, np.float64)
     try:
@@ -29,7 +29,7 @@ def refine_pose(R, t, f, cx, cy, pts, lm, inv_s2, nu, iterations):
                 np.ascontiguousarray(lm, np.float64), np.ascontiguousarray(inv_s2, np.float64), float(nu),
                 int(iterations))
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem on this machine: numpy
-        _fail(exc)
+        fail(exc)
         return None
     return R_out, t_out
 
@@ -44,7 +44,7 @@ def preload() -> None:
 if HAVE_NUMBA:
     from numba import njit
 
-    @njit(cache=_CACHE)
+    @njit(cache=CACHE)
     def _cost(R, t, f, cx, cy, pts, lm, inv_s2, nu, Xc, r, q):  # pragma: no cover - compiled
         """The landmark part of the MAP cost at ``(R, t)``; fills the camera points, residuals and
         ``|r|²/σ²``; ``inf`` for a non-finite point or one at or behind the lens."""
@@ -61,7 +61,7 @@ if HAVE_NUMBA:
             total += 0.5 * (nu + 2.0) * np.log1p(q[j] / nu) if nu > 0.0 else 0.5 * q[j]
         return total
 
-    @njit(cache=_CACHE)
+    @njit(cache=CACHE)
     def _rodrigues(v, out):  # pragma: no cover - compiled
         """The rotation of the rotation vector ``v``, as cv2.Rodrigues makes it."""
         theta = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -77,7 +77,7 @@ if HAVE_NUMBA:
         out[1, 0], out[1, 1], out[1, 2] = c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x
         out[2, 0], out[2, 1], out[2, 2] = c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z
 
-    @njit(cache=_CACHE)
+    @njit(cache=CACHE)
     def _solve_spd(A, g, step):  # pragma: no cover - compiled
         """``step = −A⁻¹ g`` by Cholesky (A 6 × 6, positive definite once damped); False if it is not."""
         n = A.shape[0]
@@ -109,7 +109,7 @@ if HAVE_NUMBA:
                 return False
         return True
 
-    @njit(cache=_CACHE)
+    @njit(cache=CACHE)
     def _refine(R, t, f, cx, cy, pts, lm, inv_s2, nu, iterations):  # pragma: no cover - compiled
         # in place on R, t: left-multiplied rotation increments ω and translation steps δt, each
         # taken only when it does not raise the robust cost; damping ×10 on a refusal, ÷10 on a step

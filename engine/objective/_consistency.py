@@ -23,7 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..render import rasterise
-from ._objective import Objective, _euler_derivatives, euler_matrices
+from ._formation import euler_derivatives, euler_matrices
+from ._objective import Objective
 from ._params import N_RHO, RHO
 
 __all__ = ["PhotoConsistency"]
@@ -221,7 +222,7 @@ class PhotoConsistency:
             gX = np.stack([gu * f / z, gv * f / z, -(gu * du_ + gv * dv_) / z])   # dE/d camera-space point
             grad[RHO["log_focal"]] = np.sum(gu * du_ + gv * dv_)
             grad[3:6] = gX.sum(1)
-            dRd = _euler_derivatives(geo["rho"][0:3])
+            dRd = euler_derivatives(geo["rho"][0:3])
             for j in range(3):
                 grad[j] = np.sum(gX * ((dRd[j] @ geo["obj"].R0) @ S))
             g_shape += np.einsum("ck,nck->n", geo["Q"].T @ gX, self.s_basis[:, :, idx])

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._formation import colour_jacobian
+
 __all__ = ["score_noise", "block_scale"]
 
 #: Block side in correlation lengths (``ℓ`` of :meth:`Objective.residual_noise`): at ``2ℓ`` neighbouring
@@ -57,8 +59,6 @@ def score_noise(objective, x_full: np.ndarray, length_px: float, *, block_length
         ``lambda`` (None when fewer than :data:`MIN_BLOCKS` blocks or no shape parameter),
         ``blocks``, ``block_px``, ``trace_b``, ``trace_h``.
     """
-    from ._multi import colour_jacobian
-
     cols = np.arange(objective.ns) if columns is None else np.asarray(columns, np.int64)
     side = max(float(BLOCK_LENGTHS if block_lengths is None else block_lengths) * float(length_px), 2.0)
     out = {"lambda": None, "blocks": 0, "block_px": side, "trace_b": 0.0, "trace_h": 0.0}

@@ -30,6 +30,8 @@ import threading
 import numpy as np
 
 from ..render import LUMINANCE, Camera, rasterise, vertex_normals
+from ._formation import Rendering, euler_matrices, form, forward, project_landmarks
+from ._formation import colour_energy as _formation_energy
 from ._kernel import HAVE_NUMBA, colour_energy, concurrent_kernels, landmark_energy
 from ._params import RHO, ParameterLayout, light_direction
 
@@ -91,36 +93,6 @@ def _blend(mean: np.ndarray, corner_rows: list, corners: np.ndarray, bary: np.nd
     rows += corner_rows[1] * bary[:, 1]
     rows += corner_rows[2] * bary[:, 2]
     return mu, rows
-
-
-def euler_matrices(angles: np.ndarray) -> np.ndarray:
-    """``Rz(c) @ Ry(b) @ Rx(a)`` for ``(..., 3)`` angles ``(a, b, c)`` → ``(..., 3, 3)``."""
-    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    out = np.empty(angles.shape[:-1] + (3, 3), dtype=np.float64)
-    out[..., 0, 0] = cc * cb
-    out[..., 0, 1] = cc * sb * sa - sc * ca
-    out[..., 0, 2] = cc * sb * ca + sc * sa
-    out[..., 1, 0] = sc * cb
-    out[..., 1, 1] = sc * sb * sa + cc * ca
-    out[..., 1, 2] = sc * sb * ca - cc * sa
-    out[..., 2, 0] = -sb
-    out[..., 2, 1] = cb * sa
-    out[..., 2, 2] = cb * ca
-    return out
-
-
-def _euler_derivatives(angles: np.ndarray) -> np.ndarray:
-    """``d(Rz Ry Rx)/d(a, b, c)`` for one angle triple → ``(3, 3, 3)``."""
-    a, b, c = angles
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
-    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
-    rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
-    drx = np.array([[0, 0, 0], [0, -sa, -ca], [0, ca, -sa]])
-    dry = np.array([[-sb, 0, cb], [0, 0, 0], [-cb, 0, -sb]])
-    drz = np.array([[-sc, -cc, 0], [cc, -sc, 0], [0, 0, 0]])
-    return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
 
 
 class Objective:
@@ -506,7 +478,7 @@ class Objective:
             e_col, vis = fused
         else:
             e_col, vis = self._colour_energy_numpy(S.reshape(P, 3, K), C.reshape(P, 3, K), Nrm.reshape(P, 3, K),
-                                                   members[0], members[1], members[2][:, None], *members[3:])
+                                                   Rendering(*members))
         total = e_col + e_prior + e_lm
         total = np.where(np.isfinite(total), total, np.inf)
         if parts:
@@ -556,70 +528,12 @@ class Objective:
             buf = self._gemm_out = np.empty((3, max(P, 0 if buf is None else buf.shape[1]), 3 * self.K), np.float32)
         return buf[0, :P], buf[1, :P], buf[2, :P]
 
-    def _colour_energy_numpy(self, S, C, M, Q, T, f, d, amb, dif, ks, nu, gain, off, con):
-        """The numpy version of the fused kernel (reference and fallback)."""
-        f32 = np.float32
-        # camera coordinates: 3x3 per member, broadcast over points
-        q = Q[:, :, :, None]
-        Xx = q[:, 0, 0] * S[:, 0] + q[:, 0, 1] * S[:, 1] + q[:, 0, 2] * S[:, 2] + T[:, 0:1]
-        Xy = q[:, 1, 0] * S[:, 0] + q[:, 1, 1] * S[:, 1] + q[:, 1, 2] * S[:, 2] + T[:, 1:2]
-        Xz = q[:, 2, 0] * S[:, 0] + q[:, 2, 1] * S[:, 1] + q[:, 2, 2] * S[:, 2] + T[:, 2:3]
-        iz = 1.0 / np.maximum(Xz, f32(1e-3))
-        u = f * Xx * iz + f32(self.camera0.cx)
-        v = f * Xy * iz + f32(self.camera0.cy)
-        # normals: the member's own, normalised, rotated by its rotation
-        n0 = M / np.sqrt(np.maximum(np.sum(M * M, 1, keepdims=True), f32(1e-3)))
-        n0 = [n0[:, 0], n0[:, 1], n0[:, 2]]
-        Nx = q[:, 0, 0] * n0[0] + q[:, 0, 1] * n0[1] + q[:, 0, 2] * n0[2]
-        Ny = q[:, 1, 0] * n0[0] + q[:, 1, 1] * n0[1] + q[:, 1, 2] * n0[2]
-        Nz = q[:, 2, 0] * n0[0] + q[:, 2, 1] * n0[1] + q[:, 2, 2] * n0[2]
-        ndl = Nx * d[:, 0:1] + Ny * d[:, 1:2] + Nz * d[:, 2:3]
-        lam = self.lit * np.maximum(ndl, 0)
-        spec = None
-        if np.any(ks != 0):
-            nu = nu[:, None]
-            inv_len = 1.0 / np.sqrt(Xx * Xx + Xy * Xy + Xz * Xz)
-            # r·w with w = −X/|X| and r = 2 (n·d) n − d
-            nw = -(Nx * Xx + Ny * Xy + Nz * Xz) * inv_len
-            dw = -(d[:, 0:1] * Xx + d[:, 1:2] * Xy + d[:, 2:3] * Xz) * inv_len
-            rv = np.maximum(2 * ndl * nw - dw, 0)
-            spec = self.lit * (ks[:, None] * rv ** nu)
-        con = con[:, None]
-        G = []
-        for c in range(3):
-            Lc = C[:, c] * (amb[:, c:c + 1] + dif[:, c:c + 1] * lam)
-            if spec is not None:
-                Lc += dif[:, c:c + 1] * spec
-            G.append(Lc * gain[:, c:c + 1])
-        identity_colour = np.all(con == 1)
-        if not identity_colour:
-            lum = f32(LUMINANCE[0]) * G[0] + f32(LUMINANCE[1]) * G[1] + f32(LUMINANCE[2]) * G[2]
-            G = [con * g + (1 - con) * lum for g in G]
-        # bilinear sampling of the photo
-        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (Xz > 1e-3)
-        valid &= (Nx * Xx + Ny * Xy + Nz * Xz) < 0          # facing the camera
-        uc = np.clip(u, 0, self.width - 1.001)
-        vc = np.clip(v, 0, self.height - 1.001)
-        x0 = uc.astype(np.int32)
-        y0 = vc.astype(np.int32)
-        fx = uc - x0
-        fy = vc - y0
-        i00 = y0 * self.width + x0
-        w00 = (1 - fx) * (1 - fy)
-        w01 = fx * (1 - fy)
-        w10 = (1 - fx) * fy
-        w11 = fx * fy
-        W = self.width
-        sq = np.zeros_like(u)
-        for c in range(3):
-            plane = self._img_planes[c]
-            J = (w00 * plane.take(i00) + w01 * plane.take(i00 + 1) + w10 * plane.take(i00 + W)
-                 + w11 * plane.take(i00 + W + 1))
-            r = J - G[c] - off[:, c:c + 1]
-            sq += r * r
-        sq *= self.point_weights
-        e_col = np.where(valid, sq, f32(self.penalty)).mean(1, dtype=np.float64)
-        return e_col, valid.mean(1)
+    def _colour_energy_numpy(self, S, C, M, rend: Rendering):
+        """The fused kernel's numpy fallback: :func:`engine.objective._formation.forward` on the
+        population's planar float32 ``(P, 3, K)`` shapes, albedos and normals."""
+        fm = forward(S, C, M, rend, self.lit, self._img_planes, self.width, self.height,
+                     self.camera0.cx, self.camera0.cy, specular=False)
+        return _formation_energy(fm, self.point_weights, self.penalty)
 
     def _landmark_energy(self, X, Q, T, f):
         L = self.lm_mean[None] + np.tensordot(X[:, :self.ns], self.lm_basis, 1)   # (P, 3, 68)
@@ -714,143 +628,32 @@ class Objective:
     def energy_and_gradient(self, x_full: np.ndarray, points: np.ndarray | None = None, *,
                             _residuals: bool = False):
         """``E`` and ``dE/dx`` (full vector) for one ``x_full``, on the sample ``points`` (indices
-        into the current sample; default all). float64 throughout.
+        into the current sample; default all). float64 throughout (:func:`engine.objective._formation.form`).
+
+        ``_residuals=True`` returns ``(u, v, √w r, valid)`` instead: the points' pixels, their colour
+        residuals as the energy weighs them and which are visible.
         """
         x = np.asarray(x_full, np.float64)
         ns, nc, r0 = self.ns, self.nc, self.layout.rho0
-        rho = x[r0:]
-        idx = np.arange(self.K) if points is None else np.asarray(points)
-        K = len(idx)
-        sb = self.s_basis[:, :, idx]                      # (ns, 3, K)
-        cb = self.c_basis[:, :, idx]
-        S = self.s_mean[:, idx] + np.tensordot(x[:ns], sb, 1)      # (3, K)
-        C = self.c_mean[:, idx] + np.tensordot(x[ns:ns + nc], cb, 1)
-        ang = rho[0:3]
-        Rd = euler_matrices(ang)
-        dRd = _euler_derivatives(ang)                     # (3, 3, 3)
-        Q = Rd @ self.R0
-        T = self.T0 + rho[3:6]
-        f = self.f0 * np.exp(rho[_R["log_focal"]])
-        cx, cy = self.camera0.cx, self.camera0.cy
-        Xc = Q @ S + T[:, None]                           # (3, K)
-        z = Xc[2]
-        u = f * Xc[0] / z + cx
-        v = f * Xc[1] / z + cy
-        nb = self.n_basis[:, :, idx]                      # (ns, 3, K)
-        m_raw = self.n_ref[:, idx] + np.tensordot(x[:ns] - self.alpha_ref, nb, 1)
-        m_len = np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3))
-        n0 = m_raw / m_len                                # the member's own unit normal (object space)
-        N = Q @ n0
-        az, el = rho[_R["light_azimuth"]], rho[_R["light_elevation"]]
-        d = light_direction(az, el)
-        dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
-        dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
-        ndl = d @ N
-        lit = self.lit[idx].astype(np.float64)
-        lam = lit * np.maximum(ndl, 0)
-        lam_on = lit * (ndl > 0)
-        amb = rho[_R["ambient_r"]:_R["ambient_r"] + 3]
-        dif = rho[_R["diffuse_r"]:_R["diffuse_r"] + 3]
-        ks, nu = rho[_R["specular"]], rho[_R["shininess"]]
-        gain = rho[_R["gain_r"]:_R["gain_r"] + 3]
-        off = rho[_R["offset_r"]:_R["offset_r"] + 3]
-        con = rho[_R["contrast"]]
-        xlen = np.linalg.norm(Xc, axis=0)
-        w = -Xc / xlen
-        nw = np.sum(N * w, 0)
-        dw = d @ w
-        refl = 2 * ndl * N - d[:, None]
-        rv_raw = 2 * ndl * nw - dw
-        rv = np.maximum(rv_raw, 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            spec = lit * np.where(rv > 0, rv ** nu, 0.0)
-            dspec = lit * np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
-            logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
-        L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec     # (3, K)
-        G = gain[:, None] * L
-        M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
-        I = M @ G + off[:, None]
-        # photo and its gradient (bilinear)
-        img = self._img_flat
-        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (z > 1e-3)
-        valid &= np.sum(N * Xc, 0) < 0
-        uc = np.clip(u, 0, self.width - 1.001)
-        vc = np.clip(v, 0, self.height - 1.001)
-        x0 = uc.astype(np.int64)
-        y0 = vc.astype(np.int64)
-        fx, fy = (uc - x0)[:, None], (vc - y0)[:, None]
-        i00 = y0 * self.width + x0
-        I00, I01 = img[i00].astype(float), img[i00 + 1].astype(float)
-        I10, I11 = img[i00 + self.width].astype(float), img[i00 + self.width + 1].astype(float)
-        J = ((1 - fx) * (1 - fy) * I00 + fx * (1 - fy) * I01 + (1 - fx) * fy * I10 + fx * fy * I11).T
-        Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T          # (3, K)
-        Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
-        res = J - I                                                   # (3, K)
-        wk = self.point_weights[idx].astype(np.float64)
+        fm = form(self, x, points)
+        wk = self.point_weights if points is None else self.point_weights[np.asarray(points)]
+        wk = wk.astype(np.float64)
         if _residuals:       # the residuals as the energy weighs them: √w r
-            return u, v, res * np.sqrt(wk), valid
-        sq = wk * np.sum(res * res, 0)
-        e_col = float(np.mean(np.where(valid, sq, self.penalty)))
-        vm = valid * wk * (2.0 / K)                   # d mean / d point energy, masked and weighted, with the 2 of the square
-        # photo side: d/d(u, v)
-        gu = np.sum(res * Ju, 0) * vm
-        gv = np.sum(res * Jv, 0) * vm
-        # model side: q_c = (Mᵀ res)_c gain_c ; dE = −2 Σ q_c dL_c
-        mres = (M.T @ res) * vm                                       # (3, K)
-        qg = mres * gain[:, None]
-        grad = np.zeros_like(x)
-        # colour coefficients
-        dL_dC = amb[:, None] + dif[:, None] * lam
-        if nc:
-            grad[ns:ns + nc] = -np.einsum("ck,nck->n", qg * dL_dC, cb)
-        grad[r0 + _R["ambient_r"]:r0 + _R["ambient_r"] + 3] = -np.sum(qg * C, 1)
-        grad[r0 + _R["diffuse_r"]:r0 + _R["diffuse_r"] + 3] = -np.sum(qg * (C * lam + ks * spec), 1)
-        grad[r0 + _R["specular"]] = -np.sum(qg * dif[:, None] * spec)
-        grad[r0 + _R["shininess"]] = -np.sum(qg * ks * dif[:, None] * spec * logrv)
-        grad[r0 + _R["gain_r"]:r0 + _R["gain_r"] + 3] = -np.sum(mres * L, 1)
-        grad[r0 + _R["offset_r"]:r0 + _R["offset_r"] + 3] = -np.sum(res * vm, 1)
-        lumG = LUMINANCE @ G
-        grad[r0 + _R["contrast"]] = -np.sum(res * vm * (G - lumG))
-        # shading w.r.t. lam and rv
-        h_lam = np.sum(qg * C * dif[:, None], 0) * lam_on              # dE/dlam = −h_lam
-        h_rv = np.sum(qg * ks * dif[:, None], 0) * dspec               # dE/drv = −h_rv
-        # gradients w.r.t. camera-space position X (projection + view vector)
-        gX = np.empty((3, K))
-        gX[0] = gu * f / z
-        gX[1] = gv * f / z
-        gX[2] = -(gu * (u - cx) + gv * (v - cy)) / z
-        drv_dX = -(refl - np.sum(refl * w, 0) * w) / xlen
-        gX -= h_rv * drv_dX          # dE/dX += dE/drv · drv/dX
-        # normal and light direction
-        drv_dn = 2 * nw * d[:, None] + 2 * ndl * w
-        drv_dd = 2 * nw * N - w
-        gN = -h_lam * d[:, None] - h_rv * drv_dn
-        gD = -np.sum(h_lam * N, 1) - np.sum(h_rv * drv_dd, 1)
-        grad[r0 + _R["light_azimuth"]] = gD @ dd_daz
-        grad[r0 + _R["light_elevation"]] = gD @ dd_del
-        grad[r0 + _R["log_focal"]] = np.sum(gu * (u - cx) + gv * (v - cy))
-        grad[r0 + 3:r0 + 6] = gX.sum(1)
-        QtgX = Q.T @ gX
-        if ns:
-            grad[:ns] = np.einsum("ck,nck->n", QtgX, sb)
-            # through the shape's normals: N = Q m/|m|, m linear in α
-            qn = Q.T @ gN
-            g_m = (qn - n0 * np.sum(qn * n0, 0)) / m_len
-            grad[:ns] += np.einsum("ck,nck->n", g_m, nb)
-        for j in range(3):
-            A = dRd[j] @ self.R0
-            grad[r0 + j] = np.sum(gX * (A @ S)) + np.sum(gN * (A @ n0))
-        # priors
+            return fm.u, fm.v, fm.res * np.sqrt(wk), fm.valid
+        K = len(wk)
+        e_col = float(_formation_energy(fm, wk, self.penalty)[0])
+        # d mean / d point energy, masked and weighted, with the 2 of the square
+        grad = fm.gradient(fm.valid * wk * (2.0 / K))
         grad[:ns] += 2 * self.shape_prior * x[:ns]
         grad[ns:ns + nc] += 2 * self.colour_prior * x[ns:ns + nc]
         e = e_col + float(x[:ns] ** 2 @ self.shape_prior) + float(x[ns:ns + nc] ** 2 @ self.colour_prior)
         if self.focal_prior is not None:
             mu, sd, wf = self.focal_prior
-            zf = (np.log(f) - mu) / sd
+            zf = (np.log(fm.rend.f) - mu) / sd
             e += 0.5 * wf * zf * zf
             grad[r0 + _R["log_focal"]] += wf * zf / sd
         if self.landmarks2d is not None and self.landmark_weight > 0:
-            e += self._landmark_energy_and_gradient(x, Q, T, f, dRd, grad)
+            e += self._landmark_energy_and_gradient(x, grad)
         return e, grad
 
     def colour_curvature(self, x_full: np.ndarray) -> np.ndarray:
@@ -860,43 +663,18 @@ class Objective:
         quadratic in ``β``: ``(2/K) Σ_k w_k A_kᵀ A_k`` over the points in view, ``A_k = ∂I_k/∂β`` (the
         point's shading and colour transform applied to its colour basis rows).
         """
-        x = np.asarray(x_full, np.float64)
-        ns, nc, rho = self.ns, self.nc, x[self.layout.rho0:]
-        if nc == 0:
+        if self.nc == 0:
             return np.zeros((0, 0))
-        S = self.s_mean + np.tensordot(x[:ns], self.s_basis, 1)
-        Q = euler_matrices(rho[0:3]) @ self.R0
-        Xc = Q @ S + (self.T0 + rho[3:6])[:, None]
-        f = self.f0 * np.exp(rho[_R["log_focal"]])
-        z = Xc[2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = f * Xc[0] / z + self.camera0.cx
-            v = f * Xc[1] / z + self.camera0.cy
-        m_raw = self.n_ref + np.tensordot(x[:ns] - self.alpha_ref, self.n_basis, 1)
-        N = Q @ (m_raw / np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3)))
-        valid = (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1) & (z > 1e-3)
-        valid &= np.sum(N * Xc, 0) < 0
-        ndl = light_direction(rho[_R["light_azimuth"]], rho[_R["light_elevation"]]) @ N
-        shade = rho[_R["ambient_r"]:_R["ambient_r"] + 3, None] + rho[_R["diffuse_r"]:_R["diffuse_r"] + 3, None] * (
-            self.lit * np.maximum(ndl, 0))                                          # (3, K)
-        con = rho[_R["contrast"]]
-        M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
-        dG = self.c_basis * (rho[_R["gain_r"]:_R["gain_r"] + 3, None] * shade)[None]   # (nc, 3, K)
-        A = np.einsum("ab,nbk->nak", M, dG) * np.sqrt(self.point_weights.astype(np.float64) * valid)[None, None]
-        A = A.reshape(nc, -1)
+        fm = form(self, x_full)
+        A = fm.colour_rows() * np.sqrt(self.point_weights.astype(np.float64) * fm.valid)[None, None]
+        A = A.reshape(self.nc, -1)
         return (2.0 / self.K) * (A @ A.T)
 
-    def _landmark_energy_and_gradient(self, x, Q, T, f, dRd, grad) -> float:
+    def _landmark_energy_and_gradient(self, x: np.ndarray, grad: np.ndarray) -> float:
         """The landmark term of :meth:`energy_and_gradient`; adds its gradient to ``grad`` in place."""
-        ns, r0 = self.ns, self.layout.rho0
-        cx, cy = self.camera0.cx, self.camera0.cy
-        Lm = self.lm_mean + np.tensordot(x[:ns], self.lm_basis, 1)      # (3, 68)
-        Xl = Q @ Lm + T[:, None]
-        zl = Xl[2]
-        ul = f * Xl[0] / zl + cx
-        vl = f * Xl[1] / zl + cy
-        du = ul - self.landmarks2d[:, 0]
-        dv = vl - self.landmarks2d[:, 1]
+        p = project_landmarks(self, x)
+        du = p.u - self.landmarks2d[:, 0]
+        dv = p.v - self.landmarks2d[:, 1]
         c = self.landmark_weight
         if self.lm_shift is not None:
             (du, cu), (dv, cv) = self.lm_shift.split(du), self.lm_shift.split(dv)
@@ -909,16 +687,8 @@ class Objective:
             gu_l = self.lm_shift.backward(gu_l, c * cu)
             gv_l = self.lm_shift.backward(gv_l, c * cv)
             e_shift = float(self.lm_shift.shift_cost(cu, cv))
-        gXl = np.stack([gu_l * f / zl, gv_l * f / zl, -(gu_l * (ul - cx) + gv_l * (vl - cy)) / zl])
-        grad[r0 + _R["log_focal"]] += np.sum(gu_l * (ul - cx) + gv_l * (vl - cy))
-        grad[r0 + 3:r0 + 6] += gXl.sum(1)
-        if ns:
-            grad[:ns] += np.einsum("cl,ncl->n", Q.T @ gXl, self.lm_basis)
-        for j in range(3):
-            A = dRd[j] @ self.R0
-            grad[r0 + j] += np.sum(gXl * (A @ Lm))
+        p.backward(gu_l, gv_l, self.lm_basis, grad, self.ns, self.layout.rho0)
         return c * (float(np.sum(self._landmark_cost(d2))) + e_shift)
-
 
 def _spread_bits(v: np.ndarray) -> np.ndarray:
     """The bits of ``v`` (< 2**16) moved to the even positions: one half of a Morton code."""

@@ -29,6 +29,7 @@ the columns). The landmarks' projection and its Jacobian (:func:`project_landmar
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -262,15 +263,16 @@ class Formation:
                 np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)]))
 
     def _photometric(self, logrv: np.ndarray) -> list:
-        """The photometric ρ entries as ``(first name, channels, through, derivative (3, K))``: each
-        enters through ``L`` (``∂r/∂θ = −M diag(g) ∂L/∂θ``), ``G`` (``−M ∂G/∂θ``) or ``I``
-        (``−∂I/∂θ``); a per-channel entry's derivative is row ``c`` for its channel ``c``."""
+        """The photometric ρ entries as ``(first name, channels, through, factors)``: each enters
+        through ``L`` (``∂r/∂θ = −M diag(g) ∂L/∂θ``), ``G`` (``−M ∂G/∂θ``) or ``I`` (``−∂I/∂θ``), its
+        derivative there (3, K) the product of ``factors`` (kept apart: both contractions multiply
+        them in this order); a per-channel entry's derivative is row ``c`` for its channel ``c``."""
         rd = self.rend
         dif, ks = _rows(rd.diffuse), rd.specular
-        return [("ambient_r", 3, "L", self.C), ("diffuse_r", 3, "L", self.C * self.lam + ks * self.spec),
-                ("specular", 1, "L", dif * self.spec), ("shininess", 1, "L", ks * dif * self.spec * logrv),
-                ("gain_r", 3, "G", self.L), ("offset_r", 3, "I", np.ones_like(self.G)),
-                ("contrast", 1, "I", self.G - LUMINANCE @ self.G)]
+        return [("ambient_r", 3, "L", (self.C,)), ("diffuse_r", 3, "L", (self.C * self.lam + ks * self.spec,)),
+                ("specular", 1, "L", (dif, self.spec)), ("shininess", 1, "L", (ks, dif, self.spec, logrv)),
+                ("gain_r", 3, "G", (self.L,)), ("offset_r", 3, "I", (np.ones_like(self.G),)),
+                ("contrast", 1, "I", (self.G - LUMINANCE @ self.G,))]
 
     # ---------------------------------------------------------------- backward: the gradient
     def gradient(self, weight: np.ndarray) -> np.ndarray:
@@ -289,14 +291,16 @@ class Formation:
         grad = np.zeros(r0 + len(b["rho"]))
         if nc:
             grad[ns:ns + nc] = -np.einsum("ck,nck->n", qg * self.shade(), b["c_basis"])
-        for name, n, through, t in self._photometric(logrv):
+        for name, n, through, factors in self._photometric(logrv):
             # the cotangent of L is −qg, of G −mres, of I −res·vm
-            cot = qg if through == "L" else mres if through == "G" else res * vm
+            t = qg if through == "L" else mres if through == "G" else res * vm
+            for factor in factors:
+                t = t * factor
             at = r0 + RHO[name]
             if n == 3:
-                grad[at:at + 3] = -np.sum(cot * t, 1)
+                grad[at:at + 3] = -np.sum(t, 1)
             else:
-                grad[at] = -np.sum(cot * t)
+                grad[at] = -np.sum(t)
         lam_on = self.lit * (self.ndl > 0)
         h_lam = np.sum(qg * self.C * dif[:, None], 0) * lam_on        # −d/d(n·d)
         h_rv = np.sum(qg * ks * dif[:, None], 0) * dspec               # −d/dρ_v
@@ -379,7 +383,8 @@ class Formation:
             elif name in ("light_azimuth", "light_elevation"):
                 J[:, :, jj] = np.einsum("adk,d->ak", dd, dd_daz if name == "light_azimuth" else dd_del)
             else:
-                first, n, through, t = photometric[name if name in photometric else name[:-1] + "r"]
+                first, n, through, factors = photometric[name if name in photometric else name[:-1] + "r"]
+                t = functools.reduce(np.multiply, factors)
                 c = "rgb".index(name[-1]) if n == 3 else slice(None)
                 lhs = Mg if through == "L" else -self.M if through == "G" else -np.eye(3)
                 if n == 3:

@@ -270,7 +270,7 @@ def definition_samples(shared: Path, model_path: Path) -> dict[str, list[dict]]:
 def noise_model(samples: dict[str, list[dict]], pool_without: tuple[str, ...] = ()) -> dict:
     """Maximum-likelihood Student-t ``(s, ν)`` per landmark group and source, and pooled over the
     sources not in ``pool_without`` (fitted and listed on their own only)."""
-    from engine.landmarks._noise import GROUPS, face_size, fit_student_t
+    from engine.landmarks import GROUPS, face_size, fit_student_t
 
     table: dict = {}
     pooled: dict[str, list[np.ndarray]] = {g: [] for g in GROUPS}
@@ -301,7 +301,6 @@ def noise_model(samples: dict[str, list[dict]], pool_without: tuple[str, ...] = 
     # one ν for all groups: the pooled errors, each divided by its group's scale
     z = np.concatenate([e / table["pooled"][g]["scale"] for g, e in zip(pooled, all_e)])
     table["nu_common"] = fit_student_t(z)[1]
-    table["shift_share"] = group_shift_share({k: v for k, v in samples.items() if k not in pool_without})
     return table
 
 
@@ -317,53 +316,12 @@ def _similarity_2d(src: np.ndarray, dst: np.ndarray):
     return apply
 
 
-def group_shift_share(samples: dict[str, list[dict]]) -> dict[str, dict]:
-    """Per group, the share ``ρ`` of a landmark's error variance that the whole group shares.
-
-    The error of landmark ``i`` in group ``g`` is modelled as ``c_g + u_i``: a shift common to the
-    group plus the point's own error (the equicorrelated likelihood,
-    :class:`engine.landmarks._noise.GroupShift`). The pose absorbs a similarity of the whole face,
-    so each group's errors are taken after the 2D similarity that aligns the *other* inner groups
-    (aligning on the group's own points would absorb its shift; the others' alignment error adds
-    a little to the shift's scale). ``u``'s scale comes from the deviations from each group's mean
-    (times ``√(n/(n−1))``), ``c``'s from the group means, whose variance is ``τ_c² + τ_u²/n``;
-    both by the Student-t ML fit, pooled over the sources.
-    """
-    from engine.landmarks._noise import GROUPS, face_size, fit_student_t
-
-    inner = np.arange(17, 68)
-    means = {g: [] for g in GROUPS}
-    devs = {g: [] for g in GROUPS}
-    for rows in samples.values():
-        for r in rows:
-            truth = np.asarray(r["truth"], np.float64)
-            found = np.asarray(r["found"], np.float64)
-            for g, idx in GROUPS.items():
-                if g == "jaw" and not r["jaw"]:
-                    continue
-                ref = np.setdiff1d(inner, list(idx))
-                e = (_similarity_2d(found[ref], truth[ref])(found) - truth) / face_size(truth)
-                eg = e[list(idx)]
-                m = eg.mean(0)
-                means[g].append(m)
-                devs[g].append((eg - m) * np.sqrt(len(eg) / (len(eg) - 1.0)))
-    out = {}
-    for g, idx in GROUPS.items():
-        n = len(idx)
-        tau_u = fit_student_t(np.concatenate(devs[g]))[0]
-        s_m = fit_student_t(np.asarray(means[g]))[0]
-        tau_c2 = max(s_m ** 2 - tau_u ** 2 / n, 0.0)
-        out[g] = {"samples": len(means[g]), "shift_scale": float(np.sqrt(tau_c2)), "own_scale": float(tau_u),
-                  "share": float(tau_c2 / (tau_c2 + tau_u ** 2))}
-    return out
-
-
 def noise_markdown(table: dict) -> str:
     lines = ["Detector error model: isotropic 2D Student-t, scale s (fraction of the outer-eye-corner "
              "distance) and ν per group, maximum likelihood", "",
              "| source | group | points | s | ν | median |error| |", "|---|---|---|---|---|---|"]
     for source, groups in table.items():
-        if source in ("nu_common", "shift_share"):
+        if source == "nu_common":
             continue
         for g, r in groups.items():
             lines.append(f"| {source} | {g} | {r['n']} | {r['scale']:.4f} | {r['nu']:.2f} | {r['median']:.4f} |")

@@ -7,8 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import landmarks as detector      # looked up at call time: a test or a service may swap it
-from ..landmarks import NoFaceError, validate_landmarks
-from ..landmarks._noise import LandmarkNoise
+from ..landmarks import LandmarkNoise, NoFaceError, validate_landmarks
 from ._options import FitError, FitOptions
 
 __all__ = ["Landmarks2D", "find_landmarks", "landmark_entries", "check_landmark_order"]

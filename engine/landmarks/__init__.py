@@ -4,10 +4,9 @@ Coordinates are 0-based pixels everywhere (x right, y down, integer values at pi
 """
 
 from ._detect import NoFaceError, detect_faces, detect_landmarks, preload_models
+from ._noise import GROUPS, OUTER_EYE_CORNERS, LandmarkNoise, face_size, fit_student_t, group_scales
 from ._validate import N_LANDMARKS, parse_landmarks, validate_landmarks
 
-#: Inter-ocular distance landmarks (outer eye corners, 0-based) used to normalise errors.
-OUTER_EYE_CORNERS = (36, 45)
-
 __all__ = ["detect_landmarks", "detect_faces", "preload_models", "NoFaceError", "validate_landmarks", "parse_landmarks",
-           "N_LANDMARKS", "OUTER_EYE_CORNERS"]
+           "N_LANDMARKS", "OUTER_EYE_CORNERS", "GROUPS", "LandmarkNoise", "face_size", "fit_student_t",
+           "group_scales"]

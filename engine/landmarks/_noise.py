@@ -16,8 +16,7 @@ engine.bench.landmarks --noise``, maximum likelihood per group, ``docs/landmarks
   whole error of exact *given* landmarks;
 * **detection**: the detector against the annotation (the annotated real photos and ``xpop``).
 
-Detected landmarks get both (their variances add), given ones the definition part alone — or one
-scale for all when the user says how good their annotation is (``FitOptions.given_landmark_scale``).
+Detected landmarks get both (their variances add), given ones the definition part alone.
 """
 
 from __future__ import annotations
@@ -42,11 +41,6 @@ DETECTED_NU = 2.0
 #: user's annotation cannot bend the face.
 GIVEN_NU = 5.0
 
-#: The share of each group's error variance that is a shift of the whole group (the rest is each
-#: point's own), measured the same way (``group_shift_share`` in ``engine/bench/landmarks.py``).
-DETECTION_SHIFT_SHARE = {"jaw": 0.35, "brows": 0.80, "nose": 0.71, "eyes": 0.71, "mouth": 0.57}
-DEFINITION_SHIFT_SHARE = {"jaw": 0.39, "brows": 0.45, "nose": 0.27, "eyes": 0.40, "mouth": 0.38}
-
 OUTER_EYE_CORNERS = (36, 45)
 
 
@@ -56,89 +50,21 @@ class LandmarkNoise:
 
     scale: np.ndarray          # (68,)
     nu: float
-    shift_share: np.ndarray | None = None   # (68,) ρ of the point's group; None: independent points
 
     @classmethod
-    def detected(cls, shifts: bool = False) -> "LandmarkNoise":
-        """Detection and definition errors together (independent: variances add, and so do the
-        group-shift parts of the two)."""
+    def detected(cls) -> "LandmarkNoise":
+        """Detection and definition errors together (independent, so their variances add)."""
         det2, dfn2 = group_scales(DETECTION_SCALE) ** 2, group_scales(DEFINITION_SCALE) ** 2
-        share = ((group_scales(DETECTION_SHIFT_SHARE) * det2 + group_scales(DEFINITION_SHIFT_SHARE) * dfn2)
-                 / (det2 + dfn2)) if shifts else None
-        return cls(np.sqrt(det2 + dfn2), DETECTED_NU, share)
+        return cls(np.sqrt(det2 + dfn2), DETECTED_NU)
 
     @classmethod
-    def given(cls, scale: float | None = None, nu: float = GIVEN_NU, shifts: bool = False) -> "LandmarkNoise":
-        """Exact landmarks of another convention (``scale=None``: the measured definition error), or
-        an annotation the user trusts to ``scale`` of the eye-corner distance."""
-        share = group_scales(DEFINITION_SHIFT_SHARE) if shifts else None
-        if scale is None:
-            return cls(group_scales(DEFINITION_SCALE), float(nu), share)
-        return cls(np.full(68, float(scale)), float(nu), share)
+    def given(cls) -> "LandmarkNoise":
+        """Exact landmarks of another convention than the scans': the measured definition error."""
+        return cls(group_scales(DEFINITION_SCALE), GIVEN_NU)
 
     def sigma_px(self, landmarks2d: np.ndarray) -> np.ndarray:
         """``σ_j`` in pixels for these landmarks (scaled by their own eye-corner distance)."""
         return self.scale * face_size(landmarks2d)
-
-
-class GroupShift:
-    """The equicorrelated landmark likelihood: each group's error is a shared shift plus the points'
-    own errors, ``r_i = c_g + u_i`` with ``c_g ~ N(0, ρ_g σ_g²)`` and ``u_i`` of scale ``(1 − ρ_g) σ_i²``.
-
-    The shift is profiled out in closed form, ``c_g = Σ_i p_i r_i / (Σ_i p_i + 1/(ρ_g σ_g²))`` (its
-    Gaussian MAP; ``p_i`` the points' own precision), a fixed linear map of the residuals, so the
-    cost ``Σ_i ρ(p_i |r_i − c_g|²) + ½ Σ_g |c_g|² / (ρ_g σ_g²)`` is a smooth function of them. For
-    a Gaussian ρ it is exactly the equicorrelated likelihood ``½ rᵀ Σ⁻¹ r``: a shift of a whole
-    group costs ~1/n of what the independent model charges, the group's inner shape more.
-
-    Parameters
-    ----------
-    inv_s2 : (68,) array
-        Each point's total precision ``1/σ_i²`` (px⁻²; 0 leaves a point out).
-    share : (68,) array
-        ``ρ`` of the point's group (0: independent points).
-    """
-
-    def __init__(self, inv_s2: np.ndarray, share: np.ndarray):
-        inv_s2 = np.asarray(inv_s2, np.float64)
-        share = np.clip(np.asarray(share, np.float64), 0.0, 0.99)
-        self.group = np.empty(len(inv_s2), np.int64)
-        for g, idx in enumerate(GROUPS.values()):
-            self.group[list(idx)] = g
-        n_groups = len(GROUPS)
-        self.member = (self.group[None, :] == np.arange(n_groups)[:, None]).astype(np.float64)   # (G, 68)
-        self.own_inv_s2 = inv_s2 / (1.0 - share)
-        self.C = np.zeros((n_groups, len(inv_s2)))            # c = C r: the profiled shift
-        self.shift_prec = np.zeros(n_groups)
-        for g in range(n_groups):
-            idx = np.flatnonzero((self.group == g) & (inv_s2 > 0))
-            rho = share[idx].mean() if len(idx) else 0.0
-            if rho <= 0:
-                continue
-            sigma2 = np.mean(1.0 / inv_s2[idx])                # the group's total variance (px²)
-            self.shift_prec[g] = 1.0 / (rho * sigma2)
-            self.C[g, idx] = self.own_inv_s2[idx] / (self.own_inv_s2[idx].sum() + self.shift_prec[g])
-
-    def split(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Residuals ``(..., 68)`` (one coordinate) → (own part ``(..., 68)``, shifts ``(..., G)``)."""
-        c = r @ self.C.T
-        return r - c[..., self.group], c
-
-    def shift_cost(self, cu: np.ndarray, cv: np.ndarray) -> np.ndarray:
-        """``½ Σ_g |c_g|² / (ρ_g σ_g²)`` per row."""
-        return 0.5 * (cu * cu + cv * cv) @ self.shift_prec
-
-    def backward(self, g_own: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """The gradient wrt the residuals ``(..., 68)`` of one coordinate, from the gradient wrt its
-        own part and the shifts ``c`` (the shift prior's gradient ``c/(ρσ²)`` is added here)."""
-        by_group = g_own @ self.member.T
-        return g_own + (c * self.shift_prec - by_group) @ self.C
-
-    def project_rows(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Linear residual rows ``(68, m)`` (one coordinate) → their own parts ``(68, m)`` and
-        the shifts' rows ``(G, m)`` (for Gauss–Newton and linear least squares)."""
-        c = self.C @ rows
-        return rows - c[self.group], c
 
 
 def group_scales(table: dict[str, float]) -> np.ndarray:
@@ -153,16 +79,6 @@ def face_size(landmarks2d: np.ndarray) -> float:
     """The outer-eye-corner distance (px) of 68 landmarks."""
     lm = np.asarray(landmarks2d, np.float64)
     return float(np.linalg.norm(lm[OUTER_EYE_CORNERS[0]] - lm[OUTER_EYE_CORNERS[1]]))
-
-
-def student_t_cost(r2: np.ndarray, sigma2: np.ndarray, nu: float) -> np.ndarray:
-    """``(ν + 2)/2 · log(1 + r² / (ν σ²))`` (the σ-dependent constant left out), elementwise."""
-    return 0.5 * (nu + 2.0) * np.log1p(r2 / (nu * sigma2))
-
-
-def student_t_weight(r2: np.ndarray, sigma2: np.ndarray, nu: float) -> np.ndarray:
-    """``d cost / d r²``: the IRLS weight ``(ν + 2) / (2 (ν σ² + r²))``."""
-    return 0.5 * (nu + 2.0) / (nu * sigma2 + r2)
 
 
 def fit_student_t(errors: np.ndarray) -> tuple[float, float]:

@@ -422,13 +422,6 @@ class MultiPhotoObjective:
         H = scale * (Jf.T @ Jf)
         if obj.landmarks2d is not None and obj.landmark_weight > 0:
             d, Jl = landmark_jacobian(obj, xp, cols)
-            if obj.lm_shift is not None:        # the groups' shared shifts: their own Gauss–Newton rows
-                sh = obj.lm_shift
-                wc = sh.shift_prec * obj.landmark_weight / lam_p
-                for a in range(2):
-                    (d[:, a], c), (Jl[:, a], Jc) = sh.split(d[:, a]), sh.project_rows(Jl[:, a])
-                    g += (wc * c) @ Jc
-                    H += (Jc * wc[:, None]).T @ Jc
             q = np.sum(d * d, 1) * obj.lm_inv_s2
             nu = obj.lm_nu
             # dρ/dq of ρ(q) = q/2 (Gaussian) or (ν+2)/2 log(1 + q/ν), times dq/d(d²), in nats

@@ -36,7 +36,6 @@ from ._kernel import HAVE_NUMBA, colour_energy, concurrent_kernels, landmark_ene
 from ._params import RHO, ParameterLayout, light_direction
 
 #: How an objective draws its sample points (:meth:`Objective.resample`).
-SAMPLINGS = ("stratified", "random")
 
 _R = RHO
 
@@ -118,18 +117,15 @@ class Objective:
     landmark_weight : float
         ``w_lm``.
     landmark_weights : (68,) array, optional
-        Relative weight of each landmark (e.g. lower for the jaw contour); the legacy Gaussian
-        term ``Σ w_j d_j² / face_size²`` (used when ``landmark_sigma`` is None).
+        Relative weight of each landmark (0 leaves one out).
     landmark_sigma : (68,) array, optional
-        Noise scale of each landmark (px). The term is then the negative log-likelihood
+        Noise scale of each landmark (px). The term is the negative log-likelihood
         ``Σ_j ρ(d_j² / σ_j²)`` times ``w_lm``, with ``ρ(q) = q / 2`` (Gaussian, ``landmark_nu``
-        None) or the Student-t ``ρ(q) = (ν + 2)/2 · log(1 + q/ν)``.
+        None) or the Student-t ``ρ(q) = (ν + 2)/2 · log(1 + q/ν)``. None (callers without a noise
+        model): one scale for all, ``σ² = Σ_j w_j · face_size² / 2`` (face size² = the landmarks'
+        box area), so the whole term weighs as one error of the face's size.
     landmark_nu : float, optional
         Student-t degrees of freedom of the landmark noise (None: Gaussian).
-    landmark_shift_share : (68,) array, optional
-        With ``landmark_sigma``: the share of each landmark's variance that its whole group shares
-        (:class:`engine.landmarks._noise.GroupShift`, the equicorrelated likelihood); None:
-        independent landmarks.
     focal_prior : (mean, sigma, weight), optional
         Gaussian prior on ``log f`` (f in px): ``weight · ((log f − mean)/sigma)² / 2``.
     penalty : float
@@ -137,12 +133,9 @@ class Objective:
     blur_sigma : float
         Gaussian blur (px) of the photo the colour term samples (0 = sharp); see :meth:`set_blur`.
     rng : numpy.random.Generator or int
-        For the sampling of points.
-    sampling : {"stratified", "random"}
-        How the ``K`` points are drawn from the covered pixels: one from each of ``K`` equal runs of
-        a Z-order curve through them (:func:`stratified_pixels`), or uniformly at random (Blanz &
-        Vetter's random subsets). Both draw every pixel with probability ``K / n``; stratified points
-        cover the face evenly, so the energy varies less from one draw to the next.
+        For the sampling of points: one from each of ``K`` equal runs of a Z-order curve through the
+        covered pixels (:func:`stratified_pixels`), so every pixel is drawn with probability ``K / n``
+        as in Blanz & Vetter's random subsets, and the points cover the face evenly.
     """
 
     def __init__(self, model, image: np.ndarray, layout: ParameterLayout, camera0: Camera,
@@ -150,9 +143,9 @@ class Objective:
                  shape_prior: float = 1e-4, colour_prior: float = 1e-4, landmark_weight: float = 1.0,
                  landmark_weights: np.ndarray | None = None, penalty: float = 0.3,
                  blur_sigma: float = 0.0, rng=None, landmark_sigma: np.ndarray | None = None,
-                 landmark_nu: float | None = None, landmark_shift_share: np.ndarray | None = None,
+                 landmark_nu: float | None = None,
                  focal_prior: tuple[float, float, float] | None = None,
-                 cavity: np.ndarray | None = None, sampling: str = "stratified") -> None:
+                 cavity: np.ndarray | None = None) -> None:
         self.model = model
         self.layout = layout
         self.ns, self.nc = layout.n_shape, layout.n_colour
@@ -167,9 +160,6 @@ class Objective:
         self.height, self.width = self.photo.shape[:2]
         self.camera0 = camera0
         self.n_points = int(n_points)
-        if sampling not in SAMPLINGS:
-            raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
-        self.sampling = sampling
         self.shape_prior = np.broadcast_to(np.asarray(shape_prior, np.float64), (self.ns,)).copy()
         self.colour_prior = np.broadcast_to(np.asarray(colour_prior, np.float64), (self.nc,)).copy()
         self.focal_prior = None if focal_prior is None else tuple(float(v) for v in focal_prior)
@@ -201,28 +191,18 @@ class Objective:
         lm = model.landmarks
         self.set_landmark_vertices(lm)
         self.lm_nu = 0.0                                     # 0: Gaussian
-        self.lm_shift = None                                 # GroupShift: correlated groups
         if self.landmarks2d is not None:
             if self.landmarks2d.shape != (len(lm), 2):
                 raise ValueError(f"landmarks2d must be ({len(lm)}, 2), got {self.landmarks2d.shape}")
-            if landmark_sigma is None:
-                # legacy: Σ w_j d_j² / face_size², the same as a Gaussian with σ_j² = size² / (2 w_j)
+            w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
+            if landmark_sigma is None:         # no noise model: the term weighs as one face-sized error
                 span = self.landmarks2d.max(0) - self.landmarks2d.min(0)
-                scale2 = float(max(span[0] * span[1], 1.0))       # face size², px²
-                w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
-                self.lm_inv_s2 = 2.0 * (w / w.sum()) / scale2
-            else:
-                sig = np.broadcast_to(np.asarray(landmark_sigma, np.float64), (len(lm),))
-                if not np.all(sig > 0):
-                    raise ValueError("landmark_sigma must be > 0 px for every landmark")
-                w = np.ones(len(lm)) if landmark_weights is None else np.asarray(landmark_weights, float)
-                self.lm_inv_s2 = w / sig ** 2                  # weight 0 leaves a landmark out
-                self.lm_nu = 0.0 if landmark_nu is None or not np.isfinite(landmark_nu) else float(landmark_nu)
-                if landmark_shift_share is not None:
-                    from ..landmarks._noise import GroupShift
-
-                    self.lm_shift = GroupShift(self.lm_inv_s2, landmark_shift_share)
-                    self.lm_inv_s2 = self.lm_shift.own_inv_s2  # ρ applies to the points' own parts
+                landmark_sigma = np.sqrt(max(span[0] * span[1], 1.0) * w.sum() / 2.0)
+            sig = np.broadcast_to(np.asarray(landmark_sigma, np.float64), (len(lm),))
+            if not np.all(sig > 0):
+                raise ValueError("landmark_sigma must be > 0 px for every landmark")
+            self.lm_inv_s2 = w / sig ** 2                      # weight 0 leaves a landmark out
+            self.lm_nu = 0.0 if landmark_nu is None or not np.isfinite(landmark_nu) else float(landmark_nu)
         self._blurred: dict[float, np.ndarray] = {}
         self.set_blur(blur_sigma)
         self.resample(layout.x_init)
@@ -266,7 +246,7 @@ class Objective:
 
         The reference shape is rendered with a z-buffer; ``K`` covered pixels are drawn, each with
         probability ``K / n`` (so points are area-weighted in the image and visible; stratified
-        along a Z-order curve unless ``sampling="random"``), and each contributes its triangle and
+        along a Z-order curve), and each contributes its triangle and
         barycentric coordinates.
         """
         k = self.n_points if n_points is None else int(n_points)
@@ -277,7 +257,7 @@ class Objective:
         if len(covered) < 10:
             raise ValueError("the face is not visible in the image for the initial pose "
                              f"({len(covered)} pixels covered); check the landmarks or the pose")
-        if self.sampling == "stratified" and len(covered) > k:
+        if len(covered) > k:
             pick = stratified_pixels(covered, self.width, k, self.rng)
         else:
             pick = self.rng.choice(covered, size=k, replace=len(covered) < k)
@@ -461,7 +441,7 @@ class Objective:
         e_lm = np.zeros(P)
         if self.landmarks2d is not None and self.landmark_weight > 0:
             e_lm = None
-            if self.use_kernel and self.lm_shift is None:
+            if self.use_kernel:
                 L = X[:, :ns] @ self._lm_basis_flat + self._lm_mean_flat       # (P, 3·68) float64
                 e_lm = landmark_energy(L, Q64, T64, f64, self.camera0.cx, self.camera0.cy,
                                        self.landmarks2d, self.lm_inv_s2, self.lm_nu)
@@ -544,10 +524,7 @@ class Objective:
         v = ff * Xc[:, 1] / z + self.camera0.cy
         du = u - self.landmarks2d[:, 0]
         dv = v - self.landmarks2d[:, 1]
-        if self.lm_shift is None:
-            return self._landmark_cost(du * du + dv * dv).sum(1)
-        (du, cu), (dv, cv) = self.lm_shift.split(du), self.lm_shift.split(dv)
-        return self._landmark_cost(du * du + dv * dv).sum(1) + self.lm_shift.shift_cost(cu, cv)
+        return self._landmark_cost(du * du + dv * dv).sum(1)
 
     def _landmark_cost(self, d2: np.ndarray) -> np.ndarray:
         """``ρ(d² / σ²)`` per landmark: Gaussian ``q / 2`` or Student-t ``(ν+2)/2 log(1 + q/ν)``."""
@@ -676,19 +653,10 @@ class Objective:
         du = p.u - self.landmarks2d[:, 0]
         dv = p.v - self.landmarks2d[:, 1]
         c = self.landmark_weight
-        if self.lm_shift is not None:
-            (du, cu), (dv, cv) = self.lm_shift.split(du), self.lm_shift.split(dv)
         d2 = du * du + dv * dv
         slope = c * self._landmark_cost_slope(d2)
-        gu_l = 2 * slope * du
-        gv_l = 2 * slope * dv
-        e_shift = 0.0
-        if self.lm_shift is not None:
-            gu_l = self.lm_shift.backward(gu_l, c * cu)
-            gv_l = self.lm_shift.backward(gv_l, c * cv)
-            e_shift = float(self.lm_shift.shift_cost(cu, cv))
-        p.backward(gu_l, gv_l, self.lm_basis, grad, self.ns, self.layout.rho0)
-        return c * (float(np.sum(self._landmark_cost(d2))) + e_shift)
+        p.backward(2 * slope * du, 2 * slope * dv, self.lm_basis, grad, self.ns, self.layout.rho0)
+        return c * float(np.sum(self._landmark_cost(d2)))
 
 def _spread_bits(v: np.ndarray) -> np.ndarray:
     """The bits of ``v`` (< 2**16) moved to the even positions: one half of a Morton code."""

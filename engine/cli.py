@@ -142,7 +142,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     from engine._paths import default_model_path
     from engine.io import ImageError, load_image
     from engine.landmarks import NoFaceError, parse_landmarks
-    from engine.landmarks._detect import adopt_prefetch
+    from engine.landmarks import adopt_prefetch
 
     for child in children:
         adopt_prefetch(child)
@@ -189,12 +189,13 @@ def _run_fit(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
     from engine.fitting import FitError, FitOptions, fit
-    from engine.objective._kernel import preload
     from engine._threads import free_cpus
-    from engine.objective._objective import set_population_threads
+    from engine.objective import preload_kernels, set_population_threads
+    from engine.pose import preload_kernels as preload_pose_kernels
     from engine.output import write_outputs
 
-    preload()   # numba's kernels load while the landmarks are detected in the other process
+    preload_kernels()   # numba's kernels load while the landmarks are detected in the other process
+    preload_pose_kernels()
     threads_before = set_population_threads(args.threads or free_cpus(1 + _detecting()))
     gc.freeze()  # the collector need not re-scan the imported modules (numba's are large) ...
     gc.enable()
@@ -249,7 +250,7 @@ def _start_detection(args: argparse.Namespace) -> list:
     env = dict(os.environ)
     package_root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-    code = "from engine.landmarks._detect import _prefetch_file_child; _prefetch_file_child()"  # child_command()
+    code = "from engine.landmarks import prefetch_file_child; prefetch_file_child()"  # child_command()
     children = []
     for photo, detect in zip(args.photo, wanted):
         if detect:
@@ -269,10 +270,9 @@ def _detecting() -> bool:
 
 def _prepare_bake(model):
     def prepare() -> None:
-        from engine.output._artefacts import _one_blas_thread
-        from engine.output._texture import prepare_bake
+        from engine.output import one_blas_thread, prepare_bake
 
-        with _one_blas_thread():   # as the outputs would make it
+        with one_blas_thread():   # as the outputs would make it
             prepare_bake(model)
     return prepare
 

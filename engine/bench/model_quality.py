@@ -69,9 +69,9 @@ def fit_to_surface(model: MorphableModel, gt_vertices: np.ndarray, gt_triangles:
     :meth:`MorphableModel.project_shape_expression`).
     """
     from engine.io import Scan
-    from engine.registration._nricp import _ScanSurface
+    from engine.registration import ScanSurface
 
-    surface = _ScanSurface(Scan("gt", gt_vertices, gt_triangles, np.zeros_like(gt_vertices), gt_landmarks),
+    surface = ScanSurface(Scan("gt", gt_vertices, gt_triangles, np.zeros_like(gt_vertices), gt_landmarks),
                            query=query)
     alpha = np.zeros(model.n_shape)
     x = model.shape(alpha).astype(np.float64)

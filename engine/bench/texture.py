@@ -25,7 +25,7 @@ import numpy as np
 def render_textured(vertices, triangles, uv, texture, camera, light, background=None):
     """Render a UV-textured mesh: the per-pixel albedo is read from ``texture`` (bilinear), then
     shaded like :func:`engine.render.render`. Returns ``(image float32 [0, 1], mask)``."""
-    from engine.output._texture import _bilinear
+    from engine.output import bilinear
     from engine.render import render, shade, vertex_normals
 
     base = render(vertices, None, triangles, camera, None, background=background)
@@ -38,7 +38,7 @@ def render_textured(vertices, triangles, uv, texture, camera, light, background=
     st = np.einsum("mk,mkc->mc", b, np.asarray(uv, np.float64)[corners])
     size_v, size_u = texture.shape[:2]
     # texel centres: u·S − 0.5 across, (1 − v)·S − 0.5 down (row 0 is v = 1), as the bake
-    albedo = _bilinear(texture.astype(np.float64) / 255.0, st[:, 0] * size_u - 0.5, (1 - st[:, 1]) * size_v - 0.5)
+    albedo = bilinear(texture.astype(np.float64) / 255.0, st[:, 0] * size_u - 0.5, (1 - st[:, 1]) * size_v - 0.5)
     xc = camera.to_camera(np.asarray(vertices, np.float64))
     n = np.einsum("mk,mkc->mc", b, vertex_normals(xc, tri)[corners])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..objective import Objective
-from ..objective._information import score_noise
+from ..objective import score_noise
 from ._robust import block_photo_weights
 
 __all__ = ["NoiseEstimate", "PhotoNoise", "measure", "photo_noise", "update_photo_noise", "photo_weights_estep"]

@@ -12,8 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..objective import MultiPhotoObjective
-from ..objective._consistency import PhotoConsistency
-from ..objective._information import BLOCK_LENGTHS, block_scale
+from ..objective import BLOCK_LENGTHS, PhotoConsistency, block_scale
 from ._robust import shared_albedo_weights
 
 __all__ = ["add_consistency", "apply_shared_albedo", "measure_consistency", "CONSISTENCY_POINTS"]

@@ -23,6 +23,9 @@ model has no component for stops pulling the shape, and the photos' agreement wi
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from ..objective import BLOCK_LENGTHS
 
 __all__ = ["block_photo_weights", "shared_albedo_weights"]
 
@@ -38,7 +41,7 @@ def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | No
     """Set the objective's point weights to the block M-estimator's (Huber) weights at ``x_full``.
 
     The face's visible points are grouped into square blocks ``block_lengths`` correlation lengths
-    wide (default the score estimator's, :data:`engine.objective._information.BLOCK_LENGTHS`; the
+    wide (default the score estimator's, :data:`engine.objective.BLOCK_LENGTHS`; the
     correlation length from :meth:`Objective.residual_noise`); a block with RMS residual ``z``
     times the median point's block RMS gets the weight ``min(1, HUBER_K / z)`` for all its points.
     The residuals are taken unweighted on the objective's current points and blur; the weights are
@@ -46,8 +49,6 @@ def block_photo_weights(objective, x_full: np.ndarray, block_lengths: float | No
     invisible ones); invisible points
     keep 1. Returns the E-step's figures.
     """
-    from ..objective._information import BLOCK_LENGTHS
-
     objective.set_point_weights(None)
     stats = objective.residual_noise(x_full)
     u, v, res, valid = objective.energy_and_gradient(x_full, _residuals=True)
@@ -84,10 +85,6 @@ def shared_albedo_weights(multi, x_full: np.ndarray, length_px: float, block_len
     points on the face (none within reach: 1). A photo in several pairs (the first, which every later
     photo is compared with) takes the mean of its pairs' factors: each pair estimates the same one.
     """
-    from scipy.spatial import cKDTree
-
-    from ..objective._information import BLOCK_LENGTHS
-
     side = max(float(BLOCK_LENGTHS if block_lengths is None else block_lengths) * float(length_px), 2.0)
     out = []
     factors: dict[int, list[np.ndarray]] = {}           # per photo, one per-point factor per pair it is in

@@ -268,7 +268,7 @@ def prefetch_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> bool:
 
 
 def adopt_prefetch(proc: subprocess.Popen, *, cnn_fallback: bool = True) -> None:
-    """Take over a child started by the caller on ``child_command("_prefetch_file_child") + [path,
+    """Take over a child started by the caller on ``child_command("prefetch_file_child") + [path,
     max_pixels or "none"]`` (``facefit fit`` starts it before it imports numpy): the child decodes
     the photo itself with :func:`engine.io.load_image` and answers with a digest of its pixels,
     which a later ``detect_landmarks`` compares with the image it is given."""
@@ -379,7 +379,7 @@ def _prefetch_child() -> None:
     _reply(np.frombuffer(pixels, np.uint8).reshape(shape).copy(), bool(header["cnn_fallback"]), {})
 
 
-def _prefetch_file_child() -> None:
+def prefetch_file_child() -> None:
     """The child of :func:`adopt_prefetch`: ``argv`` = photo path, max pixels (or "none"); it reads the
     photo as the parent does and names the digest of its pixels in the reply."""
     from engine.io import load_image

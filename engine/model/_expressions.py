@@ -64,7 +64,7 @@ def _ict_path(folder: str | Path | None) -> Path:
 
 
 def ict_expression_template(folder: str | Path | None = None, area: str = "full"):
-    """The NICP template (:func:`engine.registration._nricp.ict_template`) with the 53 ICT expression
+    """The NICP template (:func:`engine.registration.ict_template`) with the 53 ICT expression
     shapes on its vertices (mm), eye-fill vertices harmonically interpolated.
 
     Returns
@@ -72,7 +72,7 @@ def ict_expression_template(folder: str | Path | None = None, area: str = "full"
     vertices (Nt, 3), triangles (Ft, 3), landmarks (68,), shapes (53, Nt, 3) float64 mm, names (53,) str,
     n_ict: the first ``n_ict`` template vertices are ICT vertices, the rest fill the eye openings
     """
-    from engine.registration._nricp import graph_laplacian, ict_template
+    from engine.registration import graph_laplacian, ict_template
 
     vertices, triangles, landmarks = ict_template(_ict_path(folder).parent, area)
     with np.load(_ict_path(folder), allow_pickle=False) as data:

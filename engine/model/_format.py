@@ -210,11 +210,11 @@ class MorphableModel:
         truths of ``xpop``'s neutral faces and of james have 0.3-2.7 mm between those points).
 
         ``e = 0`` is the mean of the scans, and most of them were scanned with the mouth open; a
-        photo's face at rest has its lips together, so this is the expression a fit's prior is
-        centred on (``FitOptions.expression_prior``). Zeros without an expression space or when the
+        photo's face at rest has its lips together, so this is the expression a fit's expression prior
+        is centred on. Zeros without an expression space or when the
         mesh has no mouth opening (:func:`engine.render.mouth_cavity`). Made once.
         """
-        from ..render._mouth import mouth_cavity
+        from ..render import mouth_cavity
 
         cached = self.__dict__.get("_neutral_expression")
         if cached is not None:

@@ -32,7 +32,6 @@ from contextlib import contextmanager
 import numpy as np
 
 from .._numba import BROKEN, CACHE, HAVE_NUMBA, fail
-from ..pose import _refine_kernel
 
 _BROKEN = BROKEN          # the one list of failures, under the name this module always had
 
@@ -386,8 +385,8 @@ def _load_kernel(integer: bool) -> None:
 
 
 def preload() -> None:
-    """Load the colour kernel a fit calls first (integer specular exponent), the landmark
-    kernel and the MAP start's pose step now, and load numba's threading layer, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
+    """Load the colour kernel a fit calls first (integer specular exponent) and the landmark
+    kernel now, and load numba's threading layer, instead of in the fit's first evaluation (≈ 0.2-0.4 s:
     numba's type registries, the cached machine code). A caller with other work in flight
     (``facefit fit`` while its landmarks are detected) overlaps them; nothing changes in what
     the kernels compute: the same cached code is loaded either way."""
@@ -404,7 +403,6 @@ def preload() -> None:
                                np.empty(1, f64), np.empty(1, f64))
         landmark_energy(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), np.ones(1), 0.0, 0.0,
                         np.zeros((1, 2)), np.ones(1), 0.0)
-        _refine_kernel.preload()            # the MAP start's pose step
     except Exception as exc:  # pragma: no cover - a numba/LLVM problem: the numpy path, as on first use
         fail(exc)
 

@@ -20,7 +20,7 @@ number ``K`` of sample points in every photo and the landmark term is in units o
 proportional to the face's size in that photo, so a 12 MP photo weighs as much as a 512² one.
 
 ``c_p`` is the photo's weight (``photo_weights``): with the photo term's noise estimated per photo
-(``engine.fitting._pipeline.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
+(``engine.fitting._noise.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
 ``λ_p = 2σ_p²/N_eff,p``), ``c_p = λ/λ_p`` makes the sum ``Σ_p (λ/λ_p) E_I,p + λ (Σ_p nll_p + prior)``:
 every photo's colour term divided by its own noise factor, ``λ`` times one joint negative
 log-likelihood (:meth:`MultiPhotoObjective.nats`), the priors once at the common unit ``λ``.
@@ -189,7 +189,7 @@ class MultiPhotoObjective:
         self.nfev = 0
         self.model = first.model
         self.consistency: list = []       # [term, (a, b), λ_ab]: photos of one moment (add_consistency)
-        self.consistency_report: list = []     # what the fit measured of them (engine.fitting._multi)
+        self.consistency_report: list = []     # what the fit measured of them (engine.fitting._one_moment)
         self.shared_albedo, self.shared_albedo_report = False, None
 
     def add_consistency(self, term, pair: tuple[int, int], lam: float | None) -> None:

@@ -166,7 +166,7 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
     memo: dict = {}                           # work the exporters share (the photo texture)
-    with _one_blas_thread():
+    with one_blas_thread():
         # the overlay on a second thread while the meshes bake (both mostly in numpy and OpenCV,
         # which release the interpreter lock); each artefact's bytes are made as on one thread
         aside = None
@@ -183,7 +183,7 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
                 aside.cancel() or aside.exception()     # never leave it running past the BLAS limit
 
 
-def _one_blas_thread():
+def one_blas_thread():
     """BLAS on one thread while exporting: its products are (M, 3) @ (3, 3), where threads cost more
     than they share (the products are the same on any number of threads)."""
     try:

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PhotoView", "PhotoTexture", "bake_photo_texture", "disc_uv", "texel_surface", "TEXTURES"]
+__all__ = ["PhotoView", "PhotoTexture", "bake_photo_texture", "disc_uv", "texel_surface", "TEXTURES", "bilinear",
+           "prepare_bake"]
 
 #: The values of the ``texture`` option: the photo's own texture, or the colour model's.
 TEXTURES = ("photo", "model")
@@ -236,7 +237,7 @@ def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``img`` ``(H, W, C)`` at pixel coordinates ``(u, v)`` (0-based centres), clamped to the image."""
     h, w = img.shape[:2]
     u = np.clip(u, 0.0, w - 1.0)
@@ -352,7 +353,7 @@ def bake_photo_texture(vertices: np.ndarray, colours: np.ndarray, triangles: np.
         slope = np.sqrt(np.maximum(1.0 - cos ** 2, 0.0)) / np.maximum(cos, 0.05)
         tol = 1.0 + np.minimum(1.5 * pixel_mm * slope, 10.0)
         visible = inside & (cos > 0) & (z <= depth[py, px] + tol)
-        sample = _bilinear(photo, np.nan_to_num(u), np.nan_to_num(w))
+        sample = bilinear(photo, np.nan_to_num(u), np.nan_to_num(w))
         albedo, shading = _unshade(sample, nc, to_eye, light)
         q = visible * _smoothstep(cos, *grazing) * np.clip(shading / shadow, 0.0, 1.0)
         q = _feather(q, chart, feather)

@@ -19,10 +19,11 @@ from ._contour import ContourRows
 from ._joint_landmark_fit import PhotoLandmarks, fit_landmarks_jointly
 from ._landmark_fit import FOCAL_PRIOR_LOG_SD, FOCAL_PRIOR_MM, LandmarkFit, fit_landmarks, focal_prior
 from ._light import initial_light
+from ._refine_kernel import preload as preload_kernels
 from ._pnp import default_camera, estimate_pose, fit_shape_to_landmarks, landmark_rows, reprojection_error
 from ._search import search_pose
 
 __all__ = ["estimate_pose", "fit_shape_to_landmarks", "landmark_rows", "default_camera", "reprojection_error",
            "fit_landmarks", "focal_prior", "LandmarkFit", "FOCAL_PRIOR_MM", "FOCAL_PRIOR_LOG_SD",
            "fit_landmarks_jointly", "PhotoLandmarks", "ContourRows", "search_pose", "initial_light",
-           "initial_colour", "colour_map"]
+           "initial_colour", "colour_map", "preload_kernels"]

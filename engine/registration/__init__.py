@@ -27,7 +27,8 @@ from ._registry import REGISTRATIONS, RegistrationUnavailable
 
 __getattr__, __dir__, __all__ = attach(
     __name__,
-    {"NricpRegistration": "._nricp", "ict_template": "._nricp", "PatchResampler": ".resample"},
+    {"NricpRegistration": "._nricp", "ict_template": "._nricp", "graph_laplacian": "._nricp",
+     "ScanSurface": "._nricp", "PatchResampler": ".resample"},
     eager=("RegisteredFace", "Registration", "write_registered", "register_scans", "REGISTRATIONS",
            "RegistrationUnavailable"),
 )

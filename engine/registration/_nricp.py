@@ -44,7 +44,7 @@ from scipy.sparse.linalg import splu
 from engine._paths import shared_dir
 from engine.io import Scan
 from engine.metrics import SurfaceQuery, umeyama
-from engine.render._mouth import boundary_loops
+from engine.render import boundary_loops
 
 from ._base import RegisteredFace
 
@@ -190,7 +190,7 @@ def graph_laplacian(triangles: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     return (sp.diags(deg) - adj).tocsr()
 
 
-class _ScanSurface:
+class ScanSurface:
     """A scan prepared for repeated closest-point queries, with its boundary marked."""
 
     def __init__(self, scan: Scan, query: SurfaceQuery | None = None):
@@ -310,7 +310,7 @@ class NricpRegistration:
         lm_dist = np.zeros((68, len(self.template)))
         trusted = np.arange(27, 68)
         for scan in scans:
-            x, _, valid = self._register_vertices(scan, _ScanSurface(scan), landmark_subset=trusted)
+            x, _, valid = self._register_vertices(scan, ScanSurface(scan), landmark_subset=trusted)
             hits += valid
             lm_dist += np.linalg.norm(x[None, :, :] - scan.landmarks[:, None, :], axis=2)
         # a few rounds of neighbour averaging of the coverage, so the crop line is smooth rather
@@ -401,7 +401,7 @@ class NricpRegistration:
     def register(self, scan: Scan) -> RegisteredFace:
         """Deform the template onto ``scan`` (scan coordinates), sample its colours."""
         start = time.perf_counter()
-        surface = _ScanSurface(scan)
+        surface = ScanSurface(scan)
         x, iterations, valid = self._register_vertices(scan, surface)
         _, dist, _, _, tri, bary = surface.closest(x)
         colours = surface.colours_at(tri, bary)
@@ -413,4 +413,4 @@ class NricpRegistration:
                    "median_distance_mm": float(np.median(dist[valid])) if valid.any() else float("nan")})
 
 
-__all__ = ["NricpRegistration", "ict_template", "boundary_loops", "vertex_normals", "graph_laplacian"]
+__all__ = ["NricpRegistration", "ScanSurface", "ict_template", "vertex_normals", "graph_laplacian"]

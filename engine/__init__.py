@@ -3,7 +3,7 @@
 Data flow, one sub-package per step::
 
     io (photo) → landmarks → pose (initial camera) → render + objective → optimise (ga | sgd)
-        → output (mesh.glb, report.json, overlay.png)
+        → output (mesh.glb, report.json, overlay.png, neutral.glb)
 
 and, offline, ``registration`` brings prototype scans into one topology and ``model.build_model``
 turns them into the morphable model every fit uses; ``metrics`` is the benchmark's scan-to-mesh
@@ -26,7 +26,7 @@ __getattr__, __dir__, __all__ = attach(__name__, {
     "parse_landmarks": "engine.landmarks", "NoFaceError": "engine.landmarks",
     # fitting
     "fit": "engine.fitting", "FitOptions": "engine.fitting", "FitResult": "engine.fitting",
-    "FitProgress": "engine.fitting", "FitError": "engine.fitting",
+    "FitProgress": "engine.fitting", "FitError": "engine.fitting", "PhotoFit": "engine.fitting",
     # (not ``render``: that name is the sub-package engine.render, which import sets on engine)
     "Camera": "engine.render", "Light": "engine.render", "project": "engine.render",
     "estimate_pose": "engine.pose",

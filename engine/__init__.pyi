@@ -3,6 +3,7 @@ from .fitting import FitError as FitError
 from .fitting import FitOptions as FitOptions
 from .fitting import FitProgress as FitProgress
 from .fitting import FitResult as FitResult
+from .fitting import PhotoFit as PhotoFit
 from .fitting import fit as fit
 from .io import ImageError as ImageError
 from .io import load_image as load_image
@@ -36,6 +37,7 @@ __all__ = [
     "FitOptions",
     "FitProgress",
     "FitResult",
+    "PhotoFit",
     "GeneticOptimizer",
     "ImageError",
     "Light",

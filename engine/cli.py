@@ -1,4 +1,5 @@
-"""``facefit fit`` (one photo → mesh.glb, report.json, overlay.png) and ``facefit bench ...``.
+"""``facefit fit`` (one photo or several of one person → mesh.glb, report.json, overlay.png, neutral.glb and
+overlay_2.png, … for further photos) and ``facefit bench ...``.
 
 Registered into the ``facefit`` command by :mod:`facefit.cli` through :func:`register`.
 Errors the user can fix (a missing or non-image file, a photo without a face, a bad model file,
@@ -33,12 +34,13 @@ def register(subparsers) -> None:
     from engine._paths import default_model_path
 
     fit = subparsers.add_parser(
-        "fit", help="fit the morphable model to one photo: writes mesh.glb, report.json, overlay.png",
-        description="Fit the 3D morphable model to a face photo. Writes OUT/mesh.glb (binary glTF, metres), "
-                    "OUT/report.json and OUT/overlay.png.")
+        "fit", help="fit the morphable model to a photo: writes mesh.glb, report.json, overlay.png, neutral.glb",
+        description="Fit the 3D morphable model to a face photo, or to several photos of one person. Writes "
+                    "OUT/mesh.glb (binary glTF, metres), OUT/report.json, OUT/overlay.png and OUT/neutral.glb "
+                    "(the identity without expression); OUT/overlay_2.png, ... for further photos.")
     fit.add_argument("photo", type=Path, nargs="+",
                      help="the photo (JPEG, PNG or WebP); several photos of one person make one fit (one "
-                          "identity; overlay.png for the first photo, overlay_2.png, ... and neutral.glb)")
+                          "identity; overlay.png for the first photo, overlay_2.png, ... for the others)")
     marks = fit.add_mutually_exclusive_group()
     marks.add_argument("--landmarks", type=Path, metavar="PTS|JSON", nargs="+",
                        help="68 iBUG landmarks: a .pts file (1-based) or a JSON array of 68 [x, y] (0-based "

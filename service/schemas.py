@@ -10,7 +10,6 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 from .settings import Settings
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-RESULT_NAMES = ("mesh.glb", "report.json", "overlay.png")
 MODEL_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 
 

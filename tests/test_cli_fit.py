@@ -111,28 +111,41 @@ def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
                  "--method", method, "--seed", "3", "--out", str(out), *extra])
     assert code == 0, capsys.readouterr().err
     printed = capsys.readouterr().out
-    for name in ("mesh.glb", "report.json", "overlay.png"):
+    for name in ("mesh.glb", "report.json", "overlay.png", "neutral.glb"):   # neutral.glb for one photo too
         assert (out / name).exists() and str(out / name) in printed
-    scene = trimesh.load(out / "mesh.glb", force="scene")
-    mesh = list(scene.geometry.values())[0]
-    assert len(mesh.faces) == len(synthetic_model().triangles)
+    assert sorted(p.name for p in out.iterdir()) == ["mesh.glb", "neutral.glb", "overlay.png", "report.json"]
+    for name in ("mesh.glb", "neutral.glb"):
+        scene = trimesh.load(out / name, force="scene")
+        mesh = list(scene.geometry.values())[0]
+        assert len(mesh.faces) == len(synthetic_model().triangles), name
     report = json.loads((out / "report.json").read_text())
     assert report["method"] == method
     assert report["landmarks2d"]["source"] == "given"
     assert np.array(report["landmarks3d"]).shape == (68, 3)
     assert report["landmark_residuals_px"]["mean"] is not None
     assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
+    assert [(p["index"], p["overlay"]) for p in report["photos"]] == [(1, "overlay.png")]
+    assert report["warnings"] == [] and report["consistency"] == {}
 
 
 def test_same_moment_reaches_the_fit(case, capsys, tmp_path):
-    """``--same-moment`` (several photos of one instant) asks the fit for one shared expression."""
+    """``--same-moment`` (several photos of one instant) asks the fit for one shared expression, and the
+    photos are compared with each other (a model with an expression space: without one the option has
+    nothing to share)."""
+    model_path = tmp_path / "expressive.npz"
+    synthetic_model(n_expression=3).save(model_path)     # the same identity and colour arrays as case's
     out = tmp_path / "out"
     code = main(["fit", str(case["photo"]), str(case["photo"]), "--landmarks", str(case["pts"]), str(case["pts"]),
-                 "--same-moment", "--model", str(case["model"]), "--population", "8", "--generations", "2",
+                 "--same-moment", "--model", str(model_path), "--population", "8", "--generations", "4",
                  "--seed", "1", "--quiet", "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
-    assert report["options"]["shared_expression"] is True and len(report["photos"]) == 2
+    assert report["options"]["same_moment"] is True and len(report["photos"]) == 2
+    first, second = (p["expression"] for p in report["photos"])
+    assert len(first) == 3 and first == second                     # one expression for both
+    assert report["consistency"]["consistency"]                    # the photos compared
+    assert sorted(p.name for p in out.iterdir()) == ["mesh.glb", "neutral.glb", "overlay.png", "overlay_2.png",
+                                                     "report.json"]
 
 
 def test_fit_photo_only(case, capsys, tmp_path):

@@ -43,8 +43,12 @@ def test_options_validation():
         FitOptions.from_dict({"generations": 0})
     with pytest.raises(ValueError, match="init"):
         FitOptions(init="sideways")
-    with pytest.raises(ValueError, match="point_sampling"):
+    with pytest.raises(ValueError, match="point_sampling"):       # a retired option is unknown
         FitOptions.from_dict({"point_sampling": "grid"})
+    with pytest.raises(ValueError, match="max_pixels"):
+        FitOptions(max_pixels=0)
+    with pytest.raises(ValueError, match="landmark_convention"):
+        FitOptions(landmark_convention="4d")
     opts = FitOptions.from_dict({"population": 12, "blur": [1.0]})
     assert opts.population == 12 and opts.blur == (1.0,)
     assert FitOptions.from_dict(opts.to_dict()) == opts
@@ -71,10 +75,14 @@ def test_fit_recovers_rendered_face(tiny_model, photo, method):
         for s in np.unique(h["stage"]):
             e = h["best"][h["stage"] == s]
             assert len(e) > 1 and np.all(np.diff(e) <= 0), s
-    else:                    # within each stage SGD's monitored (full) energy ends below its start
+    else:                    # SGD's monitored (full) energy: down in the first stage; later stages start
+        # at the optimum, where a point or two flipping visibility (PENALTY / K each) is all that moves it
+        from engine.fitting._start import PENALTY
+
+        flips = 3 * PENALTY / FAST["n_points"]
         for s in np.unique(h["stage"]):
             e = h["monitored"][(h["stage"] == s) & np.isfinite(h["monitored"])]
-            assert len(e) > 2 and e[-1] < e[0], (s, e[0], e[-1])
+            assert len(e) > 2 and (e[-1] < e[0] if s == 0 else e[-1] < e[0] + flips), (s, e[0], e[-1])
     assert res.evaluations > 0 and res.seconds > 0 and "optimise" in res.timings
     assert res.vertices.shape == (tiny_model.n_vertices, 3)
     assert res.colours.min() >= 0 and res.colours.max() <= 1
@@ -141,12 +149,25 @@ def test_bad_input_gives_clear_errors(tiny_model, photo):
         fit(img, tiny_model, landmarks=lm[:10])
 
 
-def test_fit_result_has_the_interface_fields():
-    names = {f.name for f in dataclasses.fields(FitResult)}
-    required = {"method", "alpha", "beta", "camera", "light", "vertices", "colours", "energy",
-                "energy_history", "history", "evaluations", "seconds", "timings", "landmarks2d_input",
-                "landmarks2d_fitted", "landmark_residuals_px", "options", "stopped", "optimizer_result"}
-    assert required <= names
+def test_fit_result_has_the_interface_fields(tiny_model, photo):
+    """The shared face in FitResult, each photo's pose, light and landmarks in its PhotoFit, and the
+    single-photo accessors are the first view's."""
+    from engine.fitting import PhotoFit
+
+    shared = {f.name for f in dataclasses.fields(FitResult)}
+    assert {"method", "alpha", "beta", "colours", "energy", "energy_history", "history", "evaluations",
+            "seconds", "timings", "options", "stopped", "optimizer_result", "views", "warnings",
+            "consistency"} <= shared
+    per_photo = {f.name for f in dataclasses.fields(PhotoFit)}
+    assert {"index", "name", "camera", "light", "vertices", "expression", "landmarks2d_input",
+            "landmarks2d_fitted", "landmark_residuals_px", "noise", "energy"} <= per_photo
+    img, lm, *_ = photo
+    res = fit(img, tiny_model, landmarks=lm, options=dict(FAST, generations=4, population=8), rng=0)
+    assert res.n_photos == 1 and len(res.views) == 1 and isinstance(res.views[0], PhotoFit)
+    view = res.views[0]
+    for name in ("camera", "light", "vertices", "expression", "landmarks2d_input", "landmarks2d_fitted",
+                 "landmark_residuals_px"):
+        assert getattr(res, name) is getattr(view, name), name
 
 
 def test_bad_ga_options_fail_before_the_landmarks_are_detected(tiny_model, photo, monkeypatch):
@@ -236,9 +257,8 @@ def test_fit_recovers_an_expression(photo):
     truth = m.shape(a, e_true)
     img = render(truth, np.clip(m.colour(b), 0, 1), m.triangles, cam, light, background=bg).to_uint8()
     lm = cam.project(truth[m.landmarks])
-    exact = {**FAST, "given_landmark_scale": 0.005}     # the model's own landmark vertices, projected
-    with_e = fit(img, m, landmarks=lm, options=exact, rng=0)
-    without = fit(img, m, landmarks=lm, options={**exact, "expressions": False}, rng=0)
+    with_e = fit(img, m, landmarks=lm, options=FAST, rng=0)
+    without = fit(img, m, landmarks=lm, options={**FAST, "expressions": False}, rng=0)
     assert with_e.expression.shape == (4,) and without.expression.shape == (0,)
     assert with_e.expression_names == m.expression_names
     assert abs(with_e.expression[0] - e_true[0]) < 0.5, with_e.expression
@@ -246,25 +266,3 @@ def test_fit_recovers_an_expression(photo):
     assert rms(with_e.vertices) < 0.8 * rms(without.vertices)
     # the identity alone (neutral.glb) is the mesh without the expression displacement
     np.testing.assert_allclose(m.shape(with_e.alpha, with_e.expression), with_e.vertices, atol=1e-4)
-
-
-def test_expression_scale_narrows_or_fixes_the_expression(photo):
-    """``expression_scale`` sets the expression prior's s.d. (and the ±3 σ bounds) in the model's
-    units; 0 fixes the expression at the prior's centre. The result is in the model's coefficients."""
-    from engine.model import synthetic_model
-
-    m = synthetic_model(n_expression=4)
-    img0, lm0, a, b, cam = photo
-    truth = m.shape(a, np.array([2.5, 0.0, 0.0, 0.0]))         # jaw open beyond ±3 × 0.5
-    img = render(truth, np.clip(m.colour(b), 0, 1), m.triangles, cam, Light()).to_uint8()
-    lm = cam.project(truth[m.landmarks])
-    exact = {**FAST, "given_landmark_scale": 0.005}
-    half = fit(img, m, landmarks=lm, options={**exact, "expression_scale": 0.5}, rng=0)
-    assert np.all(np.abs(half.expression - m.neutral_expression()) <= 1.5 + 1e-9), half.expression
-    assert half.expression[0] > 1.0                                # still opened, to the narrower bound
-    np.testing.assert_allclose(m.shape(half.alpha, half.expression), half.vertices, atol=1e-4)
-    fixed = fit(img, m, landmarks=lm, options={**exact, "expression_scale": 0}, rng=0)
-    assert np.array_equal(fixed.expression, m.neutral_expression())
-    np.testing.assert_allclose(m.shape(fixed.alpha, fixed.expression), fixed.vertices, atol=1e-4)
-    with pytest.raises(ValueError, match="expression_scale"):
-        fit(img, m, landmarks=lm, options={**exact, "expression_scale": -1}, rng=0)

@@ -1,20 +1,23 @@
-"""The start's colour at its MAP: the colour term's exact curvature in β, the Newton step, the pipeline."""
+"""The start's colour at its MAP (engine.pose.colour_map / initial_colour on the fit's
+MultiPhotoObjective): the colour term's exact curvature in β, the Newton step, the pipeline."""
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import pytest
 
-from engine.fitting import FitOptions, fit
-from engine.objective import RHO, Objective, ParameterLayout
-from engine.objective._multi import MultiLayout, MultiPhotoObjective
-from engine.pose._colour import colour_map, initial_colour, multi_colour_map
+from engine.fitting import fit
+from engine.objective import RHO, MultiLayout, MultiPhotoObjective, Objective, ParameterLayout
+from engine.pose import colour_map, initial_colour
 
 
 @pytest.fixture(scope="module")
 def scene(tiny_model, render_face):
     """A photo of a face with a colour far from the mean, the objective at the true shape and pose
-    with the mean colour, and the true vector."""
+    with the mean colour, the fit's objective of that one photo (over a copy: it takes the priors
+    over; its vector is the photo's, the model having no expressions), and the true vector."""
     m = tiny_model
     result, cam, light, a, b, _ = render_face(4, 1.0)
     lay = ParameterLayout(m.n_shape, m.n_colour)
@@ -22,11 +25,14 @@ def scene(tiny_model, render_face):
     lay.x_init = x.copy()
     obj = Objective(m, result.to_uint8(), lay, cam, cam.project(m.landmark_positions(a)), n_points=600, rng=0)
     obj.rescale_priors(0.01)         # a precise photo: the colour is the photo's, hardly the prior's
-    return obj, x
+    one = copy.copy(obj)
+    multi = MultiPhotoObjective([one], MultiLayout.from_layouts([one.layout], m.n_shape))
+    assert multi.layout.size == lay.size and np.array_equal(multi.layout.photo_index[0], np.arange(lay.size))
+    return obj, multi, x
 
 
 def test_curvature_is_the_colour_terms_exact_hessian(scene):
-    obj, x = scene
+    obj, _, x = scene
     lay = obj.layout
     xp = x.copy()
     r0 = lay.rho0
@@ -44,11 +50,12 @@ def test_curvature_is_the_colour_terms_exact_hessian(scene):
 
 
 def test_colour_map_is_the_conditional_minimum(scene):
-    obj, x = scene
+    obj, multi, x = scene
     ns, nc = obj.ns, obj.nc
     start = x.copy()
     start[ns:ns + nc] = 0.0                  # the mean colour
-    out = colour_map(obj, start)
+    out = colour_map(multi, start)
+    assert multi.energy_and_gradient(out)[0] == pytest.approx(obj.energy_and_gradient(out)[0], rel=1e-9)
     assert np.array_equal(np.delete(out, np.s_[ns:ns + nc]), np.delete(start, np.s_[ns:ns + nc]))
     g = obj.energy_and_gradient(out)[1][ns:ns + nc]
     g0 = obj.energy_and_gradient(start)[1][ns:ns + nc]
@@ -60,28 +67,29 @@ def test_colour_map_is_the_conditional_minimum(scene):
 
 
 def test_colour_map_keeps_the_bounds(scene):
-    obj, x = scene
+    obj, multi, x = scene
     ns, nc = obj.ns, obj.nc
-    lay = obj.layout
+    lay = multi.layout
     saved = lay.upper.copy()
     try:
         lay.upper[ns:ns + nc] = 0.1
-        out = colour_map(obj, np.where(np.arange(len(x)) < ns + nc, 0.0, x) + np.eye(len(x))[0] * x[0])
+        out = colour_map(multi, np.where(np.arange(len(x)) < ns + nc, 0.0, x) + np.eye(len(x))[0] * x[0])
         assert np.all(out[ns:ns + nc] <= 0.1)
     finally:
         lay.upper[:] = saved
 
 
 def test_initial_colour_alternates_with_the_light(scene):
-    obj, x = scene
+    obj, multi, x = scene
     ns, nc, r0 = obj.ns, obj.nc, obj.layout.rho0
     start = x.copy()
     start[ns:ns + nc] = 0.0
     start[r0 + RHO["ambient_r"]:r0 + RHO["diffuse_r"] + 3] = [0.3, 0.3, 0.3, 0.8, 0.8, 0.8]   # a wrong light
-    e = [obj.energy_and_gradient(v)[0] for v in (start, initial_colour(obj, start, 0), initial_colour(obj, start, 2))]
-    assert e[1] < e[0] and e[2] < e[1]
-    again = initial_colour(obj, start, 2)
-    assert np.array_equal(again, initial_colour(obj, start, 2))      # deterministic
+    e = [obj.energy_and_gradient(v)[0]
+         for v in (start, initial_colour(multi, start, 0), initial_colour(multi, start), initial_colour(multi, start, 2))]
+    assert e[1] < e[0] and e[2] < e[1] and e[3] < e[2]          # rounds=1 is the default
+    again = initial_colour(multi, start, 2)
+    assert np.array_equal(again, initial_colour(multi, start, 2))      # deterministic
 
 
 def test_shared_colour_of_two_photos(tiny_model):
@@ -111,44 +119,33 @@ def test_shared_colour_of_two_photos(tiny_model):
     x0 = layout.x_init.copy()
     truth = x0[ns:ns + nc].copy()
     x0[ns:ns + nc] = 0.0
-    out = multi_colour_map(multi, x0)
+    out = colour_map(multi, x0)
     g = multi.energy_and_gradient(out)[1][ns:ns + nc]
     assert np.abs(g).max() < 1e-6 * np.abs(multi.energy_and_gradient(x0)[1][ns:ns + nc]).max()
     assert np.linalg.norm(out[ns:ns + nc] - truth) < 0.1 * np.linalg.norm(truth)
     assert multi.energy_and_gradient(out)[0] <= multi.energy_and_gradient(layout.x_init)[0]
 
 
-def test_options():
-    assert FitOptions().initial_colour is None and FitOptions().colour_rounds == 1
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="colour_rounds"):
-            FitOptions(colour_rounds=bad)
-    with pytest.raises(ValueError, match="initial_colour"):
-        FitOptions(initial_colour="yes")
-
-
 def test_fit_starts_from_the_solved_colour(tiny_model, render_face):
-    """The report says where the noise was measured again; without the step the start keeps the mean
-    colour and the report has no such update."""
+    """The colour step is timed, and the report says where the noise was measured again: the solved
+    colour explains the photo better than the mean colour, so the noise measured after it is below the
+    start's; a short fit ends near the solved colour, far nearer the photo's than the mean is."""
     result, cam, light, a, b, _ = render_face(4, 1.0)
     img = result.to_uint8()
     lm = cam.project(tiny_model.landmark_positions(a))
     opts = dict(generations=3, population=8, n_points=300, expressions=False)
     on = fit(img, tiny_model, landmarks=lm, options=opts, rng=0)
-    off = fit(img, tiny_model, landmarks=lm, options={**opts, "initial_colour": False}, rng=0)
     after = [u.get("after") for u in on.noise["updates"]]
-    assert after[0] == "initial colour" and "initial colour" not in [u.get("after") for u in off.noise["updates"]]
-    assert "colour" in on.timings and "colour" not in off.timings
+    assert after[0] == "initial colour" and "colour" in on.timings
     # the solved colour explains the photo: the first re-measured noise is below the start's
     assert on.noise["updates"][0]["lambda"] < on.noise["lambda_start"]
-    err_on = np.linalg.norm(on.beta - b)
-    err_off = np.linalg.norm(off.beta - b)
-    assert err_on < err_off
+    assert np.linalg.norm(on.beta - b) < 0.5 * np.linalg.norm(b)
 
 
-def test_photos_of_one_moment_keep_the_mean_colour_unless_asked(tiny_model):
-    """By default the colour's MAP starts one photo and photos of different moments, not photos of one
-    moment (their comparison carries the shape where the colour model fails); asked, it starts them too."""
+def test_photos_of_one_moment_keep_the_mean_colour(tiny_model):
+    """The colour's MAP starts one photo and photos of different moments, not photos of one moment
+    (their comparison carries the shape where the colour model fails).
+    (Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
     from engine.render import Camera, Light, render
 
     m = tiny_model
@@ -166,9 +163,9 @@ def test_photos_of_one_moment_keep_the_mean_colour_unless_asked(tiny_model):
 
     def colour_step(**extra):
         res = fit(imgs, m, landmarks=lms, options={**opts, **extra}, rng=0)
-        return all("initial colour" in [u.get("after") for u in pf.result.noise["updates"]] for pf in res.photos)
+        steps = ["initial colour" in [u.get("after") for u in pf.noise["updates"]] for pf in res.views]
+        assert all(steps) == any(steps) == ("colour" in res.timings)
+        return all(steps)
 
     assert colour_step()                                    # different moments
-    assert not colour_step(shared_expression=True)          # one moment
-    assert colour_step(shared_expression=True, initial_colour=True)
-    assert not colour_step(initial_colour=False)
+    assert not colour_step(same_moment=True)                # one moment

@@ -108,12 +108,12 @@ def test_submit_with_json_landmarks_and_named_model(client, photo):
 
 
 def test_photos_of_one_moment_ask_for_one_expression(client, photo):
-    """``same_moment`` (a stereo pair, a camera rig) reaches the engine as ``shared_expression``; a bad
+    """``same_moment`` (a stereo pair, a camera rig) reaches the engine as its option ``same_moment``; a bad
     value is a 422 that names the field."""
     r = post(client, photo[0], photo[1].encode(), same_moment="true", generations=2)
     assert r.status_code == 202, r.text
     doc = client.get(r.headers["location"]).json()
-    assert doc["options"] == {"generations": 2, "shared_expression": True}
+    assert doc["options"] == {"generations": 2, "same_moment": True}
     bad = post(client, photo[0], photo[1].encode(), same_moment="sometimes")
     assert bad.status_code == 422 and "same_moment" in bad.text
 

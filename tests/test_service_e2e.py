@@ -126,7 +126,7 @@ def test_fit_end_to_end(client, photo, model_dir):
     assert done["options"] == {"population": 16, "generations": 4, "seed": 3}
     assert done["progress"]["fraction"] == 1.0 and done["progress"]["iteration"] >= 1
     assert done["timings"]["run_seconds"] > 0 and done["timings"]["engine"]["fit"] > 0
-    assert set(done["links"]) >= {"self", "mesh", "report", "overlay"}
+    assert set(done["links"]) == {"self", "erase", "mesh", "report", "overlay", "neutral"}   # neutral.glb for one too
 
     glb = client.get(done["links"]["mesh"])
     assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
@@ -140,8 +140,14 @@ def test_fit_end_to_end(client, photo, model_dir):
     assert done["result"]["energy"] == pytest.approx(doc["energy"])
     overlay = client.get(done["links"]["overlay"])
     assert overlay.status_code == 200 and overlay.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert overlay.headers["content-type"] == "image/png"
+    neutral = client.get(done["links"]["neutral"])
+    assert neutral.status_code == 200 and neutral.headers["content-type"] == "model/gltf-binary"
+    mesh = trimesh.load(io.BytesIO(neutral.content), file_type="glb", force="mesh")
+    assert len(mesh.vertices) == model.n_vertices and len(mesh.faces) == model.n_triangles
+    assert [p["overlay"] for p in doc["photos"]] == ["overlay.png"] and doc["warnings"] == []
     # the upload left Redis when the job ended; the results stay until erased
-    assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png"}
+    assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb"}
     assert_erased(client, job_id)
 
 
@@ -156,7 +162,7 @@ def assert_erased(client, job_id):
     r = client.delete(f"/v1/fits/{job_id}")
     assert r.status_code == 204, r.text
     for method, url in (("GET", ""), ("GET", "/mesh.glb"), ("GET", "/report.json"), ("GET", "/overlay.png"),
-                        ("POST", "/cancel"), ("DELETE", "")):
+                        ("GET", "/neutral.glb"), ("POST", "/cancel"), ("DELETE", "")):
         r = client.request(method, f"/v1/fits/{job_id}{url}")
         assert r.status_code == 404 and r.json()["type"].endswith("unknown-job"), (method, url, r.text)
     conn = _conn()
@@ -325,9 +331,11 @@ def test_fit_of_several_photos_end_to_end(client, shared, photo):
     assert [p["overlay"] for p in doc["photos"]] == ["overlay.png", "overlay_2.png"]
     cams = [p["camera"]["R"] for p in doc["photos"]]
     assert not np.allclose(cams[0], cams[1], atol=1e-3)     # each photo its own pose
-    for name in ("overlay_2.png", "neutral.glb"):
+    for name, media in (("overlay_2.png", "image/png"), ("neutral.glb", "model/gltf-binary")):
         got = client.get(f"/v1/fits/{job_id}/{name}")
         assert got.status_code == 200 and len(got.content) > 1000, name
+        assert got.headers["content-type"] == media, name
+    assert client.get(f"/v1/fits/{job_id}/overlay_3.png").status_code == 404     # two photos, two overlays
     assert [p["overlay"] for p in done["result"]["photos"]] == ["overlay.png", "overlay_2.png"]
     # both uploads left the store with the job; the results stay until erased
     assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb", "overlay_2.png"}

@@ -26,6 +26,13 @@ def test_openapi_documents_the_api():
     assert form["properties"]["generations"]["maximum"] == 5000
     assert "application/problem+json" in paths["/v1/fits"]["post"]["responses"]["413"]["content"]
     assert set(paths["/v1/fits/{job_id}"]) == {"get", "delete"}
+    # every artefact of every fit is a download with the engine's media type (engine.output's table)
+    from engine.output import MEDIA_TYPES, OUTPUT_NAMES
+
+    assert set(OUTPUT_NAMES) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb"}
+    for name in OUTPUT_NAMES:
+        assert set(paths[f"/v1/fits/{{job_id}}/{name}"]["get"]["responses"]["200"]["content"]) == {MEDIA_TYPES[name]}
+    assert "/v1/fits/{job_id}/overlay_{index}.png" in paths
     json.dumps(doc)  # serialisable
 
 

@@ -116,7 +116,8 @@ def test_fit_through_the_page(driver, stack, dev):
 
     assert driver.execute_script("return document.getElementById('overlay').naturalWidth") > 0
     links = driver.find_elements("css selector", "#downloads a")
-    assert [a.get_attribute("download").split("-", 1)[1] for a in links] == ["mesh.glb", "report.json", "overlay.png"]
+    assert [a.get_attribute("download").split("-", 1)[1] for a in links] == ["mesh.glb", "report.json", "overlay.png",
+                                                                         "neutral.glb"]   # for one photo too
     errors = severe(driver.get_log("browser"))
     assert not errors, errors
 
@@ -199,7 +200,7 @@ def test_several_photos_with_their_landmarks_through_the_page(driver, stack, dev
     doc = httpx.get(f"{stack.url}/v1/fits/{job_id}/report.json", headers=auth, timeout=10).json()
     from engine.io import read_pts
 
-    assert doc["options"]["shared_expression"] is True
+    assert doc["options"]["same_moment"] is True
     for n, photo in zip(names, doc["photos"]):     # the fit used each photo's own landmarks
         assert photo["landmarks2d"]["source"] == "given"
         np.testing.assert_allclose(photo["landmarks2d"]["input"], read_pts(dev / f"{n}.pts"), atol=1e-6)

@@ -159,6 +159,6 @@ def test_filesystem_result_store_end_to_end(env, photo, tmp_path):
             glb = c.get(f"/v1/fits/{job_id}/mesh.glb")
             assert glb.status_code == 200 and glb.content[:4] == b"glTF"
         stored = sorted(p.name for p in (tmp_path / "results" / job_id).iterdir())
-        assert stored == [".expires", "mesh.glb", "overlay.png", "report.json"]  # the photo is gone
+        assert stored == [".expires", "mesh.glb", "neutral.glb", "overlay.png", "report.json"]  # the photo is gone
     finally:
         proc.stop()

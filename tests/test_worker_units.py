@@ -148,11 +148,16 @@ def test_worker_and_cli_store_the_same_artefacts(job_and_conn, tmp_path, capsys)
     worker_report = json.loads(store.get(job.id, "report.json"))
     cli_report = json.loads((tmp_path / "cli" / "report.json").read_text())
     assert worker_report["landmarks2d"]["source"] == cli_report["landmarks2d"]["source"] == "given"
+    # the service names its photos by place, the command line by path (its warnings and errors say which)
+    assert [p["name"] for p in worker_report["photos"]] == ["photo 1"]
+    assert [p["name"] for p in cli_report["photos"]] == [str(tmp_path / "face.png")]
     for report in (worker_report, cli_report):   # wall times differ between two runs of one fit
         report.pop("seconds")
         report.pop("timings")
+        report["photos"][0].pop("name")
     assert worker_report == cli_report
-    assert store.get(job.id, "mesh.glb") == (tmp_path / "cli" / "mesh.glb").read_bytes()
+    for name in ("mesh.glb", "neutral.glb", "overlay.png"):
+        assert store.get(job.id, name) == (tmp_path / "cli" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("setting, expected", [(1, 1), (2, 2)])

@@ -1,14 +1,17 @@
-"""The RQ job function: one fit, from the stored photo to the stored mesh, report and overlay.
+"""The RQ job function: one fit, from the stored photo(s) to the stored meshes, report and overlays.
 
 ``run_fit(request)`` runs in an RQ work-horse. It
 
-* reads the photo from the result store (the API put it there under ``input.image``),
-* fits it with ``engine.fit`` and the model named in the request (loaded once per worker process),
+* reads the photos from the result store (the API put them there under ``input.image``, ``input.image.2``,
+  …; ``request["photos"]`` says how many),
+* fits them with ``engine.fit`` (one photo or several of one person: one pipeline) and the model named in
+  the request (loaded once per worker process), the EXIF focal by ``engine.io.exif_focal_for_photos``,
 * writes progress (fraction, generation/iteration, best E) into ``job.meta`` every
   ``FACEFIT_PROGRESS_INTERVAL`` seconds from the fit callback, and stops the fit at the next
   callback once the API has set the job's cancel flag,
-* stores ``mesh.glb``, ``report.json`` and ``overlay.png`` (``engine.output.export_artefacts``, the
-  bytes ``facefit fit`` writes) for ``FACEFIT_RESULT_TTL``,
+* stores ``mesh.glb``, ``report.json``, ``overlay.png``, ``neutral.glb`` and, for several photos,
+  ``overlay_2.png``, … (``engine.output.export_artefacts``, the bytes ``facefit fit`` writes) for
+  ``FACEFIT_RESULT_TTL``,
 * on failure, puts a client-facing reason into ``job.meta["error"]`` and re-raises, so RQ marks
   the job failed. Such failures are final (never retried): the re-queue (``Retry``) is meant
   only for a worker that died, which RQ detects from the missing heartbeat.

@@ -261,8 +261,7 @@ def _cost_job(args):
         marks.append(lm)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t, c = time.perf_counter(), time.process_time()
-    res = fit(images if len(images) > 1 else images[0], model, landmarks=marks if len(marks) > 1 else marks[0],
-              options=options, rng=seed)
+    res = fit(images, model, landmarks=marks, options=options, rng=seed)     # one photo: the list of one
     return {"photos": names, "pixels": int(images[0].shape[0] * images[0].shape[1]), "options": options,
             "seconds": time.perf_counter() - t, "cpu_seconds": time.process_time() - c,
             "peak_rss_mb_before": rss0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -89,9 +89,9 @@ class FitOptions:
         and the photos compared with each other through the shape (False: photos of one person taken at
         different times, each with its own expression).
     max_pixels : int
-        Several photos: the pixels all photos together are fitted at (16 MP: a fit's memory grows
-        ≈ 40 MB per fitted megapixel); above it every photo is fitted at one smaller scale and the
-        result given in its own pixels.
+        The pixels all photos together are fitted at (16 MP: a fit's memory grows ≈ 40 MB per fitted
+        megapixel); above it every photo is fitted at one smaller scale and the result given in its
+        own pixels.
     init : {"estimate", "random"}
         ``"estimate"``: the optimisers start from the landmark/pose/light/colour estimate (the GA's
         population drawn around it); ``"random"``: the paper's setting (uniform in the bounds).

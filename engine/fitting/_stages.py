@@ -77,16 +77,19 @@ class StagesOutcome:
 
 
 def plan_stages(method: str, opts: FitOptions, total_units: int, ga_settings: dict) -> list[Stage]:
-    """The coarse-to-fine schedule: one stage per ``opts.blur``, the units split evenly.
+    """The coarse-to-fine schedule: one stage per ``opts.blur``, the units split evenly (a budget of
+    fewer than two units per stage keeps the finest stages only).
 
     The GA's coarse stages may use ``ga_settings["coarse_points"]`` sample points (cheaper rows,
     more generations per second); the last stage, whose energy is the result, uses ``n_points``.
     """
-    n = len(opts.blur)
+    # a budget too small for every stage keeps the finest ones: a stage needs 2 units to do anything
+    blurs = opts.blur[-max(1, min(len(opts.blur), total_units // 2)):]
+    n = len(blurs)
     units = [total_units // n + (1 if i < total_units % n else 0) for i in range(n)]
     coarse = ga_settings.get("coarse_points") if method == "ga" else None
     stages = []
-    for i, (sigma, u) in enumerate(zip(opts.blur, units)):
+    for i, (sigma, u) in enumerate(zip(blurs, units)):
         points = None
         if coarse is not None:
             points = opts.n_points if i == n - 1 else min(int(coarse), opts.n_points)

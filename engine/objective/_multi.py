@@ -8,7 +8,7 @@ with, per photo ``p``, its 24 rendering parameters ``ρ_p`` (camera, light, colo
 when the model has an expression space, its expression coefficients ``e_p``. Photo ``p``'s own
 :class:`Objective` sees the single-photo vector ``[α, e_p, β, ρ_p]`` (the expression block is
 appended to the shape block, as in a single-photo fit), gathered by one index array. Photos taken
-at one moment (a stereo rig, a multi-camera capture; ``FitOptions.shared_expression``) share one
+at one moment (a stereo rig, a multi-camera capture; ``FitOptions.same_moment``) share one
 expression: ``x = [α, e, β, ρ₁, ρ₂, …]``, the expression in the shared block.
 
 ``E(x) = Σ_p c_p E_p(x_p) + w_α‖α‖² + w_β‖β‖² + Σ_p w_e‖e_p‖²``
@@ -20,8 +20,8 @@ number ``K`` of sample points in every photo and the landmark term is in units o
 proportional to the face's size in that photo, so a 12 MP photo weighs as much as a 512² one.
 
 ``c_p`` is the photo's weight (``photo_weights``): with the photo term's noise estimated per photo
-(``engine.fitting._noise.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
-``λ_p = 2σ_p²/N_eff,p``), ``c_p = λ/λ_p`` makes the sum ``Σ_p (λ/λ_p) E_I,p + λ (Σ_p nll_p + prior)``:
+(``engine.fitting._noise.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)``, ``λ_p`` the
+noise factor measured on its residuals), ``c_p = λ/λ_p`` makes the sum ``Σ_p (λ/λ_p) E_I,p + λ (Σ_p nll_p + prior)``:
 every photo's colour term divided by its own noise factor, ``λ`` times one joint negative
 log-likelihood (:meth:`MultiPhotoObjective.nats`), the priors once at the common unit ``λ``.
 """

@@ -30,7 +30,7 @@ REPORT_KEYS = {
                   "expression space)",
     "beta": "colour coefficients, in standard deviations (list of L)",
     "camera": "R (3x3, object to camera), t (mm), focal (px), cx, cy (px), width, height; OpenCV axes; "
-              "focal_source: 'given' | 'exif:<tag>' | 'prior' (estimated under the focal prior) | 'search' | 'default'",
+              "focal_source: 'given' | 'exif:<tag>' | 'prior' (estimated under the focal prior) | 'default'",
     "parameters": "every fitted pose/light parameter by name (dict, from FitResult.parameters; {} if absent)",
     "light": "direction (camera space, towards the light), ambient, diffuse (RGB), specular, shininess, gain, "
              "offset (RGB), contrast",

@@ -100,10 +100,3 @@ class ContourRows:
         out = self.vertices[self.offsets[:-1]].copy()          # a row with no finite score keeps its first
         out[rows] = self.vertices[first[pick]]
         return out
-
-
-def contour_landmarks(model, rows: ContourRows, vertices: np.ndarray, camera) -> np.ndarray:
-    """The model's 68 landmark vertex ids with the jaw ones moved to the silhouette at this pose."""
-    ids = np.asarray(model.landmarks, np.int64).copy()
-    ids[JAW] = rows.select(vertices, camera)
-    return ids

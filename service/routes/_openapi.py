@@ -28,7 +28,7 @@ def multipart_schema(params_model, max_photos: int = 8) -> dict[str, Any]:
                   "description": f"the photo: JPEG, PNG or WebP (content is sniffed, the file name is ignored); "
                   f"EXIF orientation is honoured. 1 to {max_photos} 'image' parts (FACEFIT_MAX_PHOTOS) are several "
                   "photos of one person, one fit: one identity, per photo its own pose, light and expression; "
-                  "results overlay.png (photo 1), overlay_2.png, …, neutral.glb. Every per-photo limit applies "
+                  "results mesh.glb, neutral.glb, report.json, overlay.png (photo 1), overlay_2.png, …. Every per-photo limit applies "
                   "to each"},
         "landmarks": {"type": "array", "items": {"type": "string", "format": "binary"},
                       "description": "optional: an iBUG .pts file (1-based "

@@ -12,6 +12,10 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+# the artefacts' names and media types are the engine's own table: engine.output imports only numpy
+# and its own modules (the exporters' heavy imports are inside them), ≈ 20 ms on top of the API's
+from engine.output import MEDIA_TYPES, OUTPUT_NAMES
+
 from .. import jobs as jobs_module
 from ..auth import Principal
 from ..deps import get_catalogue, get_decode_slots, get_jobs, get_principal, get_settings
@@ -20,11 +24,12 @@ from ..inputs import check_image, parse_landmarks
 from ..jobs import JobQueue, JobView
 from ..limits import FORM_OVERHEAD_BYTES
 from ..models import ModelCatalogue
-from ..schemas import RESULT_NAMES, FitAccepted, FitParametersBase, FitStatus
+from ..schemas import FitAccepted, FitParametersBase, FitStatus
 from ..settings import Settings
 from ._openapi import multipart_schema, problem_responses
 
-MEDIA_TYPES = {"mesh.glb": "model/gltf-binary", "report.json": "application/json", "overlay.png": "image/png"}
+#: Downloads whose summary says more than the name.
+_ABOUT = {"neutral.glb": "the shared identity, no expression"}
 FILE_FIELDS = ("image", "landmarks")
 
 
@@ -204,11 +209,8 @@ def _result(job_id: str, name: str, jobs: JobQueue, principal: Principal) -> Res
         raise Problem(404, "result-missing", "Result not found",
                       f"fit {job_id} has no {name} (it expired or was not produced); submit the photo again")
     headers = {"Content-Disposition": f'attachment; filename="{job_id}-{name}"'}
-    return Response(data, media_type=MEDIA_TYPES.get(name) or _media_type(name), headers=headers)
-
-
-def _media_type(name: str) -> str:
-    return "image/png" if name.endswith(".png") else "model/gltf-binary"
+    # the other artefacts are the further photos' overlays, overlay_2.png, … (PNG as overlay.png)
+    return Response(data, media_type=MEDIA_TYPES.get(name, MEDIA_TYPES["overlay.png"]), headers=headers)
 
 
 def _download_photo_overlay(job_id: str, index: int, jobs: JobQueue = Depends(get_jobs),
@@ -245,18 +247,14 @@ def router(fit_parameters: type[FitParametersBase], max_photos: int = 8) -> APIR
                     summary="Cancel a fit (keeps its record)",
                     responses={**problem_responses(401, 404, 409, 503),
                                202: {"description": "running: the fit stops at its next progress callback"}})
-    for name in RESULT_NAMES:
+    for name in OUTPUT_NAMES:      # the artefacts of every fit (engine.output)
+        about = f" ({_ABOUT[name]})" if name in _ABOUT else ""
         r.add_api_route(f"/{{job_id}}/{name}", _download(name), methods=["GET"], tags=["results"],
-                        summary=f"Download {name}", response_class=Response,
+                        summary=f"Download {name}{about}", response_class=Response,
                         operation_id=f"get_{name.replace('.', '_')}",
                         responses={200: {"content": {MEDIA_TYPES[name]: {}}, "description": name},
                                    **problem_responses(401, 404, 409, 503)})
-    # a fit of several photos (issue 8): the identity without expression and one overlay per photo
-    r.add_api_route("/{job_id}/neutral.glb", _download("neutral.glb"), methods=["GET"], tags=["results"],
-                    summary="Download neutral.glb (several photos: the shared identity, no expression)",
-                    response_class=Response, operation_id="get_neutral_glb",
-                    responses={200: {"content": {"model/gltf-binary": {}}, "description": "neutral.glb"},
-                               **problem_responses(401, 404, 409, 503)})
+    # a fit of several photos (issue 8): one overlay per further photo
     r.add_api_route("/{job_id}/overlay_{index:int}.png", _download_photo_overlay, methods=["GET"], tags=["results"],
                     summary="Download overlay_N.png (several photos: photo N's overlay, N ≥ 2)",
                     response_class=Response, operation_id="get_overlay_n_png",

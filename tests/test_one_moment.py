@@ -1,12 +1,14 @@
-"""Photos of one moment compared with each other through the shape (engine.objective._consistency)."""
+"""Photos of one moment (``FitOptions.same_moment``: a stereo pair, a camera rig): one expression for all
+(the layout's shared block, the joint landmark start), the photos compared with each other through the
+shape (:class:`engine.objective.PhotoConsistency`), the colour terms weighed down where the photos share a
+residual (engine/fitting/_one_moment.py, _robust.py), and what a fit reports of them (``result.consistency``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from engine.objective import Objective, ParameterLayout, euler_matrices
-from engine.objective._consistency import PhotoConsistency
+from engine.objective import MultiLayout, MultiPhotoObjective, Objective, ParameterLayout, PhotoConsistency, euler_matrices
 from engine.render import Camera, Light, render
 
 YAWS = (0.35, -0.35)
@@ -177,15 +179,104 @@ def test_no_common_points_switches_the_comparison_off(true_pair):
 def test_options_are_validated():
     from engine.fitting import FitOptions
 
-    with pytest.raises(ValueError, match="photo_consistency"):
-        FitOptions(photo_consistency="yes").validate()
-    with pytest.raises(ValueError, match="consistency_points"):
-        FitOptions(consistency_points=5).validate()
+    assert FitOptions().same_moment is False                     # photos of one person at different times
+    with pytest.raises(ValueError, match="same_moment"):
+        FitOptions(same_moment="yes").validate()
 
 
-FAST = {"population": 30, "generations": 60, "n_points": 1000, "given_landmark_scale": 0.005,
-        "shared_expression": True}
+FAST = {"population": 30, "generations": 60, "n_points": 1000, "same_moment": True}
 
+
+# --------------------------------------------------------------------------- one expression for all
+def test_a_shared_expression_layout_has_one_expression_block():
+    from engine.objective import ParameterLayout
+
+    ns, ne, nc = 20, 4, 20
+    layouts = [ParameterLayout(ns + ne, nc) for _ in range(3)]
+    own = MultiLayout.from_layouts(layouts, ns)
+    shared = MultiLayout.from_layouts(layouts, ns, shared_expression=True)
+    assert (own.n_expression, own.shared_expression, own.n_identity) == (ne, 0, ns)
+    assert (shared.n_expression, shared.shared_expression, shared.n_identity) == (0, ne, ns)
+    assert shared.size == own.size - 2 * ne
+    x = np.arange(shared.size, dtype=float)
+    for p in range(3):       # every photo's [α, e] is the head of the combined vector
+        np.testing.assert_array_equal(shared.photo_vector(x, p)[:ns + ne], x[:ns + ne])
+        np.testing.assert_array_equal(shared.photo_expression(x, p), x[ns:ns + ne])
+
+
+@pytest.fixture(scope="module")
+def expressive():
+    from engine.model import synthetic_model
+
+    m = synthetic_model(n_expression=4)
+    a, b = m.sample(np.random.default_rng(7))
+    return m, 0.8 * a, 0.6 * b
+
+
+def _expression_shots(model, alpha, beta, expression):
+    """Two renders of one face with one expression, turned ±0.3 rad, and their landmark vertices
+    projected: ``(images, landmarks)``."""
+    shape = model.shape(alpha, expression)
+    images, marks = [], []
+    for yaw, seed in ((0.3, 1), (-0.3, 2)):
+        R = euler_matrices(np.array([0.05, yaw, 0.03])) @ np.diag([1.0, -1.0, -1.0])
+        cam = Camera(R, [8.0, -4.0, 950.0], 1300.0, 127.5, 127.5, 256, 256)
+        light = Light(direction=[0.3, -0.2, -0.93], ambient=[0.5, 0.5, 0.45], diffuse=[0.5, 0.45, 0.45])
+        bg = (np.random.default_rng(seed).random((256, 256, 3)) * 0.5 + 0.2).astype(np.float32)
+        images.append(render(shape, np.clip(model.colour(beta), 0, 1), model.triangles, cam, light,
+                             background=bg).to_uint8())
+        marks.append(cam.project(shape[model.landmarks]))
+    return images, marks
+
+
+def test_the_joint_landmark_start_with_one_expression(expressive):
+    """Photos of one moment: the linear start solves for one expression with the identity, so
+    both photos start from the same one (and near the rendered jaw opening)."""
+    from engine.fitting import FitOptions
+    from engine.fitting._expression import fit_view
+    from engine.fitting._landmarks import find_landmarks
+    from engine.fitting._pipeline import joint_start
+    from engine.fitting._start import initial_pose
+
+    m, a, b = expressive
+    opts = FitOptions()
+    view = fit_view(m, m.n_shape, True)
+    images, lms = _expression_shots(m, a, b, np.array([1.5, 0.0, 0.0, 0.0]))
+    marks = [find_landmarks(lm, img, opts) for img, lm in zip(images, lms)]
+    starts = [initial_pose(img, view, mk, opts, np.random.default_rng(seed))
+              for img, mk, seed in zip(images, marks, (1, 2))]
+    own = joint_start(view, marks, starts, False)
+    one = joint_start(view, marks, starts, True)
+    ns = m.n_shape
+    np.testing.assert_array_equal(one[0].alpha, one[1].alpha)
+    np.testing.assert_array_equal(own[0].alpha[:ns], own[1].alpha[:ns])       # one identity either way
+    assert not np.array_equal(own[0].alpha[ns:], own[1].alpha[ns:])
+    e = view.model_expression(one[0].alpha[ns:])
+    assert abs(e[0] - 1.5) < 0.6, e
+
+
+def test_photos_of_one_moment_share_one_expression(expressive):
+    """``same_moment``: two views of one instant, the jaw open in both. The expression joins the
+    shared block (one set of coefficients, no per-photo ones), every photo reports it, and it is
+    recovered; the photos are compared with each other."""
+    from engine.fitting import fit
+
+    m, a, b = expressive
+    e = np.array([1.5, 0.0, 0.0, 0.0])
+    images, marks = _expression_shots(m, a, b, e)
+    res = fit(images, m, landmarks=marks, options={**FAST, "generations": 120}, rng=0)
+    assert res.alpha.shape == (m.n_shape,)
+    got = [pf.expression for pf in res.views]
+    np.testing.assert_array_equal(got[0], got[1])
+    assert abs(got[0][0] - 1.5) < 0.5, got
+    for pf in res.views:
+        np.testing.assert_allclose(pf.vertices, m.shape(res.alpha, got[0]), atol=1e-3)
+    assert res.options["same_moment"] is True
+    assert [rep["photos"] for rep in res.consistency["consistency"]] == [[1, 2]]
+    assert "colour" not in res.timings          # photos of one moment start from the mean colour
+
+
+# --------------------------------------------------------------------------- fits of one moment
 
 @pytest.fixture(scope="module")
 def moment_fit(tiny_model):
@@ -199,17 +290,17 @@ def moment_fit(tiny_model):
     return m, images, marks, fit(images, m, landmarks=marks, options=FAST, rng=0)
 
 
-def test_a_fit_of_one_moment_reports_its_comparison_and_an_option_turns_it_off(moment_fit):
+def test_a_fit_of_one_moment_reports_its_comparison(moment_fit):
+    """The comparison's figures are in ``result.consistency``; photos of different moments have none.
+    (Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
     from engine.fitting import fit
 
     m, images, marks, res = moment_fit
-    (rep,) = res.noise["consistency"]
+    (rep,) = res.consistency["consistency"]
     assert rep["photos"] == [1, 2] and rep["points"] == 500 and rep["lambda"] > 0 and rep["blocks"] >= 8
     assert rep["energy_at_fit"] < rep["energy"]                   # the fit made the photos agree more
-    off = fit(images, m, landmarks=marks, options={**FAST, "photo_consistency": False}, rng=0)
-    assert "consistency" not in off.noise
-    alone = fit(images, m, landmarks=marks, options={**FAST, "shared_expression": False}, rng=0)
-    assert "consistency" not in alone.noise                       # photos of different moments
+    alone = fit(images, m, landmarks=marks, options={**FAST, "same_moment": False}, rng=0)
+    assert alone.consistency == {}                                # photos of different moments
 
 
 def test_a_texture_the_colour_model_cannot_explain_leaves_the_photos_in_agreement(tiny_model):
@@ -241,7 +332,6 @@ def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_
     error, shared) while elsewhere they are each photo's own sensor noise. The painted blocks' points
     lose most of their weight in both photos; the rest keep theirs."""
     from engine.fitting._robust import shared_albedo_weights
-    from engine.objective._multi import MultiLayout, MultiPhotoObjective
 
     m = tiny_model
     a, b, painted_vertex, paint = _painted_face(m)
@@ -262,18 +352,16 @@ def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_
 
 
 def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(moment_fit):
-    from engine.fitting import fit
-
+    """(Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
     m, images, marks, res = moment_fit
-    (found,) = res.noise["shared_albedo"]
+    (found,) = res.consistency["shared_albedo"]
     assert found["photos"] == [1, 2] and found["blocks"] > 0 and len(found["weight_mean"]) == 2
-    off = fit(images, m, landmarks=marks, options={**FAST, "shared_albedo": False}, rng=0)
-    assert "shared_albedo" not in off.noise and "consistency" in off.noise
 
 
 def test_three_photos_of_one_moment_each_compared_with_the_first(tiny_model):
     """Three photos: two comparisons (photo 1 with 2, 1 with 3); photo 1's weights are scaled once (the
-    mean of its two pairs' factors), not once per pair."""
+    mean of its two pairs' factors), not once per pair. (Fails while ``same_moment`` needs a model
+    with an expression space: the tiny model has none.)"""
     from engine.fitting import fit
 
     m = tiny_model
@@ -285,9 +373,9 @@ def test_three_photos_of_one_moment_each_compared_with_the_first(tiny_model):
                          background=(0.3, 0.3, 0.35)).to_uint8())
     marks = [cam.project(m.landmark_positions(0.7 * a)) for cam in cams + [cam3]]
     res = fit(images, m, landmarks=marks, options=FAST, rng=0)
-    assert [rep["photos"] for rep in res.noise["consistency"]] == [[1, 2], [1, 3]]
-    assert [rep["photos"] for rep in res.noise["shared_albedo"]] == [[1, 2], [1, 3]]
-    assert all(rep["points"] > 100 and rep["lambda"] > 0 for rep in res.noise["consistency"])
+    assert [rep["photos"] for rep in res.consistency["consistency"]] == [[1, 2], [1, 3]]
+    assert [rep["photos"] for rep in res.consistency["shared_albedo"]] == [[1, 2], [1, 3]]
+    assert all(rep["points"] > 100 and rep["lambda"] > 0 for rep in res.consistency["consistency"])
 
 
 def test_the_combined_objective_adds_the_comparison_at_its_weight_with_its_gradient(true_pair):
@@ -295,8 +383,6 @@ def test_the_combined_objective_adds_the_comparison_at_its_weight_with_its_gradi
     the combined vector with it are those without it plus the term's own, mapped onto the shared
     shape block and each photo's ρ; λ_ab = None leaves it out."""
     import copy
-
-    from engine.objective._multi import MultiLayout, MultiPhotoObjective
 
     term, objs = true_pair
     oa, ob = (copy.copy(o) for o in objs)        # the combined objective takes their priors over

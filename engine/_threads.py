@@ -1,7 +1,7 @@
 """How many threads a fit may use: two when two CPUs are free now, else one (``facefit fit``, workers).
 
 A fit's population is evaluated on one thread or shared with a helper
-(:func:`engine.objective._objective.set_population_threads`); the results are the same bits either
+(:func:`engine.objective.set_population_threads`); the results are the same bits either
 way, so this decides the wall time only.
 """
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from engine.io import ImageError, load_image, read_image_header, sniff_format
-from engine.io._image import check_complete
+from engine.io import check_complete
 from engine.landmarks import parse_landmarks as _engine_parse_landmarks
 
 from .errors import Problem

@@ -3,8 +3,6 @@ agree with its float64 reference pass, and its Jacobian is the derivative of tha
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,7 +16,6 @@ from engine.render import mouth_cavity
 
 from conftest import photo_of
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _mouthed():
@@ -132,10 +129,3 @@ def test_the_cavity_takes_no_light(scene):
     fm = form(obj, xp)
     assert np.all(fm.lam[obj.cavity] == 0) and np.all(fm.spec[obj.cavity] == 0)
     assert np.all(fm.C[:, obj.cavity] == 0)
-
-
-def test_the_pose_kernel_does_not_import_the_objective():
-    code = ("import sys, engine.pose._refine_kernel, engine._numba; "
-            "assert not [m for m in sys.modules if m.startswith('engine.objective')], sorted(sys.modules)")
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]

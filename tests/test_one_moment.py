@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.objective import MultiLayout, MultiPhotoObjective, Objective, ParameterLayout, PhotoConsistency, euler_matrices
+from engine.objective import (MultiLayout, MultiPhotoObjective, Objective, ParameterLayout, PhotoConsistency,
+                              euler_matrices)
 from engine.render import Camera, Light, render
 
 YAWS = (0.35, -0.35)

@@ -1,35 +1,13 @@
-"""The photo term's Student-t likelihood: its ML fit, its EM weights, and the energy paths that carry them."""
+"""The photo term's robust likelihood (engine/fitting/_robust.py): the block M-estimator's weights, the
+energy paths that carry per-point weights, and the weights' E-step in the noise measurement and the stages."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from engine.fitting._robust import HUBER_K, block_photo_weights, fit_student_t_scale, robust_photo_weights
-from engine.objective import Objective, ParameterLayout
-
-
-def _t_sample(rng, n, c, nu, sigma):
-    """``n`` draws of a c-dimensional Student-t (scale σ per dimension) as a Gaussian scale mixture."""
-    tau = rng.gamma(nu / 2, 2 / nu, n) if np.isfinite(nu) else np.ones(n)
-    return rng.normal(0, sigma, (n, c)) / np.sqrt(tau)[:, None]
-
-
-@pytest.mark.parametrize("nu", [2.0, 6.0])
-def test_student_t_fit_recovers_scale_and_degrees_of_freedom(nu):
-    rng = np.random.default_rng(0)
-    r = _t_sample(rng, 20000, 3, nu, 0.05)
-    sigma2, nu_hat = fit_student_t_scale(np.sum(r * r, 1), 3.0)
-    assert np.sqrt(sigma2) == pytest.approx(0.05, rel=0.05)
-    assert nu_hat == pytest.approx(nu, rel=0.2)
-
-
-def test_gaussian_residuals_get_a_large_nu():
-    rng = np.random.default_rng(1)
-    r = rng.normal(0, 0.03, (20000, 3))
-    sigma2, nu_hat = fit_student_t_scale(np.sum(r * r, 1), 3.0)
-    assert nu_hat > 50
-    assert np.sqrt(sigma2) == pytest.approx(0.03, rel=0.05)
+from engine.fitting._robust import HUBER_K, block_photo_weights
+from engine.objective import MultiLayout, MultiPhotoObjective, Objective, ParameterLayout
 
 
 @pytest.fixture(scope="module")
@@ -45,21 +23,6 @@ def patched_scene(tiny_model, render_face):
     obj = Objective(m, img, lay, cam, None, n_points=3000, rng=0)
     obj.clean = Objective(m, clean, lay, cam, None, n_points=400, rng=0)   # smooth: for finite differences
     return obj, x
-
-
-def test_em_weights_single_out_what_the_model_cannot_explain(patched_scene):
-    obj, x = patched_scene
-    u, v, _, valid = obj.energy_and_gradient(x, _residuals=True)
-    on_patch = valid & (u >= 101) & (u <= 123) & (v >= 111) & (v <= 128)
-    assert on_patch.sum() > 20
-    fit = robust_photo_weights(obj, x)
-    w = obj.point_weights
-    assert fit["likelihood"] == "student" and fit["nu"] < 10        # the sticker is a heavy tail
-    assert np.mean(w[valid]) == pytest.approx(1.0, rel=1e-5)
-    assert np.max(w[on_patch]) < 0.1 < np.median(w[valid & ~on_patch])
-    e_weighted = obj.energy_full(x[None])[0]
-    obj.set_point_weights(None)
-    assert obj.energy_full(x[None])[0] > 3 * e_weighted              # the sticker dominated the Gaussian energy
 
 
 def test_weighted_energy_paths_agree(patched_scene, both_paths):
@@ -102,34 +65,12 @@ def test_point_weights_are_checked(patched_scene):
 
 def test_resampling_resets_the_weights(patched_scene):
     obj, x = patched_scene
-    robust_photo_weights(obj, x)
-    assert obj.point_weights.min() < 0.5
-    obj.resample(x)
-    assert np.all(obj.point_weights == 1.0)
-
-
-def test_student_likelihood_in_the_noise_update(patched_scene):
-    """With ``photo_likelihood="student"`` the EM update sets the weights before it measures the
-    noise: the sticker no longer inflates σ², so λ (the priors' weight) is smaller than Gaussian's."""
-    from engine.fitting import FitOptions
-    from engine.fitting._pipeline import photo_noise, update_photo_noise
-
-    obj, x = patched_scene
-    prior0 = obj.shape_prior.copy()
     try:
-        out = {}
-        for likelihood in ("gaussian", "student"):
-            obj.shape_prior = prior0.copy()
-            noise = photo_noise(obj, x, FitOptions(photo_likelihood=likelihood))
-            update_photo_noise(obj, x, noise)
-            out[likelihood] = noise
-            assert (obj.point_weights.min() < 0.5) == (likelihood == "student")
-            obj.set_point_weights(None)
-        assert "robust" in out["student"] and "robust" not in out["gaussian"]
-        assert out["student"]["robust"]["nu"] < 10
-        assert out["student"]["sigma2"] < 0.5 * out["gaussian"]["sigma2"]
+        out = block_photo_weights(obj, x)
+        assert out["likelihood"] == "blocks" and obj.point_weights.min() < 0.5      # the sticker's blocks
+        obj.resample(x)
+        assert np.all(obj.point_weights == 1.0)
     finally:
-        obj.shape_prior = prior0
         obj.set_point_weights(None)
 
 
@@ -184,33 +125,30 @@ def test_block_weights_leave_homoscedastic_noise_nearly_alone(region_scene):
 
 
 def test_block_likelihood_weights_every_stage(region_scene, tiny_model):
-    """``photo_likelihood="blocks"``: the E-step before the noise is measured at the start, and again on
-    every stage's new points (resampling resets the weights)."""
+    """The block E-step comes before the noise is measured at the start (so the region no longer inflates
+    σ²), and again on every stage's new points (resampling resets the weights); the noise is re-measured
+    from the second stage on."""
     from engine.fitting import FitOptions
-    from engine.fitting._pipeline import Landmarks2D, photo_noise, stage_refresh
+    from engine.fitting._landmarks import Landmarks2D
+    from engine.fitting._noise import measure, photo_noise
+    from engine.fitting._pipeline import stage_refresh
     from engine.fitting._stages import Stage
+    from engine.fitting._start import PRIOR_WEIGHT
 
-    _, obj, x, _ = region_scene
-    prior0 = obj.shape_prior.copy()
-    try:
-        gaussian = photo_noise(obj, x, FitOptions(photo_likelihood="gaussian"))
-        assert np.all(obj.point_weights == 1.0) and "robust" not in gaussian
-        obj.shape_prior = prior0.copy()
-        noise = photo_noise(obj, x, FitOptions(photo_likelihood="blocks"))
-        assert noise["robust"]["likelihood"] == "blocks" and obj.point_weights.min() < 0.5
-        assert noise["sigma2"] < gaussian["sigma2"]                   # the region no longer inflates it
-        hook = stage_refresh(tiny_model, Landmarks2D(None, None, None), noise)
-        for index in (0, 1):
-            hook(obj, Stage(index, 0.0, 10, 2000), x)
-            assert obj.K == 2000 and obj.point_weights.min() < 0.5
-        assert len(noise["updates"]) == 1
-    finally:
-        obj.shape_prior = prior0
-        obj.set_point_weights(None)
-
-
-def test_unknown_photo_likelihood_is_refused():
-    from engine.fitting import FitOptions
-
-    with pytest.raises(ValueError, match="photo_likelihood"):
-        FitOptions(photo_likelihood="cauchy").validate()
+    _, beard, x, _ = region_scene
+    # a fresh objective on the same photo: the stages' hook resamples it and the combined objective takes
+    # its priors over
+    obj = Objective(tiny_model, beard.photo, beard.layout, beard.camera0, None, n_points=3000, rng=0)
+    gaussian = measure(obj, x, 0.0)                               # the unweighted residuals' noise
+    assert np.all(obj.point_weights == 1.0)
+    noise = photo_noise(obj, x, 2.0 * PRIOR_WEIGHT, 0.0, False)
+    assert noise.robust["likelihood"] == "blocks" and obj.point_weights.min() < 0.5
+    assert noise.start.sigma2 < gaussian.sigma2                   # the region no longer inflates it
+    assert noise.measured and noise.lam == noise.start.lam and noise.updates == []
+    multi = MultiPhotoObjective([obj], MultiLayout.from_layouts([obj.layout], tiny_model.n_shape))
+    hook = stage_refresh(tiny_model, [Landmarks2D(None, None)], [noise], [FitOptions(blur=(0.0, 0.0))])
+    for index in (0, 1):
+        hook(multi, Stage(index, 0.0, 10, 2000), x)
+        assert obj.K == 2000 and obj.point_weights.min() < 0.5
+        assert noise.robust["likelihood"] == "blocks"
+    assert len(noise.updates) == 1 and noise.updates[0].robust == noise.robust

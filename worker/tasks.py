@@ -42,7 +42,7 @@ log = logging.getLogger("facefit.worker")
 def _population_threads(settings):
     """The fit's population threads (``FACEFIT_FIT_THREADS``; 0: two when two CPUs are free now)."""
     from engine._threads import free_cpus
-    from engine.objective._objective import set_population_threads
+    from engine.objective import set_population_threads
 
     before = set_population_threads(settings.fit_threads or free_cpus(1))
     try:

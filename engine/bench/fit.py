@@ -239,7 +239,7 @@ def run_speed(args, model, results):
     rows, rec = [], []
     import numba
 
-    from engine.objective._objective import set_population_threads
+    from engine.objective import set_population_threads
 
     # "2": BLAS and numba on two threads each; "1+1": one each, the population halved between this
     # thread and a helper (set_population_threads(2), what `facefit fit` uses on a free machine)

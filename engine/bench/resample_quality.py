@@ -143,7 +143,7 @@ def mean_face(faces, landmark_ids: np.ndarray, reference: np.ndarray, iterations
 
 def folded_triangles(resampler, scan, face) -> int:
     """Triangles of surface patches whose normal opposes the scan's at the closest point (grid folds)."""
-    from engine.registration.resample._surface import SurfaceProjector
+    from engine.registration.resample import SurfaceProjector
 
     tri, v = resampler.triangles, face.vertices
     normal = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])

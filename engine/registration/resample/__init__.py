@@ -16,5 +16,6 @@ grids are subdivided (2x per level) until the sampling density matches the scan'
 
 from ._layout import Layout, face_layout, reference_landmarks
 from ._resampler import PatchResampler
+from ._surface import SurfaceProjector
 
-__all__ = ["PatchResampler", "face_layout", "Layout", "reference_landmarks"]
+__all__ = ["PatchResampler", "face_layout", "Layout", "reference_landmarks", "SurfaceProjector"]

@@ -190,7 +190,7 @@ def test_a_child_that_reads_the_photo_itself_is_taken_for_that_photo_only(shared
     image = load_image(path)
     here = _detect._detect_here(image, True)
     _detect.discard_prefetches()
-    child = subprocess.Popen(_detect.child_command("_prefetch_file_child") + [str(path), "none"],
+    child = subprocess.Popen(_detect.child_command("prefetch_file_child") + [str(path), "none"],
                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_detect.child_environment())
     _detect.adopt_prefetch(child)
     flipped = np.ascontiguousarray(image[:, ::-1])

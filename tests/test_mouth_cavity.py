@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from engine.fitting._expression import fit_view
+from engine.fitting._expression import ShapeWithExpression, fit_view
 from engine.model import synthetic_model
 from engine.objective import RHO, Objective, ParameterLayout
 from engine.render import Camera, Light, boundary_loops, mouth_cavity, render
@@ -118,14 +118,13 @@ def test_neutral_expression_closes_the_mean_mouth():
 def test_the_fit_sees_the_expression_relative_to_its_prior_centre():
     m = _cut_mouth(synthetic_model(resolution=64, n_expression=3))
     e = m.neutral_expression()
-    view = fit_view(m, m.n_shape, True, "neutral")
+    view = fit_view(m, m.n_shape, True)
     zero = np.zeros(view.n_shape)
     np.testing.assert_allclose(view.shape(zero), m.shape(None, e), atol=1e-4)
     np.testing.assert_allclose(view.shape_mean, m.shape(None, e), atol=1e-4)   # the view's mean: at the centre
     alpha, expression = view.split(zero)
     assert not np.any(alpha) and np.allclose(expression, e)                    # the model's coefficients
-    mean = fit_view(m, m.n_shape, True, "mean")
-    assert np.array_equal(mean.shape_mean, m.shape_mean) and not np.any(mean.split(zero)[1])
+    assert fit_view(m, m.n_shape, False).n_shape == m.n_shape                    # identity only
 
 
 def test_the_cavity_makes_an_open_mouth_over_a_closed_one_cost():
@@ -149,7 +148,7 @@ def test_the_cavity_makes_an_open_mouth_over_a_closed_one_cost():
     light = Light(direction=[0.2, -0.3, -0.93], ambient=[0.5, 0.55, 0.5], diffuse=[0.45, 0.4, 0.4])
     photo = render(m.shape(None, closed), np.clip(m.colour(), 0, 1), m.triangles, cam, light,
                    background=np.array([0.0, 0.0, 0.0])).to_uint8()     # the mouth's interior is dark
-    view = fit_view(m, m.n_shape, True, "mean")                # coefficients [α, e]
+    view = ShapeWithExpression(m, m.n_shape, 1, np.zeros(1))  # coefficients [α, e], e from the scans' mean
     lay = ParameterLayout(view.n_shape, m.n_colour)
     x_open = lay.vector(np.zeros(view.n_shape), np.zeros(m.n_colour), light)
     x_closed = x_open.copy()

@@ -154,15 +154,13 @@ def test_stratified_points_estimate_a_smooth_field_with_less_variance():
     assert np.var(strat) < 0.3 * np.var(uniform)
 
 
-def test_objective_sampling_modes(scene):
+def test_objective_points_depend_on_the_seed_only(scene):
+    """Stratified points: the same seed draws the same points, another seed others, both near the optimum."""
     obj, x = scene
-    energies = {}
-    for mode in ("stratified", "random"):
-        other = Objective(obj.model, obj.photo, obj.layout, obj.camera0, obj.landmarks2d, n_points=400, rng=0,
-                          sampling=mode)
+    energies = []
+    for seed in (0, 0, 1):
+        other = Objective(obj.model, obj.photo, obj.layout, obj.camera0, obj.landmarks2d, n_points=400, rng=seed)
         assert other.K == 400
-        energies[mode] = other.energy_full(x[None])[0]
-    assert energies["stratified"] != energies["random"]        # different points, both near the true optimum
-    assert max(energies.values()) < 1e-3
-    with pytest.raises(ValueError, match="sampling must be one of"):
-        Objective(obj.model, obj.photo, obj.layout, obj.camera0, obj.landmarks2d, n_points=400, sampling="grid")
+        energies.append(other.energy_full(x[None])[0])
+    assert energies[0] == energies[1] and energies[0] != energies[2]
+    assert max(energies) < 1e-3 + 2 * other.penalty / other.K     # a silhouette point or two may miss the face

@@ -185,13 +185,11 @@ def test_options_are_validated():
         FitOptions(same_moment="yes").validate()
 
 
+# --------------------------------------------------------------------------- one expression for all
 FAST = {"population": 30, "generations": 60, "n_points": 1000, "same_moment": True}
 
 
-# --------------------------------------------------------------------------- one expression for all
 def test_a_shared_expression_layout_has_one_expression_block():
-    from engine.objective import ParameterLayout
-
     ns, ne, nc = 20, 4, 20
     layouts = [ParameterLayout(ns + ne, nc) for _ in range(3)]
     own = MultiLayout.from_layouts(layouts, ns)
@@ -278,7 +276,6 @@ def test_photos_of_one_moment_share_one_expression(expressive):
 
 
 # --------------------------------------------------------------------------- fits of one moment
-
 @pytest.fixture(scope="module")
 def moment_fit(tiny_model):
     """A default fit of two photos of one moment: ``(model, images, landmarks, result)``."""

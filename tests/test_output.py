@@ -218,7 +218,7 @@ def test_report_has_documented_keys_and_is_json(model, fitted):
 def test_report_photo_only_fit(model, fitted):
     from dataclasses import replace
 
-    report = make_report(fitted.with_view(landmarks2d_input=None, landmark_residuals_px=None), model)
+    report = make_report(fitted.with_view(landmarks2d_input=None, landmark_residuals_px=None, landmarks_source=None), model)
     assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
     assert report["landmark_residuals_px"]["mean"] is None
     json.dumps(report, allow_nan=False)

@@ -7,10 +7,10 @@ import io
 import numpy as np
 import pytest
 
-from engine.landmarks._noise import GROUPS, LandmarkNoise, face_size, fit_student_t
+from engine.landmarks import GROUPS, LandmarkNoise, face_size, fit_student_t
 from engine.objective import Objective, ParameterLayout
 from engine.pose._contour import ContourRows
-from engine.pose._landmark_fit import fit_landmarks, focal_prior
+from engine.pose import fit_landmarks, focal_prior
 from engine.render import Camera, Light, render
 
 from conftest import photo_of
@@ -107,7 +107,7 @@ def test_contour_rows_pick_the_silhouette(tiny_model):
 def test_map_landmark_fit_recovers_the_camera(scene):
     """From exact landmarks the MAP fit finds the pose and a focal near the truth under the prior."""
     m, img, lay, cam, x, lm, a = scene
-    sigma = LandmarkNoise.given(0.005).sigma_px(lm)
+    sigma = LandmarkNoise(np.full(68, 0.005), 2.0).sigma_px(lm)       # an annotation trusted to 0.5 %
     est = fit_landmarks(lm, m, img.shape[:2], sigma_px=sigma, nu=2.0, prior=focal_prior(img.shape[:2]),
                         n_shape=m.n_shape)
     resid = np.linalg.norm(est.camera.project(m.landmark_positions(est.alpha)) - lm, axis=1)
@@ -152,7 +152,7 @@ def test_compiled_pose_step_is_the_numpy_loop(nu, monkeypatch):
 def test_focal_search_steps_over_focals_without_a_pose():
     """A focal whose pose solve fails (the mirrored solution behind the camera) is ruled out, not the
     whole search; only when every focal fails is its error raised."""
-    from engine.pose import _focal_search
+    from engine.pose._pnp import _focal_search
 
     def make(f):
         if f < 900:
@@ -264,12 +264,10 @@ def test_photo_noise_estimate_matches_the_noise_put_in(tiny_model, blur):
     assert est["n_eff"] == pytest.approx(expected, rel=0.5)
 
 
-@pytest.mark.parametrize("estimator, drop", [("correlation", 0.5), ("score", 0.8)])
-def test_photo_noise_is_re_estimated_at_the_fit(tiny_model, estimator, drop):
+def test_photo_noise_is_re_estimated_at_the_fit(tiny_model):
     """The start's residuals hold the start's misfit: re-measured at the true parameters the noise
     (and so λ) drops to the noise put in, and every other term is rescaled by the same factor."""
-    from engine.fitting import FitOptions
-    from engine.fitting._pipeline import photo_noise, update_photo_noise
+    from engine.fitting._noise import photo_noise, update_photo_noise
 
     m = tiny_model
     clean, cam, light, a, b, rng = _front_render(m, 5, 0.5)
@@ -279,30 +277,30 @@ def test_photo_noise_is_re_estimated_at_the_fit(tiny_model, estimator, drop):
     lay.x_init = start = lay.vector(0 * a, 0 * b, light)       # the mean face and mean colour
     obj = Objective(m, img, lay, cam, np.zeros((len(m.landmarks), 2)), n_points=4000, rng=0,
                     shape_prior=5e-5, colour_prior=5e-5, landmark_sigma=5.0)
-    opts = FitOptions(photo_noise_estimator=estimator, photo_likelihood="gaussian")   # the noise put in: unweighted
-    noise = photo_noise(obj, start, opts)
+    noise = photo_noise(obj, start, 1e-4, 0.0, photo_only=False)
     prior0, lm0 = obj.shape_prior.copy(), obj.landmark_weight
-    assert noise["lambda"] == noise["lambda_start"]
+    assert noise.measured and noise.lam == noise.start.lam
     update_photo_noise(obj, truth, noise)
     # the photo is sampled bilinearly between pixels: white noise of variance s² reads as
     # s² ((1-f)² + f²)((1-g)² + g²) at sub-pixel offsets (f, g), between s²/4 and s² (+ 8-bit steps)
-    assert 0.25 * 0.02 ** 2 < noise["sigma2"] < 1.1 * 0.02 ** 2
-    assert noise["lambda"] < drop * noise["lambda_start"]
-    factor = noise["lambda"] / noise["lambda_start"]
+    assert 0.25 * 0.02 ** 2 < noise.current.sigma2 < 1.1 * 0.02 ** 2
+    assert noise.lam < 0.8 * noise.start.lam
+    factor = noise.lam / noise.start.lam
     assert np.allclose(obj.shape_prior, prior0 * factor)
     assert obj.landmark_weight == pytest.approx(lm0 * factor)
-    assert len(noise["updates"]) == 1
-    fixed = photo_noise(obj, start, FitOptions(photo_noise="fixed"))
+    assert len(noise.updates) == 1
+    assert noise.to_dict()["lambda"] == noise.lam and len(noise.to_dict()["updates"]) == 1
+    alone = photo_noise(obj, start, 1e-4, 0.0, photo_only=True)
     before = obj.shape_prior.copy()
-    update_photo_noise(obj, truth, fixed)                       # a fixed noise stays fixed
-    assert np.array_equal(obj.shape_prior, before) and "updates" not in fixed
+    update_photo_noise(obj, truth, alone)                       # photo only: the prior's unit stays
+    assert np.array_equal(obj.shape_prior, before) and alone.lam == 1e-4 and not alone.updates
 
 
 @pytest.mark.parametrize("shared", [False, True])
 def test_photo_noise_counts_correlated_channels_once(tiny_model, shared):
     """Noise independent per channel is three observations per point; the same noise in all three
     channels (a shading misfit moves them together) is one, and λ is three times larger."""
-    from engine.fitting._pipeline import measure_photo_noise
+    from engine.fitting._noise import measure
 
     m = tiny_model
     clean, cam, light, a, b, rng = _front_render(m, 3, 0.3)
@@ -310,18 +308,18 @@ def test_photo_noise_counts_correlated_channels_once(tiny_model, shared):
     lay = ParameterLayout(m.n_shape, m.n_colour)
     lay.x_init = x = lay.vector(a, b, light)
     obj = Objective(m, clean + noise, lay, cam, None, n_points=4000, rng=0)
-    est = measure_photo_noise(obj, x, 0.0, estimator="correlation")
-    assert est["channels"] == pytest.approx(1.0 if shared else 3.0, rel=0.1)
-    assert est["lambda"] == pytest.approx(2 * est["sigma2"] / (est["n_eff"] * est["channels"] / 3), rel=1e-9)
-    score = measure_photo_noise(obj, x, 0.0)          # the default keeps the correlation-area value beside it
-    assert score["estimator"] == "score" and score["lambda_correlation"] == pytest.approx(est["lambda"], rel=1e-12)
+    est = measure(obj, x, 0.0)
+    assert est.channels == pytest.approx(1.0 if shared else 3.0, rel=0.1)
+    # the correlation-area value, kept beside the score estimator's
+    assert est.lambda_correlation == pytest.approx(2 * est.sigma2 / (est.n_eff * est.channels / 3), rel=1e-9)
+    assert est.estimator == "score" and est.lam != est.lambda_correlation
 
 
 def test_block_scale_is_the_likelihoods_own_noise_scale():
     """The information equality's λ = tr B / tr H: for residuals independent per point it is 2σ²/K,
     the exact Gaussian likelihood of the K points; when points come in clusters of m sharing one
     residual (and one Jacobian), they carry the evidence of one point each and λ is m times that."""
-    from engine.objective._information import block_scale
+    from engine.objective import block_scale
 
     g = np.random.default_rng(4)
     K, n, sigma = 6000, 5, 0.04
@@ -342,7 +340,7 @@ def test_block_scale_is_the_likelihoods_own_noise_scale():
 def test_score_noise_follows_the_noise_variance(tiny_model):
     """On a render at its true parameters: twice the noise, four times the λ (the residual is the
     noise; the photo's own gradient in the Jacobian keeps λ a constant factor above 2σ²/K)."""
-    from engine.objective._information import score_noise
+    from engine.objective import score_noise
 
     m = tiny_model
     clean, cam, light, a, b, rng = _front_render(m, 11, 0.3)
@@ -359,8 +357,8 @@ def test_score_noise_follows_the_noise_variance(tiny_model):
 def test_score_noise_needs_blocks_and_a_shape(tiny_model):
     """Too few blocks (a face a few correlation lengths wide) or no shape coefficient: no value, and
     the photo noise keeps the correlation-area estimate."""
-    from engine.fitting._pipeline import measure_photo_noise
-    from engine.objective._information import score_noise
+    from engine.fitting._noise import measure
+    from engine.objective import score_noise
 
     m = tiny_model
     clean, cam, light, a, b, rng = _front_render(m, 2, 0.3)
@@ -370,5 +368,5 @@ def test_score_noise_needs_blocks_and_a_shape(tiny_model):
     obj = Objective(m, img, lay, cam, None, n_points=800, rng=0)
     assert score_noise(obj, x, 200.0)["lambda"] is None                       # one or two blocks
     assert score_noise(obj, x, 3.0, columns=np.zeros(0, np.int64))["lambda"] is None
-    est = measure_photo_noise(obj, x, 0.0)
-    assert est["estimator"] == "score" and est["lambda"] != est["lambda_correlation"]
+    est = measure(obj, x, 0.0)
+    assert est.estimator == "score" and est.lam != est.lambda_correlation

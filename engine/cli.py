@@ -142,7 +142,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     from engine._paths import default_model_path
     from engine.io import ImageError, load_image
     from engine.landmarks import NoFaceError, parse_landmarks
-    from engine.landmarks._detect import adopt_prefetch
+    from engine.landmarks import adopt_prefetch
 
     for child in children:
         adopt_prefetch(child)
@@ -175,30 +175,27 @@ def _run_fit(args: argparse.Namespace) -> int:
         landmarks = [None] * len(photos)
     else:
         landmarks = ["detect"] * len(photos)
-    several = len(photos) > 1
-    image, landmarks = (images, landmarks) if several else (images[0], landmarks[0])
     options = {key: value for key, value in (("population", args.population), ("generations", args.generations),
                                             ("iterations", args.iterations), ("time_limit", args.time_limit),
                                             ("seed", args.seed), ("landmark_convention", args.landmark_convention))
                if value is not None}
     if args.same_moment:
-        options["shared_expression"] = True
+        options["same_moment"] = True
     if args.focal is not None:
         options.update(focal=args.focal, focal_source="given")
     else:
-        from engine.io import exif_focal_options
-        exif = [exif_focal_options(p.read_bytes(), im.shape) for p, im in zip(photos, images)]
-        if all(e == exif[0] for e in exif):   # one focal for every photo (one camera), else each searched
-            options.update(exif[0])
+        from engine.io import exif_focal_for_photos
+        options.update(exif_focal_for_photos([p.read_bytes() for p in photos], [im.shape for im in images]))
     rng = np.random.default_rng(args.seed) if args.seed is not None else None
 
-    from engine.fitting import FitError, FitOptions, fit, fit_multi
-    from engine.objective._kernel import preload
+    from engine.fitting import FitError, FitOptions, fit
     from engine._threads import free_cpus
-    from engine.objective._objective import set_population_threads
+    from engine.objective import preload_kernels, set_population_threads
+    from engine.pose import preload_kernels as preload_pose_kernels
     from engine.output import write_outputs
 
-    preload()   # numba's kernels load while the landmarks are detected in the other process
+    preload_kernels()   # numba's kernels load while the landmarks are detected in the other process
+    preload_pose_kernels()
     threads_before = set_population_threads(args.threads or free_cpus(1 + _detecting()))
     gc.freeze()  # the collector need not re-scan the imported modules (numba's are large) ...
     gc.enable()
@@ -216,21 +213,17 @@ def _run_fit(args: argparse.Namespace) -> int:
     layout = _Background(prepare)
     progress = _Progress(enabled=not args.quiet, method=args.method, on_first=layout.start)
     try:
-        if several:
-            result = fit_multi(images, model, method=args.method, landmarks=landmarks, options=fit_options,
-                               rng=rng, callback=progress, names=[str(p) for p in photos])
-        else:
-            result = fit(image, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
-                         callback=progress)
+        result = fit(images, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
+                     callback=progress, names=[str(p) for p in photos])
     except NoFaceError as exc:
-        raise CommandError(str(exc) if several else f"{photos[0]}: {exc}") from None
+        raise CommandError(str(exc)) from None
     except FitError as exc:  # input the fit cannot use; anything else is a bug and keeps its traceback
         raise CommandError(str(exc)) from None
     finally:
         progress.close()
         layout.join()
         set_population_threads(threads_before)
-    paths = write_outputs(result, model, image, args.out, texture=args.texture)
+    paths = write_outputs(result, model, images, args.out, texture=args.texture)
     energy = getattr(result, "energy", float("nan"))
     for warning in getattr(result, "warnings", []):
         print(f"facefit fit: warning: {warning}", file=sys.stderr)
@@ -257,7 +250,7 @@ def _start_detection(args: argparse.Namespace) -> list:
     env = dict(os.environ)
     package_root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
-    code = "from engine.landmarks._detect import _prefetch_file_child; _prefetch_file_child()"  # child_command()
+    code = "from engine.landmarks import prefetch_file_child; prefetch_file_child()"  # child_command()
     children = []
     for photo, detect in zip(args.photo, wanted):
         if detect:
@@ -277,10 +270,9 @@ def _detecting() -> bool:
 
 def _prepare_bake(model):
     def prepare() -> None:
-        from engine.output._artefacts import _one_blas_thread
-        from engine.output._texture import prepare_bake
+        from engine.output import one_blas_thread, prepare_bake
 
-        with _one_blas_thread():   # as the outputs would make it
+        with one_blas_thread():   # as the outputs would make it
             prepare_bake(model)
     return prepare
 

@@ -20,7 +20,7 @@ number ``K`` of sample points in every photo and the landmark term is in units o
 proportional to the face's size in that photo, so a 12 MP photo weighs as much as a 512² one.
 
 ``c_p`` is the photo's weight (``photo_weights``): with the photo term's noise estimated per photo
-(``engine.fitting._pipeline.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
+(``engine.fitting._noise.photo_noise``: photo ``p``'s objective is ``E_I + λ_p (…)`` with
 ``λ_p = 2σ_p²/N_eff,p``), ``c_p = λ/λ_p`` makes the sum ``Σ_p (λ/λ_p) E_I,p + λ (Σ_p nll_p + prior)``:
 every photo's colour term divided by its own noise factor, ``λ`` times one joint negative
 log-likelihood (:meth:`MultiPhotoObjective.nats`), the priors once at the common unit ``λ``.
@@ -32,8 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._formation import colour_jacobian, landmark_jacobian
 from ._objective import Objective
-from ._params import N_RHO, RHO, RHO_NAMES, FreeVector, ParameterLayout
+from ._params import N_RHO, RHO, FreeVector, ParameterLayout
 
 __all__ = ["MultiLayout", "MultiPhotoObjective"]
 
@@ -130,8 +131,8 @@ class MultiLayout(FreeVector):
 
     def sgd_groups(self) -> np.ndarray:
         """SGD step-size groups (free parameters only): shared shape, shared colour, then the
-        single-photo groups of each photo's ρ (every photo's rotation shares one group, …) and
-        the expressions (:func:`engine.fitting._stages.sgd_groups` for one photo)."""
+        groups of each photo's ρ (every photo's rotation shares one group, …); the expressions
+        share the shape's group."""
         table = {"rot_x": 2, "rot_y": 2, "rot_z": 2, "trans_x": 3, "trans_y": 3, "trans_z": 4,
                  "log_focal": 5, "ambient_r": 6, "ambient_g": 6, "ambient_b": 6, "diffuse_r": 7,
                  "diffuse_g": 7, "diffuse_b": 7, "light_azimuth": 8, "light_elevation": 8,
@@ -142,7 +143,7 @@ class MultiLayout(FreeVector):
             r0 = self.rho_start(p)
             for name, i in RHO.items():
                 label[r0 + i] = table.get(name, 10)
-            label[self.expression_slice(p)] = 11
+            label[self.expression_slice(p)] = 0       # the expression steps with the shape it deforms
         _, dense = np.unique(label[self.free_index], return_inverse=True)
         return dense
 
@@ -188,7 +189,7 @@ class MultiPhotoObjective:
         self.nfev = 0
         self.model = first.model
         self.consistency: list = []       # [term, (a, b), λ_ab]: photos of one moment (add_consistency)
-        self.consistency_report: list = []     # what the fit measured of them (engine.fitting._multi)
+        self.consistency_report: list = []     # what the fit measured of them (engine.fitting._one_moment)
         self.shared_albedo, self.shared_albedo_report = False, None
 
     def add_consistency(self, term, pair: tuple[int, int], lam: float | None) -> None:
@@ -421,13 +422,6 @@ class MultiPhotoObjective:
         H = scale * (Jf.T @ Jf)
         if obj.landmarks2d is not None and obj.landmark_weight > 0:
             d, Jl = landmark_jacobian(obj, xp, cols)
-            if obj.lm_shift is not None:        # the groups' shared shifts: their own Gauss–Newton rows
-                sh = obj.lm_shift
-                wc = sh.shift_prec * obj.landmark_weight / lam_p
-                for a in range(2):
-                    (d[:, a], c), (Jl[:, a], Jc) = sh.split(d[:, a]), sh.project_rows(Jl[:, a])
-                    g += (wc * c) @ Jc
-                    H += (Jc * wc[:, None]).T @ Jc
             q = np.sum(d * d, 1) * obj.lm_inv_s2
             nu = obj.lm_nu
             # dρ/dq of ρ(q) = q/2 (Gaussian) or (ν+2)/2 log(1 + q/ν), times dq/d(d²), in nats
@@ -464,173 +458,3 @@ class MultiPhotoObjective:
             out.append(sel)
             start += obj.K
         return out
-
-
-# --------------------------------------------------------------------------- local quadratic models
-def colour_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray | None = None):
-    """The colour residuals ``r = I_photo − I_model`` of one photo's objective at ``x_full`` and their
-    Jacobian: ``(r (3, K), valid (K,), J (3, K, len(cols)))`` over the single-photo vector's entries
-    ``cols`` (default all). The model of :meth:`Objective.energy_and_gradient` (its residuals, the
-    bilinear photo gradient, the linearised normals) differentiated per point: its colour gradient is
-    ``Σ 2 r·J / K`` over the visible points (a test holds the two together); both carry the points' robust
-    weights (``√w r``, ``√w J``). An invisible point's
-    rows are 0 (its cost is the constant penalty).
-    """
-    from ..render import LUMINANCE
-    from ._objective import _euler_derivatives, euler_matrices
-    from ._params import light_direction
-
-    x = np.asarray(x_full, np.float64)
-    ns, nc, r0 = obj.ns, obj.nc, obj.layout.rho0
-    cols = np.arange(len(x)) if cols is None else np.asarray(cols, np.int64)
-    rho = x[r0:]
-    g = lambda name, n=1: rho[RHO[name]:RHO[name] + n]  # noqa: E731
-    S = obj.s_mean + np.tensordot(x[:ns], obj.s_basis, 1)
-    C = obj.c_mean + np.tensordot(x[ns:ns + nc], obj.c_basis, 1)
-    Q = euler_matrices(rho[0:3]) @ obj.R0
-    dRd = _euler_derivatives(rho[0:3])
-    Xc = Q @ S + (obj.T0 + rho[3:6])[:, None]
-    f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
-    z = Xc[2]
-    u, v = f * Xc[0] / z + cx, f * Xc[1] / z + cy
-    m_raw = obj.n_ref + np.tensordot(x[:ns] - obj.alpha_ref, obj.n_basis, 1)
-    m_len = np.maximum(np.linalg.norm(m_raw, axis=0), np.sqrt(1e-3))
-    n0 = m_raw / m_len
-    N = Q @ n0
-    az, el = rho[RHO["light_azimuth"]], rho[RHO["light_elevation"]]
-    d = light_direction(az, el)
-    ndl = d @ N
-    lit = obj.lit.astype(np.float64)              # 0 in the mouth's cavity
-    lam, lam_on = lit * np.maximum(ndl, 0), lit * (ndl > 0)
-    amb, dif, gain = g("ambient_r", 3), g("diffuse_r", 3), g("gain_r", 3)
-    ks, nu, con = rho[RHO["specular"]], rho[RHO["shininess"]], rho[RHO["contrast"]]
-    xlen = np.linalg.norm(Xc, axis=0)
-    w = -Xc / xlen
-    nw, dw = np.sum(N * w, 0), d @ w
-    rv = np.maximum(2 * ndl * nw - dw, 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        spec = lit * np.where(rv > 0, rv ** nu, 0.0)
-        dspec = lit * np.where(rv > 0, nu * rv ** (nu - 1), 0.0)
-        logrv = np.where(rv > 0, np.log(np.where(rv > 0, rv, 1.0)), 0.0)
-    L = C * (amb[:, None] + dif[:, None] * lam) + ks * dif[:, None] * spec        # (3, K)
-    M = con * np.eye(3) + (1 - con) * np.outer(np.ones(3), LUMINANCE)
-    Mg = -M * gain[None, :]                        # d r / d L (the same 3x3 at every point)
-    # the photo's bilinear gradient at (u, v), as the objective's gradient takes it
-    img, W = obj._img_flat, obj.width
-    uc, vc = np.clip(u, 0, obj.width - 1.001), np.clip(v, 0, obj.height - 1.001)
-    x0, y0 = uc.astype(np.int64), vc.astype(np.int64)
-    fx, fy = (uc - x0)[:, None], (vc - y0)[:, None]
-    i00 = y0 * W + x0
-    I00, I01, I10, I11 = (img[i].astype(float) for i in (i00, i00 + 1, i00 + W, i00 + W + 1))
-    Ju = ((1 - fy) * (I01 - I00) + fy * (I11 - I10)).T                            # (3, K)
-    Jv = ((1 - fx) * (I10 - I00) + fx * (I11 - I01)).T
-    sample = ((1 - fx) * (1 - fy) * I00 + fx * (1 - fy) * I01 + (1 - fx) * fy * I10 + fx * fy * I11).T
-    res = sample - (-Mg @ L + g("offset_r", 3)[:, None])
-    valid = ((u >= 0) & (u <= obj.width - 1) & (v >= 0) & (v <= obj.height - 1) & (z > 1e-3)
-             & (np.sum(N * Xc, 0) < 0))                  # inside the photo, in front, facing the camera
-    # per point: d r / d Xc, d r / d N, d r / d d (3 x 3 each, channel x coordinate)
-    refl = 2 * ndl * N - d[:, None]
-    drv_dX = -(refl - np.sum(refl * w, 0) * w) / xlen
-    h_lam, h_rv = C * dif[:, None] * lam_on, ks * dif[:, None] * dspec                 # (3, K) dL/dlam, dL/drv
-    dudX = np.stack([f / z, np.zeros_like(z), -(u - cx) / z])
-    dvdX = np.stack([np.zeros_like(z), f / z, -(v - cy) / z])
-    dX = (Ju[:, None] * dudX[None] + Jv[:, None] * dvdX[None]
-          + np.einsum("ac,ck,dk->adk", Mg, h_rv, drv_dX))
-    dN = np.einsum("ac,ck,dk->adk", Mg, h_lam, np.broadcast_to(d[:, None], N.shape)) + np.einsum(
-        "ac,ck,dk->adk", Mg, h_rv, 2 * nw * d[:, None] + 2 * ndl * w)
-    dd = np.einsum("ac,ck,dk->adk", Mg, h_lam, N) + np.einsum("ac,ck,dk->adk", Mg, h_rv, 2 * nw * N - w)
-    dS = np.einsum("adk,de->aek", dX, Q)
-    dm = np.einsum("adk,de->aek", dN, Q)
-    dm = (dm - np.einsum("aek,ek,fk->afk", dm, n0, n0)) / m_len
-    J = np.zeros((3, len(res[0]), len(cols)))
-    sel = np.flatnonzero(cols < ns)
-    if len(sel):            # d r_a / d α_i = Σ_d (dS_ad s_i,d + dm_ad n_i,d): a product per channel
-        rows = np.concatenate([obj.s_basis[cols[sel]], obj.n_basis[cols[sel]]], 1)       # (i, 6, K)
-        J[:, :, sel] = np.matmul(np.concatenate([dS, dm], 1).transpose(0, 2, 1)[:, :, None, :],
-                                 rows.transpose(2, 1, 0)[None])[:, :, 0, :]
-    sel = np.flatnonzero((cols >= ns) & (cols < ns + nc))
-    if len(sel):
-        dC = Mg[:, :, None] * (amb[:, None] + dif[:, None] * lam)[None]            # (3, 3, K)
-        J[:, :, sel] = np.matmul(dC.transpose(0, 2, 1)[:, :, None, :],
-                                 obj.c_basis[cols[sel] - ns].transpose(2, 1, 0)[None])[:, :, 0, :]
-    dd_daz = np.array([np.cos(az) * np.cos(el), 0.0, np.sin(az) * np.cos(el)])
-    dd_del = np.array([-np.sin(az) * np.sin(el), -np.cos(el), np.cos(az) * np.sin(el)])
-    G = gain[:, None] * L
-    for jj in np.flatnonzero(cols >= r0):
-        name = RHO_NAMES[cols[jj] - r0]
-        J[:, :, jj] = _rho_column(name, dX, dN, dd, dRd, obj.R0, S, n0, Ju, Jv, u - cx, v - cy, Mg, M, C, L,
-                                  G, lam, spec, logrv, ks, dif, dd_daz, dd_del)
-    J[:, ~valid] = 0.0
-    sw = np.sqrt(obj.point_weights.astype(np.float64))     # the robust likelihood's weights, as the energy has them
-    return res * sw, valid, J * sw[None, :, None]
-
-
-def _rho_column(name, dX, dN, dd, dRd, R0, S, n0, Ju, Jv, du, dv, Mg, M, C, L, G, lam, spec, logrv, ks, dif,
-                dd_daz, dd_del) -> np.ndarray:
-    """``d r / d ρ_name`` (3, K) at every point (see :func:`colour_jacobian`)."""
-    from ..render import LUMINANCE
-
-    if name in ("rot_x", "rot_y", "rot_z"):
-        A = dRd["xyz".index(name[-1])] @ R0
-        return np.einsum("adk,dk->ak", dX, A @ S) + np.einsum("adk,dk->ak", dN, A @ n0)
-    if name in ("trans_x", "trans_y", "trans_z"):
-        return dX[:, "xyz".index(name[-1])]
-    if name == "log_focal":
-        return Ju * du + Jv * dv
-    c = {"r": 0, "g": 1, "b": 2}.get(name[-1])
-    if name.startswith("ambient_"):
-        return Mg[:, c:c + 1] * C[c]
-    if name.startswith("diffuse_"):
-        return Mg[:, c:c + 1] * (C[c] * lam + ks * spec)
-    if name == "light_azimuth":
-        return np.einsum("adk,d->ak", dd, dd_daz)
-    if name == "light_elevation":
-        return np.einsum("adk,d->ak", dd, dd_del)
-    if name == "specular":
-        return Mg @ (dif[:, None] * spec)
-    if name == "shininess":
-        return Mg @ (ks * dif[:, None] * spec * logrv)
-    if name.startswith("gain_"):
-        return -M[:, c:c + 1] * L[c]
-    if name.startswith("offset_"):
-        out = np.zeros_like(Ju)
-        out[c] = -1.0
-        return out
-    if name == "contrast":
-        return -(G - LUMINANCE @ G)
-    raise KeyError(name)
-
-
-def landmark_jacobian(obj: Objective, x_full: np.ndarray, cols: np.ndarray):
-    """The landmark residuals (projected landmark vertex − given landmark, px) of one photo's
-    objective at ``x_full`` and their Jacobian: ``(d (68, 2), J (68, 2, len(cols)))`` over the
-    single-photo vector's entries ``cols`` (the projection of :meth:`Objective.energy_and_gradient`)."""
-    from ._objective import _euler_derivatives, euler_matrices
-
-    x = np.asarray(x_full, np.float64)
-    ns, r0 = obj.ns, obj.layout.rho0
-    cols = np.asarray(cols, np.int64)
-    rho = x[r0:]
-    Q = euler_matrices(rho[0:3]) @ obj.R0
-    dRd = _euler_derivatives(rho[0:3])
-    f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
-    Lm = obj.lm_mean + np.tensordot(x[:ns], obj.lm_basis, 1)                    # (3, 68)
-    Xl = Q @ Lm + (obj.T0 + rho[3:6])[:, None]
-    z = Xl[2]
-    u, v = f * Xl[0] / z + cx, f * Xl[1] / z + cy
-    d = np.stack([u, v], 1) - obj.landmarks2d
-    zero = np.zeros_like(z)
-    dP = np.stack([np.stack([f / z, zero, -(u - cx) / z], 1), np.stack([zero, f / z, -(v - cy) / z], 1)], 1)
-    J = np.zeros((len(z), 2, len(cols)))
-    sel = cols < ns
-    if np.any(sel):
-        J[:, :, sel] = np.einsum("lad,de,iel->lai", dP, Q, obj.lm_basis[cols[sel]])
-    for jj in np.flatnonzero(cols >= r0):
-        name = RHO_NAMES[cols[jj] - r0]
-        if name in ("rot_x", "rot_y", "rot_z"):
-            J[:, :, jj] = np.einsum("lad,dl->la", dP, dRd["xyz".index(name[-1])] @ obj.R0 @ Lm)
-        elif name in ("trans_x", "trans_y", "trans_z"):
-            J[:, :, jj] = dP[:, :, "xyz".index(name[-1])]
-        elif name == "log_focal":
-            J[:, :, jj] = np.stack([u - cx, v - cy], 1)
-    return d, J

@@ -58,7 +58,7 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
                                                      "rig): one expression for all of them, and the photos "
                                                      "compared with each other through the shape; default: each "
                                                      "photo its own expression")),
-        # issue 9 item 3 (engine.output): which texture mesh.glb gets
+        # engine.output: which texture mesh.glb gets
         texture=(Literal["photo", "model"], Field("photo", description="mesh.glb's texture: the photo's own "
                                                   "(shading undone, the model colour where the face is hidden) "
                                                   "or the colour model's")),

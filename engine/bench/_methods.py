@@ -6,7 +6,7 @@ from __future__ import annotations
 VARIANTS = {
     # the paper's GA exactly: no ES step on the elite, C_max from the first generation, one point count
     "ga-paper": ("ga", {"ga": {"strategy": "paper", "c_max": "initial", "coarse_points": None}}),
-    # Blanz & Vetter's plain gradient steps (the fit preconditions them since round 15)
+    # Blanz & Vetter's plain gradient steps (the fit preconditions them by default)
     "sgd-plain": ("sgd", {"sgd": {"metric": None}}),
 }
 

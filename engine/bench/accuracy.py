@@ -13,7 +13,7 @@ Detected landmarks are cached in ``bench/results/detected/`` (they do not depend
 ``focal / true`` column is the median of the fitted focal length over the photo's true one (its camera
 file); ``--oracle-focal`` gives every fit that true focal, a diagnostic of what the camera costs.
 
-``--multi`` fits several photos of one person at once (issue 8, ``engine.fit([...])``): james left +
+``--multi`` fits several photos of one person at once (``engine.fit([...])``): james left +
 right; each xpop face's frontal + turned (scored against the frontal ground truth) and all three
 photos (each scored against its own ground truth with that photo's expression); and james + another
 person's photo, which must be flagged while the identity stays within 10 % of the fit without it.
@@ -32,7 +32,7 @@ every fit with the same photo, landmark source, method and seed in an earlier ru
 per row, the mean per-photo difference (each photo's mean over the seeds first), its standard error
 over the photos and how many photos got better: the figure that tells a change from the seeds' luck.
 
-``--multi-cost`` measures what several photos cost (issue 8's targets), each fit in a fresh
+``--multi-cost`` measures what several photos cost, each fit in a fresh
 process: wall and CPU seconds of one 512² dev photo against two (with and without the identity
 check; ``--repeats`` interleaved runs of each, medians), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
 ``.pts`` scaled; ``--cost-options`` may shorten that fit: memory does not depend on the budget).
@@ -425,9 +425,9 @@ def main(argv=None) -> int:
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--out", default=str(RESULTS / "accuracy.json"))
     p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
-    p.add_argument("--multi", action="store_true", help="several photos of one person per fit (issue 8)")
+    p.add_argument("--multi", action="store_true", help="several photos of one person per fit")
     p.add_argument("--strangers", type=int, default=1, help="--multi: xpop faces mixed into james, one per fit")
-    p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos (issue 8)")
+    p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos")
     p.add_argument("--cost-options", type=json.loads, default=None, help="FitOptions of the 8 x 12 MP fit")
     p.add_argument("--repeats", type=int, default=3, help="--multi-cost: runs of each timed case, interleaved")
     p.add_argument("--oracle-focal", action="store_true",

@@ -18,7 +18,7 @@ Experiments (each printed as a markdown table; all figures also written to
   median wall and CPU time (the process and its children: the landmark detection runs in one)
   over ``--e2e-photos`` photos of each of ``--e2e-sets``, the fit's step timings from
   ``report.json``, and the load average around every run (wall times count on a quiet machine).
-* ``--multi`` / ``--multi-cost`` — several photos of one person per fit (issue 8): the accuracy
+* ``--multi`` / ``--multi-cost`` — several photos of one person per fit: the accuracy
   bench's ``python -m engine.bench.accuracy --multi`` / ``--multi-cost``, with its arguments.
 """
 
@@ -376,7 +376,7 @@ def run_e2e(args, results):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--multi" in argv or "--multi-cost" in argv:
-        # issue 8's several-photo bench runs on the accuracy bench's sets (xpop, james, strangers)
+        # the several-photo bench runs on the accuracy bench's sets (xpop, james, strangers)
         from .accuracy import main as accuracy_main
         return accuracy_main(argv)
     p = argparse.ArgumentParser(prog="python -m engine.bench.fit", description=__doc__.split("\n")[0])

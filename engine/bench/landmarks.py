@@ -12,7 +12,7 @@ The dev benchmark's ``.pts`` follow the AFLW2000-3D convention (far-side jaw poi
 projections of 3D jaw vertices, on the cheek), a detector puts them on the silhouette: on
 turned faces the jaw error measures that difference of convention as much as detector error.
 
-With ``--fit`` it also fits the model to every real photo (issue 4, item 9, photo part): once from
+With ``--fit`` it also fits the model to every real photo: once from
 the annotated landmarks and once from the detected ones, and reports the landmark reprojection
 error of the fitted mesh (its 68 landmark vertices projected with the fitted camera) against the
 annotation, in pixels and normalised by the inter-ocular distance, with seconds per fit, and

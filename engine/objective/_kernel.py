@@ -50,8 +50,8 @@ _MAX_INT_EXPONENT = 64          # 6 bits: r, r², r⁴, …, r³²
 _U1, _U2, _U3, _U4, _U5 = (np.uint32(i) for i in range(1, 6))
 
 # LLVM's cost model under-vectorises the kernel's loop (its 64-bit index arithmetic and gathers look
-# expensive). Forcing the vector shape that measured fastest for the instruction set (docs/speed.md,
-# "Round 6") nearly halves the kernel's time: 16 float32 lanes × 2 interleaved with AVX-512, 8 × 1
+# expensive). Forcing the vector shape that measured fastest for the instruction set (docs/speed.md)
+# nearly halves the kernel's time: 16 float32 lanes × 2 interleaved with AVX-512, 8 × 1
 # with AVX2 (where 16-lane or interleaved loops spill registers). These are process-wide LLVM
 # options, so they are set only around the first call of each colour kernel (which compiles it, or
 # loads it from numba's cache — the cached machine code keeps the width) and reset to LLVM's

@@ -36,7 +36,7 @@ FILE_FIELDS = ("image", "landmarks")
 # ---------------------------------------------------------------------- submit
 async def _read_form(request: Request, settings: Settings) -> tuple[list[bytes], list, dict[str, Any]]:
     """The photos' bytes, the raw landmarks (one per photo, None where left out) and the other
-    (text) fields of the multipart body; 1 to ``FACEFIT_MAX_PHOTOS`` 'image' parts (issue 8)."""
+    (text) fields of the multipart body; 1 to ``FACEFIT_MAX_PHOTOS`` 'image' parts."""
     ctype = request.headers.get("content-type", "")
     if not ctype.startswith("multipart/form-data"):
         raise Problem(415, "not-multipart", "Send multipart/form-data",
@@ -133,7 +133,7 @@ async def submit_fit(request: Request, settings: Settings = Depends(get_settings
     params = _parameters(request.app.state.fit_parameters, fields)
     check = functools.partial(_checked_request, params, datas, landmarks_raw, settings=settings, catalogue=catalogue)
     # in a thread: the decode releases the interpreter lock, so the event loop serves the next
-    # requests on the other core meanwhile (shorter tails than on the loop: docs/service.md, round 6)
+    # requests on the other core meanwhile (shorter tails than on the loop: docs/service.md)
     request_doc = await run_in_threadpool(check, decode_slots=decode_slots)
     try:
         job_id = await jobs.submit_async(request_doc, datas[0], owner=principal.owner, more_images=datas[1:])
@@ -254,7 +254,7 @@ def router(fit_parameters: type[FitParametersBase], max_photos: int = 8) -> APIR
                         operation_id=f"get_{name.replace('.', '_')}",
                         responses={200: {"content": {MEDIA_TYPES[name]: {}}, "description": name},
                                    **problem_responses(401, 404, 409, 503)})
-    # a fit of several photos (issue 8): one overlay per further photo
+    # a fit of several photos: one overlay per further photo
     r.add_api_route("/{job_id}/overlay_{index:int}.png", _download_photo_overlay, methods=["GET"], tags=["results"],
                     summary="Download overlay_N.png (several photos: photo N's overlay, N ≥ 2)",
                     response_class=Response, operation_id="get_overlay_n_png",

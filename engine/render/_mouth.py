@@ -4,7 +4,7 @@ A face mesh ends at the inner lips: its mouth is a hole, so an image of the mode
 between the lips and a fit cannot see an open model mouth over a closed one in the photo (the
 model's mean face has its mouth open: most scans do). :func:`mouth_cavity` finds that hole and
 spans it with triangles between its upper and lower edges, which the photo term renders as an
-unlit cavity (``docs/fitting.md``, "The mouth cavity"). A mesh that spans the opening itself (the resampled
+unlit cavity (``docs/fitting.md``, "Image formation"). A mesh that spans the opening itself (the resampled
 model's "membrane" between the inner lips, ``docs/resample.md``) has its own triangles there taken
 as the cavity instead.
 """

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from engine._version import facefit_version
 from engine.io import list_scans, load_scan
 from engine.registration import REGISTRATIONS, RegisteredFace, Registration, register_scans
 
@@ -45,15 +46,6 @@ class BuildReport:
     @property
     def landmark_errors(self) -> np.ndarray:
         return np.array([r.landmark_error_mm for r in self.registered])
-
-
-def _facefit_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("facefit")
-    except Exception:
-        return "unknown"
 
 
 def _peak_memory_mb(processes: int = 1) -> dict[str, float]:
@@ -231,7 +223,7 @@ def _provenance(registration: Registration, scan_dir, names: list[str], faces: l
         "scans": names,
         "source_folder": str(Path(scan_dir).resolve()),
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "facefit_version": _facefit_version(),
+        "facefit_version": facefit_version(),
         "licence": LICENCE,
         "orthonormal": True,
         "shape_total_variance": shape_pca.total_variance,

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
+
+from .._version import facefit_version
 
 #: Schema version of the report; bump when a key changes meaning or disappears.
 REPORT_VERSION = 1
@@ -55,16 +56,6 @@ REPORT_KEYS = {
                    "lambda, blocks, energy, energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each "
                    "photo's mean weight, weight_min, share_of_points_below_half); {} otherwise",
 }
-
-
-@lru_cache(maxsize=1)
-def facefit_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("facefit")
-    except Exception:  # pragma: no cover - running from a tree that is not installed
-        return "unknown"
 
 
 def to_jsonable(value: Any) -> Any:

@@ -146,7 +146,7 @@ def test_fit_starts_from_the_solved_colour(tiny_model, render_face):
 def test_photos_of_one_moment_keep_the_mean_colour(tiny_model):
     """The colour's MAP starts one photo and photos of different moments, not photos of one moment
     (their comparison carries the shape where the colour model fails).
-    (Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
+    A model without an expression space (the tiny one) has them too."""
     from engine.render import Camera, Light, render
 
     m = tiny_model

@@ -290,7 +290,7 @@ def moment_fit(tiny_model):
 
 def test_a_fit_of_one_moment_reports_its_comparison(moment_fit):
     """The comparison's figures are in ``result.consistency``; photos of different moments have none.
-    (Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
+    A model without an expression space (the tiny one) has them too."""
     from engine.fitting import fit
 
     m, images, marks, res = moment_fit
@@ -350,7 +350,7 @@ def test_where_both_photos_miss_the_colour_model_alike_their_colour_terms_weigh_
 
 
 def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(moment_fit):
-    """(Fails while ``same_moment`` needs a model with an expression space: the tiny model has none.)"""
+    """Both photos' point weights are scaled where they disagree beyond the photo noise (shared albedo)."""
     m, images, marks, res = moment_fit
     (found,) = res.consistency["shared_albedo"]
     assert found["photos"] == [1, 2] and found["blocks"] > 0 and len(found["weight_mean"]) == 2
@@ -358,8 +358,7 @@ def test_a_fit_of_one_moment_reports_the_shared_albedo_weights(moment_fit):
 
 def test_three_photos_of_one_moment_each_compared_with_the_first(tiny_model):
     """Three photos: two comparisons (photo 1 with 2, 1 with 3); photo 1's weights are scaled once (the
-    mean of its two pairs' factors), not once per pair. (Fails while ``same_moment`` needs a model
-    with an expression space: the tiny model has none.)"""
+    mean of its two pairs' factors), not once per pair."""
     from engine.fitting import fit
 
     m = tiny_model

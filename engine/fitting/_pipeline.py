@@ -125,7 +125,7 @@ def _run(photos, model, method, entries, opts, rng, callback, names, timer, foun
                 starts.append(initial_pose(photo, view, m, opts, r))
             except ValueError as exc:
                 raise FitError(f"{name}: {exc}") from None
-        same_moment = bool(opts.same_moment and n > 1 and view.n_expression_fitted)
+        same_moment = bool(opts.same_moment and n > 1)
         if n > 1:
             starts = joint_start(view, marks, starts, same_moment)
     photo_opts = [model_resolution(view, s, opts) for s in starts]   # each photo at the model's resolution in it

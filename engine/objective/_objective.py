@@ -580,7 +580,7 @@ class Objective:
 
     def set_point_weights(self, weights: np.ndarray | None) -> None:
         """Weigh each sample point's squared colour residual (``(K,)``, None: all 1): the robust photo
-        likelihood's EM weights for the current points (:func:`engine.fitting.robust_photo_weights`)."""
+        likelihood's EM weights for the current points (the block M-estimator, ``engine.fitting._robust``)."""
         w = np.ones(self.K) if weights is None else np.asarray(weights, np.float64)
         if w.shape != (self.K,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"point weights must be {self.K} finite values >= 0")

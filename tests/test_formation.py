@@ -4,7 +4,6 @@ agree with its float64 reference pass, and its Jacobian is the derivative of tha
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest

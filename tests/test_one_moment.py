@@ -310,7 +310,7 @@ def test_a_texture_the_colour_model_cannot_explain_leaves_the_photos_in_agreemen
     a, b, _, paint = _painted_face(m)
     objs = {painted: _objectives(m, a, b, _moment(m, a, b, paint if painted else None), 800)
             for painted in (False, True)}
-    (oa, ob), (pa, pb) = objs[False], objs[True]
+    (oa, _), (pa, pb) = objs[False], objs[True]
     x = oa.layout.x_init
     colour = {k: float(v[0].energy_full(x[None])[0]) for k, v in objs.items()}
     assert colour[True] > 5 * colour[False]                      # the paint is far from the colour model

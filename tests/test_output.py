@@ -216,8 +216,6 @@ def test_report_has_documented_keys_and_is_json(model, fitted):
 
 
 def test_report_photo_only_fit(model, fitted):
-    from dataclasses import replace
-
     report = make_report(fitted.with_view(landmarks2d_input=None, landmark_residuals_px=None, landmarks_source=None), model)
     assert report["landmarks2d"]["input"] is None and report["landmarks2d"]["source"] == "none"
     assert report["landmark_residuals_px"]["mean"] is None
@@ -253,7 +251,7 @@ def test_write_outputs(model, fitted, photo, tmp_path):
 def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
     from engine.output import EXPORTERS, MEDIA_TYPES, OUTPUT_NAMES, export_artefacts
 
-    assert OUTPUT_NAMES == ("mesh.glb", "report.json", "overlay.png", "neutral.glb")
+    assert OUTPUT_NAMES == ("mesh.glb", "report.json", "overlay.png", "neutral.glb") == tuple(EXPORTERS)
     assert MEDIA_TYPES == {"mesh.glb": "model/gltf-binary", "report.json": "application/json",
                            "overlay.png": "image/png", "neutral.glb": "model/gltf-binary"}
     blobs = export_artefacts(fitted, model, photo)
@@ -269,8 +267,6 @@ def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
 
 @pytest.mark.parametrize("source, expected", [("given", "given"), ("detected", "detected"), (None, None)])
 def test_report_says_where_the_landmarks_came_from(model, fitted, source, expected):
-    from dataclasses import replace
-
     report = make_report(fitted.with_view(landmarks_source=source), model)
     assert report["landmarks2d"]["source"] == expected     # None: a result that does not say (photo-only is "none")
 

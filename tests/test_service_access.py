@@ -91,7 +91,7 @@ def test_keys_401_404_429(make_client, photo, tmp_path, caplog):
         for method, url in (("GET", "/v1/models"), ("GET", "/v1/info"), ("GET", "/v1/fits/abc"),
                             ("DELETE", "/v1/fits/abc")):
             r = c.request(method, url, headers=headers)
-            body = assert_problem(r, 401, "unauthorized", "api key")
+            assert_problem(r, 401, "unauthorized", "api key")
             assert r.headers["www-authenticate"].startswith("Bearer")
         assert_problem(post(c, photo, headers=headers), 401, "unauthorized")
     assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200

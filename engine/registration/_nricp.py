@@ -357,7 +357,7 @@ class NricpRegistration:
         self.template_ids = self.template_ids[used]
 
     # ------------------------------------------------------------- registration
-    def _register_vertices(self, scan: Scan, surface: _ScanSurface, landmark_subset=None):
+    def _register_vertices(self, scan: Scan, surface: ScanSurface, landmark_subset=None):
         if self.template is None:
             raise RuntimeError("call prepare() before register()")
         x_tpl = self.template

@@ -114,6 +114,16 @@ def rendering(rho: np.ndarray, R0: np.ndarray, T0: np.ndarray, f0: float) -> Ren
                      take("offset_r", 3), take("contrast"))
 
 
+def _push(coef: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """``Σ_n coef_n basis_n``: ``(k,)`` coefficients of a ``(k, 3, K)`` basis (one GEMV, no einsum set-up)."""
+    return (coef @ basis.reshape(len(basis), -1)).reshape(basis.shape[1:])
+
+
+def _pull(cotangent: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """``Σ_{c,k} cotangent_ck basis_nck`` per ``n``: a ``(3, K)`` cotangent through a ``(k, 3, K)`` basis."""
+    return basis.reshape(len(basis), -1) @ cotangent.reshape(-1)
+
+
 def _rows(a: np.ndarray) -> np.ndarray:
     """``(…, 3)`` per-member vectors as ``(…, 3, 1)`` columns against ``(…, 3, K)`` point arrays."""
     return np.asarray(a)[..., :, None]
@@ -290,7 +300,7 @@ class Formation:
         qg = mres * gain[:, None]                                      # −d/dL
         grad = np.zeros(r0 + len(b["rho"]))
         if nc:
-            grad[ns:ns + nc] = -np.einsum("ck,nck->n", qg * self.shade(), b["c_basis"])
+            grad[ns:ns + nc] = -_pull(qg * self.shade(), b["c_basis"])
         for name, n, through, factors in self._photometric(logrv):
             # the cotangent of L is −qg, of G −mres, of I −res·vm
             t = qg if through == "L" else mres if through == "G" else res * vm
@@ -319,10 +329,10 @@ class Formation:
         grad[r0 + RHO["log_focal"]] = np.sum(gu * du + gv * dv)
         grad[r0 + 3:r0 + 6] = gX.sum(1)
         if ns:
-            grad[:ns] = np.einsum("ck,nck->n", Q.T @ gX, b["s_basis"])
+            grad[:ns] = _pull(Q.T @ gX, b["s_basis"])
             qn = Q.T @ gN                                              # through the normals: n = Q m/|m|
             g_m = (qn - self.n0 * np.sum(qn * self.n0, 0)) / self.m_len
-            grad[:ns] += np.einsum("ck,nck->n", g_m, b["n_basis"])
+            grad[:ns] += _pull(g_m, b["n_basis"])
         for j, A in enumerate(b["dR"]):
             grad[r0 + j] = np.sum(gX * (A @ self.S)) + np.sum(gN * (A @ self.n0))
         return grad
@@ -413,9 +423,9 @@ def form(obj, x_full: np.ndarray, points: np.ndarray | None = None) -> Formation
     ns, nc, r0 = obj.ns, obj.nc, obj.layout.rho0
     idx = slice(None) if points is None else np.asarray(points)
     sb, cb, nb = obj.s_basis[:, :, idx], obj.c_basis[:, :, idx], obj.n_basis[:, :, idx]
-    S = obj.s_mean[:, idx] + np.tensordot(x[:ns], sb, 1)
-    C = obj.c_mean[:, idx] + np.tensordot(x[ns:ns + nc], cb, 1)
-    m = obj.n_ref[:, idx] + np.tensordot(x[:ns] - obj.alpha_ref, nb, 1)
+    S = obj.s_mean[:, idx] + _push(x[:ns], sb)
+    C = obj.c_mean[:, idx] + _push(x[ns:ns + nc], cb)
+    m = obj.n_ref[:, idx] + _push(x[:ns] - obj.alpha_ref, nb)
     rho = x[r0:]
     rend = rendering(rho, obj.R0, obj.T0, obj.f0)
     fm = forward(S, C, m, rend, obj.lit[idx].astype(np.float64), obj._img_planes, obj.width, obj.height,
@@ -461,7 +471,7 @@ class LandmarkProjection(NamedTuple):
         grad[r0 + RHO["log_focal"]] += np.sum(gu * du + gv * dv)
         grad[r0 + 3:r0 + 6] += gX.sum(1)
         if ns:
-            grad[:ns] += np.einsum("cl,ncl->n", self.Q.T @ gX, lm_basis)
+            grad[:ns] += _pull(self.Q.T @ gX, lm_basis)
         for j, A in enumerate(self.dR):
             grad[r0 + j] += np.sum(gX * (A @ self.L))
 
@@ -473,7 +483,7 @@ def project_landmarks(obj, x_full: np.ndarray) -> LandmarkProjection:
     rho = x[r0:]
     Q = euler_matrices(rho[0:3]) @ obj.R0
     f, cx, cy = obj.f0 * np.exp(rho[RHO["log_focal"]]), obj.camera0.cx, obj.camera0.cy
-    L = obj.lm_mean + np.tensordot(x[:ns], obj.lm_basis, 1)                      # (3, n)
+    L = obj.lm_mean + _push(x[:ns], obj.lm_basis)                                # (3, n)
     X = Q @ L + (obj.T0 + rho[3:6])[:, None]
     u, v = f * X[0] / X[2] + cx, f * X[1] / X[2] + cy
     return LandmarkProjection(L, X, u, v, Q, f, cx, cy, [A @ obj.R0 for A in euler_derivatives(rho[0:3])])

@@ -213,7 +213,7 @@ class Objective:
         ids = np.asarray(vertex_ids, np.int64)
         self.lm_ids = ids
         self.lm_mean = (self.model.shape_mean[ids] - self.pivot).T.astype(np.float64)          # (3, 68)
-        self.lm_basis = self._shape_basis[:, ids, :].transpose(0, 2, 1).astype(np.float64)  # (k, 3, 68)
+        self.lm_basis = np.ascontiguousarray(self._shape_basis[:, ids, :].transpose(0, 2, 1), np.float64)  # (k, 3, 68)
         self._lm_basis_flat = np.ascontiguousarray(self.lm_basis.reshape(self.ns, 3 * len(ids)))  # (k, 3·68)
         self._lm_mean_flat = np.ascontiguousarray(self.lm_mean.reshape(-1))
 

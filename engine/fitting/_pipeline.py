@@ -173,9 +173,9 @@ def _run(photos, model, method, entries, opts, rng, callback, names, timer, foun
                 multi.objectives[p] = None
             inner = _run([photos[p] for p in keep], model, method, [entries[p] for p in keep], opts, rng,
                          callback, [names[p] for p in keep], timer, found=[marks[p] for p in keep])
-            return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, opts, timer,
+            return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, photo_opts, opts, timer,
                                   names, check, optimiser_rng.spawn(1)[0])
-    return make_result(method, model, multi, marks, starts, outcome, opts, timer, names, noises, check)
+    return make_result(method, model, multi, marks, starts, outcome, photo_opts, opts, timer, names, noises, check)
 
 
 def joint_start(view, marks: list[Landmarks2D], starts: list[InitialPose], same_moment: bool) -> list[InitialPose]:
@@ -285,12 +285,13 @@ def photo_fit(model, multi: MultiPhotoObjective, x: np.ndarray, p: int, marks: L
                     energy=float(energy[0]), energy_parts=parts, colours=colours)
 
 
-def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, opts: FitOptions,
-                timer: "_StepTimer", names, noises, check: dict | None) -> FitResult:
-    """The :class:`FitResult` at the optimiser's best: the shared face, one :class:`PhotoFit` per photo."""
+def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, photo_opts,
+                opts: FitOptions, timer: "_StepTimer", names, noises, check: dict | None) -> FitResult:
+    """The :class:`FitResult` at the optimiser's best: the shared face, one :class:`PhotoFit` per photo
+    (each at its own finest stage, ``photo_opts``)."""
     layout = multi.layout
     x = layout.to_full(outcome.x_free)
-    views = [photo_fit(model, multi, x, p, marks[p], starts[p], noises[p], opts, names[p])
+    views = [photo_fit(model, multi, x, p, marks[p], starts[p], noises[p], photo_opts[p], names[p])
              for p in range(layout.n_photos)]
     if check is not None:       # each photo's excess (nats per shared coefficient) for the report
         views = [replace(v, score=float(d), energy_parts={**v.energy_parts, **identity_parts(check, i)})
@@ -318,7 +319,7 @@ def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcom
 
 
 def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises,
-                   opts, timer, names, check: dict, rng) -> FitResult:
+                   photo_opts, opts, timer, names, check: dict, rng) -> FitResult:
     """The fit of the photos ``keep`` (``inner``) with photo ``odd`` added back: its camera, light and
     expression fitted for the shared identity and colour, which it no longer moves; the photos in their
     order, each with its score of ``check``; a warning naming it."""
@@ -332,7 +333,7 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     xp, _ = fit_own_parameters(multi, [odd], x, opts, rng, shared=x[:head])
     _, index = multi.subset([odd])
     x[index] = xp
-    left = photo_fit(model, multi, x, odd, marks[odd], starts[odd], noises[odd], opts, names[odd])
+    left = photo_fit(model, multi, x, odd, marks[odd], starts[odd], noises[odd], photo_opts[odd], names[odd])
     views = list(inner.views)
     views.insert(odd, left)
     score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))

@@ -30,6 +30,7 @@ the columns). The landmarks' projection and its Jacobian (:func:`project_landmar
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -116,12 +117,12 @@ def rendering(rho: np.ndarray, R0: np.ndarray, T0: np.ndarray, f0: float) -> Ren
 
 def _push(coef: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """``Σ_n coef_n basis_n``: ``(k,)`` coefficients of a ``(k, 3, K)`` basis (one GEMV, no einsum set-up)."""
-    return (coef @ basis.reshape(len(basis), -1)).reshape(basis.shape[1:])
+    return (coef @ basis.reshape(len(basis), math.prod(basis.shape[1:]))).reshape(basis.shape[1:])
 
 
 def _pull(cotangent: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """``Σ_{c,k} cotangent_ck basis_nck`` per ``n``: a ``(3, K)`` cotangent through a ``(k, 3, K)`` basis."""
-    return basis.reshape(len(basis), -1) @ cotangent.reshape(-1)
+    return basis.reshape(len(basis), cotangent.size) @ cotangent.reshape(-1)
 
 
 def _rows(a: np.ndarray) -> np.ndarray:

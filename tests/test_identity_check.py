@@ -151,7 +151,7 @@ def test_the_odd_photo_rule():
 
 # --------------------------------------------------------------------------- the check in a fit
 def _minimised_identity_check(multi, x_full, photos, opts, rng) -> np.ndarray:
-    """The check's reference by minimisation: ``D_p`` from SGD minimisations from the joint fit of
+    """The check's reference by minimisation: ``D_p`` from minimisations from the joint fit of
     photo ``p``'s negative log-posterior with its own identity and with the other photos', and of
     the other photos' (:func:`fit_own_parameters`, ``opts.iterations`` each)."""
     head = multi.layout.n_shape + multi.layout.n_colour
@@ -192,7 +192,7 @@ def stranger(tiny_model):
         if "quad" not in seen:
             seen["quad"] = out
             seen["sgd"] = _minimised_identity_check(multi, x_full, photos, FitOptions(
-                **{**opts.to_dict(), "iterations": 1000}), np.random.default_rng(0))
+                **{**opts.to_dict(), "iterations": 300, "sgd_points": opts.n_points}), np.random.default_rng(0))
         return out
 
     with pytest.MonkeyPatch.context() as mp:
@@ -202,8 +202,9 @@ def stranger(tiny_model):
 
 
 def test_the_quadratic_identity_check_agrees_with_minimisation(stranger):
-    """D_p of the local quadratic models against SGD minimisations from the same joint fit: both put
-    the stranger first, the quadratic one far above the others (on real photos the two agree within
+    """D_p of the local quadratic models against minimisations from the same joint fit (full-batch
+    gradient steps: SGD's sampled points would make the reference's differences noise): both put the
+    stranger first, the quadratic one far above the others (on real photos the two agree within
     11 % in the median, r = 0.98)."""
     *_, quad, sgd = stranger
     assert quad["photos"] == [0, 1, 2] and quad["k"] > 0

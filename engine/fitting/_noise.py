@@ -25,7 +25,7 @@ from ..objective import Objective
 from ..objective import score_noise
 from ._robust import block_photo_weights
 
-__all__ = ["NoiseEstimate", "PhotoNoise", "measure", "photo_noise", "update_photo_noise", "photo_weights_estep"]
+__all__ = ["NoiseEstimate", "PhotoNoise", "measure", "photo_noise", "update_photo_noise"]
 
 
 @dataclass
@@ -144,19 +144,13 @@ def measure(objective: Objective, x_full: np.ndarray, blur: float) -> NoiseEstim
         objective.set_blur(before)
 
 
-def photo_weights_estep(objective: Objective, x_full: np.ndarray) -> dict:
-    """The robust photo likelihood's E-step at ``x_full`` on the objective's current points (their
-    weights set in the objective; :func:`engine.fitting._robust.block_photo_weights`)."""
-    return block_photo_weights(objective, x_full)
-
-
 def photo_noise(objective: Objective, x_full: np.ndarray, unit: float, blur: float, photo_only: bool) -> PhotoNoise:
     """A photo's noise at the start: the block weights' E-step, then ``λ`` on the weighted residuals
     (the objective's priors rescaled from ``unit`` to it). Photo only: ``unit`` is kept."""
     noise = PhotoNoise(unit, blur=float(blur))
     if photo_only:
         return noise
-    noise.robust = photo_weights_estep(objective, x_full)
+    noise.robust = block_photo_weights(objective, x_full)
     est = measure(objective, x_full, noise.blur)
     if est is None:
         return noise
@@ -170,7 +164,7 @@ def update_photo_noise(objective: Objective, x_full: np.ndarray, noise: PhotoNoi
     current points first) and rescale the objective's priors to it; ``noise`` is updated in place."""
     if noise.robust is None:                # photo only: no robust likelihood, the prior's unit
         return
-    robust = photo_weights_estep(objective, x_full)
+    robust = block_photo_weights(objective, x_full)
     noise.robust = robust
     if not noise.measured:                   # too few points at the start: the weights, not the noise
         return

@@ -33,10 +33,11 @@ from ..render import Light
 from ._expression import fit_view
 from ._identity_check import check_scales, fit_own_parameters, identity_check, identity_parts, odd_photo
 from ._landmarks import Landmarks2D, find_landmarks, landmark_entries
-from ._noise import PhotoNoise, photo_noise, photo_weights_estep, update_photo_noise
+from ._noise import PhotoNoise, photo_noise, update_photo_noise
 from ._one_moment import add_consistency, apply_shared_albedo, measure_consistency
 from ._options import METHODS, FitError, FitOptions
 from ._resolution import downscale, in_photo_pixels, to_work, working_scales
+from ._robust import block_photo_weights
 from ._result import FitProgress, FitResult, PhotoFit
 from ._stages import StagesOutcome, plan_stages, refresh_stage, run_stages
 from ._start import PRIOR_WEIGHT, InitialPose, build_objective, initial_pose, model_resolution
@@ -221,7 +222,7 @@ def stage_refresh(view, marks: list[Landmarks2D], noises: list[PhotoNoise], phot
             if stage.index > 0:
                 update_photo_noise(obj, xp, noises[p])
             elif noises[p].robust is not None:
-                noises[p].robust = photo_weights_estep(obj, xp)
+                noises[p].robust = block_photo_weights(obj, xp)   # the first stage's new points
             if contour is not None and marks[p].convention == "2d":
                 cand = view.shape_mean[contour.vertices].astype(np.float64) + np.tensordot(
                     xp[:obj.ns], obj._shape_basis[:, contour.vertices], 1)

@@ -77,11 +77,13 @@ def report_json(result, model, image=None, **options) -> bytes:
     return (json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n").encode("utf-8")
 
 
-def _glb(result, model, image, texture: str, options) -> bytes:
+def _glb(result, model, image, texture: str, options, shown=None) -> bytes:
+    """``shown`` (default ``result``) as glTF, textured from ``result``'s photos (the face they show)."""
+    shown = result if shown is None else shown
     if texture == "model":
-        return export_glb(result, model)
+        return export_glb(shown, model)
     baked, photos = photo_texture(result, model, image, options)
-    return export_glb(result, model, photos=photos, baked=baked)
+    return export_glb(shown, model, photos=photos, baked=baked)
 
 
 def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
@@ -92,10 +94,7 @@ def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -
 def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
     """The shared identity without expression (:func:`identity_vertices`), the same texture."""
     neutral = result.with_view(0, vertices=identity_vertices(result, model))
-    if texture == "model":
-        return export_glb(neutral, model)
-    baked, photos = photo_texture(result, model, image, options)
-    return export_glb(neutral, model, photos=photos, baked=baked)
+    return _glb(result, model, image, texture, options, shown=neutral)
 
 
 def _overlay_of(p: int):

@@ -188,9 +188,11 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             return _cancelled(job, store)
         outputs, timings, summary = stored
         if n_photos > 1:
-            summary["photos"] = [{"name": v.name, "overlay": name, "outlier": v.outlier,
+            from engine.output import overlay_name
+
+            summary["photos"] = [{"name": v.name, "overlay": overlay_name(v.index), "outlier": v.outlier,
                                   "landmark_error_px": _number(np.nanmean(v.landmark_residuals_px))}
-                                 for v, name in zip(result.views, [n for n in outputs if n.startswith("overlay")])]
+                                 for v in result.views]
         job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary,
                         warnings=list(result.warnings))
         last = job.meta.get("progress") or {}

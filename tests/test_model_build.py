@@ -146,6 +146,11 @@ def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
     # the expression space by default, through the crop map the registration recorded
     assert model.n_expression == 20 and model.expression_names[0] == "pc01_jawOpen"
     assert model.provenance["expressions"]["transfer"]["template_ids"] == "recorded by the registration"
+    # the identity from the scans with their expressions removed (engine.model._neutralise)
+    identity = model.provenance["identity"]
+    assert identity["source"] == "neutral" and len(identity["lip_gap_per_sigma_mm"]) == 3
+    assert identity["neutralised"]["scan_lip_gap_mm"]["after_max_abs"] < identity["neutralised"][
+        "scan_lip_gap_mm"]["before_max"]
     # the registered scans share one topology, in the scans' own coordinates
     written = sorted(reg_dir.glob("scan_*.ply"))
     assert [p.stem for p in written] == ["scan_000", "scan_001", "scan_002", "scan_003"]
@@ -161,6 +166,7 @@ def test_cli_builds_a_small_nricp_model(shared, tmp_path, capsys):
     assert facefit_main(["model", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "vertices:" in text and "variance explained" in text and "nricp" in text
+    assert "identity: neutral; inner-lip gap change per σ" in text
 
 
 @pytest.mark.slow
@@ -172,6 +178,7 @@ def test_cli_builds_a_small_resample_model(shared, tmp_path):
     model = MorphableModel.load(out)
     assert model.provenance["method"] == "resample" and model.n_shape == 3
     assert model.n_expression == 0 and model.provenance["expressions"] == {"source": "none"}
+    assert model.provenance["identity"]["source"] == "as-scanned"       # nothing to remove expressions with
 
 
 def test_cli_refuses_resample_when_missing(shared, tmp_path, capsys, monkeypatch):

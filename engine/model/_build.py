@@ -26,10 +26,13 @@ from engine.io import list_scans, load_scan
 from engine.registration import REGISTRATIONS, RegisteredFace, Registration, register_scans
 
 from ._format import MorphableModel
+from ._neutralise import lip_gap_per_sigma, lip_gaps
 from ._pca import PRIORS, PcaResult, pca
 from ._procrustes import generalised_procrustes
 
 LICENCE = "research use; derived from CC0-labelled 3DMM-Face-Sample scans"
+#: What the identity is built from: the scans with their expressions removed, or as they were scanned.
+IDENTITIES = ("auto", "neutral", "as-scanned")
 
 
 @dataclass
@@ -62,7 +65,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
                 processes: int = 2, progress: bool = True, procrustes: str = "rigid",
                 registration: Registration | None = None, return_report: bool = False,
                 max_failure_fraction: float = 0.1, expressions: str = "auto",
-                n_expression: int | None = None, ict_dir: str | Path | None = None, prior: str = "sample"):
+                n_expression: int | None = None, ict_dir: str | Path | None = None, prior: str = "sample",
+                identity: str = "auto"):
     """Build a morphable model from the scans of a folder.
 
     Parameters
@@ -102,6 +106,11 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         Each component's standard deviation: the scans' own spread, or a held-out scan's
         (leave-one-out, :func:`engine.model._pca.out_of_sample_variance`): the prior of a face the model
         has not seen.
+    identity : {"auto", "neutral", "as-scanned"}
+        ``"neutral"``: every scan's expression is estimated in the expression space and removed before
+        Procrustes and PCA (:mod:`._neutralise`), so that the identity components describe identity and
+        the mean face is at rest; needs the expression space. ``"as-scanned"``: the scans as they are.
+        ``"auto"``: ``"neutral"`` with an expression space, else ``"as-scanned"``.
 
     Returns
     -------
@@ -121,6 +130,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
         raise FileNotFoundError(f"--expressions ict: no ICT-FaceKit arrays at {_ict_folder(ict_dir)}")
     if n_components < 1:
         raise ValueError(f"n_components must be at least 1, got {n_components}")
+    if identity not in IDENTITIES:
+        raise ValueError(f"identity must be one of {IDENTITIES}, got {identity!r}")
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
     if processes < 1:
@@ -141,27 +152,50 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     if len(faces) < 2:
         raise RuntimeError("fewer than 2 scans registered; cannot build a model")
 
+    from ._expressions import DEFAULT_COMPONENTS, add_ict_expressions, neutralise_scans
+
     landmarks = np.asarray(registration.landmarks)
-    aligned, procrustes_info = generalised_procrustes(np.stack([f.vertices for f in faces]), landmarks,
-                                                      mode=procrustes)
+    template_ids = getattr(registration, "template_ids", None)
+    n_expression = DEFAULT_COMPONENTS if n_expression is None else n_expression
+    with_expressions = expressions == "ict" or (expressions == "auto" and _ict_available(ict_dir))
+    if identity == "neutral" and not with_expressions:
+        raise ValueError("identity='neutral' needs the ICT-FaceKit expression space (expressions='ict'); "
+                         "use identity='as-scanned' without it")
+    identity = ("neutral" if with_expressions else "as-scanned") if identity == "auto" else identity
+    shapes = np.stack([f.vertices for f in faces])
+    aligned, procrustes_info = generalised_procrustes(shapes, landmarks, mode=procrustes)
     shape_pca = pca(aligned, n_components, prior=prior)
     colour_pca = pca(np.stack([f.colours for f in faces]), n_components, prior=prior)
+    neutralised = None
+    if identity == "neutral":
+        # the scans' expressions, estimated in the expression space of the model as scanned, removed,
+        # and the neutral faces through Procrustes and PCA again (_neutralise)
+        first = MorphableModel(shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
+                               colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
+                               colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
+                               provenance={"method": registration.name,
+                                           "parameters": registration.parameters()
+                                           if hasattr(registration, "parameters") else {}})
+        neutral, neutralised = neutralise_scans(first, aligned, ict_dir, template_ids=template_ids,
+                                                n_expression=n_expression)
+        neutralised["as_scanned_lip_gap_per_sigma_mm"] = np.round(lip_gap_per_sigma(
+            shape_pca.basis, shape_pca.std, landmarks), 3).tolist()
+        aligned, procrustes_info = generalised_procrustes(neutral, landmarks, mode=procrustes)
+        shape_pca = pca(aligned, n_components, prior=prior)
     seconds = time.perf_counter() - start
     memory = _peak_memory_mb(processes)
     provenance = _provenance(registration, scan_dir, names, faces, failures, shape_pca, colour_pca,
                              n_components=n_components, procrustes=procrustes_info, seconds=seconds,
                              memory=memory, processes=processes)
+    provenance["identity"] = _identity_record(identity, neutralised, shape_pca, landmarks)
     model = MorphableModel(
         shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
         colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
         colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
         uv=getattr(registration, "uv", None), provenance=provenance, name=f"{registration.name}")
-    if expressions == "ict" or (expressions == "auto" and _ict_available(ict_dir)):
-        from ._expressions import DEFAULT_COMPONENTS, add_ict_expressions
-
+    if with_expressions:
         # the NICP registration knows its crop's vertex map; the resampler's vertices need the surface transfer
-        model = add_ict_expressions(model, ict_dir, template_ids=getattr(registration, "template_ids", None),
-                                    n_components=DEFAULT_COMPONENTS if n_expression is None else n_expression)
+        model = add_ict_expressions(model, ict_dir, template_ids=template_ids, n_components=n_expression)
         model.provenance["build_seconds"] = round(time.perf_counter() - start, 2)
     else:
         model.provenance["expressions"] = {"source": "none"}
@@ -203,6 +237,17 @@ def _check_failures(method: str, failures: dict[str, str], n_scans: int, max_fra
     warnings.warn(f"registration ({method}) failed for {sorted(failures)}; they are left out")
 
 
+def _identity_record(identity: str, neutralised: dict | None, shape_pca: PcaResult, landmarks) -> dict:
+    """The provenance's ``identity`` record: how the identity was made and how much it still opens the lips."""
+    record = {"source": identity,
+              "lip_gap_per_sigma_mm": np.round(lip_gap_per_sigma(shape_pca.basis, shape_pca.std,
+                                                                  landmarks), 3).tolist(),
+              "mean_lip_gaps_mm": np.round(lip_gaps(shape_pca.mean, landmarks), 3).tolist()}
+    if neutralised is not None:
+        record["neutralised"] = neutralised
+    return record
+
+
 def _std_ratio(result: PcaResult) -> list[float]:
     ratio = np.divide(result.std, result.sample_std, out=np.ones_like(result.std), where=result.sample_std > 0)
     return np.round(ratio, 4).tolist()
@@ -241,4 +286,4 @@ def _provenance(registration: Registration, scan_dir, names: list[str], faces: l
     }
 
 
-__all__ = ["build_model", "BuildReport", "LICENCE"]
+__all__ = ["build_model", "BuildReport", "LICENCE", "IDENTITIES"]

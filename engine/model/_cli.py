@@ -51,6 +51,9 @@ def register(subparsers) -> None:
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.add_argument("--prior", choices=["sample", "out-of-sample"], default="sample",
                        help="each component's std: the scans' own spread, or a held-out scan's (leave-one-out)")
+    build.add_argument("--identity", choices=["neutral", "as-scanned"], default=None,
+                       help="neutral (default with expressions): each scan's expression removed before PCA, "
+                            "so that identity components do not open the mouth; as-scanned: the scans as they are")
     build.add_argument("--expressions", choices=["ict", "none"], default=None,
                        help="add the ICT-FaceKit expression space (default: ict when its folder is present)")
     _expression_options(build)
@@ -102,7 +105,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
                             limit=args.limit, registered_dir=args.registered_dir,
                             processes=args.processes, progress=not args.quiet,
                             procrustes=args.procrustes, expressions=args.expressions or "auto",
-                            n_expression=args.expression_components, ict_dir=args.ict, prior=args.prior)
+                            n_expression=args.expression_components, ict_dir=args.ict, prior=args.prior,
+                            identity=args.identity or "auto")
     except (RegistrationUnavailable, ValueError, FileNotFoundError, RuntimeError) as exc:
         return _fail("build", exc)
     model.save(args.out)
@@ -112,7 +116,25 @@ def _cmd_build(args: argparse.Namespace) -> int:
           f"peak memory {prov['build_peak_memory_mb']:.0f} MB, registered landmark error "
           f"{prov['registered_landmark_error_mm']['mean']:.2f} mm")
     print(f"  {_expression_summary(model)}")
+    print(f"  {_identity_summary(model)}")
     return 0
+
+
+def _identity_summary(model) -> str:
+    """The identity's source and how far its components and mean open the inner lips."""
+    from ._neutralise import lip_gap_per_sigma, lip_gaps
+
+    record = model.provenance.get("identity") or {}
+    per_sigma = np.abs(lip_gap_per_sigma(model.shape_basis, model.shape_std, model.landmarks)) \
+        if len(model.landmarks) == 68 and model.n_shape else np.zeros(0)
+    if not len(per_sigma):
+        return f"identity: {record.get('source', 'as-scanned')}"
+    top = np.argsort(per_sigma)[::-1][:3]
+    worst = ", ".join(f"#{k + 1} {per_sigma[k]:.2f}" for k in top)
+    gap = lip_gaps(model.shape_mean, model.landmarks).mean()
+    return (f"identity: {record.get('source', 'as-scanned')}; inner-lip gap change per σ, largest: {worst} mm; "
+            f"{int(np.sum(per_sigma > 0.5))} of {len(per_sigma)} components above 0.5 mm/σ; "
+            f"mean face's gap {gap:.2f} mm")
 
 
 def _expression_summary(model) -> str:
@@ -177,6 +199,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"  vertices:    {info['vertices']}   triangles: {info['triangles']}   units: {info['units']}")
     print(f"  components:  shape {info['shape_components']}, colour {info['colour_components']}, "
           f"expression {info['expression_components']}")
+    print(f"  {_identity_summary(model)}")
     if model.has_expressions:
         print(f"  {_expression_summary(model)}")
         print(f"  expression components: {', '.join(model.expression_names)}")

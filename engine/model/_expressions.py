@@ -379,5 +379,43 @@ def add_ict_expressions(model: MorphableModel, folder: str | Path | None = None,
     return model.with_expressions(basis, std, labels, provenance=prov)
 
 
-__all__ = ["add_ict_expressions", "transfer_ict_shapes", "ict_expression_template", "recover_template_ids",
+def neutralise_scans(model: MorphableModel, shapes: np.ndarray, folder: str | Path | None = None, *,
+                     template_ids: np.ndarray | None = None, n_expression: int = DEFAULT_COMPONENTS):
+    """The scans ``shapes (n, N, 3)`` (after Procrustes, in ``model``'s frame) with their expressions removed.
+
+    ``model`` is the model of the scans as they are; its expression space (the ICT shapes transferred
+    to it, as :func:`add_ict_expressions` makes it) measures every scan's expression
+    (:func:`engine.model._neutralise.scan_expressions`), and ``x − d̄ − X e`` is the scan at rest.
+
+    Returns
+    -------
+    neutral shapes (n, N, 3) float64, and a record for the provenance (coefficients' spread, noise level).
+    """
+    from ._neutralise import REST_GAP_SD_MM, lip_gaps, scan_expressions
+
+    start = time.perf_counter()
+    ict, names, _ = transfer_ict_shapes(model, folder, template_ids=template_ids)
+    weights = sample_ict_weights(names)
+    basis, std, _, _ = expression_pca(ict, weights, n_expression)
+    X = basis * std[:, None, None]
+    mean_displacement = np.tensordot(weights.mean(0), ict, axes=1)               # d̄ = w̄ E
+    coeffs, record = scan_expressions(shapes, model.landmarks, X, mean_displacement)
+    neutral = np.asarray(shapes, np.float64) - mean_displacement - np.tensordot(coeffs, X, axes=1)
+    before = lip_gaps(shapes, model.landmarks).mean(-1)
+    after = lip_gaps(neutral, model.landmarks).mean(-1)
+    record.update({
+        "method": "MAP expression per scan (dense isotropic noise, EM on its level) with the lips at rest "
+                  f"(rest gap sd {REST_GAP_SD_MM} mm); removed with the prior's mean expression",
+        "expression_components": int(len(X)),
+        "coefficient_rms": np.round(np.sqrt(np.mean(coeffs ** 2, 0)), 3).tolist(),
+        "scan_lip_gap_mm": {"before_median": round(float(np.median(before)), 3),
+                            "before_max": round(float(before.max()), 3),
+                            "after_median": round(float(np.median(after)), 3),
+                            "after_max_abs": round(float(np.abs(after).max()), 3)},
+        "removed_rms_mm": round(float(np.sqrt(np.mean((np.asarray(shapes) - neutral) ** 2))), 3),
+        "seconds": round(time.perf_counter() - start, 2)})
+    return neutral, record
+
+
+__all__ = ["add_ict_expressions", "neutralise_scans", "transfer_ict_shapes", "ict_expression_template", "recover_template_ids",
            "sample_ict_weights", "expression_pca", "component_names", "DEFAULT_COMPONENTS"]

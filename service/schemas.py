@@ -105,8 +105,9 @@ class FitStatus(BaseModel):
     error: ErrorInfo | None = None
     result: dict[str, Any] | None = Field(None, description="summary of a succeeded fit (energy, evaluations, …)")
     photos: int = Field(1, description="photos of one person fitted together (several 'image' parts)")
-    warnings: list[str] = Field(default_factory=list, description="e.g. a photo that seems to show somebody "
-                                "else (its residuals stay far above the other photos'); the fit still succeeds")
+    warnings: list[str] = Field(default_factory=list, description="e.g. a photo where several faces were found "
+                                "(the largest is fitted; report.json's photos[].faces has their boxes), a photo "
+                                "that seems to show somebody else; the fit still succeeds")
     links: dict[str, str]
 
 

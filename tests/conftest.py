@@ -130,3 +130,27 @@ def one_photo_result(**fields):
                          ("timings", {}), ("options", {}), ("stopped", False), ("method", "ga")):
         fields.setdefault(key, default)
     return FitResult(views=[photo], **fields)
+
+
+@pytest.fixture(scope="session")
+def two_faces(shared, tmp_path_factory):
+    """A photo of two people built here from two real photos (nothing of it is committed): LFPW image_0001
+    at its own size on the left (the larger face, 179 px, where it is in its own photo, so its .pts holds)
+    and image_0002 at 0.75 on the right (112 px), on black. A dict: ``image``, ``path`` (its PNG),
+    ``single`` and ``single_path`` (image_0001 alone), ``pts`` (image_0001's annotation, 0-based)."""
+    import cv2
+
+    from engine.io import load_image, read_pts
+
+    folder = shared / "data" / "photos" / "superviseddescent_lfpw"
+    large, small = load_image(folder / "image_0001.png"), load_image(folder / "image_0002.png")
+    small = cv2.resize(small, (round(small.shape[1] * 0.75), round(small.shape[0] * 0.75)),
+                       interpolation=cv2.INTER_AREA)
+    image = np.zeros((large.shape[0], large.shape[1] + small.shape[1], 3), np.uint8)
+    image[:, :large.shape[1]] = large
+    top = (large.shape[0] - small.shape[0]) // 2
+    image[top:top + small.shape[0], large.shape[1]:] = small
+    path = tmp_path_factory.mktemp("two-faces") / "two_faces.png"
+    cv2.imwrite(str(path), image[..., ::-1])
+    return {"image": image, "path": path, "single": large, "single_path": folder / "image_0001.png",
+            "pts": read_pts(folder / "image_0001.pts"), "split": large.shape[1]}

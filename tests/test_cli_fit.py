@@ -148,6 +148,29 @@ def test_same_moment_reaches_the_fit(case, capsys, tmp_path):
                                                      "report.json"]
 
 
+def test_a_photo_with_two_faces_prints_the_warning(case, capsys, tmp_path, two_faces, monkeypatch):
+    """The landmarks come from the prefetch child that reads the photo itself: it reports the faces too."""
+    from engine.landmarks import _detect, detect_face
+
+    box = detect_face(two_faces["image"]).box
+
+    def not_here(image, cnn_fallback):
+        raise AssertionError("detected in the parent: the child's answer was not taken")
+
+    monkeypatch.setattr(_detect, "_detect_here", not_here)
+    out = tmp_path / "out"
+    code = main(["fit", str(two_faces["path"]), "--model", str(case["model"]), "--population", "8",
+                 "--generations", "2", "--seed", "1", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    words = ", ".join(str(int(round(v))) for v in box)
+    report = json.loads((out / "report.json").read_text())
+    assert report["warnings"][0].startswith(f"photo 1 ({two_faces['path']}): 2 faces found; fitted the largest, "
+                                            f"box [{words}] px")
+    assert f"facefit fit: warning: {report['warnings'][0]}\n" in err
+    assert report["photos"][0]["faces"]["count"] == 2 and report["photos"][0]["faces"]["box_used"] == box.tolist()
+
+
 def test_fit_photo_only(case, capsys, tmp_path):
     out = tmp_path / "out"
     code = main(["fit", str(case["photo"]), "--no-landmarks", "--model", str(case["model"]), "--quiet",

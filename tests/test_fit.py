@@ -178,7 +178,7 @@ def test_bad_ga_options_fail_before_the_landmarks_are_detected(tiny_model, photo
     def detector_must_not_run(image):
         raise AssertionError("detection ran before the options were checked")
 
-    monkeypatch.setattr(engine.landmarks, "detect_landmarks", detector_must_not_run)
+    monkeypatch.setattr(engine.landmarks, "detect_face", detector_must_not_run)
     with pytest.raises(ValueError, match="coarse_points"):
         fit(img, tiny_model, landmarks="detect", options=dict(FAST, ga={"coarse_points": 10}))
     with pytest.raises(ValueError, match="option ga: unknown or reserved key.*'generations'"):
@@ -196,10 +196,13 @@ def test_landmarks_source_is_recorded(tiny_model, photo, monkeypatch):
     opts = dict(FAST, generations=4, population=8, blur=[0.0])
     assert fit(img, tiny_model, landmarks=lm, options=opts, rng=0).landmarks_source == "given"
     assert fit(img, tiny_model, landmarks=None, options=opts, rng=0).landmarks_source is None
-    monkeypatch.setattr(engine.landmarks, "detect_landmarks", lambda image: lm + 0.25)
+    box = np.array([[60.0, 60, 190, 190]])
+    monkeypatch.setattr(engine.landmarks, "detect_face", lambda image: engine.landmarks.FaceDetection(
+        points=lm + 0.25, boxes=box, scores=np.ones(1), detector="hog"))
     detected = fit(img, tiny_model, landmarks="detect", options=opts, rng=0)
     assert detected.landmarks_source == "detected"
     np.testing.assert_allclose(detected.landmarks2d_input, lm + 0.25)
+    assert detected.views[0].faces["count"] == 1 and detected.warnings == []
 
 
 @pytest.mark.parametrize("landmarks", ["given", None])
@@ -266,3 +269,53 @@ def test_fit_recovers_an_expression(photo):
     assert rms(with_e.vertices) < 0.8 * rms(without.vertices)
     # the identity alone (neutral.glb) is the mesh without the expression displacement
     np.testing.assert_allclose(m.shape(with_e.alpha, with_e.expression), with_e.vertices, atol=1e-4)
+
+
+TWO_FACES = dict(FAST, generations=2, population=8)
+
+
+def test_a_photo_with_two_faces_warns_and_reports_the_faces(tiny_model, two_faces):
+    from engine.landmarks import detect_face
+    from engine.output import make_report
+
+    image = two_faces["image"]
+    box = detect_face(image).box
+    res = fit(image, tiny_model, landmarks="detect", options=TWO_FACES, rng=0, names=["pair.png"])
+    words = ", ".join(str(int(round(v))) for v in box)
+    assert res.warnings[0].startswith(f"photo 1 (pair.png): 2 faces found; fitted the largest, box [{words}] px")
+    assert len(res.warnings) == 1
+    faces = res.views[0].faces
+    assert faces["count"] == 2 and faces["detector"] == "hog"
+    np.testing.assert_array_equal(faces["box_used"], box)
+    np.testing.assert_array_equal(faces["boxes"][0], box)
+    doc = make_report(res, tiny_model)
+    assert doc["warnings"] == res.warnings
+    entry = doc["photos"][0]["faces"]
+    assert entry["count"] == 2 and entry["box_used"] == box.tolist() and len(entry["boxes"]) == 2
+    assert entry["detector"] == "hog" and len(entry["scores"]) == 2
+    # the default names: "photo 1" alone
+    assert fit(image, tiny_model, options=TWO_FACES, rng=0).warnings[0].startswith("photo 1: 2 faces found")
+
+
+def test_one_face_or_given_landmarks_give_no_faces_warning(tiny_model, two_faces):
+    from engine.output import make_report
+
+    one = fit(two_faces["single"], tiny_model, landmarks="detect", options=TWO_FACES, rng=0)
+    assert one.warnings == [] and one.views[0].faces["count"] == 1
+    given = fit(two_faces["image"], tiny_model, landmarks=two_faces["pts"], options=TWO_FACES, rng=0)
+    assert given.warnings == [] and given.views[0].faces is None      # no detection ran
+    assert make_report(given, tiny_model)["photos"][0]["faces"] is None
+
+
+def test_face_boxes_are_in_the_photos_own_pixels(tiny_model, two_faces):
+    from engine.landmarks import detect_face
+
+    big = np.repeat(np.repeat(two_faces["image"], 2, axis=0), 2, axis=1)     # fitted at half size: the pair again
+    res = fit(big, tiny_model, options=dict(TWO_FACES, max_pixels=big.shape[0] * big.shape[1] // 4), rng=0)
+    assert res.views[0].noise["fitted_at_scale"] == 0.5
+    at_half = detect_face(two_faces["image"]).boxes
+    faces = res.views[0].faces
+    np.testing.assert_allclose(faces["boxes"], (at_half + 0.5) * 2 - 0.5)
+    np.testing.assert_allclose(faces["box_used"], (at_half[0] + 0.5) * 2 - 0.5)
+    words = ", ".join(str(int(round(v))) for v in faces["box_used"])
+    assert f"2 faces found; fitted the largest, box [{words}] px" in res.warnings[0]

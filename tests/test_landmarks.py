@@ -168,7 +168,7 @@ def test_prefetched_landmarks_are_the_ones_found_here(real_photo):
     from engine.landmarks import _detect
 
     image = real_photo[0]
-    here = _detect._detect_here(image, True)
+    here = _detect._detect_here(image, True).points
     _detect.discard_prefetches()
     assert _detect.prefetch_landmarks(image)
     other = np.ascontiguousarray(image[::-1])
@@ -188,7 +188,7 @@ def test_a_child_that_reads_the_photo_itself_is_taken_for_that_photo_only(shared
 
     path = shared / "data" / "photos" / "superviseddescent_lfpw" / "image_0001.png"
     image = load_image(path)
-    here = _detect._detect_here(image, True)
+    here = _detect._detect_here(image, True).points
     _detect.discard_prefetches()
     child = subprocess.Popen(_detect.child_command("prefetch_file_child") + [str(path), "none"],
                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_detect.child_environment())
@@ -196,4 +196,59 @@ def test_a_child_that_reads_the_photo_itself_is_taken_for_that_photo_only(shared
     flipped = np.ascontiguousarray(image[:, ::-1])
     assert _detect._claim_prefetch(flipped, True) is None          # other pixels: the digest differs
     assert np.array_equal(detect_landmarks(image.copy()), here)
+    assert not _detect._PREFETCHES
+
+
+def _same_detection(a, b) -> None:
+    assert a.count == b.count and a.detector == b.detector
+    for name in ("points", "boxes", "scores"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_detect_face_counts_two_faces_and_gives_the_larger_ones_box(two_faces):
+    from engine.landmarks import detect_face
+
+    found = detect_face(two_faces["image"])
+    alone = detect_face(two_faces["single"])
+    assert found.count == 2 and found.boxes.shape == (2, 4) and found.scores.shape == (2,)
+    assert found.detector == "hog" and np.all(found.scores > 0)
+    # the larger face (left) is the one used, at its place in its own photo; the other is right of the seam
+    np.testing.assert_allclose(found.box, alone.box, atol=2)
+    assert found.boxes[1][0] >= two_faces["split"] - 2 and found.box[2] < two_faces["split"]
+    widths = found.boxes[:, 2] - found.boxes[:, 0]
+    assert widths[0] > 1.4 * widths[1]
+    assert np.array_equal(detect_landmarks(two_faces["image"]), found.points)
+    iod = np.linalg.norm(two_faces["pts"][36] - two_faces["pts"][45])
+    assert (np.linalg.norm(found.points - two_faces["pts"], axis=1) / iod).mean() < 0.05   # the larger face's
+    assert alone.count == 1 and np.array_equal(alone.boxes[0], alone.box)
+
+
+def test_a_detection_on_the_fitted_faces_landmarks_is_not_a_second_face(shared):
+    # dev face_11_frontal: dlib's HOG also fires (score 0.07) on a box over the jaw and the clutter beside it
+    from engine.landmarks import detect_face, detect_faces
+
+    image = load_image(shared / "data" / "benchmark" / "dev" / "face_11_frontal.jpg")
+    raw = detect_faces(image)
+    found = detect_face(image)
+    assert len(raw) == 2 and found.count == 1
+    np.testing.assert_array_equal(found.box, raw[0]["box"])
+
+
+def test_both_prefetch_children_report_the_faces_found_here(two_faces):
+    import subprocess
+
+    from engine.landmarks import _detect, detect_face
+
+    image = two_faces["image"]
+    here = _detect._detect_here(image, True)
+    assert here.count == 2
+    _detect.discard_prefetches()
+    assert _detect.prefetch_landmarks(image)                       # the pixels sent to the child
+    _same_detection(detect_face(image.copy()), here)
+    assert not _detect._PREFETCHES
+    child = subprocess.Popen(_detect.child_command("prefetch_file_child") + [str(two_faces["path"]), "none"],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_detect.child_environment())
+    _detect.adopt_prefetch(child)                                  # the child reads the PNG itself
+    assert _detect._PREFETCHES
+    _same_detection(detect_face(load_image(two_faces["path"])), here)
     assert not _detect._PREFETCHES

@@ -353,3 +353,25 @@ def test_several_photos_are_checked_one_by_one(client, photo):
     files = [("image", ("a.jpg", photo[0], "image/jpeg"))] * (client_settings().max_photos + 1)
     r = client.post("/v1/fits", files=files)
     assert r.status_code == 422 and r.json()["type"].endswith("too-many-photos"), r.text
+
+
+def test_a_photo_with_two_faces_succeeds_with_the_warning(client, two_faces):
+    """No landmarks sent: the worker detects them, fits the larger face and says so in the status and report."""
+    from engine.landmarks import detect_face
+
+    box = detect_face(two_faces["image"]).box
+    r = client.post("/v1/fits", files={"image": ("pair.png", two_faces["path"].read_bytes(), "image/png")},
+                    data={"population": "8", "generations": "2", "seed": "1"})
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    done = wait_status(client, job_id, TERMINAL, 120)
+    assert done["status"] == "succeeded", done["error"]
+    words = ", ".join(str(int(round(v))) for v in box)
+    assert len(done["warnings"]) == 1
+    assert done["warnings"][0].startswith(f"photo 1: 2 faces found; fitted the largest, box [{words}] px")
+    doc = json.loads(client.get(done["links"]["report"]).content)
+    assert doc["warnings"] == done["warnings"]
+    faces = doc["photos"][0]["faces"]
+    assert faces["count"] == 2 and faces["box_used"] == box.tolist() and len(faces["boxes"]) == 2
+    assert doc["photos"][0]["landmarks2d"]["source"] == "detected"
+    assert_erased(client, job_id)

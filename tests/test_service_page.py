@@ -208,6 +208,42 @@ def test_several_photos_with_their_landmarks_through_the_page(driver, stack, dev
     httpx.delete(f"{stack.url}/v1/fits/{job_id}", headers=auth, timeout=10)
 
 
+def test_a_photo_with_two_faces_shows_the_warning(driver, stack, two_faces):
+    driver.get(stack.url + "/")
+    # "choose a photo" is also the page's text before its script ran: wait for the key field it shows
+    key = wait_for(lambda: (lambda k: k if k.is_displayed() else None)(driver.find_element("id", "apikey")), 20,
+                   what="the page's script to offer the key field")
+    key.clear()
+    key.send_keys(KEY)
+    driver.find_element("id", "photo").send_keys(str(two_faces["path"]))     # no landmarks: detected
+    driver.execute_script("document.querySelector('details').open = true")
+    for name, value in (("population", "8"), ("generations", "2")):
+        driver.find_element("id", name).clear()
+        driver.find_element("id", name).send_keys(value)
+    driver.find_element("id", "submit").click()
+    final = wait_over(driver, 120)
+    assert final == "succeeded", f"{final}: {driver.find_element('id', 'problem').text}\n{stack.logs()}"
+    warning = driver.find_element("id", "warnings")
+    assert warning.is_displayed()
+    assert warning.text.startswith("photo 1: 2 faces found; fitted the largest, box ["), warning.text
+    job_id = driver.find_elements("css selector", "#downloads a")[0].get_attribute("download").split("-", 1)[0]
+    auth = {"Authorization": f"Bearer {KEY}"}
+    doc = httpx.get(f"{stack.url}/v1/fits/{job_id}/report.json", headers=auth, timeout=10).json()
+    assert warning.text == " ".join(doc["warnings"]) and doc["photos"][0]["faces"]["count"] == 2
+    httpx.delete(f"{stack.url}/v1/fits/{job_id}", headers=auth, timeout=10)
+    # the next fit, of one face, hides the warning again
+    driver.find_element("id", "photo").clear()                              # a file input adds to its list
+    driver.find_element("id", "photo").send_keys(str(two_faces["single_path"]))
+    assert len(driver.find_elements("css selector", "#chosen li")) == 1
+    driver.find_element("id", "submit").click()
+    wait_for(lambda: not driver.find_element("id", "warnings").is_displayed(), 20, what="the old warning to go")
+    assert wait_over(driver, 120) == "succeeded"
+    assert not driver.find_element("id", "warnings").is_displayed()
+    assert not severe(driver.get_log("browser"))
+    job_id = driver.find_elements("css selector", "#downloads a")[0].get_attribute("download").split("-", 1)[0]
+    httpx.delete(f"{stack.url}/v1/fits/{job_id}", headers=auth, timeout=10)
+
+
 def test_a_failed_fit_shows_its_reason(driver, stack, tmp_path):
     import cv2
 

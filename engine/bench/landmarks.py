@@ -30,7 +30,7 @@ import numpy as np
 
 from engine._paths import PROJECT_DIR, shared_dir
 from engine.io import load_image, read_pts
-from engine.landmarks import NoFaceError, OUTER_EYE_CORNERS, detect_faces, detect_landmarks
+from engine.landmarks import NoFaceError, OUTER_EYE_CORNERS, detect_face, detect_landmarks
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 
@@ -84,18 +84,18 @@ def run(shared: Path, *, cnn_fallback: bool = True, repeat: int = 1) -> dict:
             for _ in range(repeat):
                 start = time.perf_counter()
                 try:
-                    found = detect_landmarks(image, cnn_fallback=cnn_fallback)
+                    found = detect_face(image, cnn_fallback=cnn_fallback)
                 except NoFaceError as exc:
                     failure = str(exc)
                 seconds.append(time.perf_counter() - start)
-            faces = detect_faces(image, cnn_fallback=cnn_fallback) if found is not None else []
             row = {"set": name, "image": str(image_path.relative_to(shared)), "width": image.shape[1],
                    "height": image.shape[0], "seconds": float(np.median(seconds)),
-                   "detector": faces[0]["detector"] if faces else None, "faces": len(faces)}
+                   "detector": found.detector if found is not None else None,
+                   "faces": found.count if found is not None else 0}
             if found is None:
                 row["failure"] = failure
             else:
-                row.update(landmark_errors(found, truth))
+                row.update(landmark_errors(found.points, truth))
             rows.append(row)
         results["images"] += rows
         ok = [r for r in rows if "all" in r]

@@ -10,7 +10,7 @@ from .. import landmarks as detector      # looked up at call time: a test or a 
 from ..landmarks import LandmarkNoise, NoFaceError, validate_landmarks
 from ._options import FitError, FitOptions
 
-__all__ = ["Landmarks2D", "find_landmarks", "landmark_entries", "check_landmark_order"]
+__all__ = ["Landmarks2D", "find_landmarks", "landmark_entries", "check_landmark_order", "faces_warning"]
 
 
 @dataclass
@@ -28,6 +28,10 @@ class Landmarks2D:
         Student-t degrees of freedom of that noise.
     convention : {"2d", "3d"} or None
         Whether the jaw points follow the outline in the photo (2d) or fixed 3D points (3d).
+    faces : dict or None
+        Detected landmarks: the faces found, ``{"count", "box_used", "boxes", "scores", "detector"}``
+        (:class:`engine.landmarks.FaceDetection`; boxes ``(left, top, right, bottom)`` px, largest first);
+        None for given landmarks or none.
     """
 
     points: np.ndarray | None
@@ -35,6 +39,7 @@ class Landmarks2D:
     sigma: np.ndarray | None = None
     nu: float | None = None
     convention: str | None = None
+    faces: dict | None = None
 
 
 def landmark_entries(landmarks, n: int) -> list:
@@ -77,15 +82,35 @@ def find_landmarks(landmarks, photo: np.ndarray, opts: FitOptions, name: str = "
         if landmarks != "detect":
             raise FitError(f"{name}: landmarks must be a (68, 2) array, 'detect' or None, got {landmarks!r}")
         try:
-            points, source = np.asarray(detector.detect_landmarks(photo), np.float64), "detected"
+            found = detector.detect_face(photo)
         except NoFaceError as exc:
             raise NoFaceError(f"{name}: {exc}") from None
+        points, source, faces = np.asarray(found.points, np.float64), "detected", faces_found(found)
     else:
         try:
             points, source = np.asarray(validate_landmarks(landmarks, photo.shape), np.float64), "given"
         except ValueError as exc:
             raise FitError(f"{name}: {exc}") from None
+        faces = None
     check_landmark_order(points, name)
     noise = LandmarkNoise.detected() if source == "detected" else LandmarkNoise.given()
     convention = opts.landmark_convention or ("2d" if source == "detected" else "3d")
-    return Landmarks2D(points, source, noise.sigma_px(points), noise.nu, convention)
+    return Landmarks2D(points, source, noise.sigma_px(points), noise.nu, convention, faces)
+
+
+def faces_found(found) -> dict:
+    """The faces of a :class:`engine.landmarks.FaceDetection` as :attr:`Landmarks2D.faces` holds them."""
+    boxes = np.asarray(found.boxes, np.float64).reshape(-1, 4)
+    return {"count": int(len(boxes)), "box_used": boxes[0].copy(), "boxes": boxes,
+            "scores": np.asarray(found.scores, np.float64), "detector": str(found.detector)}
+
+
+def faces_warning(index: int, name: str, faces: dict | None) -> str | None:
+    """The warning for a photo where the detector found several faces (None for one, or no detection):
+    which photo, how many faces, and the box of the one fitted (the largest), in the photo's pixels."""
+    if not faces or faces["count"] < 2:
+        return None
+    label = f"photo {index + 1}" if name == f"photo {index + 1}" else f"photo {index + 1} ({name})"
+    box = ", ".join(str(int(round(v))) for v in faces["box_used"])
+    return (f"{label}: {faces['count']} faces found; fitted the largest, box [{box}] px (to fit another, crop the "
+            "photo to it or give its landmarks)")

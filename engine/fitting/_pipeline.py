@@ -32,7 +32,7 @@ from ..pose import ContourRows, PhotoLandmarks, fit_landmarks_jointly, initial_c
 from ..render import Light
 from ._expression import fit_view
 from ._identity_check import check_scales, fit_own_parameters, identity_check, identity_parts, odd_photo
-from ._landmarks import Landmarks2D, find_landmarks, landmark_entries
+from ._landmarks import Landmarks2D, faces_warning, find_landmarks, landmark_entries
 from ._noise import PhotoNoise, photo_noise, update_photo_noise
 from ._one_moment import add_consistency, apply_shared_albedo, measure_consistency
 from ._options import METHODS, FitError, FitOptions
@@ -74,6 +74,8 @@ def fit(photos, model, *, method: str = "ga", landmarks="detect", options: FitOp
     Returns
     -------
     FitResult
+        Its ``warnings`` name first every photo where the detector found several faces (the largest is
+        fitted; ``PhotoFit.faces`` has their boxes), then a photo that may show somebody else.
 
     Raises
     ------
@@ -105,7 +107,10 @@ def fit(photos, model, *, method: str = "ga", landmarks="detect", options: FitOp
         entries = [m if s == 1.0 or m is None or isinstance(m, str) else to_work(m, s)
                    for m, s in zip(entries, scales)]
         result = _run(work, model, method, entries, opts, rng, callback, names, _StepTimer())
-        return in_photo_pixels(result, scales, [ph.shape for ph in checked])
+        result = in_photo_pixels(result, scales, [ph.shape for ph in checked])
+    # after in_photo_pixels: the warnings give the boxes in the photos' own pixels
+    several = [w for v in result.views if (w := faces_warning(v.index, v.name, v.faces)) is not None]
+    return replace(result, warnings=several + list(result.warnings)) if several else result
 
 
 # --------------------------------------------------------------------------- the steps
@@ -283,7 +288,7 @@ def photo_fit(model, multi: MultiPhotoObjective, x: np.ndarray, p: int, marks: L
                     landmarks2d_input=lm, landmarks2d_fitted=fitted, landmark_residuals_px=residuals,
                     landmarks_source=marks.source, landmark_convention=marks.convention,
                     landmark_vertices=obj.lm_ids.copy(), focal_source=start.focal_source, noise=noise.to_dict(),
-                    energy=float(energy[0]), energy_parts=parts, colours=colours)
+                    energy=float(energy[0]), energy_parts=parts, colours=colours, faces=marks.faces)
 
 
 def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, photo_opts,

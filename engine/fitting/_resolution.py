@@ -40,7 +40,7 @@ def to_work(points, s: float) -> np.ndarray:
 
 
 def in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
-    """The fit at the working resolution given in each photo's own pixels (camera, landmarks)."""
+    """The fit at the working resolution given in each photo's own pixels (camera, landmarks, face boxes)."""
     if all(s == 1.0 for s in scales):
         return result
 
@@ -52,8 +52,9 @@ def in_photo_pixels(result: FitResult, scales, shapes) -> FitResult:
                          width=int(shape[1]), height=int(shape[0]))
         px = lambda a: None if a is None else (np.asarray(a, np.float64) + 0.5) / s - 0.5  # noqa: E731
         res = view.landmark_residuals_px
+        faces = view.faces and {**view.faces, "box_used": px(view.faces["box_used"]), "boxes": px(view.faces["boxes"])}
         return replace(view, camera=camera, landmarks2d_input=px(view.landmarks2d_input),
                        landmarks2d_fitted=px(view.landmarks2d_fitted),
                        landmark_residuals_px=None if res is None else np.asarray(res) / s,
-                       noise={**(view.noise or {}), "fitted_at_scale": s})
+                       noise={**(view.noise or {}), "fitted_at_scale": s}, faces=faces)
     return replace(result, views=[back(v, scales[v.index], shapes[v.index]) for v in result.views])

@@ -68,6 +68,10 @@ class PhotoFit:
         The identity check's excess in nats per shared coefficient (NaN for one photo).
     outlier : bool
         Whether the identity check left it out of the shared identity and colour.
+    faces : dict or None
+        Detected landmarks: the faces the detector found, ``{"count", "box_used", "boxes", "scores",
+        "detector"}`` (boxes ``(left, top, right, bottom)`` in the photo's own pixels, largest first;
+        ``box_used`` the one fitted); None for given landmarks or none.
     """
 
     index: int
@@ -90,6 +94,7 @@ class PhotoFit:
     colours: np.ndarray
     score: float = float("nan")
     outlier: bool = False
+    faces: dict | None = None
 
 
 def _first(name: str, doc: str):

@@ -28,6 +28,7 @@ import os
 import subprocess
 import sys
 import threading
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -50,6 +51,40 @@ _lock = threading.Lock()
 
 class NoFaceError(ValueError):
     """No face was found in the photo (the message says what to do instead)."""
+
+
+@dataclass(frozen=True, eq=False)
+class FaceDetection:
+    """The faces found in a photo and the 68 landmarks of the largest (:func:`detect_face`).
+
+    Attributes
+    ----------
+    points : (68, 2) float64 ndarray
+        The largest face's landmarks, 0-based pixels, iBUG order.
+    boxes : (n, 4) float64 ndarray
+        ``(left, top, right, bottom)`` of every face counted, in the pixels of the image given, largest
+        first; ``boxes[0]`` is the face the landmarks are of. Only the detector's own detections count
+        (its score threshold), and not one around a landmark of the largest face (part of that face).
+    scores : (n,) float64 ndarray
+        The detector's score of each box.
+    detector : {"hog", "cnn"}
+        Which of dlib's detectors found them (the CNN one only runs when HOG finds nothing).
+    """
+
+    points: np.ndarray
+    boxes: np.ndarray
+    scores: np.ndarray
+    detector: str
+
+    @property
+    def count(self) -> int:
+        """How many faces were found (at least 1)."""
+        return len(self.boxes)
+
+    @property
+    def box(self) -> np.ndarray:
+        """The box of the face the landmarks are of (the largest)."""
+        return self.boxes[0]
 
 
 def _models_dir() -> Path:
@@ -156,7 +191,8 @@ def _resized(image: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
 def detect_faces(image: np.ndarray, *, cnn_fallback: bool = True) -> list[dict]:
     """Find faces: a list of ``{"box": (left, top, right, bottom), "score", "detector"}``.
 
-    Boxes are in the pixel coordinates of ``image``, largest first. The HOG detector runs
+    Boxes are in the pixel coordinates of ``image``, largest first: every detection at the
+    detector's own threshold (:func:`detect_face` counts the faces). The HOG detector runs
     first (tens of ms); the CNN detector only when HOG finds nothing.
     """
     small, scale = _resized(image, DETECTION_MAX_SIDE)
@@ -199,7 +235,33 @@ def detect_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> np.ndar
     Returns
     -------
     numpy.ndarray
-        ``(68, 2)`` float64, 0-based pixel coordinates, iBUG order.
+        ``(68, 2)`` float64, 0-based pixel coordinates, iBUG order (:attr:`FaceDetection.points` of
+        :func:`detect_face`, which also says how many faces were found).
+
+    Raises
+    ------
+    NoFaceError
+        No face found.
+    ValueError
+        ``image`` is not an ``(H, W, 3)`` uint8 array.
+    """
+    return detect_face(image, cnn_fallback=cnn_fallback).points
+
+
+def detect_face(image: np.ndarray, *, cnn_fallback: bool = True) -> FaceDetection:
+    """Detect the faces in an RGB photo and the 68 iBUG landmarks of the largest.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 RGB
+    cnn_fallback : bool
+        When the fast HOG detector finds no face, try dlib's CNN detector (about 1 s more).
+
+    Returns
+    -------
+    FaceDetection
+        The largest face's landmarks, and the box of every face counted (largest first), with the same
+        answer whether a prefetch child (:func:`prefetch_landmarks`) or this process detected them.
 
     Raises
     ------
@@ -210,15 +272,15 @@ def detect_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> np.ndar
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"detect_landmarks needs an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
+        raise ValueError(f"face detection needs an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
     prefetched = _claim_prefetch(image, cnn_fallback)
     if prefetched is not None:
         return prefetched
     return _detect_here(image, cnn_fallback)
 
 
-def _detect_here(image: np.ndarray, cnn_fallback: bool) -> np.ndarray:
-    """:func:`detect_landmarks` in this process."""
+def _detect_here(image: np.ndarray, cnn_fallback: bool) -> FaceDetection:
+    """:func:`detect_face` in this process."""
     dlib = _dlib()
     faces = detect_faces(image, cnn_fallback=cnn_fallback)
     if not faces:
@@ -234,7 +296,37 @@ def _detect_here(image: np.ndarray, cnn_fallback: bool) -> np.ndarray:
     # The predictor may put points of a face at the border slightly outside the picture.
     points[:, 0] = np.clip(points[:, 0], 0, image.shape[1] - 1)
     points[:, 1] = np.clip(points[:, 1], 0, image.shape[0] - 1)
-    return points
+    # two faces both seen well enough to be detected do not overlap: a box on this face's landmarks is part of it
+    counted = [faces[0]] + [f for f in faces[1:] if not _covers_any(f["box"], points)]
+    return FaceDetection(points=points, boxes=np.array([f["box"] for f in counted], np.float64).reshape(-1, 4),
+                         scores=np.array([f["score"] for f in counted], np.float64), detector=faces[0]["detector"])
+
+
+def _covers_any(box, points: np.ndarray) -> bool:
+    """Whether any of ``points`` lies inside ``box`` (left, top, right, bottom)."""
+    left, top, right, bottom = box
+    x, y = points[:, 0], points[:, 1]
+    return bool(np.any((x >= left) & (x <= right) & (y >= top) & (y <= bottom)))
+
+
+def _as_reply(found: FaceDetection) -> dict:
+    """A detection as the prefetch child's JSON (floats round-trip exactly through ``json``)."""
+    return {"points": found.points.tolist(), "boxes": found.boxes.tolist(), "scores": found.scores.tolist(),
+            "detector": found.detector}
+
+
+def _from_reply(reply: dict) -> FaceDetection | None:
+    """The detection of a child's reply; None when it is not a whole one."""
+    try:
+        points = np.asarray(reply["points"], np.float64)
+        boxes = np.asarray(reply["boxes"], np.float64).reshape(-1, 4)
+        scores = np.asarray(reply["scores"], np.float64)
+        detector = str(reply["detector"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if points.shape != (68, 2) or not len(boxes) or scores.shape != (len(boxes),):
+        return None
+    return FaceDetection(points=points, boxes=boxes, scores=scores, detector=detector)
 
 
 # --------------------------------------------------------------------------- detection ahead of time
@@ -250,10 +342,10 @@ def prefetch_landmarks(image: np.ndarray, *, cnn_fallback: bool = True) -> bool:
 
     Loading dlib's models takes most of a detection (the 68-point model is 100 MB) and holds
     the interpreter lock, so a caller with other work before the fit (imports, the model file)
-    starts it here; the child runs this module's own :func:`detect_landmarks`, and a later
-    ``detect_landmarks`` of an equal image (same shape and pixels) returns the child's answer,
-    so the landmarks are the ones this process would have found. If the child fails,
-    ``detect_landmarks`` detects here as before. Returns False when no process could be started.
+    starts it here; the child runs this module's own detection, and a later :func:`detect_face` (or
+    :func:`detect_landmarks`) of an equal image (same shape and pixels) returns the child's answer,
+    so the landmarks and face boxes are the ones this process would have found. If the child fails,
+    it detects here as before. Returns False when no process could be started.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -271,7 +363,7 @@ def adopt_prefetch(proc: subprocess.Popen, *, cnn_fallback: bool = True) -> None
     """Take over a child started by the caller on ``child_command("prefetch_file_child") + [path,
     max_pixels or "none"]`` (``facefit fit`` starts it before it imports numpy): the child decodes
     the photo itself with :func:`engine.io.load_image` and answers with a digest of its pixels,
-    which a later ``detect_landmarks`` compares with the image it is given."""
+    which a later :func:`detect_face` compares with the image it is given."""
     _adopt(_Prefetch(proc, cnn_fallback))
 
 
@@ -332,17 +424,13 @@ class _Prefetch:
         reply = self.reply or {}
         return reply.get("shape") == list(image.shape) and reply.get("digest") == _digest(image)
 
-    def result(self) -> np.ndarray | None:
-        """The child's landmarks, None if it failed; raises its :class:`NoFaceError`."""
+    def result(self) -> FaceDetection | None:
+        """The child's detection, None if it failed; raises its :class:`NoFaceError`."""
         self.thread.join()
         reply = self.reply or {}
         if reply.get("error") == "NoFaceError":
             raise NoFaceError(reply.get("message", "no face found"))
-        points = reply.get("points")
-        if points is None:
-            return None
-        points = np.asarray(points, np.float64)
-        return points if points.shape == (68, 2) else None
+        return _from_reply(reply)
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -356,8 +444,8 @@ def prefetch_pending() -> bool:
         return any(job.thread.is_alive() for job in _PREFETCHES)
 
 
-def _claim_prefetch(image: np.ndarray, cnn_fallback: bool) -> np.ndarray | None:
-    """The landmarks a prefetch of an equal image found (it is then used up), or None."""
+def _claim_prefetch(image: np.ndarray, cnn_fallback: bool) -> FaceDetection | None:
+    """The detection a prefetch of an equal image made (it is then used up), or None."""
     with _PREFETCH_LOCK:
         jobs = list(_PREFETCHES)
     for job in jobs:
@@ -395,7 +483,7 @@ def prefetch_file_child() -> None:
 
 def _reply(image: np.ndarray, cnn_fallback: bool, reply: dict) -> None:
     try:
-        reply["points"] = _detect_here(image, cnn_fallback).tolist()
+        reply.update(_as_reply(_detect_here(image, cnn_fallback)))
     except NoFaceError as exc:
         reply.update(error="NoFaceError", message=str(exc))
     sys.stdout.write(json.dumps(reply))

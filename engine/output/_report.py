@@ -50,8 +50,11 @@ REPORT_KEYS = {
     "photos": "one entry per photo, in order (the first is the one camera, light, landmarks above describe): "
               "index (1-based), name, overlay (its overlay's file name), camera, light, parameters, expression, "
               "landmarks2d, landmark_residuals_px, focal_source, noise, energy, energy_parts, "
-              "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier",
-    "warnings": "what the user should know about the fit (list of str; e.g. a photo that may show somebody else)",
+              "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier, "
+              "faces (detected landmarks: count, box_used, boxes [left, top, right, bottom] px largest first, "
+              "scores, detector; null for given landmarks or none)",
+    "warnings": "what the user should know about the fit (list of str; e.g. a photo where several faces were found, "
+                "a photo that may show somebody else)",
     "consistency": "photos of one moment: their comparison ('consistency': per pair compared: photos, points, "
                    "lambda, blocks, energy, energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each "
                    "photo's mean weight, weight_min, share_of_points_below_half); {} otherwise",
@@ -181,7 +184,7 @@ def _photo_section(v) -> dict:
                             "source": v.landmarks_source or "none"},
             "landmark_residuals_px": _residual_stats(v.landmark_residuals_px), "focal_source": v.focal_source,
             "noise": v.noise, "energy": v.energy, "energy_parts": v.energy_parts,
-            "identity_excess_nats": v.score, "outlier": v.outlier}
+            "identity_excess_nats": v.score, "outlier": v.outlier, "faces": getattr(v, "faces", None)}
 
 
 def _model_provenance(model) -> dict:

@@ -213,7 +213,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     if prepare is not None and _detecting():
         prepare, _ = None, prepare()
     layout = _Background(prepare)
-    progress = _Progress(enabled=not args.quiet, method=args.method, on_first=layout.start)
+    progress = ProgressBar(enabled=not args.quiet, method=args.method, on_first=layout.start)
     try:
         result = fit(images, model, method=args.method, landmarks=landmarks, options=fit_options, rng=rng,
                      callback=progress, names=[str(p) for p in photos])
@@ -303,12 +303,14 @@ class _Background:
             self.thread.join()
 
 
-class _Progress:
+class ProgressBar:
     """tqdm progress bar driven by the fit callback (``FitProgress``: fraction, best_energy, ...);
-    ``on_first()`` runs at the first report (the optimiser has started)."""
+    ``on_first()`` runs at the first report (the optimiser has started). ``facefit fit --server``
+    drives it from the service's status documents."""
 
     def __init__(self, enabled: bool, method: str, on_first=None) -> None:
         self.on_first = on_first
+        self.method = method
         self.bar = None
         if enabled:
             from tqdm import tqdm
@@ -316,6 +318,11 @@ class _Progress:
             self.bar = tqdm(total=1000, desc=f"fit ({method})", unit="‰", leave=False, file=sys.stderr,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}")
         self.done = 0
+
+    def state(self, text: str | None) -> None:
+        """Say what the fit is doing besides progressing (``"queued"``), or nothing (None)."""
+        if self.bar is not None:
+            self.bar.set_description_str(f"fit ({self.method}{', ' + text if text else ''})", refresh=True)
 
     def __call__(self, progress) -> None:
         if self.on_first is not None:

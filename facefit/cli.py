@@ -1,7 +1,8 @@
 """``facefit`` command line.
 
 Each part of the project registers its own sub-commands (``register(subparsers)``), imported
-lazily so that, say, ``facefit model info`` never imports the web framework.
+lazily so that, say, ``facefit model info`` never imports the web framework; a later part may extend
+an earlier one's (``facefit.client`` adds ``--server`` to ``fit``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 COMMAND_MODULES = [
     ("engine.model._cli", ["model"]),
     ("engine.cli", ["fit", "bench"]),
+    ("facefit.client", ["fit"]),        # adds --server URL to engine.cli's fit: the same fit on a service
     ("service.cli", ["serve"]),
     ("worker.cli", ["worker"]),
 ]

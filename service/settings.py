@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     fit_threads: int = Field(0, ge=0, le=2, description="threads a worker's fit evaluates its population on (1 or "
                                                         "2; the results are the same either way); 0: two when two "
                                                         "CPUs are free as the job starts, else one")
+    overlay_max_pixels: int = Field(2_000_000, ge=1, description="largest overlay.png (width x height): a bigger "
+                                                                 "photo's overlay is drawn smaller (the default is "
+                                                                 "engine.output.OVERLAY_MAX_PIXELS, the CLI's)")
 
     # --- access (no keys: every client may use the API, as for local use)
     api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; when set, every /v1/ request "

@@ -108,3 +108,12 @@ def test_the_engine_has_no_web_or_queue_imports(forbidden):
         if name.startswith("engine"):
             for target, _ in _imports(name, path, is_init):
                 assert target.split(".")[0] != forbidden, f"{name} imports {target}"
+
+
+@pytest.mark.parametrize("forbidden", ["service", "worker", "fastapi", "starlette", "rq", "redis", "numpy", "httpx"])
+def test_the_client_talks_to_the_service_over_http_only(forbidden):
+    """``facefit.client`` (``facefit fit --server``) follows the published API: no code of the service,
+    its framework or queue, and nothing heavier than the standard library (the progress bar is the CLI's)."""
+    path = ROOT / "facefit" / "client.py"
+    for target, _ in _imports("facefit.client", path, False):
+        assert target.split(".")[0] != forbidden, f"facefit.client imports {target}"

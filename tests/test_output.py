@@ -229,7 +229,7 @@ def test_overlay_draws_face_and_landmarks(model, fitted, photo):
 
     decoded = load_image(png)
     assert decoded.shape == photo.shape
-    plain = overlay_image(photo, fitted, model, draw_landmarks=False, legend=False)
+    plain = overlay_image(photo, fitted, model, outline=False, draw_landmarks=False, legend=False)
     # Rendering the fitted face over its own rendering changes little inside the face...
     mask = render(fitted.vertices, fitted.colours, model.triangles, fitted.camera, fitted.light).mask
     assert np.abs(plain[mask].astype(int) - photo[mask]).mean() < 3
@@ -237,6 +237,111 @@ def test_overlay_draws_face_and_landmarks(model, fitted, photo):
     # The landmark dots are there: red at the fitted landmarks.
     x, y = np.round(fitted.landmarks2d_fitted[30]).astype(int)
     assert decoded[y, x, 0] > 200 and decoded[y, x, 1] < 120
+
+
+def _silhouette(view, model, camera=None):
+    return render(view.vertices, view.colours, model.triangles, camera or view.camera, view.light).mask
+
+
+def _near(mask, px: int):
+    """The pixels within ``px`` of ``mask`` (a square neighbourhood)."""
+    import cv2
+
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
+def _assert_shows_face(overlay, photo, view, model, camera=None, ignore=None):
+    """The overlay mixes the fitted face into the photo inside its silhouette, outlines the silhouette,
+    and leaves the photo alone farther than a few pixels from it (landmark dots included); the pixels
+    of ``ignore`` (the legend) are not looked at."""
+    import cv2
+
+    from engine.output._overlay import OUTLINE_COLOUR
+
+    mask = _silhouette(view, model, camera)
+    assert mask.mean() > 0.05
+    looked = np.ones(mask.shape, bool) if ignore is None else ~ignore
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & looked
+    changed = np.abs(overlay.astype(int) - photo.astype(int)).max(axis=2) > 20
+    assert changed[inner].mean() > 0.97                   # the face is drawn over the photo ...
+    far = ~_near(mask, 8) & looked
+    assert np.array_equal(overlay[far], photo[far])       # ... and nowhere else
+    dots = np.zeros(mask.shape, bool)
+    for points in (view.landmarks2d_input, view.landmarks2d_fitted):
+        for x, y in np.round(_scaled_to(points, view.camera, mask.shape)).astype(int):
+            dots[max(y - 4, 0):y + 5, max(x - 4, 0):x + 5] = True
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))     # a border pixel has a 4-neighbour outside
+    rim = mask & ~cv2.erode(mask.astype(np.uint8), cross).astype(bool) & looked & ~dots
+    yellow = np.abs(overlay[rim].astype(int) - OUTLINE_COLOUR).max(axis=1) < 60
+    assert yellow.mean() > 0.95                           # its outline is drawn along the silhouette
+
+
+def _scaled_to(points, camera, shape):
+    """Pixel positions in ``camera``'s image → in an image of ``shape`` (the overlay drawn smaller)."""
+    return (np.asarray(points, np.float64) + 0.5) * (shape[1] / camera.width, shape[0] / camera.height) - 0.5
+
+
+def test_overlay_blends_the_fitted_face_half_and_half_inside_its_silhouette(model, fitted):
+    import cv2
+
+    photo = np.full((256, 256, 3), (30, 70, 200), np.uint8)     # no face in it: the render shows against it
+    overlay = overlay_image(photo, fitted, model, legend=False)
+    _assert_shows_face(overlay, photo, fitted, model)
+    face = render(fitted.vertices, fitted.colours, model.triangles, fitted.camera, fitted.light)
+    inner = cv2.erode(face.mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    no_dots = overlay_image(photo, fitted, model, draw_landmarks=False, legend=False)
+    inner &= (overlay == no_dots).all(axis=2)
+    expected = 0.5 * photo[inner] + 0.5 * face.to_uint8()[inner]
+    assert np.abs(overlay[inner] - expected).max() <= 1   # 50 % away from the dots and the outline
+    assert inner.sum() > 0.5 * face.mask.sum()
+
+
+def test_overlay_of_each_photo_shows_its_own_view(model, fitted):
+    """Several photos: each overlay shows the face as that photo's camera sees it."""
+    from dataclasses import replace
+
+    from engine.output import export_artefacts
+    from engine.io import load_image
+
+    angle = np.radians(25)
+    turn = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    camera2 = replace(fitted.camera, R=fitted.camera.R @ turn, t=[15.0, 5.0, 640.0])
+    fitted2 = camera2.project(fitted.vertices[model.landmarks])
+    v0 = fitted.views[0]
+    two = replace(fitted, views=[v0, replace(v0, index=1, name="photo 2", camera=camera2,
+                                             landmarks2d_fitted=fitted2, landmarks2d_input=fitted2 + 1.0)])
+    photos = [np.full((256, 256, 3), (30, 70, 200), np.uint8), np.full((256, 256, 3), (20, 200, 40), np.uint8)]
+    blobs = export_artefacts(two, model, photos, names=["overlay.png", "overlay_2.png"])
+    overlays = [load_image(blobs[name]) for name in ("overlay.png", "overlay_2.png")]
+    for overlay, photo, view in zip(overlays, photos, two.views):
+        legend = np.zeros(overlay.shape[:2], bool)
+        legend[:56, :160] = True                              # the legend, top left
+        _assert_shows_face(overlay, photo, view, model, ignore=legend)
+    assert (_silhouette(two.views[0], model) != _silhouette(two.views[1], model)).mean() > 0.02
+
+
+def test_overlay_of_a_big_photo_is_drawn_smaller(model, fitted):
+    """Over ``max_pixels`` the overlay is drawn at one smaller scale, the face where it is in the photo."""
+    from dataclasses import replace
+
+    from engine.io import load_image
+    from engine.output import OVERLAY_MAX_PIXELS, export_artefacts, overlay_size
+    from service.settings import Settings
+
+    assert overlay_size(4000, 3000) == (1632, 1224) and 1632 * 1224 <= OVERLAY_MAX_PIXELS
+    assert overlay_size(512, 512) == (512, 512)
+    assert Settings.defaults().overlay_max_pixels == OVERLAY_MAX_PIXELS        # the worker's = the CLI's
+    plain = np.full((256, 256, 3), (30, 70, 200), np.uint8)
+    small = overlay_image(plain, fitted, model, legend=False, max_pixels=128 * 128)
+    assert small.shape == (128, 128, 3)
+    cam = fitted.camera
+    half = replace(cam, focal=cam.focal / 2, cx=(cam.cx + 0.5) / 2 - 0.5, cy=(cam.cy + 0.5) / 2 - 0.5,
+                   width=128, height=128)
+    _assert_shows_face(small, plain[::2, ::2], fitted.views[0], model, camera=half)
+    blob = export_artefacts(fitted, model, plain, names=["overlay.png"], overlay_max_pixels=128 * 128)["overlay.png"]
+    assert load_image(blob).shape == (128, 128, 3)
+    with pytest.raises(ValueError, match="overlay_max_pixels"):
+        export_artefacts(fitted, model, plain, names=["overlay.png"], overlay_max_pixels=0)
 
 
 def test_write_outputs(model, fitted, photo, tmp_path):

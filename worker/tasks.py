@@ -225,7 +225,8 @@ def _store_outputs(job, store, settings, reporter, result, model, image, request
     _, export_artefacts = _engine()
     t0 = time.perf_counter()
     # the same bytes `facefit fit` writes; jobs queued before the texture field have none: photo
-    outputs = export_artefacts(result, model, image, texture=request.get("texture") or "photo")
+    outputs = export_artefacts(result, model, image, texture=request.get("texture") or "photo",
+                               overlay_max_pixels=settings.overlay_max_pixels)
     for name, blob in outputs.items():
         store.put(job.id, name, blob, settings.result_ttl)
     if reporter.check_cancel():

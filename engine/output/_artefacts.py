@@ -14,7 +14,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from ._glb import export_glb
-from ._overlay import render_overlay
+from ._overlay import OVERLAY_MAX_PIXELS, render_overlay
 from ._report import make_report, to_jsonable
 from . import _texture
 from ._texture import TEXTURES, PhotoView, model_uv
@@ -102,13 +102,14 @@ def _overlay_of(p: int):
         im = _images(result, image)[p]
         if im is None:
             raise ValueError(f"{overlay_name(p)} needs photo {p + 1} of the fit")
-        return render_overlay(im, result.views[p], model)
+        return render_overlay(im, result.views[p], model,
+                              max_pixels=options.get("overlay_max_pixels") or OVERLAY_MAX_PIXELS)
     return export
 
 
 #: File name → ``exporter(result, model, image, **options) -> bytes`` (as trimesh's exporters are keyed
-#: by format); each takes the options it knows (``texture``) and ignores the others. A fit of several
-#: photos adds ``overlay_2.png``, … (:func:`artefact_names`).
+#: by format); each takes the options it knows (``texture``, ``overlay_max_pixels``) and ignores the others.
+#: A fit of several photos adds ``overlay_2.png``, … (:func:`artefact_names`).
 EXPORTERS: dict[str, Callable[..., bytes]] = {"mesh.glb": _mesh_glb, "report.json": report_json,
                                               "overlay.png": _overlay_of(0), "neutral.glb": _neutral_glb}
 
@@ -133,7 +134,7 @@ def _exporter(name: str):
 
 
 def export_artefacts(result, model, image, names: Iterable[str] | None = None, *,
-                     texture: str = "photo") -> dict[str, bytes]:
+                     texture: str = "photo", overlay_max_pixels: int = OVERLAY_MAX_PIXELS) -> dict[str, bytes]:
     """The artefacts' bytes, ``{name: bytes}``.
 
     Parameters
@@ -150,6 +151,9 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
         ``mesh.glb``'s texture: the photo baked in as albedo where the fitted face is visible
         (the model colour elsewhere; ``engine.output.bake_photo_texture``), or the colour
         model's vertex colours only.
+    overlay_max_pixels : int
+        Largest overlay (width × height); a bigger photo's overlay is drawn at one smaller scale
+        (``engine.output.overlay_size``).
 
     Returns
     -------
@@ -164,7 +168,10 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
     table = {name: _exporter(name) for name in names}
     if texture not in TEXTURES:
         raise ValueError(f"texture must be one of {', '.join(TEXTURES)}, not {texture!r}")
+    if int(overlay_max_pixels) < 1:
+        raise ValueError(f"overlay_max_pixels must be at least 1, got {overlay_max_pixels}")
     memo: dict = {}                           # work the exporters share (the photo texture)
+    options = {"texture": texture, "memo": memo, "overlay_max_pixels": int(overlay_max_pixels)}
     with one_blas_thread():
         # the overlay on a second thread while the meshes bake (both mostly in numpy and OpenCV,
         # which release the interpreter lock); each artefact's bytes are made as on one thread
@@ -172,11 +179,11 @@ def export_artefacts(result, model, image, names: Iterable[str] | None = None, *
         if "overlay.png" in names and len(names) > 1:
             from concurrent.futures import ThreadPoolExecutor
             pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-overlay")
-            aside = pool.submit(table["overlay.png"], result, model, image, texture=texture, memo=memo)
+            aside = pool.submit(table["overlay.png"], result, model, image, **options)
             pool.shutdown(wait=False)
         try:
             return {name: aside.result() if aside is not None and name == "overlay.png"
-                    else table[name](result, model, image, texture=texture, memo=memo) for name in names}
+                    else table[name](result, model, image, **options) for name in names}
         finally:
             if aside is not None:
                 aside.cancel() or aside.exception()     # never leave it running past the BLAS limit
@@ -194,9 +201,10 @@ def one_blas_thread():
 
 
 def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
-                  names: Iterable[str] | None = None, texture: str = "photo") -> dict[str, Path]:
-    """Write the artefacts (:func:`export_artefacts`, same ``names`` and ``texture``) into ``out_dir``
-    (created if needed).
+                  names: Iterable[str] | None = None, texture: str = "photo",
+                  overlay_max_pixels: int = OVERLAY_MAX_PIXELS) -> dict[str, Path]:
+    """Write the artefacts (:func:`export_artefacts`, same ``names``, ``texture`` and
+    ``overlay_max_pixels``) into ``out_dir`` (created if needed).
 
     Returns
     -------
@@ -206,7 +214,8 @@ def write_outputs(result, model, image, out_dir: str | os.PathLike, *,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name, data in export_artefacts(result, model, image, names, texture=texture).items():
+    for name, data in export_artefacts(result, model, image, names, texture=texture,
+                                       overlay_max_pixels=overlay_max_pixels).items():
         paths[name] = out / name
         paths[name].write_bytes(data)
     return paths

@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from engine.io import ImageError, load_image, read_image_header, sniff_format
+from engine.io import FORMATS_TEXT, ImageError, load_image, read_image_header, sniff_format
 from engine.io import check_complete
 from engine.landmarks import parse_landmarks as _engine_parse_landmarks
 
@@ -23,11 +23,12 @@ def check_image(data: bytes, max_pixels: int, max_bytes: int) -> tuple[int, int]
     instead of a failed job minutes later. A JPEG is decoded at 1/8 scale: libjpeg still reads and
     entropy-decodes every block of every scan (so it refuses the same files as a full decode) but
     skips most of the inverse DCT, the upsampling and the colour conversion, and holds 1/64 of the
-    pixels. PNG and WebP decoders cannot scale while decoding, so those are decoded in full.
+    pixels. PNG, WebP, HEIC and AVIF decoders cannot scale while decoding, so those are decoded in full
+    (a 12 MP HEIC takes about 1 s, against 0.03 s for a 12 MP JPEG at 1/8 scale).
     """
     if len(data) == 0:
         raise Problem(422, "empty-image", "Empty image",
-                      "the image part is empty (0 bytes); attach a JPEG, PNG or WebP photo as 'image'")
+                      f"the image part is empty (0 bytes); attach a {FORMATS_TEXT} photo as 'image'")
     if len(data) > max_bytes:
         raise _too_large(max_bytes)
     try:

@@ -154,3 +154,41 @@ def two_faces(shared, tmp_path_factory):
     cv2.imwrite(str(path), image[..., ::-1])
     return {"image": image, "path": path, "single": large, "single_path": folder / "image_0001.png",
             "pts": read_pts(folder / "image_0001.pts"), "split": large.shape[1]}
+
+
+#: the phone photos' 35 mm-equivalent focal length (EXIF FocalLengthIn35mmFilm)
+PHONE_FOCAL_35 = 28
+
+
+@pytest.fixture(scope="session")
+def phone_photos(shared, tmp_path_factory):
+    """A shared photo as a phone stores it, built here (nothing of it is committed): the ``dev`` frontal photo
+    cropped to 400 x 512 (portrait), its pixels stored turned a quarter counter-clockwise with EXIF orientation 6
+    ("turn 90° clockwise to show") and ``FocalLengthIn35mmFilm`` = :data:`PHONE_FOCAL_35`, encoded as HEIC
+    (pillow-heif, which writes the orientation as the file's ``irot``) and as AVIF (Pillow). A dict: ``upright``
+    (the photo as it should decode), ``pts`` (its 68 landmarks, 0-based), ``heic``, ``avif`` (bytes) and
+    ``heic_path``, ``avif_path``, ``pts_path``."""
+    import io
+
+    import pillow_heif
+    from PIL import Image
+
+    from engine.io import load_image, read_pts, write_pts
+
+    dev = shared / "data" / "benchmark" / "dev"
+    upright = load_image(dev / "face_00_frontal.jpg")[:, 56:456].copy()
+    pts = read_pts(dev / "face_00_frontal.pts") - [56.0, 0.0]
+    stored = Image.fromarray(np.ascontiguousarray(np.rot90(upright, k=1)))
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    exif.get_ifd(0x8769)[0xA405] = PHONE_FOCAL_35
+    heic, avif = io.BytesIO(), io.BytesIO()
+    pillow_heif.from_pillow(stored).save(heic, quality=90, exif=exif.tobytes())
+    stored.save(avif, "AVIF", quality=90, exif=exif.tobytes())
+    folder = tmp_path_factory.mktemp("phone")
+    out = {"upright": upright, "pts": pts, "heic": heic.getvalue(), "avif": avif.getvalue(),
+           "heic_path": folder / "IMG_0001.HEIC", "avif_path": folder / "photo.avif", "pts_path": folder / "photo.pts"}
+    out["heic_path"].write_bytes(out["heic"])
+    out["avif_path"].write_bytes(out["avif"])
+    write_pts(out["pts_path"], pts)
+    return out

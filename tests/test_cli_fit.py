@@ -57,7 +57,7 @@ def test_text_file_named_jpg(case, capsys, tmp_path):
     code = main(["fit", str(fake), "--model", str(case["model"]), "--out", str(tmp_path / "o")])
     assert code == 2
     line = _error_line(capsys)
-    assert line.startswith(f"facefit fit: error: {fake}: not a JPEG, PNG or WebP image") and "text" in line
+    assert line.startswith(f"facefit fit: error: {fake}: not a JPEG, PNG, WebP, HEIC/HEIF or AVIF image") and "text" in line
     assert not (tmp_path / "o").exists()
 
 
@@ -126,6 +126,27 @@ def test_fit_writes_loadable_outputs(case, capsys, tmp_path, method, extra):
     assert cv2.imread(str(out / "overlay.png")).shape == (256, 256, 3)
     assert [(p["index"], p["overlay"]) for p in report["photos"]] == [(1, "overlay.png")]
     assert report["warnings"] == [] and report["consistency"] == {}
+
+
+def test_fit_of_a_heic_phone_photo(case, capsys, tmp_path, phone_photos):
+    """An iPhone-style HEIC (turned by its irot, focal in its EXIF): fitted upright with the EXIF focal."""
+    from conftest import PHONE_FOCAL_35
+    from engine.io._exif import FULL_FRAME_DIAGONAL_MM
+
+    out = tmp_path / "out"
+    code = main(["fit", str(phone_photos["heic_path"]), "--landmarks", str(phone_photos["pts_path"]),
+                 "--model", str(case["model"]), "--population", "16", "--generations", "4", "--seed", "3",
+                 "--quiet", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert (report["camera"]["width"], report["camera"]["height"]) == (400, 512)
+    assert report["camera"]["focal_source"] == "exif:FocalLengthIn35mmFilm"
+    assert report["camera"]["focal"] == pytest.approx(PHONE_FOCAL_35 * np.hypot(400, 512) / FULL_FRAME_DIAGONAL_MM)
+    assert cv2.imread(str(out / "overlay.png")).shape == (512, 400, 3)
+    cut = tmp_path / "cut.heic"
+    cut.write_bytes(phone_photos["heic"][:-64])
+    assert main(["fit", str(cut), "--model", str(case["model"]), "--out", str(tmp_path / "o")]) == 2
+    assert _error_line(capsys).startswith(f"facefit fit: error: {cut}: truncated HEIC: the file ends inside its 'mdat'")
 
 
 def test_same_moment_reaches_the_fit(case, capsys, tmp_path):

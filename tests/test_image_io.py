@@ -71,13 +71,13 @@ def test_zero_bytes_refused():
 def test_text_named_jpg_refused(tmp_path):
     path = tmp_path / "face.jpg"
     path.write_text("this is not a photo\n")
-    with pytest.raises(ImageError, match=r"not a JPEG, PNG or WebP.*text \('this is not a photo"):
+    with pytest.raises(ImageError, match=r"not a JPEG, PNG, WebP, HEIC/HEIF or AVIF.*text \('this is not a photo"):
         load_image(path)
 
 
 @pytest.mark.parametrize("data, what", [
     (b"GIF89a" + b"\x00" * 20, "GIF"),
-    (b"\x00\x00\x00\x18ftypheic" + b"\x00" * 20, "HEIC"),
+    (b"\x00\x00\x00\x18ftypheic" + b"\x00" * 20, "corrupt HEIC: it has no .meta. box"),  # read, found empty
     (b"%PDF-1.4\n" + b"\x00" * 20, "PDF"),
     (b"\x01\x02\x03\x04\xfe\xfe\xfe\xfe", "unknown binary"),
 ])

@@ -167,13 +167,33 @@ def test_exif_orientation_is_honoured_for_landmark_bounds(client):
     assert_problem(post(client, buf.getvalue(), json.dumps(sideways)), 422, "invalid-landmarks", "40x80")
 
 
+@pytest.mark.parametrize("kind", ["heic", "avif"])
+def test_phone_photo_accepted_upright(client, phone_photos, kind):
+    # stored 512 wide x 400 high, turned by the file's irot: the landmarks are checked against 400 x 512
+    data = phone_photos[kind]
+    r = post(client, data, json.dumps(phone_photos["pts"].tolist()))
+    assert r.status_code == 202, r.text
+    sideways = [[float(450 + i % 50), float(i)] for i in range(68)]   # x past 400: outside the upright photo
+    assert_problem(post(client, data, json.dumps(sideways)), 422, "invalid-landmarks", "400x512")
+
+
+def test_truncated_and_corrupt_heic(client, phone_photos):
+    data = phone_photos["heic"]
+    assert_problem(post(client, data[:-100]), 422, "invalid-image", "truncated HEIC", "re-upload")
+    coded = bytearray(data)
+    start = data.find(b"mdat") + 4
+    coded[start:start + 8] = b"\xff" * 8
+    assert_problem(post(client, bytes(coded)), 422, "invalid-image", "corrupt HEIC", "decoder failed")
+
+
 # ------------------------------------------------------------------------- bad requests
 def test_zero_bytes(client):
     assert_problem(post(client, b""), 422, "empty-image", "empty", "0 bytes")
 
 
 def test_text_file_named_jpg(client):
-    assert_problem(post(client, b"name,age\nalice,31\n" * 20), 415, "unsupported-image-type", "not a jpeg")
+    assert_problem(post(client, b"name,age\nalice,31\n" * 20), 415, "unsupported-image-type", "not a jpeg",
+                   "heic")
 
 
 def test_truncated_jpeg(client, photo):

@@ -110,3 +110,34 @@ def test_damaged_jpegs_are_refused_exactly_when_the_full_decode_refuses_them(jpe
             assert _checked(data) == expected, (name, trial)
             refused += expected == "refused"
     assert refused > 50  # the damage was real often enough to mean something
+
+
+@pytest.mark.parametrize("kind", ["heic", "avif"])
+def test_phone_photos_give_the_upright_size(phone_photos, kind):
+    assert _checked(phone_photos[kind]) == _full(phone_photos[kind]) == (400, 512)
+
+
+@pytest.mark.parametrize("kind", ["heic", "avif"])
+def test_damaged_phone_photos_are_refused_with_a_message(phone_photos, kind):
+    """Damage in the boxes (sizes, item tables, properties) or the coded data, or a cut: every outcome is an
+    image or a 4xx with its detail (``_checked``), never another exception (which would be a 500)."""
+    base = phone_photos[kind]
+    mdat = base.find(b"mdat")
+    rng = random.Random(2)
+    refused = 0
+    for trial in range(120):
+        d = bytearray(base)
+        mode = trial % 3
+        if mode == 0:    # the header boxes (ftyp, meta: item info, locations, properties)
+            for _ in range(rng.randint(1, 6)):
+                d[rng.randrange(0, mdat)] = rng.randrange(256)
+        elif mode == 1:  # the coded data
+            i = rng.randrange(mdat + 4, len(d) - 60)
+            d[i:i + 50] = bytes(rng.randrange(256) for _ in range(50))
+        else:            # cut off
+            d = d[:rng.randrange(10, len(d))]
+        data = bytes(d)
+        expected = _full(data)
+        assert _checked(data) == expected, (kind, trial)
+        refused += expected == "refused"
+    assert refused > 40

@@ -142,7 +142,7 @@ def test_refused_uploads_show_the_problem_detail(driver, stack, dev):
     assert len(driver.find_elements("css selector", "#chosen li")) == 1
     driver.find_element("id", "submit").click()
     assert wait_over(driver, 30).endswith("failed")
-    assert "not a JPEG, PNG or WebP image" in driver.find_element("id", "problem-detail").text
+    assert "not a JPEG, PNG, WebP, HEIC/HEIF or AVIF image" in driver.find_element("id", "problem-detail").text
     # the key is remembered for this tab: a reload offers it again
     driver.refresh()
     wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start again")

@@ -1,4 +1,5 @@
-"""The camera's focal length from a JPEG's EXIF, in pixels of the decoded image.
+"""The camera's focal length from a photo's EXIF (JPEG ``APP1``; HEIC and AVIF ``Exif`` item), in pixels of the
+decoded image.
 
 Two ways, in this order (CIPA DC-008, EXIF 2.3):
 
@@ -16,6 +17,8 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+
+from . import _isobmff
 
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 
@@ -96,10 +99,11 @@ def _ifd(tiff: bytes, offset: int, endian: str) -> dict[int, object]:
 def read_exif_focal(data: bytes, image_size: tuple[int, int]) -> ExifFocal | None:
     """The focal length in pixels of an image of ``image_size = (height, width)`` from its EXIF.
 
-    Returns None when the file has no usable focal-length tags (or is not a JPEG).
+    Returns None when the file has no usable focal-length tags (or is not a JPEG, HEIC or AVIF).
     """
     try:
-        tiff = _app1_exif(bytes(data))
+        data = bytes(data)
+        tiff = _app1_exif(data) if data[:2] == b"\xff\xd8" else _isobmff.exif_tiff(data) if _isobmff.brand(data) else None
         if tiff is None or len(tiff) < 8:
             return None
         endian = {b"II": "<", b"MM": ">"}.get(tiff[:2])

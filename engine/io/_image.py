@@ -3,16 +3,21 @@
 ``load_image`` is what every entry point (command line, HTTP service, worker) uses to turn
 untrusted bytes into an ``(H, W, 3)`` uint8 RGB array. It never trusts a file name: the
 format is found from the first bytes (magic numbers), the image size is read from the
-format's own header (PNG ``IHDR``, JPEG ``SOFn``, WebP ``VP8 ``/``VP8L``/``VP8X``) and compared
-with the pixel limit *before* anything is decoded, so a small file declaring a huge image
-costs nothing. Truncated files are refused before decoding too (OpenCV would otherwise
-return a partly grey picture without complaint): a JPEG must end its entropy-coded data with
-an ``EOI`` marker, a PNG must reach its ``IEND`` chunk with every chunk's CRC right, a WebP
-must hold as many bytes as its RIFF header declares.
+format's own header (PNG ``IHDR``, JPEG ``SOFn``, WebP ``VP8 ``/``VP8L``/``VP8X``, HEIC and AVIF
+the primary image's ``ispe``, :mod:`engine.io._isobmff`) and compared with the pixel limit *before*
+anything is decoded, so a small file declaring a huge image costs nothing. Truncated files are
+refused before decoding too (OpenCV and libheif would otherwise return a partly grey picture
+without complaint): a JPEG must end its entropy-coded data with an ``EOI`` marker, a PNG must
+reach its ``IEND`` chunk with every chunk's CRC right, a WebP must hold as many bytes as its RIFF
+header declares, a HEIC or AVIF every byte its boxes declare.
 
-Decoding is OpenCV's (``cv2.imdecode`` with ``IMREAD_COLOR_RGB``), which honours the EXIF
-orientation tag of JPEGs, converts grayscale and palette images to three channels and
-drops an alpha channel (the colour under transparent pixels is kept as stored).
+JPEG, PNG and WebP are decoded by OpenCV (``cv2.imdecode`` with ``IMREAD_COLOR_RGB``), which honours
+the EXIF orientation tag of JPEGs, converts grayscale and palette images to three channels and
+drops an alpha channel (the colour under transparent pixels is kept as stored). HEIC/HEIF (an
+iPhone's default) is decoded by libheif through ``pillow-heif``, AVIF by Pillow's own AVIF plugin
+(libavif); both apply the file's ``irot``/``imir``/``clap`` transforms, which is the orientation
+HEIF defines (an iPhone writes the same turn into the EXIF tag too, which is therefore not applied
+a second time).
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from dataclasses import dataclass
 from typing import IO, Union
 
 import numpy as np
+
+from . import _isobmff
 
 #: The pixel limit used when ``load_image`` is called with ``max_pixels=None``: 100 megapixels
 #: (300 MB as RGB). Callers facing untrusted input pass their own, smaller limit.
@@ -43,7 +50,7 @@ class ImageError(ValueError):
 class ImageHeader:
     """What the header of an image file declares, read without decoding any pixels."""
 
-    format: str  # "jpeg" | "png" | "webp"
+    format: str  # "jpeg" | "png" | "webp" | "heif" | "avif"
     width: int
     height: int
 
@@ -74,31 +81,36 @@ _OTHER_SIGNATURES = [
 # --------------------------------------------------------------------------------------------
 # header parsing (no pixel decoding)
 # --------------------------------------------------------------------------------------------
-def sniff_format(data: bytes) -> str:
-    """Return ``"jpeg"``, ``"png"`` or ``"webp"`` from the magic bytes, or raise ImageError.
+#: The formats :func:`load_image` reads, as the messages name them.
+FORMATS_TEXT = "JPEG, PNG, WebP, HEIC/HEIF or AVIF"
+_FORMAT_NAMES = {"jpeg": "JPEG", "png": "PNG", "webp": "WebP", "heif": "HEIC", "avif": "AVIF"}
 
-    The error message names what the bytes look like instead (HEIC, GIF, text, ...).
+
+def sniff_format(data: bytes) -> str:
+    """Return ``"jpeg"``, ``"png"``, ``"webp"``, ``"heif"`` or ``"avif"`` from the magic bytes, or raise ImageError.
+
+    HEIF and AVIF are told apart by the brands of the ``ftyp`` box. The error message names what the
+    bytes look like instead (GIF, TIFF, text, ...).
     """
     if len(data) == 0:
-        raise ImageError("the image is empty (0 bytes): send a JPEG, PNG or WebP file")
+        raise ImageError(f"the image is empty (0 bytes): send a {FORMATS_TEXT} file")
     if data[:3] == b"\xff\xd8\xff":
         return "jpeg"
     if data[:8] == _PNG_SIGNATURE:
         return "png"
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
         return "webp"
-    raise ImageError(f"not a JPEG, PNG or WebP image: the content looks like {_describe(data)}; "
-                     "send a JPEG, PNG or WebP file (the file name does not matter, the content does)")
+    brand = _isobmff.brand(data)
+    if brand is not None:
+        return brand
+    raise ImageError(f"not a {FORMATS_TEXT} image: the content looks like {_describe(data)}; "
+                     f"send a {FORMATS_TEXT} file (the file name does not matter, the content does)")
 
 
 def _describe(data: bytes) -> str:
     if data[4:8] == b"ftyp":
         brand = data[8:12].decode("latin-1", "replace")
-        if brand in ("heic", "heix", "hevc", "heim", "heis", "mif1", "msf1"):
-            return "a HEIC/HEIF image (convert it to JPEG first)"
-        if brand in ("avif", "avis"):
-            return "an AVIF image (convert it to JPEG first)"
-        return f"an ISO media file (brand {brand!r})"
+        return f"an ISO media file of another kind (brand {brand!r}, e.g. a video)"
     for signature, name in _OTHER_SIGNATURES:
         if data.startswith(signature):
             return name
@@ -127,11 +139,25 @@ def read_image_header(data: bytes) -> ImageHeader:
         width, height = _png_size(data)
     elif fmt == "jpeg":
         width, height = _jpeg_size(data)
-    else:
+    elif fmt == "webp":
         width, height = _webp_size(data)
+    else:
+        width, height = _isobmff_size(data, fmt)
     if width <= 0 or height <= 0:
-        raise ImageError(f"the {fmt.upper()} header declares an empty image ({width}x{height})")
+        raise ImageError(f"the {_FORMAT_NAMES[fmt]} header declares an empty image ({width}x{height})")
     return ImageHeader(fmt, width, height)
+
+
+def _isobmff_size(data: bytes, fmt: str) -> tuple[int, int]:
+    try:
+        return _isobmff.primary_size(data)
+    except _isobmff.BoxError as exc:
+        raise _box_problem(fmt, exc) from None
+
+
+def _box_problem(fmt: str, exc: Exception) -> ImageError:
+    kind = "truncated" if str(exc).startswith("the file ends") else "corrupt"
+    return ImageError(f"{kind} {_FORMAT_NAMES[fmt]}: {exc}; re-export or re-upload it")
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
@@ -228,8 +254,13 @@ def check_complete(data: bytes, fmt: str) -> None:
         _check_png_complete(data)
     elif fmt == "jpeg":
         _check_jpeg_complete(data)
-    else:
+    elif fmt == "webp":
         _check_webp_complete(data)
+    else:
+        try:
+            _isobmff.check_boxes(data)
+        except _isobmff.BoxError as exc:
+            raise _box_problem(fmt, exc) from None
 
 
 def _check_png_complete(data: bytes) -> None:
@@ -306,7 +337,7 @@ def _read_bytes(source: ImageSource) -> bytes:
 
 
 def load_image(source: ImageSource, *, max_pixels: int | None = None) -> np.ndarray:
-    """Load a JPEG, PNG or WebP image as an ``(H, W, 3)`` uint8 RGB array.
+    """Load a JPEG, PNG, WebP, HEIC/HEIF or AVIF image as an ``(H, W, 3)`` uint8 RGB array.
 
     Parameters
     ----------
@@ -319,18 +350,17 @@ def load_image(source: ImageSource, *, max_pixels: int | None = None) -> np.ndar
     Returns
     -------
     numpy.ndarray
-        ``(H, W, 3)`` uint8, RGB, rows top to bottom, after applying the EXIF orientation
-        (a phone photo comes out upright). Grayscale and palette images are expanded to
-        three channels; an alpha channel is dropped; 16-bit PNGs are scaled to 8 bits.
+        ``(H, W, 3)`` uint8, RGB, rows top to bottom, after applying the orientation (a JPEG's
+        EXIF tag, a HEIC's or AVIF's ``irot``/``imir``: a phone photo comes out upright).
+        Grayscale and palette images are expanded to three channels; an alpha channel is dropped;
+        16-bit PNGs and 10-bit HEIC/AVIF are scaled to 8 bits.
 
     Raises
     ------
     ImageError
-        The input is empty, not a JPEG/PNG/WebP (the message says what it looks like),
+        The input is empty, not one of those formats (the message says what it looks like),
         truncated or corrupt, or has more than ``max_pixels`` pixels.
     """
-    import cv2
-
     data = _read_bytes(source)
     header = read_image_header(data)
     limit = DEFAULT_MAX_PIXELS if max_pixels is None else int(max_pixels)
@@ -338,22 +368,82 @@ def load_image(source: ImageSource, *, max_pixels: int | None = None) -> np.ndar
         raise ImageError(f"the image is {header.width}x{header.height} = {header.pixels / 1e6:.1f} megapixels, "
                          f"more than the limit of {limit / 1e6:g} megapixels; downscale it first")
     check_complete(data, header.format)
-    buffer = np.frombuffer(data, dtype=np.uint8)
-    try:
-        image = cv2.imdecode(buffer, cv2.IMREAD_COLOR_RGB)
-    except cv2.error as exc:  # OpenCV raises for some malformed inputs instead of returning None
-        raise ImageError(f"corrupt {header.format.upper()}: the decoder failed ({str(exc).strip()[:120]})") from exc
+    name = _FORMAT_NAMES[header.format]
+    image = _DECODERS.get(header.format, _decode_opencv)(data, name)
     if image is None:
-        raise ImageError(f"corrupt {header.format.upper()}: its header is readable but the image data cannot "
+        raise ImageError(f"corrupt {name}: its header is readable but the image data cannot "
                          "be decoded; re-export or re-upload it")
-    expected = {(header.height, header.width), (header.width, header.height)}  # EXIF may rotate by 90°
-    if image.shape[:2] not in expected:
-        raise ImageError(f"corrupt {header.format.upper()}: the header says {header.width}x{header.height} but "
+    size = image.shape[:2]
+    if header.format in ("heif", "avif"):   # a clean aperture ('clap') may crop the coded size
+        fits = any(size[0] <= h and size[1] <= w for h, w in ((header.height, header.width),
+                                                             (header.width, header.height)))
+    else:                                   # EXIF may rotate by 90°
+        fits = size in {(header.height, header.width), (header.width, header.height)}
+    if not fits:
+        raise ImageError(f"corrupt {name}: the header says {header.width}x{header.height} but "
                          f"{image.shape[1]}x{image.shape[0]} pixels were decoded")
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:  # pragma: no cover - IMREAD_COLOR_RGB
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:  # pragma: no cover - every decoder's RGB
         raise ImageError(f"unexpected decoded image layout {image.shape} {image.dtype}")
     return np.ascontiguousarray(image)
 
 
+def _decode_opencv(data: bytes, name: str) -> np.ndarray | None:
+    import cv2
+
+    try:
+        return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
+    except cv2.error as exc:  # OpenCV raises for some malformed inputs instead of returning None
+        raise ImageError(f"corrupt {name}: the decoder failed ({str(exc).strip()[:120]})") from exc
+
+
+def _rgb8(image: np.ndarray) -> np.ndarray:
+    """Grey or grey + alpha → three channels, RGBA → RGB (uint8 in, uint8 out)."""
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.shape[2] in (2, 4):
+        image = image[..., :-1]
+    return np.repeat(image, 3, axis=2) if image.shape[2] == 1 else image
+
+
+def _decode_heif(data: bytes, name: str) -> np.ndarray:
+    import pillow_heif
+
+    try:
+        # libheif applies irot/imir/clap; 10- and 12-bit HEIC (HDR photos) come out as 8 bits
+        heif = pillow_heif.open_heif(data, convert_hdr_to_8bit=True)
+        if len(heif) == 0:
+            raise ValueError("libheif found no image item it can read")
+        image = np.asarray(heif)
+    except (ValueError, EOFError, SyntaxError, RuntimeError, OSError) as exc:
+        raise ImageError(f"corrupt {name}: the decoder failed ({str(exc).strip()[:160]}); "
+                         "re-export or re-upload it") from exc
+    if image.dtype != np.uint8:
+        raise ImageError(f"unsupported {name}: its pixels decode as {image.dtype} ({heif.mode}); "
+                         "save it as an 8- or 10-bit colour image")
+    return _rgb8(image)
+
+
+def _decode_avif(data: bytes, name: str) -> np.ndarray:
+    import io
+
+    from PIL import Image, ImageOps, features
+
+    if not features.check("avif"):
+        raise ImageError("this installation cannot decode AVIF (its Pillow was built without libavif); "
+                         "send a JPEG, PNG, WebP or HEIC file")
+    try:
+        with Image.open(io.BytesIO(data), formats=["AVIF"]) as im:
+            # Pillow reports the AVIF's irot/imir as the EXIF orientation, which exif_transpose applies
+            upright = ImageOps.exif_transpose(im)
+            image = np.asarray(upright.convert("RGB"))      # an alpha channel is dropped, as for PNG
+    except (ValueError, EOFError, SyntaxError, RuntimeError, OSError) as exc:
+        raise ImageError(f"corrupt {name}: the decoder failed ({str(exc).strip()[:160]}); "
+                         "re-export or re-upload it") from exc
+    return _rgb8(image)
+
+
+_DECODERS = {"heif": _decode_heif, "avif": _decode_avif}
+
+
 __all__ = ["load_image", "ImageError", "ImageHeader", "read_image_header", "sniff_format", "check_complete",
-           "DEFAULT_MAX_PIXELS"]
+           "DEFAULT_MAX_PIXELS", "FORMATS_TEXT"]

@@ -9,7 +9,7 @@ from ..schemas import ProblemDetails
 
 _DESCRIPTIONS = {400: "malformed request", 401: "API key missing or not valid (when the service has keys)",
                  404: "unknown job id (or expired, erased, or another key's)", 409: "not finished / not cancellable",
-                 413: "upload larger than FACEFIT_MAX_UPLOAD_BYTES", 415: "not a JPEG, PNG or WebP image",
+                 413: "upload larger than FACEFIT_MAX_UPLOAD_BYTES", 415: "not a JPEG, PNG, WebP, HEIC/HEIF or AVIF image",
                  422: "invalid image, landmarks or fields",
                  429: "this API key has FACEFIT_MAX_ACTIVE_FITS_PER_KEY fits queued or running",
                  503: "Redis unavailable or queue full"}
@@ -25,8 +25,9 @@ def multipart_schema(params_model, max_photos: int = 8) -> dict[str, Any]:
     props = {
         "image": {"type": "array", "minItems": 1, "maxItems": max_photos,
                   "items": {"type": "string", "format": "binary"},
-                  "description": f"the photo: JPEG, PNG or WebP (content is sniffed, the file name is ignored); "
-                  f"EXIF orientation is honoured. 1 to {max_photos} 'image' parts (FACEFIT_MAX_PHOTOS) are several "
+                  "description": f"the photo: JPEG, PNG, WebP, HEIC/HEIF (an iPhone's default) or AVIF (content is "
+                  f"sniffed, the file name is ignored); the orientation is honoured (a JPEG's EXIF tag, a HEIC's or "
+                  f"AVIF's irot/imir), and the EXIF focal length is read from all three. 1 to {max_photos} 'image' parts (FACEFIT_MAX_PHOTOS) are several "
                   "photos of one person, one fit: one identity, per photo its own pose, light and expression; "
                   "results mesh.glb, neutral.glb, report.json, overlay.png (photo 1), overlay_2.png, …. Every per-photo limit applies "
                   "to each"},

@@ -43,7 +43,7 @@ def stack(tmp_path_factory):
     missing = missing_assets(PAGE_ASSETS + DOCS_ASSETS)
     assert not missing, f"the page's npm assets are missing ({missing}): run `make setup`"
     folder = tmp_path_factory.mktemp("models")
-    synthetic_model().save(folder / "default.npz")
+    synthetic_model(n_expression=3).save(folder / "default.npz")   # an expression space: mesh.glb's morph targets
     with ServiceStack(folder, workers=1, env={"FACEFIT_API_KEYS": KEY}) as s:
         yield s
 
@@ -87,6 +87,7 @@ def test_fit_through_the_page(driver, stack, dev):
     wait_for(lambda: status_text(driver) == "choose a photo", 20, what="the page's script to start")
     assert driver.find_element("id", "key-box").is_displayed()  # the service has keys: the page asks first
     assert driver.find_element("id", "photo").get_attribute("multiple") is not None
+    assert {"image/heic", ".heic", "image/avif"} <= set(driver.find_element("id", "photo").get_attribute("accept").split(","))
     assert drawn_fraction(viewer_pixels(driver)) < 0.01  # the empty view reads as blank: the check can fail
 
     driver.find_element("id", "apikey").send_keys(KEY)
@@ -120,6 +121,24 @@ def test_fit_through_the_page(driver, stack, dev):
                                                                          "neutral.glb"]   # for one photo too
     errors = severe(driver.get_log("browser"))
     assert not errors, errors
+
+    # the expression sliders: the synthetic model names a jaw component only, so only that slider shows
+    from selenium.webdriver.common.keys import Keys
+
+    assert driver.find_element("id", "expression").is_displayed()
+    shown = {c: driver.find_element("id", f"slider-{c}").is_displayed() for c in ("smile", "jaw", "brows")}
+    assert shown == {"smile": False, "jaw": True, "brows": False}, shown
+    fitted = driver.execute_script("return window.facefit.influences")
+    assert len(fitted) == 3
+    before = viewer_pixels(driver)
+    driver.find_element("id", "slider-jaw").send_keys(Keys.END)          # the jaw wide open: +1 on its component
+    moved = driver.execute_script("return window.facefit.influences")
+    np.testing.assert_allclose(moved, [fitted[0] + 1.0, fitted[1], fitted[2]], atol=1e-6)
+    time.sleep(0.5)
+    changed = float((np.abs(viewer_pixels(driver) - before).max(axis=2) > 24).mean())
+    assert changed > 0.01, f"the render did not change with the jaw: {changed:.2%} of the pixels"
+    driver.find_element("id", "as-fitted").click()
+    np.testing.assert_allclose(driver.execute_script("return window.facefit.influences"), fitted, atol=1e-6)
 
     # erase: the page empties, and the service forgets the fit
     job_id = links[0].get_attribute("download").split("-", 1)[0]

@@ -77,24 +77,24 @@ def report_json(result, model, image=None, **options) -> bytes:
     return (json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n").encode("utf-8")
 
 
-def _glb(result, model, image, texture: str, options, shown=None) -> bytes:
+def _glb(result, model, image, texture: str, options, shown=None, morph_targets=None) -> bytes:
     """``shown`` (default ``result``) as glTF, textured from ``result``'s photos (the face they show)."""
     shown = result if shown is None else shown
     if texture == "model":
-        return export_glb(shown, model)
+        return export_glb(shown, model, morph_targets=morph_targets)
     baked, photos = photo_texture(result, model, image, options)
-    return export_glb(shown, model, photos=photos, baked=baked)
+    return export_glb(shown, model, photos=photos, baked=baked, morph_targets=morph_targets)
 
 
 def _mesh_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
-    """The fitted face with the first photo's expression."""
+    """The fitted face with the first photo's expression; the expression components as morph targets."""
     return _glb(result, model, image, texture, options)
 
 
 def _neutral_glb(result, model, image=None, *, texture: str = "photo", **options) -> bytes:
-    """The shared identity without expression (:func:`identity_vertices`), the same texture."""
+    """The shared identity without expression (:func:`identity_vertices`), the same texture, no morph targets."""
     neutral = result.with_view(0, vertices=identity_vertices(result, model))
-    return _glb(result, model, image, texture, options, shown=neutral)
+    return _glb(result, model, image, texture, options, shown=neutral, morph_targets=False)
 
 
 def _overlay_of(p: int):

@@ -13,6 +13,9 @@ writing the few structures ourselves keeps every unit and colour-space decision 
 * without UVs (or ``texture=False``): ``COLOR_0`` = per-vertex colours converted sRGB → linear.
 * ``photos`` given: the texture is the photo's own (``_texture.bake_photo_texture``), and a model
   without UVs gets ``_texture.disc_uv`` of its mean shape, so ``TEXCOORD_0`` is always written then.
+* morph targets (``_morph``; a model with an expression space): the base ``POSITION``/``NORMAL`` are the
+  identity's, each expression component a target (``POSITION`` and ``NORMAL`` deltas, float32, dense),
+  ``mesh.weights`` the fitted coefficients, so the default pose is the fitted face.
 
 Triangles are counter-clockwise seen from outside, glTF's front face; the material is
 ``doubleSided`` so the open back of the face mask shows too.
@@ -52,6 +55,21 @@ def _vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     # Vertices in no (or only degenerate) triangles get +z, so every normal is unit length as glTF requires.
     vn = np.where(norm > 1e-20, vn / np.maximum(norm, 1e-30), np.array([0.0, 0.0, 1.0]))
     return vn
+
+
+def _many_vertex_normals(meshes: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """:func:`_vertex_normals` of ``(T, N, 3)`` meshes of one topology, summed by one sparse product
+    (``np.add.at`` per mesh takes 10 ms each)."""
+    from scipy.sparse import csr_matrix
+
+    t, n, _ = meshes.shape
+    f = len(triangles)
+    corners = meshes[:, triangles]                                            # (T, F, 3 corners, 3)
+    fn = np.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])   # (T, F, 3)
+    incidence = csr_matrix((np.ones(3 * f), (triangles.T.reshape(-1), np.tile(np.arange(f), 3))), shape=(n, f))
+    vn = (incidence @ fn.transpose(1, 0, 2).reshape(f, -1)).reshape(n, t, 3).transpose(1, 0, 2)
+    norm = np.linalg.norm(vn, axis=2, keepdims=True)
+    return np.where(norm > 1e-20, vn / np.maximum(norm, 1e-30), np.array([0.0, 0.0, 1.0]))
 
 
 def bake_texture(uv: np.ndarray, colours: np.ndarray, triangles: np.ndarray, size: int = 512,
@@ -111,10 +129,45 @@ class _BinaryBuffer:
         return blob + b"\x00" * ((-len(blob)) % 4)
 
 
+def _morph_attributes(buf: _BinaryBuffer, vertices: np.ndarray, tri: np.ndarray, morph) -> tuple[np.ndarray, list]:
+    """The base positions (mm) and the ``targets`` of a primitive whose default weights give ``vertices``.
+
+    ``NORMAL`` deltas are each target's normal change at +1 from the base, plus the least-norm correction
+    (spread over the targets in proportion to their default weights) that makes the default weights give the
+    normals of ``vertices`` exactly: normals are not linear in the positions, and the lips' would be off by
+    up to 8° (99th percentile over the vertices; median 0.06°) without it.
+    """
+    base = np.asarray(morph.base, np.float64)
+    deltas = np.asarray(morph.deltas, np.float64)
+    weights = np.asarray(morph.weights, np.float64)
+    t = len(morph.names)
+    if base.shape != vertices.shape or deltas.shape != (t,) + vertices.shape or weights.shape != (t,):
+        raise ValueError(f"morph targets: base {base.shape}, deltas {deltas.shape} and weights {weights.shape} do "
+                         f"not fit {t} targets of {vertices.shape} vertices")
+    if len(set(morph.names)) != t or t == 0:
+        raise ValueError("morph targets need unique names, one per target")
+    shown = base + np.tensordot(weights, deltas, axes=1)
+    gap = float(np.abs(shown - vertices).max())
+    if gap > 1e-4 * max(1.0, float(np.abs(vertices).max())):
+        raise ValueError(f"the morph targets at their default weights are {gap:.3g} mm from the vertices")
+    normal0 = _vertex_normals(base, tri)
+    normal_deltas = _many_vertex_normals(base[None] + deltas, tri) - normal0
+    norm2 = float(weights @ weights)
+    if norm2 > 1e-12:
+        residual = _vertex_normals(vertices, tri) - normal0 - np.tensordot(weights, normal_deltas, axes=1)
+        normal_deltas += weights[:, None, None] * (residual / norm2)[None]
+    targets = []
+    for d, nd in zip(deltas, normal_deltas):
+        targets.append({"POSITION": buf.accessor((d * MM_TO_METRES).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER,
+                                                 with_bounds=True),
+                        "NORMAL": buf.accessor(nd.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)})
+    return base, targets
+
+
 def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarray, *,
               uv: np.ndarray | None = None, texture: bool | None = None, texture_size: int = 512,
               texture_format: str = "jpeg", name: str = "face", extras: dict | None = None,
-              texture_image: np.ndarray | None = None) -> bytes:
+              texture_image: np.ndarray | None = None, morph_targets=None) -> bytes:
     """Encode a coloured triangle mesh as binary glTF 2.0.
 
     Parameters
@@ -139,6 +192,10 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
     texture_image : (S, S, 3) uint8, optional
         A texture baked already (e.g. :func:`bake_photo_texture`) to store instead of baking
         ``colours``; needs ``uv``.
+    morph_targets : MorphTargets, optional
+        Store ``morph_targets.base`` as the positions, its deltas as morph targets (``POSITION`` and
+        ``NORMAL``), its weights as ``mesh.weights`` and its names as ``mesh.extras.targetNames``; the
+        default weights must give ``vertices_mm``.
     """
     import cv2
 
@@ -164,10 +221,13 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
         raise ValueError(f"texture_format must be 'jpeg' or 'png', not {texture_format!r}")
 
     buf = _BinaryBuffer()
-    positions = (vertices * MM_TO_METRES).astype(np.float32)
+    base, targets = vertices, None
+    if morph_targets is not None:
+        base, targets = _morph_attributes(buf, vertices, tri, morph_targets)
+    positions = (base * MM_TO_METRES).astype(np.float32)
     attributes = {
         "POSITION": buf.accessor(positions, _FLOAT, "VEC3", _ARRAY_BUFFER, with_bounds=True),
-        "NORMAL": buf.accessor(_vertex_normals(vertices, tri).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER),
+        "NORMAL": buf.accessor(_vertex_normals(base, tri).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER),
     }
     material: dict = {"name": f"{name}-skin", "doubleSided": True,
                       "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
@@ -197,12 +257,17 @@ def write_glb(vertices_mm: np.ndarray, triangles: np.ndarray, colours: np.ndarra
         indices = buf.accessor(tri.astype(np.uint16).reshape(-1), _UINT16, "SCALAR", _ELEMENT_ARRAY_BUFFER)
     else:
         indices = buf.accessor(tri.astype(np.uint32).reshape(-1), _UINT32, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+    primitive = {"attributes": attributes, "indices": indices, "material": 0, "mode": _TRIANGLES}
+    mesh: dict = {"name": name, "primitives": [primitive]}
+    if targets is not None:
+        primitive["targets"] = targets
+        mesh["weights"] = [float(w) for w in morph_targets.weights]
+        mesh["extras"] = {"targetNames": list(morph_targets.names), **morph_targets.extras}
     gltf.update({
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": [{"mesh": 0, "name": name}],
-        "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": indices,
-                                                   "material": 0, "mode": _TRIANGLES}]}],
+        "meshes": [mesh],
         "materials": [material],
         "accessors": buf.accessors,
         "bufferViews": buf.buffer_views,
@@ -227,7 +292,7 @@ def _generator() -> str:
 
 def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = None, *,
                texture: bool | None = None, texture_size: int = 512, texture_format: str = "jpeg",
-               photos=None, baked=None) -> bytes:
+               photos=None, baked=None, morph_targets: bool | None = None) -> bytes:
     """The fitted face of ``result`` as binary glTF 2.0; also written to ``file_obj`` if given.
 
     Parameters
@@ -248,12 +313,17 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
     baked : PhotoTexture, optional
         That texture already baked for these photos on this topology (e.g. for ``mesh.glb``, reused
         for ``neutral.glb``: the texture lives in UV space, so it is the same for both meshes).
+    morph_targets : bool, optional
+        Store the expression components as morph targets with the fitted coefficients as their
+        weights (:func:`engine.output._morph.expression_morph_targets`; default: when the model has an
+        expression space). ``result.vertices`` must be ``model.shape(result.alpha, result.expression)``.
 
     Returns
     -------
     bytes
         The ``.glb`` file. Positions are in metres (glTF's unit): 1 mm of the model = 0.001.
     """
+    from ._morph import expression_morph_targets
     from ._texture import bake_photo_texture, model_uv
 
     uv = getattr(model, "uv", None)
@@ -271,9 +341,12 @@ def export_glb(result, model, file_obj: str | os.PathLike | IO[bytes] | None = N
     else:
         texture = texture if uv is not None else False if texture is None else texture
         extras["texture"] = "model"
+    morph = expression_morph_targets(result, model) if morph_targets is not False else None
+    if morph_targets and morph is None:
+        raise ValueError("morph targets need a model with an expression space")
     data = write_glb(result.vertices, model.triangles, result.colours, uv=uv, texture=texture,
                      texture_size=texture_size, texture_format=texture_format, name="face", extras=extras,
-                     texture_image=texture_image)
+                     texture_image=texture_image, morph_targets=morph)
     if file_obj is not None:
         if isinstance(file_obj, (str, os.PathLike)):
             with open(file_obj, "wb") as fh:

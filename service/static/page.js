@@ -71,6 +71,7 @@ camera.position.set(0, 0, 5);
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.enableDamping = true;
 let face = null;
+let morph = null;  // {mesh, fitted}: the loaded face's morph targets and their fitted weights
 
 function resize() {
   const { clientWidth: w, clientHeight: h } = viewer;
@@ -90,6 +91,7 @@ function showMesh(buffer) {
       clearMesh();
       face = gltf.scene;
       scene.add(face);
+      showSliders(face);
       // frame the face: y up, z out of the face (the glb's axes), seen from the front
       const box = new THREE.Box3().setFromObject(face);
       const size = box.getSize(new THREE.Vector3()).length();
@@ -106,7 +108,52 @@ function showMesh(buffer) {
   });
 }
 
+// ------------------------------------------------------------------ the expression sliders
+const sliders = () => [...$('expression').querySelectorAll('input[type=range]')];
+
+// mesh.glb's expression components are morph targets, their default weights the fitted expression; a slider at
+// 0 is the fit, and adds its direction (mesh.extras.controls, one weight change per target) times its value
+function showSliders(root) {
+  morph = null;
+  root.traverse((o) => {
+    if (!morph && o.morphTargetInfluences && o.userData.controls) {
+      morph = { mesh: o, fitted: [...o.morphTargetInfluences] };
+    }
+  });
+  let any = false;
+  for (const input of sliders()) {
+    const d = morph && morph.mesh.userData.controls[input.dataset.control];
+    const usable = Array.isArray(d) && d.length === morph.fitted.length;
+    input.value = '0';
+    input.closest('label').hidden = !usable;
+    any = any || usable;
+  }
+  $('expression').hidden = !any;
+}
+
+function applySliders() {
+  if (!morph) return;
+  const weights = morph.mesh.morphTargetInfluences;
+  morph.fitted.forEach((w, i) => { weights[i] = w; });
+  for (const input of sliders()) {
+    const d = morph.mesh.userData.controls[input.dataset.control];
+    if (!Array.isArray(d)) continue;
+    const value = Number(input.value);
+    d.forEach((x, i) => { weights[i] += value * x; });
+  }
+}
+
+for (const input of sliders()) input.addEventListener('input', applySliders);
+$('as-fitted').addEventListener('click', () => {
+  for (const input of sliders()) input.value = '0';
+  applySliders();
+});
+// the current morph target weights, for the browser tests and the console
+window.facefit = { get influences() { return morph ? [...morph.mesh.morphTargetInfluences] : null; } };
+
 function clearMesh() {
+  morph = null;
+  $('expression').hidden = true;
   if (!face) return;
   scene.remove(face);
   face.traverse((o) => {

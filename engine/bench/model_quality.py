@@ -14,6 +14,10 @@
 * **specificity** — random faces from the prior (``--samples``, truncated at 3σ): mean vertex
   distance to the nearest training face after rigid alignment (mm); needs the registered
   training faces (``facefit model build ... --registered-dir DIR``);
+* **generalisation, identity + expression** — the same with the expression space fitted jointly
+  (models with one): the fair measure for a neutral identity, which leaves a face's expression to it;
+* **identity** — the largest inner-lip gap change per σ of an identity component, how many exceed
+  0.5 mm/σ, and the mean face's lip gap (:mod:`engine.model._neutralise`);
 * **mean face error** — the model's mean face against each ground truth, same metric (the shared
   README gives about 1.14 mm for the mean of the 180 scans: a check of the metric);
 * registered-landmark error, build time and peak memory, from the model's provenance.
@@ -147,7 +151,14 @@ def evaluate(model: MorphableModel, gt_faces: list[dict], registered: Path | Non
                  "vertices": model.n_vertices, "shape_components": model.n_shape,
                  "colour_components": model.n_colour}
     out["compactness"] = compactness(model)
-    mean_err, gen_err, gen_p90 = [], [], []
+    from engine.model import lip_gap_per_sigma, lip_gaps
+
+    per_sigma = np.abs(lip_gap_per_sigma(model.shape_basis, model.shape_std, model.landmarks))
+    out["identity"] = {"source": (model.provenance.get("identity") or {}).get("source", "as-scanned"),
+                       "lip_gap_per_sigma_max_mm": float(per_sigma.max()),
+                       "components_above_half_mm": int(np.sum(per_sigma > 0.5)),
+                       "mean_lip_gap_mm": float(lip_gaps(model.shape_mean, model.landmarks).mean())}
+    mean_err, gen_err, gen_p90, joint_err = [], [], [], []
     start = time.perf_counter()
     for face in gt_faces:
         q = SurfaceQuery(face["vertices"], face["triangles"])
@@ -158,10 +169,17 @@ def evaluate(model: MorphableModel, gt_faces: list[dict], registered: Path | Non
         res = scan_to_mesh_error(fitted, model.triangles, model.landmarks, face["vertices"], face["landmarks"])
         gen_err.append(res.mean)
         gen_p90.append(res.p90)
+        if model.has_expressions:   # a neutral identity leaves a face's expression to the expression space
+            fitted = fit_to_surface(model, face["vertices"], face["triangles"], face["landmarks"], query=q,
+                                    expressions=True)
+            joint_err.append(scan_to_mesh_error(fitted, model.triangles, model.landmarks, face["vertices"],
+                                                face["landmarks"]).mean)
     out["generalisation_seconds"] = time.perf_counter() - start
     out["mean_face_error_mm"] = {"mean": float(np.mean(mean_err)), "per_face": mean_err}
     out["generalisation_mm"] = {"mean": float(np.mean(gen_err)), "p90_mean": float(np.mean(gen_p90)),
                                 "per_face": gen_err}
+    if joint_err:
+        out["generalisation_joint_mm"] = {"mean": float(np.mean(joint_err)), "per_face": joint_err}
     if registered is not None:
         training = load_registered(registered, model)
         out["specificity_mm"] = specificity(model, training, n_samples)
@@ -196,8 +214,12 @@ def markdown_table(results: list[dict]) -> str:
         row(f"compactness: variance explained by {k}", lambda r, k=k: 100 * r["compactness"][str(k)], "{:.1f} %")
     row("generalisation: 12 dev GT faces, mean (mm)", lambda r: r["generalisation_mm"]["mean"])
     row("generalisation: mean p90 (mm)", lambda r: r["generalisation_mm"]["p90_mean"])
+    row("generalisation, identity + expression, mean (mm)", lambda r: r["generalisation_joint_mm"]["mean"])
     row("specificity: 1000 samples to nearest scan (mm)", lambda r: r["specificity_mm"]["mean"])
     row("mean face vs 12 dev GT faces (mm; README ~1.14)", lambda r: r["mean_face_error_mm"]["mean"])
+    row("identity: largest lip-gap change (mm per σ)", lambda r: r["identity"]["lip_gap_per_sigma_max_mm"], "{:.2f}")
+    row("identity: components above 0.5 mm/σ", lambda r: r["identity"]["components_above_half_mm"], "{}")
+    row("mean face's inner-lip gap (mm)", lambda r: r["identity"]["mean_lip_gap_mm"], "{:.2f}")
     row("registered landmark error, mean (mm)", lambda r: r["registered_landmark_error_mm"]["mean"])
     row("registered landmark error, max (mm)", lambda r: r["registered_landmark_error_mm"]["max"])
     row("build time (s)", lambda r: r["build_seconds"], "{:.0f}")

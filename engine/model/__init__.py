@@ -21,4 +21,5 @@ __getattr__, __dir__, __all__ = attach(__name__, {
     "import_ict": "._importers", "import_sfm": "._importers", "read_eos_model": "._importers",
     "SKIN_GREY": "._importers",
     "add_ict_expressions": "._expressions", "transfer_ict_shapes": "._expressions",
+    "lip_gaps": "._neutralise", "lip_gap_per_sigma": "._neutralise",
 })

@@ -15,6 +15,8 @@ from ._importers import SKIN_GREY as SKIN_GREY
 from ._importers import import_ict as import_ict
 from ._importers import import_sfm as import_sfm
 from ._importers import read_eos_model as read_eos_model
+from ._neutralise import lip_gap_per_sigma as lip_gap_per_sigma
+from ._neutralise import lip_gaps as lip_gaps
 from ._pca import PcaResult as PcaResult
 from ._pca import pca as pca
 from ._procrustes import canonical_frame as canonical_frame
@@ -24,5 +26,5 @@ from ._synthetic import synthetic_model as synthetic_model
 __all__ = ["BuildReport", "LICENCE", "ModelFormatError", "ModelHeader", "MorphableModel",
            "PcaResult", "SCHEMA", "SCHEMA_VERSION", "SKIN_GREY", "add_ict_expressions",
            "build_model", "canonical_frame", "generalised_procrustes", "import_ict", "import_sfm",
-           "load_model", "pca", "read_eos_model", "read_model_header", "synthetic_model",
+           "lip_gap_per_sigma", "lip_gaps", "load_model", "pca", "read_eos_model", "read_model_header", "synthetic_model",
            "transfer_ict_shapes"]

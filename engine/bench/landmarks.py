@@ -326,11 +326,6 @@ def noise_markdown(table: dict) -> str:
         for g, r in groups.items():
             lines.append(f"| {source} | {g} | {r['n']} | {r['scale']:.4f} | {r['nu']:.2f} | {r['median']:.4f} |")
     lines.append(f"\nν with every group's errors divided by its pooled scale: {table['nu_common']:.2f}")
-    lines += ["", "The share ρ of each group's error that is a shift of the whole group (after a 2D "
-              "similarity on the inner points; all sources pooled):", "",
-              "| group | samples | shift scale | own scale | ρ |", "|---|---|---|---|---|"]
-    for g, r in table["shift_share"].items():
-        lines.append(f"| {g} | {r['samples']} | {r['shift_scale']:.4f} | {r['own_scale']:.4f} | {r['share']:.2f} |")
     return "\n".join(lines)
 
 

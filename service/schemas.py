@@ -190,3 +190,5 @@ class ServiceInfo(BaseModel):
     default_model: str
     limits: Limits
     retention: Retention
+    landmark_detector: dict[str, str] = Field(description="what detects the landmarks when a photo comes without "
+                                                          "them, and its licence (engine.landmarks.DETECTOR)")

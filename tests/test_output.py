@@ -374,6 +374,11 @@ def test_artefacts_come_from_one_exporter_table(model, fitted, photo, tmp_path):
 def test_report_says_where_the_landmarks_came_from(model, fitted, source, expected):
     report = make_report(fitted.with_view(landmarks_source=source), model)
     assert report["landmarks2d"]["source"] == expected     # None: a result that does not say (photo-only is "none")
+    # the detector and its licence, only when it found the landmarks (the report's and each photo's)
+    for part in (report["landmarks2d"], report["photos"][0]["landmarks2d"]):
+        assert (part["detector"] is not None) == (source == "detected")
+    if source == "detected":
+        assert "commercial" in report["landmarks2d"]["detector"]["licence"]
 
 
 def test_one_photo_texture_is_baked_once_for_mesh_and_neutral(model, fitted, photo, monkeypatch):

@@ -176,10 +176,11 @@ def test_info_states_version_limits_and_retention(make_client):
     c, s = make_client(result_ttl=3600, max_upload_bytes=2 * 1024 * 1024)
     info = c.get("/v1/info").json()
     assert info["version"] and info["version"] != "unknown" and info["api_version"] == c.app.version
-    assert info["limits"]["max_upload_bytes"] == 2 * 1024 * 1024 and info["limits"]["max_images_per_fit"] == 1
+    assert info["limits"]["max_upload_bytes"] == 2 * 1024 * 1024 and info["limits"]["max_images_per_fit"] == s.max_photos
     assert info["limits"]["max_active_fits_per_key"] is None  # no keys
     assert info["retention"]["result_seconds"] == 3600 and "ends" in info["retention"]["upload"]
     assert info["methods"] == ["ga", "sgd"]
+    assert info["landmark_detector"]["name"] == "dlib" and "commercial" in info["landmark_detector"]["licence"]
 
 
 def test_more_images_than_the_limit_are_refused_with_a_problem(make_client, photo):

@@ -34,6 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
+#: What detects the landmarks and under which terms (reported by ``report.json`` and ``GET /v1/info``).
+DETECTOR = {"name": "dlib", "face_detector": "HOG + linear SVM, CNN (MMOD) fallback",
+            "landmarks": "shape_predictor_68_face_landmarks (Kazemi & Sullivan 2014), 68 iBUG points",
+            "licence": "dlib: Boost Software License; the 68-point model was trained on iBUG 300-W, whose terms "
+                       "exclude commercial use: a commercial deployment must pass its own landmarks"}
+
 #: Detection runs on a copy whose longest side is at most this (faces in bigger photos are big
 #: enough to be found at this size; the landmarks are then placed on the full-size image).
 DETECTION_MAX_SIDE = 800

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from .._version import facefit_version
+from ..landmarks import DETECTOR
 
 #: Schema version of the report; bump when a key changes meaning or disappears.
 REPORT_VERSION = 1
@@ -42,7 +43,8 @@ REPORT_KEYS = {
     "landmarks3d": "68 x 3 iBUG landmark positions on the fitted mesh, model (mesh) coordinates, mm",
     "landmarks2d": "{'input': 68 x 2 landmarks the fit used (0-based px) or null, 'fitted': 68 x 2 projections "
                    "of landmarks3d, 'source': 'given' | 'detected' (FitResult.landmarks_source) | 'none' "
-                   "(photo only), 'convention': '2d' (jaw on the contour) | '3d' | null, 'vertices': the 68 "
+                   "(photo only), 'detector': name, models and licence of the detector when detected, else null, "
+                   "'convention': '2d' (jaw on the contour) | '3d' | null, 'vertices': the 68 "
                    "model vertex ids the landmarks were tied to}",
     "landmark_residuals_px": "{'per_point': 68 distances fitted-input (px) or null, 'mean', 'median', 'max'}",
     "mesh": "{'vertices', 'triangles', 'units': 'mm', 'glb_units': 'metres'}",
@@ -151,7 +153,8 @@ def make_report(result, model) -> dict:
         "noise": to_jsonable(getattr(result, "noise", None) or {}),
         "landmarks3d": landmarks3d,
         "landmarks2d": {"input": input2d, "fitted": fitted2d, "source": source,
-                        "convention": getattr(result, "landmark_convention", None), "vertices": lm_vertices},
+                        "convention": getattr(result, "landmark_convention", None), "vertices": lm_vertices,
+                        "detector": DETECTOR if source == "detected" else None},
         "landmark_residuals_px": {
             "per_point": residuals,
             "mean": float(np.mean(residuals)) if residuals is not None else None,
@@ -181,7 +184,8 @@ def _photo_section(v) -> dict:
             "camera": _camera_dict(v.camera), "light": to_jsonable(v.light), "parameters": v.parameters,
             "expression": v.expression,
             "landmarks2d": {"input": v.landmarks2d_input, "fitted": v.landmarks2d_fitted,
-                            "source": v.landmarks_source or "none"},
+                            "source": v.landmarks_source or "none",
+                            "detector": DETECTOR if v.landmarks_source == "detected" else None},
             "landmark_residuals_px": _residual_stats(v.landmark_residuals_px), "focal_source": v.focal_source,
             "noise": v.noise, "energy": v.energy, "energy_parts": v.energy_parts,
             "identity_excess_nats": v.score, "outlier": v.outlier, "faces": getattr(v, "faces", None)}

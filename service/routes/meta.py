@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
+from engine.landmarks import DETECTOR
+
 from ..auth import KeyRing, Principal
 from ..deps import get_catalogue, get_jobs, get_keyring, get_principal, get_settings
 from ..errors import Problem
@@ -43,7 +45,7 @@ def service_version() -> str:
 def info(settings: Settings = Depends(get_settings), keys: KeyRing = Depends(get_keyring),
          _: Principal = Depends(get_principal)):
     s = settings
-    limits = {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels, "max_images_per_fit": 1,
+    limits = {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels, "max_images_per_fit": s.max_photos,
               "max_population": s.max_population, "max_generations": s.max_generations,
               "max_iterations": s.max_iterations, "max_time_limit": s.max_time_limit, "job_timeout": s.job_timeout,
               "max_queued_jobs": s.max_queued_jobs,
@@ -52,7 +54,8 @@ def info(settings: Settings = Depends(get_settings), keys: KeyRing = Depends(get
                  "result_seconds": s.result_ttl, "failure_seconds": s.failure_ttl, "queued_seconds": s.queued_ttl,
                  "erase": "DELETE /v1/fits/{id} erases the photo, the results and the job record at any time"}
     return {"version": service_version(), "api_version": API_VERSION, "auth": "api-key" if keys.enabled else "none",
-            "methods": ["ga", "sgd"], "default_model": s.default_model, "limits": limits, "retention": retention}
+            "methods": ["ga", "sgd"], "default_model": s.default_model, "limits": limits, "retention": retention,
+            "landmark_detector": DETECTOR}
 
 
 @router.get("/healthz", response_model=Health, tags=["health"], summary="The process is up")

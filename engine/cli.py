@@ -69,6 +69,10 @@ def register(subparsers) -> None:
                      help="several photos taken at one moment (a stereo pair, a camera rig): one expression "
                           "for all of them, and the photos compared with each other through the shape "
                           "(default: each photo its own expression)")
+    fit.add_argument("--keep-all-photos", action="store_true",
+                     help="several photos: keep every photo in the shared identity, the identity check off "
+                          "(default: a photo that shows somebody else on strong evidence is left out, with a "
+                          "warning; on weaker evidence it is kept, with a warning)")
     fit.add_argument("--texture", choices=("photo", "model"), default="photo",
                      help="mesh.glb's texture: the photo's own, shading undone (default), or the colour model's")
     fit.add_argument("--threads", type=int, choices=(1, 2), default=None,
@@ -183,6 +187,8 @@ def _run_fit(args: argparse.Namespace) -> int:
                if value is not None}
     if args.same_moment:
         options["same_moment"] = True
+    if args.keep_all_photos:
+        options["identity_check"] = False
     if args.focal is not None:
         options.update(focal=args.focal, focal_source="given")
     else:

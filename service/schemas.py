@@ -33,6 +33,8 @@ class FitParametersBase(BaseModel):
         out = {n: getattr(self, n) for n in names if getattr(self, n) is not None}
         if self.same_moment:
             out["same_moment"] = True
+        if self.keep_all_photos:        # the engine's identity check off: no photo left out
+            out["identity_check"] = False
         return out
 
 
@@ -58,6 +60,11 @@ def make_fit_parameters(settings: Settings) -> type[FitParametersBase]:
                                                      "rig): one expression for all of them, and the photos "
                                                      "compared with each other through the shape; default: each "
                                                      "photo its own expression")),
+        keep_all_photos=(bool, Field(False, description="several photos: keep every photo in the shared identity, "
+                                                         "the identity check off (report.json then says "
+                                                         "'not_checked' per photo); default: a photo that shows "
+                                                         "somebody else on strong evidence is left out, on weaker "
+                                                         "evidence kept, each with a warning")),
         # engine.output: which texture mesh.glb gets
         texture=(Literal["photo", "model"], Field("photo", description="mesh.glb's texture: the photo's own "
                                                   "(shading undone, the model colour where the face is hidden) "
@@ -105,8 +112,9 @@ class FitStatus(BaseModel):
     error: ErrorInfo | None = None
     result: dict[str, Any] | None = Field(None, description="summary of a succeeded fit (energy, evaluations, …)")
     photos: int = Field(1, description="photos of one person fitted together (several 'image' parts)")
-    warnings: list[str] = Field(default_factory=list, description="e.g. a photo that seems to show somebody "
-                                "else (its residuals stay far above the other photos'); the fit still succeeds")
+    warnings: list[str] = Field(default_factory=list, description="e.g. a photo that may show somebody else "
+                                "(kept on weak evidence, left out on strong; each photo's decision is in "
+                                "result.photos and report.json); the fit still succeeds")
     links: dict[str, str]
 
 

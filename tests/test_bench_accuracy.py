@@ -98,3 +98,34 @@ def test_bench_method_names_map_to_the_engines_with_their_settings_under_the_use
     method, opts = engine_method("ga-paper", {"ga": {"c_max": "generation"}})
     assert method == "ga" and opts["ga"] == {"strategy": "paper", "c_max": "generation", "coarse_points": None}
     FitOptions.from_dict(opts)      # every key a real option
+
+
+def test_the_identity_table_counts_each_role_and_pairs_a_stranger_with_the_fit_without_it():
+    """``--identity``'s rows: per set and role the doubtful and left-out photos, D / E0 over its cut and
+    over its strong threshold; a stranger fit's first-photo error beside the same seed's fit without
+    the stranger (all of them, and those where the stranger was kept)."""
+    from engine.bench._identity import identity_markdown, identity_rows
+
+    def photo(decision, ratio, stranger=False):
+        return {"name": "p", "stranger": stranger, "decision": decision, "ratio": ratio, "cut": 1.0, "strong": 1.6}
+
+    def fit(kind, name, seed, photos, fit_mm):
+        return {"kind": kind, "group": "dev", "photo": name, "source": "detected", "method": "ga", "seed": seed,
+                "photos": photos, "fit_mm": fit_mm}
+
+    records = [fit("same", "a+b", 1, [photo("same", 0.4), photo("doubtful", 1.02)], 0.50),
+               fit("same", "a+b", 2, [photo("same", 0.5), photo("same", 0.6)], 0.48),
+               fit("stranger", "a+b+c", 1, [photo("same", 0.7), photo("same", 0.5), photo("doubtful", 1.3, True)],
+                   0.70),
+               fit("stranger", "a+b+c", 2, [photo("same", 0.4), photo("same", 0.3), photo("left_out", 2.4, True)],
+                   0.48),
+               {"kind": "same", "group": "dev", "photo": "d+e", "seed": 1, "error": "no face detected"}]
+    same, beside, stranger = identity_rows(records)
+    assert (same["role"], same["photos"], same["fits"], same["seeds"]) == ("same person", 4, 2, 2)
+    assert (same["doubtful"], same["left_out"]) == (1, 0) and same["to_cut_max"] == pytest.approx(1.02)
+    assert (beside["photos"], beside["doubtful"], beside["left_out"]) == (4, 0, 0)
+    assert (stranger["photos"], stranger["doubtful"], stranger["left_out"]) == (2, 1, 1)
+    assert stranger["to_cut_min"] == pytest.approx(1.3) and stranger["to_strong_max"] == pytest.approx(1.5)
+    assert stranger["error_change_mm"] == pytest.approx(0.10)
+    assert stranger["error_change_kept_mm"] == pytest.approx(0.20)
+    assert "+0.100 / +0.200" in identity_markdown([same, beside, stranger])

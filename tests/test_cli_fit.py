@@ -148,6 +148,29 @@ def test_same_moment_reaches_the_fit(case, capsys, tmp_path):
                                                      "report.json"]
 
 
+def test_keep_all_photos_reaches_the_fit(case, capsys, tmp_path):
+    """``--keep-all-photos`` turns the identity check off (``FitOptions.identity_check``): no photo is
+    checked, none left out, and report.json says so per photo; without it every photo has the
+    check's decision with its statistic and thresholds."""
+    reports = {}
+    for flags in ([], ["--keep-all-photos"]):
+        out = tmp_path / ("keep" if flags else "checked")
+        code = main(["fit", str(case["photo"]), str(case["photo"]), "--landmarks", str(case["pts"]), str(case["pts"]),
+                     *flags, "--model", str(case["model"]), "--population", "8", "--generations", "4", "--seed", "1",
+                     "--quiet", "--out", str(out)])
+        assert code == 0, capsys.readouterr().err
+        reports[bool(flags)] = json.loads((out / "report.json").read_text())
+    kept, checked = reports[True], reports[False]
+    assert kept["options"]["identity_check"] is False and checked["options"]["identity_check"] is True
+    assert [p["identity"]["decision"] for p in kept["photos"]] == ["not_checked", "not_checked"]
+    assert not any(p["outlier"] for p in kept["photos"]) and kept["warnings"] == []
+    for p in checked["photos"]:
+        account = p["identity"]
+        assert account["decision"] in ("same", "doubtful", "left_out")
+        assert 1.0 <= account["cut"] <= account["strong"] and account["ratio"] >= 0
+        assert account["compared_with"] == [str(case["photo"])]
+
+
 def test_fit_photo_only(case, capsys, tmp_path):
     out = tmp_path / "out"
     code = main(["fit", str(case["photo"]), "--no-landmarks", "--model", str(case["model"]), "--quiet",

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from engine.fitting import FitOptions, fit
-from engine.fitting._identity_check import IDENTITY_ALPHA, fit_own_parameters, identity_cut, odd_photo
+from engine.fitting._identity_check import (DECISIONS, IDENTITY_ALPHA, fit_own_parameters, identity_cut,
+                                            identity_decisions, identity_record, identity_warning)
 from engine.objective import MultiLayout, MultiPhotoObjective
 from engine.render import Camera, Light, render
 
@@ -135,18 +136,46 @@ def test_the_identity_cut_is_the_quantile_of_a_weighted_chi_square():
     assert np.mean((z * z) @ w > q) == pytest.approx(0.01, abs=0.0015)
 
 
-def test_the_odd_photo_rule():
-    """The check decides on D / E0 against its cut, whatever the per-coefficient nats say: the photo
-    furthest above its cut (relative to it) is left out; of two photos that disagree the first is
-    the reference."""
-    check = {"photos": [0, 1, 2], "per_coefficient": np.array([0.3, 0.1, 2.0]), "cut": 0.9,
-             "ratio": np.array([0.4, 0.3, 0.9]), "ratio_cut": np.array([1.0, 1.0, 1.0])}
-    assert odd_photo(check) is None
-    assert odd_photo({**check, "ratio": np.array([1.2, 0.3, 3.0])}) == 2       # the furthest above its cut
-    assert odd_photo({**check, "ratio": np.array([0.4, 0.3, 3.0]), "ratio_cut": np.array([1.0, 1.0, 4.0])}) is None
-    assert odd_photo({**check, "ratio": np.array([2.5, 0.3, 3.0]), "ratio_cut": np.array([1.0, 1.0, 2.0])}) == 0
-    # of two photos that disagree the first is the reference
-    assert odd_photo({"photos": [0, 2], "ratio": np.array([3.0, 2.0]), "ratio_cut": np.array([1.0, 1.0])}) == 2
+def test_the_three_way_decision():
+    """Same at or below the cut, doubtful (kept) between the cut and the strong-evidence threshold,
+    and beyond that the photo furthest beyond it (relative to it) left out, the others beyond it
+    doubtful; of two photos that disagree the first is the reference. The issue's case — a photo at
+    1.02 × its cut — is kept."""
+    one = np.ones(3)
+    check = {"photos": [0, 1, 2], "ratio": np.array([0.4, 0.3, 0.9]), "ratio_cut": one,
+             "ratio_strong": np.full(3, 1.6)}
+    assert identity_decisions(check) == (["same", "same", "same"], None)
+    assert identity_decisions({**check, "ratio": np.array([0.4, 1.0, 1.02])}) == (["same", "same", "doubtful"], None)
+    assert identity_decisions({**check, "ratio": np.array([1.2, 0.3, 1.59])}) == (["doubtful", "same", "doubtful"],
+                                                                                  None)
+    assert identity_decisions({**check, "ratio": np.array([1.7, 0.3, 3.0])}) == (["doubtful", "same", "left_out"], 2)
+    # relative to each photo's own threshold: 2.5 / 2.0 beyond 3.0 / 2.9
+    strong = {**check, "ratio": np.array([2.5, 0.3, 3.0]), "ratio_strong": np.array([2.0, 1.6, 2.9])}
+    assert identity_decisions(strong) == (["left_out", "same", "doubtful"], 0)
+    # a photo that says little about the identity: a cut above 1 (Wilks' one-coefficient excess)
+    assert identity_decisions({**check, "ratio": np.array([0.4, 0.3, 3.0]), "ratio_cut": np.array([1.0, 1.0, 4.0]),
+                               "ratio_strong": np.array([1.6, 1.6, 5.0])})[0] == ["same", "same", "same"]
+    # of two photos that disagree the first is the reference, whichever is beyond
+    pair = {"photos": [0, 2], "ratio": np.array([3.0, 0.9]), "ratio_cut": np.ones(2), "ratio_strong": np.full(2, 1.6)}
+    assert identity_decisions(pair) == (["doubtful", "left_out"], 2)
+    assert set(identity_decisions(strong)[0]) < set(DECISIONS)
+
+
+def test_each_photos_account_and_warning_say_the_evidence():
+    """identity_record: the decision with the statistic, both thresholds, the nats and the photos it
+    was compared with; identity_warning names the photo and the evidence, and says what was done."""
+    check = {"photos": [0, 1, 2], "ratio": np.array([0.4, 1.2, 2.5]), "ratio_cut": np.ones(3),
+             "ratio_strong": np.full(3, 1.6), "nats": np.array([10.0, 30.0, 62.5]), "expected": np.full(3, 25.0)}
+    decisions, odd = identity_decisions(check)
+    names = ["front.jpg", "left.jpg", "other.jpg"]
+    records = [identity_record(check, i, d, names) for i, d in enumerate(decisions)]
+    assert records[1] == {"decision": "doubtful", "ratio": 1.2, "cut": 1.0, "strong": 1.6, "nats": 30.0,
+                          "expected_nats": 25.0, "compared_with": ["front.jpg", "other.jpg"]}
+    assert identity_warning(names[0], records[0]) is None
+    doubtful, left = identity_warning(names[1], records[1]), identity_warning(names[2], records[2])
+    assert doubtful.startswith("left.jpg may show somebody else") and "kept" in doubtful
+    assert "1.20 ×" in doubtful and "cut 1.00" in doubtful and "beyond 1.60" in doubtful
+    assert left.startswith("other.jpg may show somebody else") and "left out" in left and "2.50 ×" in left
 
 
 # --------------------------------------------------------------------------- the check in a fit
@@ -220,7 +249,20 @@ def test_a_photo_of_somebody_else_is_left_out_of_the_identity(stranger):
     assert [pf.outlier for pf in res.views] == [False, False, True]
     assert [pf.index for pf in res.views] == [0, 1, 2] and res.views[2].name == "photo 3"
     assert len(res.warnings) == 1 and res.warnings[0].startswith("photo 3 may show somebody else")
+    assert "left out" in res.warnings[0]
     assert res.views[2].score > 1.5 * max(res.views[0].score, res.views[1].score)
+    # report.json says each photo's decision with its evidence: the stranger's from the check of all
+    # three, beyond its strong threshold; the pair's from the re-run's check of the two of them
+    from engine.output import make_report
+
+    photos = make_report(res, m)["photos"]
+    assert [p["identity"]["decision"] for p in photos] == ["same", "same", "left_out"]
+    odd = photos[2]["identity"]
+    assert odd["ratio"] > odd["strong"] >= odd["cut"] >= 1.0 and odd["compared_with"] == ["photo 1", "photo 2"]
+    assert odd["ratio"] == pytest.approx(odd["nats"] / odd["expected_nats"])
+    assert photos[2]["energy_parts"]["identity_ratio_strong"] == odd["strong"] and photos[2]["outlier"]
+    assert [p["identity"]["compared_with"] for p in photos[:2]] == [["photo 2"], ["photo 1"]]
+    assert all(p["identity"]["ratio"] <= p["identity"]["cut"] for p in photos[:2])
     # the stranger no longer pulls the identity: it is the fit of the two photos without it
     pair = fit(images[:2], m, landmarks=marks[:2], options=FAST, rng=0)
     assert pair.warnings == []
@@ -231,8 +273,9 @@ def test_a_photo_of_somebody_else_is_left_out_of_the_identity(stranger):
 
 
 def test_the_same_persons_photos_stay_in(tiny_model):
-    """Pairs of renders of one face, four faces: none is left out; the check's ratio is D / E0 and
-    its cut at least 1 (and at least Wilks' one-coefficient excess in nats)."""
+    """Pairs of renders of one face, four faces: none is left out; the check's ratio is D / E0,
+    its cut at least 1 (and at least Wilks' one-coefficient excess in nats) and its strong threshold
+    the null's own quantile in the ratio's units (at least the cut)."""
     m = tiny_model
     for seed in range(4):
         a, b = m.sample(np.random.default_rng(100 + seed))
@@ -245,3 +288,38 @@ def test_the_same_persons_photos_stay_in(tiny_model):
             assert e["identity_ratio_cut"] >= 1.0
             assert e["identity_ratio_cut"] * e["identity_expected_nats"] >= identity_cut(1, IDENTITY_ALPHA) - 1e-9
             assert e["identity_ratio"] < 1.0
+            assert e["identity_ratio_strong"] == pytest.approx(
+                max(e["identity_ratio_cut"], e["identity_null_cut_nats"] / e["identity_expected_nats"]))
+            assert pf.identity["decision"] == "same" and pf.identity["strong"] == e["identity_ratio_strong"]
+
+
+def test_a_doubtful_photo_is_kept_with_a_warning(tiny_model):
+    """A photo between its cut and its strong-evidence threshold (here the check's statistic of the
+    second photo set there) stays in the shared identity — the fit is the one of both photos —
+    and a warning names it with its evidence; report.json says ``doubtful``."""
+    from engine.fitting import _pipeline
+    from engine.output import make_report
+
+    m = tiny_model
+    a, b = m.sample(np.random.default_rng(100))
+    shots = [_shot(m, 0.8 * a, 0.6 * b, 0.35, 1), _shot(m, 0.8 * a, 0.6 * b, -0.35, 2)]
+    images, marks = [s[0] for s in shots], [s[1] for s in shots]
+    real = _pipeline.identity_check
+
+    def doubtful(*args, **kwargs):
+        out = real(*args, **kwargs)
+        ratio = out["ratio"].copy()
+        ratio[1] = 0.5 * (out["ratio_cut"][1] + out["ratio_strong"][1])
+        return {**out, "ratio": ratio}
+
+    plain = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_pipeline, "identity_check", doubtful)
+        res = fit(images, m, landmarks=marks, options=FAST, rng=0)
+    assert np.array_equal(res.alpha, plain.alpha) and not any(pf.outlier for pf in res.views)
+    assert [pf.identity["decision"] for pf in res.views] == ["same", "doubtful"]
+    assert len(res.warnings) == 1 and res.warnings[0].startswith("photo 2 may show somebody else")
+    assert "kept" in res.warnings[0] and f"{res.views[1].identity['ratio']:.2f} ×" in res.warnings[0]
+    photos = make_report(res, m)["photos"]
+    assert [p["identity"]["decision"] for p in photos] == ["same", "doubtful"]
+    assert photos[1]["identity"]["cut"] < photos[1]["identity"]["ratio"] < photos[1]["identity"]["strong"]

@@ -118,6 +118,25 @@ def test_photos_of_one_moment_ask_for_one_expression(client, photo):
     assert bad.status_code == 422 and "same_moment" in bad.text
 
 
+def test_keep_all_photos_turns_the_identity_check_off(client, photo, settings):
+    """``keep_all_photos`` (several photos: none left out as somebody else's) reaches the engine as its
+    option ``identity_check`` off, in the status and in the request the worker reads; a bad value is a
+    422 that names the field."""
+    from service import jobs
+
+    files = [("image", ("a.jpg", photo[0], "image/jpeg")), ("image", ("b.jpg", photo[0], "image/jpeg"))]
+    r = client.post("/v1/fits", files=files, data={"keep_all_photos": "true", "generations": "2"})
+    assert r.status_code == 202, r.text
+    doc = client.get(r.headers["location"]).json()
+    assert doc["options"] == {"generations": 2, "identity_check": False} and doc["photos"] == 2
+    job = jobs.fetch(settings, redis.Redis.from_url(settings.redis_url), r.json()["id"])
+    assert job.meta["request"]["options"] == {"generations": 2, "identity_check": False}
+    default = client.post("/v1/fits", files=files, data={"generations": "2"})
+    assert client.get(default.headers["location"]).json()["options"] == {"generations": 2}    # the check on
+    bad = client.post("/v1/fits", files=files, data={"keep_all_photos": "sometimes"})
+    assert bad.status_code == 422 and "keep_all_photos" in bad.text
+
+
 def test_landmark_modes(client, photo, settings):
     from service import jobs
 

@@ -329,6 +329,7 @@ def test_fit_of_several_photos_end_to_end(client, shared, photo):
     assert set(done["links"]) >= {"mesh", "neutral", "report", "overlay", "overlay_2"}
     doc = json.loads(client.get(done["links"]["report"]).content)
     assert [p["overlay"] for p in doc["photos"]] == ["overlay.png", "overlay_2.png"]
+    assert [p["identity"]["decision"] for p in doc["photos"]] == ["same", "same"]      # checked, no warning
     cams = [p["camera"]["R"] for p in doc["photos"]]
     assert not np.allclose(cams[0], cams[1], atol=1e-3)     # each photo its own pose
     for name, media in (("overlay_2.png", "image/png"), ("neutral.glb", "model/gltf-binary")):
@@ -340,6 +341,23 @@ def test_fit_of_several_photos_end_to_end(client, shared, photo):
     # both uploads left the store with the job; the results stay until erased
     assert stored_names(job_id) == {"mesh.glb", "report.json", "overlay.png", "neutral.glb", "overlay_2.png"}
     assert_erased(client, job_id)
+
+
+def test_keep_all_photos_reaches_the_fit(client, photo):
+    """``keep_all_photos``: the worker's fit runs with the identity check off, so report.json and the
+    status summary say every photo was not checked, and none is left out."""
+    files = [("image", ("a.jpg", photo[0], "image/jpeg")), ("image", ("b.jpg", photo[0], "image/jpeg")),
+             ("landmarks", ("a.pts", photo[1], "text/plain")), ("landmarks", ("b.pts", photo[1], "text/plain"))]
+    r = client.post("/v1/fits", files=files, data={"population": "8", "generations": "2", "seed": "3",
+                                                  "keep_all_photos": "true"})
+    assert r.status_code == 202, r.text
+    done = wait_status(client, r.json()["id"], TERMINAL, 120)
+    assert done["status"] == "succeeded", done["error"]
+    doc = json.loads(client.get(done["links"]["report"]).content)
+    assert doc["options"]["identity_check"] is False
+    assert [p["identity"]["decision"] for p in doc["photos"]] == ["not_checked", "not_checked"]
+    assert [(p["identity"], p["outlier"]) for p in done["result"]["photos"]] == [("not_checked", False)] * 2
+    assert_erased(client, r.json()["id"])
 
 
 def test_several_photos_are_checked_one_by_one(client, photo):

@@ -187,6 +187,7 @@ def test_several_photos_with_their_landmarks_through_the_page(driver, stack, dev
     assert [i.split(" (")[0] for i in items] == [f"{n}.jpg" for n in names], items
     assert [f"landmarks {n}.pts" in i for n, i in zip(names, items)] == [True, True], items
     driver.find_element("id", "same-moment").click()      # one instant: one expression for both
+    driver.find_element("id", "keep-all-photos").click()  # neither left out, whatever the check would say
     driver.execute_script("document.querySelector('details').open = true")
     for name, value in (("population", "16"), ("generations", "4")):
         driver.find_element("id", name).clear()
@@ -200,7 +201,8 @@ def test_several_photos_with_their_landmarks_through_the_page(driver, stack, dev
     doc = httpx.get(f"{stack.url}/v1/fits/{job_id}/report.json", headers=auth, timeout=10).json()
     from engine.io import read_pts
 
-    assert doc["options"]["same_moment"] is True
+    assert doc["options"]["same_moment"] is True and doc["options"]["identity_check"] is False
+    assert [p["identity"]["decision"] for p in doc["photos"]] == ["not_checked", "not_checked"]
     for n, photo in zip(names, doc["photos"]):     # the fit used each photo's own landmarks
         assert photo["landmarks2d"]["source"] == "given"
         np.testing.assert_allclose(photo["landmarks2d"]["input"], read_pts(dev / f"{n}.pts"), atol=1e-6)

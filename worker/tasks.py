@@ -191,6 +191,7 @@ def _run(job, request, settings, store, reporter) -> dict[str, Any]:
             from engine.output import overlay_name
 
             summary["photos"] = [{"name": v.name, "overlay": overlay_name(v.index), "outlier": v.outlier,
+                                  "identity": v.identity["decision"],
                                   "landmark_error_px": _number(np.nanmean(v.landmark_residuals_px))}
                                  for v in result.views]
         job.meta.update(outcome="succeeded", results=list(outputs), timings=timings, summary=summary,

@@ -32,6 +32,11 @@ every fit with the same photo, landmark source, method and seed in an earlier ru
 per row, the mean per-photo difference (each photo's mean over the seeds first), its standard error
 over the photos and how many photos got better: the figure that tells a change from the seeds' luck.
 
+``--identity`` measures the identity check on several photos (``engine.bench._identity``): on
+same-person sets (james's pair, ``dev`` pairs, ``xpop`` triples) and on each with another face's
+photo added, how many photos are doubtful (kept, with a warning) and left out, with D / E₀ over its
+cut and its strong threshold, and what a stranger kept costs the first photo's 3D error.
+
 ``--multi-cost`` measures what several photos cost, each fit in a fresh
 process: wall and CPU seconds of one 512² dev photo against two (with and without the identity
 check; ``--repeats`` interleaved runs of each, medians), and the peak memory of 8 photos of 12 MP (dev photos upscaled to 4000×3000, their
@@ -48,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._identity import identity_job, identity_jobs, identity_markdown, identity_rows
 from ._methods import METHODS, engine_method
 from ._sets import SETS, GroundTruth, load_set, true_focal
 
@@ -406,6 +412,36 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def identity_bench(args, model_path: str, seeds: list[int]) -> int:
+    """``--identity``: every fit of :func:`identity_jobs` per seed, the table, the records to ``--out``."""
+    jobs = [j for seed in seeds for j in identity_jobs(args.sets, args.landmarks, args.methods, model_path,
+                                                       args.options, seed, args.limit)]
+    t0 = time.perf_counter()
+    if args.processes > 1:
+        with ProcessPoolExecutor(args.processes) as pool:
+            records = list(pool.map(identity_job, jobs))
+    else:
+        records = []
+        for j in jobs:
+            records.append(identity_job(j))
+            if args.verbose:
+                r = records[-1]
+                print(r["photo"], r["seed"], r.get("error") or [(p["decision"], round(p["ratio"] / p["cut"], 3))
+                                                                for p in r["photos"]], flush=True)
+    rows = identity_rows(records)
+    print(identity_markdown(rows))
+    for r in records:
+        if "error" in r:
+            print(f"FAILED {r['photo']} {r['source']} {r['method']} seed {r['seed']}: {r['error']}")
+    print(f"\n{len(records)} fits in {time.perf_counter() - t0:.0f} s; seeds {args.seeds or args.seed}; "
+          f"landmarks {args.landmarks}; options {args.options}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"options": args.options, "model": model_path, "seeds": seeds, "rows": rows,
+                               "records": records}, indent=1))
+    return 0
+
+
 def main(argv=None) -> int:
     from engine._paths import default_model_path
 
@@ -427,6 +463,8 @@ def main(argv=None) -> int:
     p.add_argument("-v", "--verbose", action="store_true", help="print every photo")
     p.add_argument("--multi", action="store_true", help="several photos of one person per fit")
     p.add_argument("--strangers", type=int, default=1, help="--multi: xpop faces mixed into james, one per fit")
+    p.add_argument("--identity", action="store_true",
+                   help="the identity check's decisions on same-person sets and with a stranger added")
     p.add_argument("--multi-cost", action="store_true", help="time and memory of several photos")
     p.add_argument("--cost-options", type=json.loads, default=None, help="FitOptions of the 8 x 12 MP fit")
     p.add_argument("--repeats", type=int, default=3, help="--multi-cost: runs of each timed case, interleaved")
@@ -464,6 +502,8 @@ def main(argv=None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"cost": rows, "options": args.options}, indent=1))
         return 0
+    if args.identity:
+        return identity_bench(args, model_path, seeds)
     if args.multi:
         job, jobs = _multi_job, [j for seed in seeds
                                  for j in multi_jobs(args.sets, args.landmarks, args.methods, model_path, args.options,

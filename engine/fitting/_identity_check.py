@@ -2,9 +2,11 @@
 
 After the joint fit each photo's local quadratic model over the shared coefficients tells how much
 worse the identity fitted to the OTHER photos explains it than an identity of its own
-(:func:`identity_check`); a photo far beyond what the model expects of the same person
-(:func:`odd_photo`) is left out and the fit run again without it, then its own pose, light and
-expression fitted for the shared identity (:func:`fit_own_parameters`).
+(:func:`identity_check`). Each photo's decision (:func:`identity_decisions`): the same person, doubtful
+(more than the model expects of the same person on average: kept, with a warning) or, beyond strong
+evidence, left out and the fit run again without it, then its own pose, light and expression fitted
+for the shared identity (:func:`fit_own_parameters`); :func:`identity_record` is each photo's
+account of it for the report, :func:`identity_warning` its warning.
 """
 
 from __future__ import annotations
@@ -19,13 +21,17 @@ from ..objective import MultiPhotoObjective
 from ._options import FitOptions
 from ._stages import SGDRunner
 
-__all__ = ["identity_check", "identity_cut", "odd_photo", "check_scales", "identity_parts", "fit_own_parameters",
-           "IDENTITY_ALPHA"]
+__all__ = ["identity_check", "identity_cut", "identity_decisions", "identity_record", "identity_warning",
+           "check_scales", "identity_parts", "fit_own_parameters", "IDENTITY_ALPHA", "DECISIONS"]
 
 
 #: The identity check's tail probability: Wilks' cuts (χ² with one degree of freedom per shared
 #: coefficient; for one coefficient, the smallest excess the check acts on) at 1 − IDENTITY_ALPHA.
 IDENTITY_ALPHA = 1e-3
+
+#: Each photo's decision (``report.json`` ``photos[].identity.decision``): below the cut, between the cut
+#: and the strong-evidence threshold (kept, with a warning), beyond it (left out), or no check made.
+DECISIONS = ("same", "doubtful", "left_out", "not_checked")
 
 
 def identity_cut(weights, alpha: float = IDENTITY_ALPHA) -> float:
@@ -92,13 +98,20 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     docs/fitting.md). The decision statistic is
     therefore ``ratio = D_p / E₀``, cut at 1 — more disagreement than the model expects of the same
     person on average — and at least Wilks' one-coefficient excess ``½ χ²₁(1 − alpha)`` nats
-    (``ratio_cut``), so that a photo that says almost nothing about the identity is not left out
+    (``ratio_cut``), so that a photo that says almost nothing about the identity is not doubted
     for a ratio of two small numbers. Wilks' cut for all k coefficients (:func:`identity_cut`),
     which the same person passes far below, is reported beside it (``cut``).
 
+    That cut rests on the measured overstatement of λ; it is no false-alarm rate. Strong evidence
+    (``ratio_strong``) is the null's own ``1 − alpha`` quantile in the ratio's units,
+    ``null_cut · k / E₀`` (at least ``ratio_cut``): an overstated λ only shrinks the same person's
+    distribution below that null, so a photo beyond it is a false alarm at most ``alpha`` of the
+    time without leaning on the measurement. Between the two a photo is doubtful, kept
+    (:func:`identity_decisions`).
+
     Returns ``{"photos", "nats" (D_p), "per_coefficient" (D_p / k), "cut" (Wilks, nats per
     coefficient), "expected" (E₀, nats), "null_cut" (per photo, nats per coefficient), "ratio",
-    "ratio_cut", "k"}``.
+    "ratio_cut", "ratio_strong", "k"}``.
     """
     lay = multi.layout
     shared = _identity_entries(lay)
@@ -126,8 +139,11 @@ def identity_check(multi: MultiPhotoObjective, x_full: np.ndarray, photos: list[
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(expected > 0, nats / expected, np.where(nats > 0, np.inf, 0.0))
         ratio_cut = np.maximum(1.0, np.where(expected > 0, floor / expected, np.inf))
+        # the null's own 1 − alpha quantile: an overstated λ only shrinks the same person's below it
+        ratio_strong = np.maximum(ratio_cut, np.where(expected > 0, np.array(cuts) * k / expected, np.inf))
     return {"photos": list(photos), "nats": nats, "per_coefficient": nats / max(k, 1), "cut": identity_cut(k),
-            "null_cut": np.array(cuts), "expected": expected, "ratio": ratio, "ratio_cut": ratio_cut, "k": k}
+            "null_cut": np.array(cuts), "expected": expected, "ratio": ratio, "ratio_cut": ratio_cut,
+            "ratio_strong": ratio_strong, "k": k}
 
 
 def check_scales(noises) -> np.ndarray:
@@ -177,21 +193,65 @@ class _CheckStage:
     index: int = -1
 
 
-def odd_photo(check: dict) -> int | None:
-    """The photo the identity check leaves out, or None: of the photos whose ``ratio`` is above
-    their ``ratio_cut`` (:func:`identity_check`), the one furthest above it (relative to its cut). Of two photos that disagree neither can be told apart as the stranger: the first
-    photo (the one the mesh shows) is the reference, the other is left out."""
-    per, cut = np.asarray(check["ratio"]), np.asarray(check["ratio_cut"])
-    if not np.any(per > cut):
+def identity_decisions(check: dict) -> tuple[list[str], int | None]:
+    """Each photo's decision of :func:`identity_check` and the photo left out (or None).
+
+    A photo is ``"same"`` at a ``ratio`` up to its ``ratio_cut``, ``"doubtful"`` above it (kept,
+    with a warning) and beyond its ``ratio_strong`` the one furthest beyond (relative to it) is
+    ``"left_out"``; the others beyond it stay doubtful, for the fit re-run without that photo
+    checks them again. Of two photos that disagree neither can be told apart as the stranger: the
+    first (the one the mesh shows) is the reference, the other is left out.
+
+    Parameters
+    ----------
+    check : dict
+        :func:`identity_check`'s figures (``photos``, ``ratio``, ``ratio_cut``, ``ratio_strong``).
+
+    Returns
+    -------
+    decisions : list of str
+        One of :data:`DECISIONS` per photo of ``check["photos"]``, in their order.
+    left_out : int or None
+        The photo left out (an entry of ``check["photos"]``).
+    """
+    ratio = np.asarray(check["ratio"], np.float64)
+    cut, strong = np.asarray(check["ratio_cut"], np.float64), np.asarray(check["ratio_strong"], np.float64)
+    decisions = ["doubtful" if r > c else "same" for r, c in zip(ratio, cut)]
+    if not np.any(ratio > strong):
+        return decisions, None
+    odd = 1 if len(ratio) == 2 else int(np.argmax(ratio / strong))
+    decisions[odd] = "left_out"
+    return decisions, check["photos"][odd]
+
+
+def identity_record(check: dict, i: int, decision: str, names: list[str]) -> dict:
+    """The ``i``-th photo of ``check``'s account of the identity check (``report.json``
+    ``photos[].identity``): its ``decision``, the statistic ``ratio`` (D / E₀), its ``cut`` and
+    ``strong`` threshold, ``nats`` (D), ``expected_nats`` (E₀) and the names of the photos it was
+    compared with (``names``: every photo's name, by index)."""
+    return {"decision": decision, "ratio": float(check["ratio"][i]), "cut": float(check["ratio_cut"][i]),
+            "strong": float(check["ratio_strong"][i]), "nats": float(check["nats"][i]),
+            "expected_nats": float(check["expected"][i]),
+            "compared_with": [names[q] for q in check["photos"] if q != check["photos"][i]]}
+
+
+def identity_warning(name: str, record: dict) -> str | None:
+    """The warning for photo ``name`` with the account ``record`` (:func:`identity_record`): what the
+    evidence was and what was done; None for a photo of the same person or not checked."""
+    if record["decision"] not in ("doubtful", "left_out"):
         return None
-    photos = check["photos"]
-    if len(photos) == 2:
-        return photos[1]
-    return photos[int(np.argmax(per / cut))]
+    evidence = (f"the identity of {', '.join(record['compared_with'])} explains it {record['nats']:.1f} nats "
+                f"worse than its own, {record['ratio']:.2f} × what the model expects of a photo of the same "
+                f"person (cut {record['cut']:.2f}, strong evidence beyond {record['strong']:.2f})")
+    if record["decision"] == "doubtful":
+        return f"{name} may show somebody else, on weak evidence: {evidence}; it was kept in the shared identity"
+    return (f"{name} may show somebody else: {evidence}; it was left out of the shared identity and colour "
+            "(to keep it, fit again keeping all photos: the identity check off)")
 
 
 def identity_parts(check: dict, i: int) -> dict:
     """The ``i``-th photo's figures of the identity check for its ``energy_parts`` (nats)."""
     return {"identity_nats": float(check["nats"][i]), "identity_expected_nats": float(check["expected"][i]),
             "identity_null_cut_nats": float(check["null_cut"][i] * check["k"]),
-            "identity_ratio": float(check["ratio"][i]), "identity_ratio_cut": float(check["ratio_cut"][i])}
+            "identity_ratio": float(check["ratio"][i]), "identity_ratio_cut": float(check["ratio_cut"][i]),
+            "identity_ratio_strong": float(check["ratio_strong"][i])}

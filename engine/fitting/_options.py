@@ -82,8 +82,10 @@ class FitOptions:
         Fit the model's expression space with the identity (True: a photo shows a face that can move;
         its N(0, 1) prior is centred on the neutral expression, the mouth closed).
     identity_check : bool
-        Several photos: leave out of the shared identity a photo the others' identity explains far worse
-        than its own, with a warning (True: a photo of somebody else would pull the face).
+        Several photos: check that each photo shows the same person (True: a photo of somebody else
+        would pull the face). One the others' identity explains worse than the model expects is
+        doubtful, kept with a warning; beyond strong evidence it is left out of the shared identity,
+        with a warning. False keeps every photo, unchecked (``facefit fit --keep-all-photos``).
     same_moment : bool
         Several photos taken at one moment (a stereo pair, a multi-camera rig): one expression for all,
         and the photos compared with each other through the shape (False: photos of one person taken at

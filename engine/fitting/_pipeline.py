@@ -31,7 +31,8 @@ from ..objective import RHO, MultiLayout, MultiPhotoObjective, light_direction
 from ..pose import ContourRows, PhotoLandmarks, fit_landmarks_jointly, initial_colour, initial_light
 from ..render import Light
 from ._expression import fit_view
-from ._identity_check import check_scales, fit_own_parameters, identity_check, identity_parts, odd_photo
+from ._identity_check import (check_scales, fit_own_parameters, identity_check, identity_decisions, identity_parts,
+                              identity_record, identity_warning)
 from ._landmarks import Landmarks2D, find_landmarks, landmark_entries
 from ._noise import PhotoNoise, photo_noise, update_photo_noise
 from ._one_moment import add_consistency, apply_shared_albedo, measure_consistency
@@ -160,12 +161,12 @@ def _run(photos, model, method, entries, opts, rng, callback, names, timer, foun
         stages = plan_stages(method, opts, opts.total_units(method, with_marks), ga_settings)
         outcome = run_stages(method, multi, stages, opts, ga_settings, optimiser_rng, callback=callback,
                              fit_start=timer.start, refresh=stage_refresh(view, marks, noises, photo_opts))
-    check = None
+    check, decisions = None, None
     if n > 1 and opts.identity_check:
         with timer("identity check"):
             check = identity_check(multi, layout.to_full(outcome.x_free), list(range(n)), opts,
                                    colour_scales=check_scales(noises))
-            odd = odd_photo(check)
+            decisions, odd = identity_decisions(check)
         if odd is not None:
             # the fit again without the odd photo (the same seed: the fit the photos would get without it),
             # so that its photo and landmarks do not pull α, β; then its own pose for that identity
@@ -175,8 +176,9 @@ def _run(photos, model, method, entries, opts, rng, callback, names, timer, foun
             inner = _run([photos[p] for p in keep], model, method, [entries[p] for p in keep], opts, rng,
                          callback, [names[p] for p in keep], timer, found=[marks[p] for p in keep])
             return _with_left_out(inner, keep, odd, method, model, multi, marks, starts, noises, photo_opts, opts, timer,
-                                  names, check, optimiser_rng.spawn(1)[0])
-    return make_result(method, model, multi, marks, starts, outcome, photo_opts, opts, timer, names, noises, check)
+                                  names, check, decisions, optimiser_rng.spawn(1)[0])
+    return make_result(method, model, multi, marks, starts, outcome, photo_opts, opts, timer, names, noises, check,
+                       decisions)
 
 
 def joint_start(view, marks: list[Landmarks2D], starts: list[InitialPose], same_moment: bool) -> list[InitialPose]:
@@ -287,15 +289,17 @@ def photo_fit(model, multi: MultiPhotoObjective, x: np.ndarray, p: int, marks: L
 
 
 def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcome: StagesOutcome, photo_opts,
-                opts: FitOptions, timer: "_StepTimer", names, noises, check: dict | None) -> FitResult:
+                opts: FitOptions, timer: "_StepTimer", names, noises, check: dict | None,
+                decisions: list[str] | None) -> FitResult:
     """The :class:`FitResult` at the optimiser's best: the shared face, one :class:`PhotoFit` per photo
-    (each at its own finest stage, ``photo_opts``)."""
+    (each at its own finest stage, ``photo_opts``), with the identity check's ``decisions`` on them."""
     layout = multi.layout
     x = layout.to_full(outcome.x_free)
     views = [photo_fit(model, multi, x, p, marks[p], starts[p], noises[p], photo_opts[p], names[p])
              for p in range(layout.n_photos)]
-    if check is not None:       # each photo's excess (nats per shared coefficient) for the report
-        views = [replace(v, score=float(d), energy_parts={**v.energy_parts, **identity_parts(check, i)})
+    if check is not None:       # each photo's excess (nats per shared coefficient) and decision for the report
+        views = [replace(v, score=float(d), energy_parts={**v.energy_parts, **identity_parts(check, i)},
+                         identity=identity_record(check, i, decisions[i], names))
                  for i, (v, d) in enumerate(zip(views, check["per_coefficient"]))]
     consistency = {}
     if multi.consistency:        # photos of one moment compared with each other: at the fit
@@ -316,14 +320,15 @@ def make_result(method, model, multi: MultiPhotoObjective, marks, starts, outcom
                      timings=timings, options=opts.to_dict(), stopped=outcome.stopped, optimizer_result=last,
                      views=views, expression_names=tuple(getattr(model, "expression_names", ())
                                                          [:len(views[0].expression)]),
-                     consistency=consistency)
+                     consistency=consistency, warnings=identity_warnings(views))
 
 
 def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, multi, marks, starts, noises,
-                   photo_opts, opts, timer, names, check: dict, rng) -> FitResult:
+                   photo_opts, opts, timer, names, check: dict, decisions: list[str], rng) -> FitResult:
     """The fit of the photos ``keep`` (``inner``) with photo ``odd`` added back: its camera, light and
     expression fitted for the shared identity and colour, which it no longer moves; the photos in their
-    order, each with its score of ``check``; a warning naming it."""
+    order, each with the figures and decision of the last check that looked at it (``check`` and its
+    ``decisions``, or the re-run's own on three or more photos); the warnings of those decisions."""
     layout = multi.layout
     head = layout.n_shape + layout.n_colour
     x = layout.x_init.copy()
@@ -337,20 +342,27 @@ def _with_left_out(inner: FitResult, keep: list[int], odd: int, method, model, m
     left = photo_fit(model, multi, x, odd, marks[odd], starts[odd], noises[odd], photo_opts[odd], names[odd])
     views = list(inner.views)
     views.insert(odd, left)
-    score = dict(zip(check["photos"], np.asarray(check["per_coefficient"], np.float64)))
     where = {p: i for i, p in enumerate(check["photos"])}
-    views = [replace(v, index=p, name=names[p], score=float(score.get(p, np.nan)), outlier=v.outlier or p == odd,
-                     energy_parts={**v.energy_parts, **(identity_parts(check, where[p]) if p in where else {})})
-             for p, v in enumerate(views)]
-    others = ", ".join(names[p] for p in keep)
-    i = where[odd]
-    warning = (f"{names[odd]} may show somebody else: the identity of {others} explains it "
-               f"{check['nats'][i]:.1f} nats worse than its own, {check['ratio'][i]:.2f} × what the model expects of "
-               f"a photo of the same person (cut {check['ratio_cut'][i]:.2f}); it was left out of the shared "
-               "identity and colour")
+
+    def account(p: int, v: PhotoFit) -> PhotoFit:
+        if p != odd and v.identity["decision"] != "not_checked":     # the re-run checked it again
+            return replace(v, index=p, name=names[p])
+        i = where[p]
+        return replace(v, index=p, name=names[p], score=float(check["per_coefficient"][i]), outlier=p == odd,
+                       energy_parts={**v.energy_parts, **identity_parts(check, i)},
+                       identity=identity_record(check, i, decisions[i], names))
+
+    views = [account(p, v) for p, v in enumerate(views)]
     timings = timer.finish()
-    return replace(inner, views=views, warnings=[warning] + list(inner.warnings),
+    return replace(inner, views=views, warnings=identity_warnings(views),
                    evaluations=int(inner.evaluations + multi.nfev), seconds=timings["total"], timings=timings)
+
+
+def identity_warnings(views: list[PhotoFit]) -> list[str]:
+    """The identity check's warnings (:func:`identity_warning`): the photos left out first, then the
+    doubtful ones, each in the photos' order."""
+    ordered = sorted(views, key=lambda v: v.identity["decision"] != "left_out")
+    return [w for v in ordered if (w := identity_warning(v.name, v.identity)) is not None]
 
 
 # --------------------------------------------------------------------------- plumbing

@@ -28,6 +28,12 @@ class FitProgress:
     seconds: float
 
 
+def _not_checked() -> dict:
+    """The identity account of a photo no check looked at (one photo, or the check off)."""
+    return {"decision": "not_checked", "ratio": None, "cut": None, "strong": None, "nats": None,
+            "expected_nats": None, "compared_with": []}
+
+
 @dataclass
 class PhotoFit:
     """One photo of a fit: how the shared face is seen in it.
@@ -68,6 +74,11 @@ class PhotoFit:
         The identity check's excess in nats per shared coefficient (NaN for one photo).
     outlier : bool
         Whether the identity check left it out of the shared identity and colour.
+    identity : dict
+        The identity check's account of it (``report.json`` ``photos[].identity``): ``decision``
+        (``"same"``, ``"doubtful"``: kept with a warning, ``"left_out"``, ``"not_checked"``: one photo
+        or the check off), the statistic ``ratio`` (D / E₀), its ``cut`` and ``strong`` threshold,
+        ``nats`` (D), ``expected_nats`` (E₀), ``compared_with`` (the other photos' names).
     """
 
     index: int
@@ -90,6 +101,7 @@ class PhotoFit:
     colours: np.ndarray
     score: float = float("nan")
     outlier: bool = False
+    identity: dict = field(default_factory=_not_checked)
 
 
 def _first(name: str, doc: str):

@@ -50,7 +50,9 @@ REPORT_KEYS = {
     "photos": "one entry per photo, in order (the first is the one camera, light, landmarks above describe): "
               "index (1-based), name, overlay (its overlay's file name), camera, light, parameters, expression, "
               "landmarks2d, landmark_residuals_px, focal_source, noise, energy, energy_parts, "
-              "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier",
+              "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier, "
+              "identity (the identity check's decision: 'same' | 'doubtful' | 'left_out' | 'not_checked', its "
+              "statistic ratio = D / E0, cut, strong, nats, expected_nats, compared_with)",
     "warnings": "what the user should know about the fit (list of str; e.g. a photo that may show somebody else)",
     "consistency": "photos of one moment: their comparison ('consistency': per pair compared: photos, points, "
                    "lambda, blocks, energy, energy_at_fit) and 'shared_albedo' (per pair: blocks, noise, each "
@@ -181,7 +183,7 @@ def _photo_section(v) -> dict:
                             "source": v.landmarks_source or "none"},
             "landmark_residuals_px": _residual_stats(v.landmark_residuals_px), "focal_source": v.focal_source,
             "noise": v.noise, "energy": v.energy, "energy_parts": v.energy_parts,
-            "identity_excess_nats": v.score, "outlier": v.outlier}
+            "identity_excess_nats": v.score, "outlier": v.outlier, "identity": dict(v.identity)}
 
 
 def _model_provenance(model) -> dict:

@@ -270,7 +270,7 @@ def _pydantic_detail(exc: ValidationError) -> str:
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = ("unknown field; allowed: method, model, population, generations, iterations, seed, time_limit, "
-                   "texture, same_moment")
+                   "texture, same_moment, keep_all_photos")
         elif err["type"] == "literal_error" and where == "method":
             msg = f"must be 'ga' or 'sgd', not {err.get('input')!r}"
         parts.append(f"{where}: {msg}")

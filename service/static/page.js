@@ -240,6 +240,7 @@ async function submit(event) {
   form.append('method', $('method').value);
   form.append('texture', $('texture').value);
   if (photos.length > 1 && $('same-moment').checked) form.append('same_moment', 'true');
+  if (photos.length > 1 && $('keep-all-photos').checked) form.append('keep_all_photos', 'true');
   const ga = $('method').value === 'ga';
   for (const name of ga ? ['population', 'generations', 'seed'] : ['iterations', 'seed']) {
     if ($(name).value !== '') form.append(name, $(name).value);

@@ -332,6 +332,8 @@ def _form(args: argparse.Namespace) -> tuple[list, list | None, dict[str, Any]]:
         fields["model"] = name
     if args.same_moment:
         fields["same_moment"] = True
+    if getattr(args, "keep_all_photos", False):
+        fields["keep_all_photos"] = True
     return photos, landmarks, fields
 
 

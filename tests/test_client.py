@@ -80,13 +80,15 @@ def test_several_photos_and_their_landmarks_in_order(stack, dev, tmp_path, capsy
     out = tmp_path / "out"
     photos = [dev / "face_00_frontal.jpg", dev / "face_00_turned.jpg"]
     code = main(["fit", *map(str, photos), "--landmarks", *(str(p.with_suffix(".pts")) for p in photos),
-                 *SHORT, "--same-moment", "--server", stack.url, "--api-key", KEY, "--quiet", "--out", str(out)])
+                 *SHORT, "--same-moment", "--keep-all-photos", "--server", stack.url, "--api-key", KEY, "--quiet",
+                 "--out", str(out)])
     captured = capsys.readouterr()
     assert code == 0, captured.err + stack.logs()
     assert "fit (ga" not in captured.err                            # --quiet: no bar
     assert sorted(p.name for p in out.iterdir()) == sorted(LOCAL_FILES + ["overlay_2.png"])
     job_id = _fit_id(captured.out)
-    assert json.loads(_get(stack, f"/v1/fits/{job_id}"))["options"]["same_moment"] is True
+    options = json.loads(_get(stack, f"/v1/fits/{job_id}"))["options"]
+    assert options["same_moment"] is True and options["identity_check"] is False     # --keep-all-photos
     report = json.loads((out / "report.json").read_text())
     for entry, photo in zip(report["photos"], photos):
         points = read_pts(photo.with_suffix(".pts"))

@@ -28,6 +28,12 @@ class FitProgress:
     seconds: float
 
 
+def _not_checked() -> dict:
+    """The identity account of a photo no check looked at (one photo, or the check off)."""
+    return {"decision": "not_checked", "ratio": None, "cut": None, "strong": None, "nats": None,
+            "expected_nats": None, "compared_with": []}
+
+
 @dataclass
 class PhotoFit:
     """One photo of a fit: how the shared face is seen in it.
@@ -72,6 +78,11 @@ class PhotoFit:
         Detected landmarks: the faces the detector found, ``{"count", "box_used", "boxes", "scores",
         "detector"}`` (boxes ``(left, top, right, bottom)`` in the photo's own pixels, largest first;
         ``box_used`` the one fitted); None for given landmarks or none.
+    identity : dict
+        The identity check's account of it (``report.json`` ``photos[].identity``): ``decision``
+        (``"same"``, ``"doubtful"``: kept with a warning, ``"left_out"``, ``"not_checked"``: one photo
+        or the check off), the statistic ``ratio`` (D / E₀), its ``cut`` and ``strong`` threshold,
+        ``nats`` (D), ``expected_nats`` (E₀), ``compared_with`` (the other photos' names).
     """
 
     index: int
@@ -95,6 +106,7 @@ class PhotoFit:
     score: float = float("nan")
     outlier: bool = False
     faces: dict | None = None
+    identity: dict = field(default_factory=_not_checked)
 
 
 def _first(name: str, doc: str):

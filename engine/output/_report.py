@@ -54,7 +54,9 @@ REPORT_KEYS = {
               "landmarks2d, landmark_residuals_px, focal_source, noise, energy, energy_parts, "
               "identity_excess_nats (several photos: the identity check's excess per shared coefficient), outlier, "
               "faces (detected landmarks: count, box_used, boxes [left, top, right, bottom] px largest first, "
-              "scores, detector; null for given landmarks or none)",
+              "scores, detector; null for given landmarks or none), "
+              "identity (the identity check's decision: 'same' | 'doubtful' | 'left_out' | 'not_checked', its "
+              "statistic ratio = D / E0, cut, strong, nats, expected_nats, compared_with)",
     "warnings": "what the user should know about the fit (list of str; e.g. a photo where several faces were found, "
                 "a photo that may show somebody else)",
     "consistency": "photos of one moment: their comparison ('consistency': per pair compared: photos, points, "
@@ -188,7 +190,8 @@ def _photo_section(v) -> dict:
                             "detector": DETECTOR if v.landmarks_source == "detected" else None},
             "landmark_residuals_px": _residual_stats(v.landmark_residuals_px), "focal_source": v.focal_source,
             "noise": v.noise, "energy": v.energy, "energy_parts": v.energy_parts,
-            "identity_excess_nats": v.score, "outlier": v.outlier, "faces": getattr(v, "faces", None)}
+            "identity_excess_nats": v.score, "outlier": v.outlier, "faces": getattr(v, "faces", None),
+            "identity": dict(v.identity)}
 
 
 def _model_provenance(model) -> dict:

@@ -105,7 +105,7 @@ def test_an_upload_the_service_refuses_shows_its_problem_detail(stack, tmp_path,
     code = main(["fit", str(fake), "--server", stack.url, "--api-key", KEY, "--out", str(tmp_path / "o")])
     assert code == 2
     assert _error_line(capsys) == (f"facefit fit: error: {refused.value.title}: {refused.value.detail} (HTTP 415)")
-    assert "not a JPEG, PNG or WebP" in refused.value.detail
+    assert "not a JPEG, PNG, WebP, HEIC/HEIF or AVIF" in refused.value.detail
     assert not (tmp_path / "o").exists()
 
 

@@ -29,8 +29,8 @@ __all__ = ["INNER_LIP_PAIRS", "lip_gaps", "lip_gap_per_sigma", "scan_expressions
 INNER_LIP_PAIRS = ((61, 67), (62, 66), (63, 65))
 #: lips at rest touch: the rest gap's spread (mm), as for the fit's neutral expression (_format.neutral_expression)
 REST_GAP_SD_MM = 1.0
-#: EM rounds on the noise level and the neutral mean (it settles after the first on both registrations)
-EM_ROUNDS = 4
+#: EM rounds: the noise level settles after the first; the neutral mean's lips still close slowly (docs/model.md)
+EM_ROUNDS = 8
 
 
 def lip_gaps(shapes: np.ndarray, landmarks: np.ndarray) -> np.ndarray:

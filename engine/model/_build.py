@@ -170,12 +170,8 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
     if identity == "neutral":
         # the scans' expressions, estimated in the expression space of the model as scanned, removed,
         # and the neutral faces through Procrustes and PCA again (_neutralise)
-        first = MorphableModel(shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
-                               colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
-                               colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
-                               provenance={"method": registration.name,
-                                           "parameters": registration.parameters()
-                                           if hasattr(registration, "parameters") else {}})
+        first = _model(registration, shape_pca, colour_pca, landmarks,
+                       {"method": registration.name, "parameters": _parameters(registration)})
         neutral, neutralised = neutralise_scans(first, aligned, ict_dir, template_ids=template_ids,
                                                 n_expression=n_expression)
         neutralised["as_scanned_lip_gap_per_sigma_mm"] = np.round(lip_gap_per_sigma(
@@ -188,11 +184,7 @@ def build_model(scan_dir: str | Path, *, method: str = "resample", n_components:
                              n_components=n_components, procrustes=procrustes_info, seconds=seconds,
                              memory=memory, processes=processes)
     provenance["identity"] = _identity_record(identity, neutralised, shape_pca, landmarks)
-    model = MorphableModel(
-        shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
-        colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
-        colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
-        uv=getattr(registration, "uv", None), provenance=provenance, name=f"{registration.name}")
+    model = _model(registration, shape_pca, colour_pca, landmarks, provenance)
     if with_expressions:
         # the NICP registration knows its crop's vertex map; the resampler's vertices need the surface transfer
         model = add_ict_expressions(model, ict_dir, template_ids=template_ids, n_components=n_expression)
@@ -237,6 +229,20 @@ def _check_failures(method: str, failures: dict[str, str], n_scans: int, max_fra
     warnings.warn(f"registration ({method}) failed for {sorted(failures)}; they are left out")
 
 
+def _parameters(registration: Registration) -> dict:
+    return registration.parameters() if hasattr(registration, "parameters") else {}
+
+
+def _model(registration: Registration, shape_pca: PcaResult, colour_pca: PcaResult, landmarks,
+           provenance: dict) -> MorphableModel:
+    """The morphable model of the two PCAs on ``registration``'s topology."""
+    return MorphableModel(
+        shape_mean=shape_pca.mean, shape_basis=shape_pca.basis, shape_std=shape_pca.std,
+        colour_mean=np.clip(colour_pca.mean, 0.0, 1.0), colour_basis=colour_pca.basis,
+        colour_std=colour_pca.std, triangles=registration.triangles, landmarks=landmarks,
+        uv=getattr(registration, "uv", None), provenance=provenance, name=f"{registration.name}")
+
+
 def _identity_record(identity: str, neutralised: dict | None, shape_pca: PcaResult, landmarks) -> dict:
     """The provenance's ``identity`` record: how the identity was made and how much it still opens the lips."""
     record = {"source": identity,
@@ -258,7 +264,7 @@ def _provenance(registration: Registration, scan_dir, names: list[str], faces: l
                 procrustes: dict, seconds: float, memory: dict[str, float], processes: int) -> dict:
     """The model file's ``provenance`` record of a build (``docs/model.md`` lists the keys)."""
     lm_err = np.array([f.landmark_error_mm for f in faces])
-    params = registration.parameters() if hasattr(registration, "parameters") else {}
+    params = _parameters(registration)
     return {
         "method": registration.name,
         "parameters": params,

@@ -215,17 +215,17 @@ class MorphableModel:
         mesh has no mouth opening (:func:`engine.render.mouth_cavity`). Made once.
         """
         from ..render import mouth_cavity
+        from ._neutralise import REST_GAP_SD_MM, lip_gaps
 
         cached = self.__dict__.get("_neutral_expression")
         if cached is not None:
             return cached.copy()
         e = np.zeros(self.n_expression)
         if self.n_expression and len(self.landmarks) == 68 and len(mouth_cavity(self)):
-            up, low = self.landmarks[[61, 62, 63]], self.landmarks[[67, 66, 65]]
             X = self.expression_basis.astype(np.float64) * self.expression_std[:, None, None]
-            gap = self.shape_mean[up, 1].astype(np.float64) - self.shape_mean[low, 1]      # (3,) mm, y up
-            A = (X[:, up, 1] - X[:, low, 1]).T                                            # (3, E) mm per σ
-            e = -np.linalg.solve(A.T @ A + np.eye(len(X)), A.T @ gap)    # (AᵀA/1 mm² + I) e = −Aᵀ gap
+            gap = lip_gaps(self.shape_mean, self.landmarks)                              # (3,) mm, y up
+            A = lip_gaps(X, self.landmarks).T / REST_GAP_SD_MM                           # (3, E) per σ
+            e = -np.linalg.solve(A.T @ A + np.eye(len(X)), A.T @ gap / REST_GAP_SD_MM)   # (AᵀA/τ² + I) e = −Aᵀ gap/τ²
         self.__dict__["_neutral_expression"] = e
         return e.copy()
 

@@ -12,8 +12,8 @@ from elsewhere (ICT-FaceKit, :mod:`._expressions`). For every scan ``x_i`` (afte
 ``X e`` is an expression relative to it and ``d̄ + X e`` relative to the neutral face; ``μ + n_i``: the
 scan's neutral face, its departure from the neutral mean ``μ`` treated as isotropic noise of variance
 ``s²`` per coordinate) gives each scan's MAP expression ``e_i`` in closed form; ``μ`` and ``s²`` are
-re-estimated from the neutralised scans until they settle (an EM on the noise level: no constant is
-set by hand but ``τ``, the rest gap's spread, the same 1 mm that
+re-estimated from the neutralised scans for :data:`EM_ROUNDS` rounds (an EM: no constant is set by
+hand but ``τ``, the rest gap's spread, the same 1 mm that
 :meth:`~engine.model.MorphableModel.neutral_expression` uses). The neutral scans ``x_i − d̄ − X e_i``
 go through Procrustes and PCA again: the model's mean is a face at rest and ``e = 0`` the neutral
 expression.
